@@ -1,0 +1,5 @@
+import sys
+
+from avrig.cli import main
+
+sys.exit(main())

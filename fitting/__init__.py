@@ -1,0 +1,1 @@
+"""Fitting: the ARKit-52 face rig, personalization, ICP + blendshape solve, the labeller."""
