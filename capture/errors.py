@@ -57,3 +57,7 @@ class DeviceDisconnected(AvrigError):
 
 class ConfigError(AvrigError):
     """A configuration value is out of range or inconsistent."""
+
+
+class EndOfStream(AvrigError):
+    """A finite source (a simulated performance, a replayed take) has no more samples."""

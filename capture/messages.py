@@ -235,7 +235,7 @@ class CameraCalibration:
     distortion_model: str = "plumb_bob"
 
     @property
-    def K(self) -> npt.NDArray[np.float64]:  # noqa: N802 - the usual name of the matrix
+    def K(self) -> npt.NDArray[np.float64]:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     def scaled(self, width: int, height: int) -> CameraCalibration:

@@ -45,4 +45,6 @@ def index(name: str) -> int:
     try:
         return INDEX[name]
     except KeyError:
-        raise KeyError(f"unknown ARKit blendshape {name!r}; see fitting.arkit.BLENDSHAPE_NAMES") from None
+        raise KeyError(
+            f"unknown ARKit blendshape {name!r}; see fitting.arkit.BLENDSHAPE_NAMES"
+        ) from None

@@ -1,0 +1,65 @@
+"""Rigid transforms and the pinhole projection shared by the renderer, the labeller and the
+network's targets.
+
+Head pose contract: 6 numbers ``rx ry rz tx ty tz``: an axis-angle rotation (radians) and a
+translation (mm) of the head in the RGB camera's frame (x right, y down, z forward), so a
+point ``p`` of the head frame is at ``R @ p + t`` in the camera frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from capture.messages import CameraCalibration
+
+F64 = npt.NDArray[np.float64]
+
+
+def axis_angle_to_matrix(rvec: npt.ArrayLike) -> F64:
+    """Rodrigues' formula, vectorised: (..., 3) axis-angle vectors -> (..., 3, 3) rotations."""
+    r = np.asarray(rvec, dtype=np.float64)
+    theta = np.linalg.norm(r, axis=-1, keepdims=True)
+    small = theta < 1e-12
+    axis = np.where(small, 0.0, r / np.where(small, 1.0, theta))
+    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
+    zero = np.zeros_like(x)
+    k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape((*r.shape[:-1], 3, 3))
+    th = theta[..., None]
+    eye = np.broadcast_to(np.eye(3), k.shape)
+    return eye + np.sin(th) * k + (1.0 - np.cos(th)) * (k @ k)
+
+
+def matrix_to_axis_angle(rot: npt.ArrayLike) -> F64:
+    """Inverse of :func:`axis_angle_to_matrix` for (..., 3, 3) rotations (angles in [0, pi])."""
+    from scipy.spatial.transform import Rotation
+
+    m = np.asarray(rot, dtype=np.float64)
+    flat = Rotation.from_matrix(m.reshape(-1, 3, 3)).as_rotvec()
+    return flat.reshape((*m.shape[:-2], 3))
+
+
+def pose_points(points_head: npt.ArrayLike, pose: npt.ArrayLike) -> F64:
+    """Head-frame points (..., N, 3) in the camera frame for poses (..., 6)."""
+    p = np.asarray(points_head, dtype=np.float64)
+    q = np.asarray(pose, dtype=np.float64)
+    rot = axis_angle_to_matrix(q[..., :3])
+    return np.einsum("...ij,...nj->...ni", rot, p) + q[..., None, 3:6]
+
+
+def project(points_cam: npt.ArrayLike, calibration: CameraCalibration) -> F64:
+    """Pinhole projection of camera-frame points (..., 3) to pixels (..., 2) (no distortion:
+    the simulator's camera has none, and the OAK's colour frames are undistorted enough for a
+    face-sized region; the labeller undistorts landmarks before it projects)."""
+    p = np.asarray(points_cam, dtype=np.float64)
+    z = p[..., 2]
+    u = calibration.fx * p[..., 0] / z + calibration.cx
+    v = calibration.fy * p[..., 1] / z + calibration.cy
+    return np.stack([u, v], axis=-1)
+
+
+def project_points(
+    points_head: npt.ArrayLike, pose: npt.ArrayLike, calibration: CameraCalibration
+) -> F64:
+    """Head-frame points posed by ``pose`` and projected to pixels."""
+    return project(pose_points(points_head, pose), calibration)
