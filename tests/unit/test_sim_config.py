@@ -1,0 +1,84 @@
+"""The sim config file: defaults, overrides, and clear errors for bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from capture.errors import ConfigError
+from sim.config import SimConfig, load_sim_config
+
+
+def test_defaults_without_a_file() -> None:
+    cfg = load_sim_config()
+    assert cfg == SimConfig()
+    assert cfg.pacing == "virtual" and cfg.camera.rgb_fps == 60.0 and cfg.camera.depth_fps == 30.0
+    assert cfg.speech.lead_ms == 80.0 and cfg.mic.rate_hz == 16_000
+    assert cfg.camera.depth_every == 2
+
+
+def test_every_documented_key_is_read(tmp_path: Path) -> None:
+    f = tmp_path / "sim.toml"
+    f.write_text(
+        """
+seed = 7
+pacing = "realtime"
+[subject]
+seed = 3
+[speech]
+voice = "slt"
+lead_ms = 60
+snr_db = 20
+[camera]
+drift_ppm = -300
+jitter_ms = 2
+latency_ms = 30
+drop_rate = 0.005
+[mic]
+drift_ppm = 250
+jitter_ms = 2
+latency_ms = 40
+[video]
+condition = "occluded"
+"""
+    )
+    cfg = load_sim_config(f)
+    assert (cfg.seed, cfg.pacing, cfg.subject.seed) == (7, "realtime", 3)
+    assert (cfg.speech.voice, cfg.speech.lead_ms, cfg.speech.snr_db) == ("slt", 60.0, 20.0)
+    assert (cfg.camera.drift_ppm, cfg.camera.jitter_ms, cfg.camera.latency_ms) == (-300.0, 2.0, 30.0)
+    assert cfg.camera.drop_rate == 0.005
+    assert (cfg.mic.drift_ppm, cfg.mic.jitter_ms, cfg.mic.latency_ms) == (250.0, 2.0, 40.0)
+    assert cfg.video.condition == "occluded"
+
+
+def test_overrides_by_dotted_key() -> None:
+    cfg = load_sim_config(None, **{"camera.drift_ppm": 12.0, "seed": 4})
+    assert cfg.camera.drift_ppm == 12.0 and cfg.seed == 4
+    assert cfg.mic == SimConfig().mic
+
+
+@pytest.mark.parametrize(
+    ("text", "names"),
+    [
+        ("[camera]\ndrfit_ppm = 3\n", "camera.drfit_ppm"),
+        ("pacing = 'fast'\n", "pacing"),
+        ("[video]\ncondition = 'foggy'\n", "video.condition"),
+        ("[speech]\nvoice = 3\n", "speech.voice"),
+        ("[camera]\ndepth_fps = 25\n", "camera.depth_fps"),
+        ("camera = 3\n", "[camera]"),
+        ("seed = [\n", "not valid TOML"),
+    ],
+)
+def test_bad_values_name_the_key(tmp_path: Path, text: str, names: str) -> None:
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        load_sim_config(f)
+    assert names in str(e.value)
+    assert e.value.hint
+
+
+def test_missing_file_says_which(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_sim_config(tmp_path / "nope.toml")
