@@ -225,12 +225,12 @@ def to_int16(y: npt.NDArray[np.float64]) -> npt.NDArray[np.int16]:
 
 
 def _pa_code(e: BaseException) -> int | None:
-    args = getattr(e, "args", ())
+    args: tuple[Any, ...] = e.args
     return args[1] if len(args) > 1 and isinstance(args[1], int) else None
 
 
 def _pa_host_errno(e: BaseException) -> int | None:
-    args = getattr(e, "args", ())
+    args: tuple[Any, ...] = e.args
     if len(args) > 2 and isinstance(args[2], tuple) and len(args[2]) == 3:
         code = args[2][1]
         return abs(code) if isinstance(code, int) else None
