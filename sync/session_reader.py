@@ -1,0 +1,883 @@
+"""Reading a take back: metadata, messages as avrig types, time ranges, summary, recovery.
+
+The reader walks the file's top-level MCAP records itself (mcap's ``records`` classes parse
+each one) instead of trusting the summary section, for two reasons:
+
+* A take whose recording was killed, lost power or filled the disk has no summary and no
+  footer. Walking the records reads it the same way, up to its last complete chunk, with a
+  :class:`SessionTruncatedWarning`; :func:`recover` rewrites it as a proper file.
+* A malformed or hostile file must give :class:`SessionFormatError`, never another exception,
+  a huge allocation or a hang. Every length field is checked against the bytes really there
+  before anything is read or allocated, chunk decompression is bounded by the size the chunk
+  declares (itself capped), and every loop advances.
+
+Chunks are found by the walk (cheap: one 9-byte record header per record, no decompression),
+so random access by time range decompresses only the chunks that overlap the range.
+"""
+
+from __future__ import annotations
+
+import heapq
+import io
+import json
+import math
+import mmap
+import os
+import struct
+import warnings
+import zlib
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Self
+
+import numpy as np
+
+from capture.messages import (
+    NS_PER_S,
+    AudioBlock,
+    CameraCalibration,
+    DepthFrame,
+    Stamp,
+    VideoFrame,
+)
+from sync.session_schema import (
+    AUDIO_ENCODING,
+    META_CLOCKS,
+    META_LOSS,
+    META_SESSION,
+    TOPIC_AUDIO,
+    TOPIC_CALIBRATION,
+    TOPIC_DEPTH,
+    TOPIC_RGB,
+    TOPIC_SCHEMAS,
+    SessionFormatError,
+    message_class,
+)
+
+MAGIC = b"\x89MCAP0\r\n"
+MAX_CHUNK_BYTES = 256 * 2**20
+"""Largest uncompressed chunk the reader accepts (avrig writes at most ~16 MiB)."""
+
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
+_OP_DATA_END, _OP_METADATA = 0x0F, 0x0C
+_RECORD_HEAD = 9  # opcode (1) + length (8)
+_FOOTER_LEN = 20
+_HINT_DAMAGED = (
+    "The file is damaged. `avrig recover FILE` rewrites what can be read into a proper file."
+)
+
+
+class SessionTruncatedWarning(UserWarning):
+    """The take has no footer (recording interrupted); it is read up to its last complete
+    chunk."""
+
+
+Message = VideoFrame | DepthFrame | AudioBlock | CameraCalibration
+
+
+@dataclass(frozen=True, slots=True)
+class Recorded:
+    """One message of a take with the host time it was recorded at (MCAP log_time)."""
+
+    topic: str
+    t_host_ns: int
+    message: Message
+
+
+@dataclass(frozen=True, slots=True)
+class SessionInfo:
+    """A take's metadata records, decoded.
+
+    ``session`` is the raw ``avrig.session`` string map; ``devices`` is its ``devices``
+    entry parsed from JSON. ``clocks`` and ``loss`` map stream names to the JSON values of
+    the last ``avrig.clocks`` / ``avrig.loss`` records. ``complete`` is false for a file
+    without a footer (read up to its last complete chunk).
+    """
+
+    path: Path
+    session: dict[str, str]
+    devices: list[Any]
+    clocks: dict[str, Any]
+    loss: dict[str, Any]
+    calibration: CameraCalibration | None
+    complete: bool
+
+    @property
+    def subject(self) -> str:
+        return self.session.get("subject", "")
+
+    @property
+    def take(self) -> str:
+        return self.session.get("take", "")
+
+    @property
+    def backend(self) -> str:
+        return self.session.get("backend", "")
+
+
+@dataclass(slots=True)
+class StreamSummary:
+    """Counts and times of one topic, from the messages themselves."""
+
+    topic: str
+    count: int = 0
+    first_ns: int = 0
+    last_ns: int = 0
+    seq_gaps: int = 0
+    """Sequence numbers missing between consecutive messages (frames or blocks lost)."""
+    max_gap_ns: int = 0
+    """Largest step in host time between consecutive messages."""
+    samples: int = 0
+    sample_gaps: int = 0
+    """Audio samples missing (first_sample jumps ahead of the previous block's end)."""
+    overflows: int = 0
+
+    @property
+    def duration_s(self) -> float:
+        return (self.last_ns - self.first_ns) / NS_PER_S if self.count > 1 else 0.0
+
+    @property
+    def rate_hz(self) -> float:
+        """Messages per second of host time (for audio: blocks; see ``sample_rate_hz``)."""
+        d = self.duration_s
+        return (self.count - 1) / d if d > 0 else 0.0
+
+    @property
+    def sample_rate_hz(self) -> float:
+        """Audio samples per second of host time between the first and last block starts."""
+        d = self.duration_s
+        return 0.0 if d <= 0 else (self.samples - self._last_block) / d
+
+    _last_block: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class TakeSummary:
+    """What ``avrig inspect`` prints about a take."""
+
+    info: SessionInfo
+    streams: dict[str, StreamSummary]
+    chunks: int
+    max_chunk_span_ns: int
+    file_bytes: int
+
+    def format(self) -> str:
+        i = self.info
+        lines = [
+            f"{i.path}  ({self.file_bytes / 2**20:.1f} MiB, {self.chunks} chunks"
+            f"{'' if i.complete else ', TRUNCATED: run `avrig recover`'})",
+            f"subject {i.subject}  take {i.take}  backend {i.backend}  "
+            f"avrig {i.session.get('software_version', '?')}  started {i.session.get('started_utc', '?')}",
+        ]
+        for s in self.streams.values():
+            line = (
+                f"  {s.topic:<13} {s.count:>7} msgs  {s.duration_s:8.2f} s  {s.rate_hz:8.2f} Hz"
+                f"  seq gaps {s.seq_gaps}  max step {s.max_gap_ns / 1e6:.1f} ms"
+            )
+            if s.topic == TOPIC_AUDIO:
+                line += (
+                    f"  {s.samples} samples ({s.sample_rate_hz:.1f} Hz)  sample gaps "
+                    f"{s.sample_gaps}  overflows {s.overflows}"
+                )
+            lines.append(line)
+        for name, value in i.loss.items():
+            lines.append(f"  loss {name}: {json.dumps(value, sort_keys=True)}")
+        return "\n".join(lines)
+
+
+# -- strict record parsing --------------------------------------------------------------------
+
+
+class _ShortRead(Exception):
+    pass
+
+
+class _StrictBytes(io.BytesIO):
+    """A BytesIO whose reads return exactly what was asked or raise: a record field whose
+    length points past its record is an error, not a silently short value."""
+
+    def read(self, n: int | None = -1, /) -> bytes:
+        if n is None or n < 0:
+            raise _ShortRead("negative length")
+        data = super().read(n)
+        if len(data) != n:
+            raise _ShortRead(f"field wants {n} bytes, {len(data)} left in the record")
+        return data
+
+
+def _parse(kind: Any, body: bytes, *args: Any) -> Any:
+    from mcap.data_stream import ReadDataStream
+
+    try:
+        return kind.read(ReadDataStream(_StrictBytes(body)), *args)
+    except (_ShortRead, struct.error, UnicodeDecodeError, ValueError, EOFError) as e:
+        raise SessionFormatError(
+            f"malformed {kind.__name__} record ({e})", hint=_HINT_DAMAGED
+        ) from e
+    except Exception as e:  # mcap's EndOfFile and friends
+        from mcap.exceptions import McapError
+
+        if isinstance(e, McapError):
+            raise SessionFormatError(
+                f"malformed {kind.__name__} record ({e})", hint=_HINT_DAMAGED
+            ) from e
+        raise
+
+
+@dataclass(frozen=True, slots=True)
+class _ChunkRef:
+    index: int
+    offset: int  # of the record's opcode byte
+    end: int  # one past the record
+    start_ns: int
+    end_ns: int
+    uncompressed_size: int
+    uncompressed_crc: int
+    compression: str
+    data_offset: int
+    data_len: int
+
+
+@dataclass(slots=True)
+class _Scan:
+    chunks: list[_ChunkRef] = field(default_factory=list)
+    metadata: list[tuple[str, dict[str, str]]] = field(default_factory=list)
+    schemas: dict[int, Any] = field(default_factory=dict)
+    channels: dict[int, Any] = field(default_factory=dict)
+    complete: bool = False
+    valid_end: int = 8  # one past the last complete record of the data section
+    stop_reason: str = ""
+
+
+def _u64(buf: Any, pos: int) -> int:
+    return int(struct.unpack_from("<Q", buf, pos)[0])
+
+
+def _scan(mm: Any, size: int) -> _Scan:
+    """Walk the top-level records; stop at the end of data, a footer, or the first record
+    that is incomplete or unreadable (the tail of an interrupted recording)."""
+    from mcap.records import Channel, Footer, Header, Metadata, Schema
+
+    if size < len(MAGIC) or mm[: len(MAGIC)] != MAGIC:
+        raise SessionFormatError(
+            "not an MCAP file (bad magic bytes)",
+            hint="avrig takes are .mcap files written by `avrig record`.",
+        )
+    scan = _Scan()
+    pos = len(MAGIC)
+    first = True
+    in_summary = False
+    while True:
+        if size - pos < _RECORD_HEAD:
+            scan.stop_reason = "file ends inside a record header"
+            break
+        opcode = mm[pos]
+        length = _u64(mm, pos + 1)
+        body_at = pos + _RECORD_HEAD
+        if length > size - body_at:
+            scan.stop_reason = f"record at byte {pos} is cut off (wants {length} bytes)"
+            break
+        if opcode == 0:
+            scan.stop_reason = f"zero bytes at byte {pos} (unwritten tail)"
+            break
+        end = body_at + length
+        if first:
+            if opcode != _OP_HEADER:
+                raise SessionFormatError(
+                    "MCAP file does not start with a header record", hint=_HINT_DAMAGED
+                )
+            _parse(Header, bytes(mm[body_at:end]))
+            first = False
+        elif opcode == _OP_CHUNK and not in_summary:
+            scan.chunks.append(_chunk_ref(mm, len(scan.chunks), pos, body_at, end))
+        elif opcode == _OP_METADATA and not in_summary:
+            md = _parse(Metadata, bytes(mm[body_at:end]))
+            scan.metadata.append((md.name, md.metadata))
+        elif opcode == _OP_SCHEMA:
+            s = _parse(Schema, bytes(mm[body_at:end]))
+            scan.schemas[s.id] = s
+        elif opcode == _OP_CHANNEL:
+            c = _parse(Channel, bytes(mm[body_at:end]))
+            scan.channels[c.id] = c
+        elif opcode == _OP_DATA_END:
+            in_summary = True
+        elif opcode == _OP_FOOTER:
+            if length < _FOOTER_LEN:
+                raise SessionFormatError("footer record too short", hint=_HINT_DAMAGED)
+            _parse(Footer, bytes(mm[body_at:end]))
+            if bytes(mm[end : end + len(MAGIC)]) == MAGIC:
+                scan.complete = True
+            else:
+                scan.stop_reason = "footer is not followed by the closing magic"
+            break
+        # other records (message indexes, statistics, chunk indexes ...) are not needed
+        pos = end
+        if not in_summary:
+            scan.valid_end = pos
+    if first:
+        raise SessionFormatError(
+            "MCAP file has no complete header record", hint="The file is empty or cut off."
+        )
+    return scan
+
+
+def _chunk_ref(mm: Any, index: int, pos: int, body_at: int, end: int) -> _ChunkRef:
+    # message_start(8) message_end(8) uncompressed_size(8) crc(4) compression(str) records(8+n)
+    if end - body_at < 8 + 8 + 8 + 4 + 4 + 8:
+        raise SessionFormatError(f"chunk at byte {pos} is too short", hint=_HINT_DAMAGED)
+    start_ns, end_ns, usize = struct.unpack_from("<QQQ", mm, body_at)
+    crc, clen = struct.unpack_from("<II", mm, body_at + 24)
+    at = body_at + 32
+    if clen > 16 or at + clen + 8 > end:
+        raise SessionFormatError(f"chunk at byte {pos}: bad compression name", hint=_HINT_DAMAGED)
+    try:
+        compression = bytes(mm[at : at + clen]).decode("ascii")
+    except UnicodeDecodeError as e:
+        raise SessionFormatError(
+            f"chunk at byte {pos}: bad compression name", hint=_HINT_DAMAGED
+        ) from e
+    at += clen
+    data_len = _u64(mm, at)
+    at += 8
+    if data_len > end - at:
+        raise SessionFormatError(
+            f"chunk at byte {pos}: data length {data_len} past the record", hint=_HINT_DAMAGED
+        )
+    return _ChunkRef(index, pos, end, start_ns, end_ns, usize, crc, compression, at, data_len)
+
+
+def _decompress(ref: _ChunkRef, data: bytes) -> bytes:
+    if ref.uncompressed_size > MAX_CHUNK_BYTES:
+        raise SessionFormatError(
+            f"chunk {ref.index} claims {ref.uncompressed_size} bytes uncompressed "
+            f"(more than {MAX_CHUNK_BYTES})",
+            hint=_HINT_DAMAGED,
+        )
+    if ref.compression == "":
+        out = data
+    elif ref.compression == "zstd":
+        import zstandard
+
+        try:
+            reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data))
+            parts: list[bytes] = []
+            got = 0
+            while got <= ref.uncompressed_size:
+                piece = reader.read(min(ref.uncompressed_size + 1 - got, 1 << 20))
+                if not piece:
+                    break
+                parts.append(piece)
+                got += len(piece)
+            out = b"".join(parts)
+        except zstandard.ZstdError as e:
+            raise SessionFormatError(
+                f"chunk {ref.index} does not decompress ({e})", hint=_HINT_DAMAGED
+            ) from e
+    else:
+        raise SessionFormatError(
+            f"chunk {ref.index} uses compression {ref.compression!r}; avrig reads zstd only",
+            hint="Convert the file with `mcap convert` or re-record it.",
+        )
+    if len(out) != ref.uncompressed_size:
+        raise SessionFormatError(
+            f"chunk {ref.index} decompresses to {len(out)} bytes, not the "
+            f"{ref.uncompressed_size} it declares",
+            hint=_HINT_DAMAGED,
+        )
+    return out
+
+
+def _chunk_records(mm: Any, ref: _ChunkRef, validate_crc: bool) -> Iterator[Any]:
+    """Schema, Channel and Message records inside one chunk, in file order."""
+    from mcap.records import Channel, Message, Schema
+
+    data = _decompress(ref, bytes(mm[ref.data_offset : ref.data_offset + ref.data_len]))
+    if validate_crc and ref.uncompressed_crc and zlib.crc32(data) != ref.uncompressed_crc:
+        raise SessionFormatError(f"chunk {ref.index} fails its CRC check", hint=_HINT_DAMAGED)
+    pos, size = 0, len(data)
+    while pos < size:
+        if size - pos < _RECORD_HEAD:
+            raise SessionFormatError(f"chunk {ref.index} ends inside a record", hint=_HINT_DAMAGED)
+        opcode = data[pos]
+        length = _u64(data, pos + 1)
+        body_at = pos + _RECORD_HEAD
+        if length > size - body_at:
+            raise SessionFormatError(
+                f"chunk {ref.index}: record length {length} past the chunk", hint=_HINT_DAMAGED
+            )
+        body = data[body_at : body_at + length]
+        if opcode == _OP_MESSAGE:
+            if length < 22:
+                raise SessionFormatError(
+                    f"chunk {ref.index}: message record too short", hint=_HINT_DAMAGED
+                )
+            yield _parse(Message, body, length)
+        elif opcode == _OP_CHANNEL:
+            yield _parse(Channel, body)
+        elif opcode == _OP_SCHEMA:
+            yield _parse(Schema, body)
+        pos = body_at + length
+
+
+# -- decoding into avrig types ------------------------------------------------------------------
+
+
+def _int_meta(channel: Any, key: str) -> int:
+    try:
+        v = int(channel.metadata[key])
+    except (KeyError, ValueError) as e:
+        raise SessionFormatError(
+            f"channel {channel.topic} lacks a valid {key!r} entry", hint=_HINT_DAMAGED
+        ) from e
+    if v <= 0 or v > 1 << 16:
+        raise SessionFormatError(f"channel {channel.topic}: {key} {v} out of range")
+    return v
+
+
+def _decode(topic: str, schema: Any, channel: Any, msg: Any) -> Message:
+    from google.protobuf.message import DecodeError
+
+    expected = TOPIC_SCHEMAS.get(topic)
+    if schema is None or schema.name != expected:
+        raise SessionFormatError(
+            f"topic {topic} has schema {getattr(schema, 'name', None)!r}, expected {expected!r}",
+            hint="This file was not written by avrig (or by an incompatible version).",
+        )
+    try:
+        pb = message_class(schema.name).FromString(msg.data)
+    except (DecodeError, RuntimeError, ValueError) as e:
+        raise SessionFormatError(
+            f"{topic} message at {msg.log_time} ns does not decode ({e})", hint=_HINT_DAMAGED
+        ) from e
+    stamp = Stamp(
+        t_device_ns=msg.publish_time,
+        seq=msg.sequence,
+        clock_id=channel.metadata.get("clock_id", ""),
+        t_arrival_ns=msg.log_time,
+        t_host_ns=msg.log_time,
+    )
+    if topic == TOPIC_RGB:
+        w, h = _int_meta(channel, "width"), _int_meta(channel, "height")
+        return VideoFrame(stamp=stamp, width=w, height=h, jpeg=bytes(pb.data))
+    if topic == TOPIC_DEPTH:
+        w, h = int(pb.width), int(pb.height)
+        if pb.encoding != "16UC1" or w <= 0 or h <= 0 or pb.step != 2 * w:
+            raise SessionFormatError(
+                f"depth frame {msg.sequence}: {pb.encoding} {w}x{h} step {pb.step}, "
+                "expected 16UC1 with step 2*width",
+                hint=_HINT_DAMAGED,
+            )
+        if len(pb.data) != 2 * w * h:
+            raise SessionFormatError(
+                f"depth frame {msg.sequence}: {len(pb.data)} bytes for {w}x{h}", hint=_HINT_DAMAGED
+            )
+        depth = np.frombuffer(pb.data, dtype="<u2").reshape(h, w).astype(np.uint16, copy=False)
+        registered = channel.metadata.get("registered", "true") == "true"
+        return DepthFrame(stamp=stamp, depth_mm=depth, registered=registered)
+    if topic == TOPIC_AUDIO:
+        if pb.encoding not in ("", AUDIO_ENCODING) or len(pb.samples) % 2 or pb.rate_hz <= 0:
+            raise SessionFormatError(
+                f"audio block {msg.sequence}: encoding {pb.encoding!r}, {len(pb.samples)} "
+                f"bytes, {pb.rate_hz} Hz",
+                hint=_HINT_DAMAGED,
+            )
+        samples = np.frombuffer(pb.samples, dtype="<i2").astype(np.int16, copy=False)
+        return AudioBlock(
+            stamp=stamp,
+            samples=samples,
+            rate_hz=int(pb.rate_hz),
+            first_sample=int(pb.first_sample),
+            overflow=bool(pb.overflow),
+        )
+    if topic == TOPIC_CALIBRATION:
+        k = list(pb.K)
+        if len(k) != 9 or not all(math.isfinite(x) for x in k) or pb.width <= 0:
+            raise SessionFormatError("calibration K is not a finite 3x3 matrix", hint=_HINT_DAMAGED)
+        return CameraCalibration(
+            width=int(pb.width),
+            height=int(pb.height),
+            fx=k[0],
+            fy=k[4],
+            cx=k[2],
+            cy=k[5],
+            distortion=tuple(pb.D),
+            distortion_model=pb.distortion_model or "plumb_bob",
+        )
+    raise SessionFormatError(f"unknown topic {topic!r}")  # pragma: no cover - guarded above
+
+
+def _json_map(values: dict[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in values.items():
+        try:
+            out[k] = json.loads(v)
+        except ValueError:
+            out[k] = v
+    return out
+
+
+# -- the reader -------------------------------------------------------------------------------
+
+
+class SessionReader:
+    """Reads one take (see ``docs/session_format.md``).
+
+    ``info`` holds the metadata; :meth:`messages` yields :class:`Recorded` messages in host
+    time order, optionally only some topics and a time range ``[start_ns, end_ns)``;
+    :meth:`summary` counts streams for ``avrig inspect``.
+
+    A file without a footer (interrupted recording) is read up to its last complete chunk,
+    with a :class:`SessionTruncatedWarning`.
+
+    Raises (from the constructor and every method): SessionFormatError for a file that is
+    not an avrig take or is damaged; FileNotFoundError if ``path`` does not exist.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, validate_crcs: bool = True) -> None:
+        self.path = Path(path)
+        self.validate_crcs = validate_crcs
+        self._file = open(self.path, "rb")
+        try:
+            self._size = os.fstat(self._file.fileno()).st_size
+            if self._size == 0:
+                raise SessionFormatError(f"{self.path} is empty", hint="Nothing was recorded.")
+            self._mm: Any = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ)
+            self._scan = _scan(self._mm, self._size)
+        except BaseException:
+            self.close()
+            raise
+        self._channels_complete = self._scan.complete
+        if not self._scan.complete:
+            warnings.warn(
+                f"{self.path} has no footer ({self._scan.stop_reason}); reading its "
+                f"{len(self._scan.chunks)} complete chunks. Run `avrig recover` to rewrite it.",
+                SessionTruncatedWarning,
+                stacklevel=2,
+            )
+        self._info: SessionInfo | None = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        mm = getattr(self, "_mm", None)
+        if mm is not None:
+            mm.close()
+            self._mm = None
+        self._file.close()
+
+    @property
+    def complete(self) -> bool:
+        """True when the file has its footer (it was closed properly)."""
+        return self._scan.complete
+
+    @property
+    def chunk_count(self) -> int:
+        return len(self._scan.chunks)
+
+    @property
+    def info(self) -> SessionInfo:
+        if self._info is None:
+            session: dict[str, str] = {}
+            clocks: dict[str, str] = {}
+            loss: dict[str, str] = {}
+            for name, values in self._scan.metadata:
+                if name == META_SESSION and not session:
+                    session = dict(values)
+                elif name == META_CLOCKS:
+                    clocks = dict(values)
+                elif name == META_LOSS:
+                    loss = dict(values)
+            if not session:
+                raise SessionFormatError(
+                    f"{self.path} has no {META_SESSION} metadata record",
+                    hint="This MCAP file was not written by `avrig record`.",
+                )
+            try:
+                devices = json.loads(session.get("devices", "[]"))
+            except ValueError:
+                devices = [session["devices"]]
+            cal = None
+            for rec in self.messages([TOPIC_CALIBRATION]):
+                assert isinstance(rec.message, CameraCalibration)
+                cal = rec.message
+                break
+            self._info = SessionInfo(
+                path=self.path,
+                session=session,
+                devices=devices if isinstance(devices, list) else [devices],
+                clocks=_json_map(clocks),
+                loss=_json_map(loss),
+                calibration=cal,
+                complete=self.complete,
+            )
+        return self._info
+
+    def topics(self) -> list[str]:
+        """Topics with a channel in the file."""
+        self._load_channels()
+        return sorted({c.topic for c in self._scan.channels.values()})
+
+    def time_range_ns(self) -> tuple[int, int]:
+        """First and last message log time (host ns) over all chunks, from chunk headers."""
+        if not self._scan.chunks:
+            return (0, 0)
+        return (
+            min(c.start_ns for c in self._scan.chunks),
+            max(c.end_ns for c in self._scan.chunks),
+        )
+
+    def raw_messages(
+        self,
+        topics: Iterable[str] | None = None,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
+    ) -> Iterator[tuple[Any, Any, Any]]:
+        """(schema, channel, mcap Message) in log-time order, undecoded."""
+        wanted = set(topics) if topics is not None else None
+        self._load_channels()
+        chunks = sorted(
+            (
+                c
+                for c in self._scan.chunks
+                if (start_ns is None or c.end_ns >= start_ns)
+                and (end_ns is None or c.start_ns < end_ns)
+            ),
+            key=lambda c: (c.start_ns, c.index),
+        )
+        heap: list[tuple[int, int, int, Any]] = []
+        i = 0
+        while i < len(chunks) or heap:
+            if heap and (i == len(chunks) or heap[0][0] < chunks[i].start_ns):
+                yield heapq.heappop(heap)[3]
+                continue
+            ref = chunks[i]
+            i += 1
+            for n, rec in enumerate(self._records_of(ref)):
+                if not hasattr(rec, "log_time"):
+                    continue
+                if start_ns is not None and rec.log_time < start_ns:
+                    continue
+                if end_ns is not None and rec.log_time >= end_ns:
+                    continue
+                channel = self._scan.channels.get(rec.channel_id)
+                if channel is None:
+                    raise SessionFormatError(
+                        f"message on unknown channel {rec.channel_id}", hint=_HINT_DAMAGED
+                    )
+                if wanted is not None and channel.topic not in wanted:
+                    continue
+                schema = self._scan.schemas.get(channel.schema_id)
+                heapq.heappush(heap, (rec.log_time, ref.index, n, (schema, channel, rec)))
+
+    def messages(
+        self,
+        topics: Iterable[str] | None = None,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
+    ) -> Iterator[Recorded]:
+        """Messages decoded into avrig types, in host-time order.
+
+        Video frames come back with their JPEG (``frame.bgr()`` decodes it); every stamp has
+        the recorded device time, sequence number and clock id, and the recorded host time
+        as both ``t_host_ns`` and ``t_arrival_ns``.
+        """
+        for schema, channel, msg in self.raw_messages(topics, start_ns, end_ns):
+            if channel.topic not in TOPIC_SCHEMAS:
+                continue  # another tool's topic: not ours to decode
+            yield Recorded(
+                channel.topic, msg.log_time, _decode(channel.topic, schema, channel, msg)
+            )
+
+    def summary(self) -> TakeSummary:
+        """Per-topic counts, durations, rates and gaps, for ``avrig inspect``."""
+        audio_cls = message_class(TOPIC_SCHEMAS[TOPIC_AUDIO])
+        streams: dict[str, StreamSummary] = {}
+        last_seq: dict[str, int] = {}
+        next_sample = 0
+        for schema, channel, msg in self.raw_messages():
+            topic = channel.topic
+            s = streams.get(topic)
+            if s is None:
+                s = streams[topic] = StreamSummary(topic, first_ns=msg.log_time)
+            else:
+                s.max_gap_ns = max(s.max_gap_ns, msg.log_time - s.last_ns)
+                if topic in last_seq and msg.sequence > last_seq[topic] + 1:
+                    s.seq_gaps += msg.sequence - last_seq[topic] - 1
+            s.count += 1
+            s.last_ns = msg.log_time
+            last_seq[topic] = msg.sequence
+            if topic == TOPIC_AUDIO:
+                if schema is None or schema.name != TOPIC_SCHEMAS[TOPIC_AUDIO]:
+                    raise SessionFormatError("audio channel has the wrong schema")
+                try:
+                    pb = audio_cls.FromString(msg.data)
+                except Exception as e:
+                    raise SessionFormatError(f"audio block does not decode ({e})") from e
+                n = len(pb.samples) // 2
+                if s.count > 1 and pb.first_sample > next_sample:
+                    s.sample_gaps += pb.first_sample - next_sample
+                next_sample = pb.first_sample + n
+                s.samples += n
+                s.overflows += int(pb.overflow)
+                s._last_block = n
+        spans = [c.end_ns - c.start_ns for c in self._scan.chunks]
+        return TakeSummary(
+            info=self.info,
+            streams=dict(sorted(streams.items())),
+            chunks=len(self._scan.chunks),
+            max_chunk_span_ns=max(spans, default=0),
+            file_bytes=self._size,
+        )
+
+    # -- internals ----------------------------------------------------------------------------
+
+    def _records_of(self, ref: _ChunkRef) -> Iterator[Any]:
+        if self._mm is None:
+            raise SessionFormatError(f"{self.path} is closed")
+        for rec in _chunk_records(self._mm, ref, self.validate_crcs):
+            if not hasattr(rec, "log_time"):
+                # schema or channel: the chunk that first uses one carries it
+                target = self._scan.channels if hasattr(rec, "topic") else self._scan.schemas
+                target.setdefault(rec.id, rec)
+                continue
+            yield rec
+
+    def _load_channels(self) -> None:
+        """A file without a summary declares its channels inside chunks: read them all once."""
+        if self._channels_complete:
+            return
+        for ref in self._scan.chunks:
+            for _ in self._records_of(ref):
+                pass
+        self._channels_complete = True
+
+
+# -- recovery ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class RecoveryReport:
+    """What :func:`recover` kept."""
+
+    out_path: Path
+    backup_path: Path | None
+    messages: int
+    chunks_read: int
+    chunks_damaged: int
+    last_log_ns: int
+    bytes_dropped: int
+    """Bytes of the original after its last complete record (the interrupted tail)."""
+
+
+def recover(
+    path: str | os.PathLike[str], out_path: str | os.PathLike[str] | None = None
+) -> RecoveryReport:
+    """Rewrite a take that lost its end (kill -9, power loss, full disk) as a proper file.
+
+    Every complete, undamaged chunk is kept, message for message (the bytes are copied,
+    not re-encoded); damaged chunks are skipped and counted; all metadata records are kept.
+    With ``out_path=None`` the file is rewritten in place and the original is kept beside it
+    as ``<take>.mcap.orig``.
+
+    Raises:
+        SessionFormatError: the file is not an MCAP take at all (no header).
+        SessionWriteError: the recovered file cannot be written.
+    """
+    from mcap.writer import CompressionType, Writer
+
+    from sync.session_schema import PROFILE, SessionWriteError
+
+    src = Path(path)
+    dst = Path(out_path) if out_path is not None else src.with_name(src.name + ".recovering")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SessionTruncatedWarning)
+        reader = SessionReader(src)
+    try:
+        scan = reader._scan
+        try:
+            out = open(dst, "wb")
+        except OSError as e:
+            raise SessionWriteError(f"cannot create {dst}: {e.strerror}", errno=e.errno) from e
+        n_msgs = damaged = read = 0
+        last_ns = 0
+        with out:
+            w = Writer(out, chunk_size=2**62, compression=CompressionType.ZSTD)
+            w.start(profile=PROFILE, library="avrig-recover")
+            for name, values in scan.metadata:
+                w.add_metadata(name, values)
+            schema_ids: dict[int, int] = {}
+            channel_ids: dict[int, int] = {}
+            chunk_lo = chunk_hi = -1
+            for ref in sorted(scan.chunks, key=lambda c: c.index):
+                try:
+                    records = list(_chunk_records(reader._mm, ref, validate_crc=True))
+                except SessionFormatError:
+                    damaged += 1
+                    continue
+                read += 1
+                for rec in records:
+                    if hasattr(rec, "topic"):
+                        scan.channels.setdefault(rec.id, rec)
+                    elif not hasattr(rec, "log_time"):
+                        scan.schemas.setdefault(rec.id, rec)
+                for rec in records:
+                    if not hasattr(rec, "log_time"):
+                        continue
+                    channel = scan.channels.get(rec.channel_id)
+                    if channel is None:
+                        continue  # its channel was in a damaged chunk
+                    if rec.channel_id not in channel_ids:
+                        sid = 0
+                        schema = scan.schemas.get(channel.schema_id)
+                        if schema is not None:
+                            if schema.id not in schema_ids:
+                                schema_ids[schema.id] = w.register_schema(
+                                    schema.name, schema.encoding, schema.data
+                                )
+                            sid = schema_ids[schema.id]
+                        channel_ids[rec.channel_id] = w.register_channel(
+                            channel.topic, channel.message_encoding, sid, dict(channel.metadata)
+                        )
+                    if chunk_lo >= 0 and (
+                        max(chunk_hi, rec.log_time) - min(chunk_lo, rec.log_time) >= NS_PER_S
+                    ):
+                        w.flush()
+                        chunk_lo = -1
+                    if chunk_lo < 0:
+                        chunk_lo = chunk_hi = rec.log_time
+                    chunk_lo, chunk_hi = min(chunk_lo, rec.log_time), max(chunk_hi, rec.log_time)
+                    w.add_message(
+                        channel_ids[rec.channel_id],
+                        rec.log_time,
+                        rec.data,
+                        rec.publish_time,
+                        rec.sequence,
+                    )
+                    n_msgs += 1
+                    last_ns = max(last_ns, rec.log_time)
+            w.finish()
+            out.flush()
+            os.fsync(out.fileno())
+        dropped = 0 if scan.complete else reader._size - scan.valid_end
+    except OSError as e:
+        raise SessionWriteError(f"writing {dst} failed: {e.strerror}", errno=e.errno) from e
+    finally:
+        reader.close()
+    backup = None
+    if out_path is None:
+        backup = src.with_name(src.name + ".orig")
+        os.replace(src, backup)
+        os.replace(dst, src)
+        dst = src
+    return RecoveryReport(dst, backup, n_msgs, read, damaged, last_ns, dropped)
