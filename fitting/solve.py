@@ -1,0 +1,204 @@
+"""The blendshape solve (paper §3): depth point-to-plane, 2-D landmark and L1 terms, box
+constrained, by a Gauss-Seidel solver (projected coordinate descent).
+
+With the head pose ``(R, t)`` held fixed, a vertex of the rig is affine in the weights,
+``v(w) = R (n + D w) + t``, so both data terms are linear least squares in ``w``:
+
+* depth, point-to-plane: for a rig vertex matched to an observed point ``p`` with the
+  surface normal ``m`` there, ``m . (v(w) - p)``;
+* landmarks, in the projective form: a landmark seen at pixel ``(u, v)`` lies on its viewing
+  ray, so ``fx X - (u - cx) Z = 0`` and ``fy Y - (v - cy) Z = 0`` for its camera-frame point
+  ``(X, Y, Z)``: linear in ``w``; divided by the current depth ``Z`` it is the reprojection
+  error in pixels, to first order.
+
+The objective ``w_d |A_d w - b_d|^2 + w_l |A_l w - b_l|^2 + w_r sum(w)`` over ``0 <= w <= 1``
+(the L1 norm is ``sum(w)`` there) is a box-constrained quadratic; coordinate descent on its
+52 x 52 normal equations converges in a few sweeps from a warm start, costs nothing next to
+building the equations, and keeps unused shapes at exactly zero.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from capture.messages import CameraCalibration
+
+F64 = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SolveConfig:
+    """Weights of the three terms and the solver's effort.
+
+    ``w_depth`` multiplies squared millimetres, ``w_landmark`` squared pixels, ``w_l1`` the sum
+    of the coefficients; ``w_prior`` pulls towards the previous frame's weights (temporal
+    smoothness for frames whose data is weak) and ``ridge`` keeps the equations definite.
+    """
+
+    w_depth: float = 1.0
+    w_landmark: float = 0.5
+    w_l1: float = 2.0
+    w_prior: float = 0.0
+    ridge: float = 1e-6
+    sweeps: int = 50
+    tol: float = 1e-6
+
+    def __post_init__(self) -> None:
+        for name in ("w_depth", "w_landmark", "w_l1", "w_prior", "ridge", "tol"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"SolveConfig.{name} must be >= 0")
+        if self.sweeps < 1:
+            raise ValueError("SolveConfig.sweeps must be >= 1")
+
+
+def gauss_seidel_box_l1(
+    h: F64,
+    g: F64,
+    l1: float | F64,
+    w0: F64,
+    *,
+    lo: float = 0.0,
+    hi: float = 1.0,
+    sweeps: int = 50,
+    tol: float = 1e-6,
+) -> F64:
+    """Minimise ``0.5 w'Hw - g'w + l1 . w`` over ``lo <= w <= hi`` by projected Gauss-Seidel.
+
+    Each coordinate step is the exact minimiser along that axis, clipped to the box, so the
+    objective never rises; it stops when a sweep moves no coefficient more than ``tol``.
+    """
+    w = np.clip(np.asarray(w0, dtype=np.float64).copy(), lo, hi)
+    n = w.shape[0]
+    lam = np.broadcast_to(np.asarray(l1, dtype=np.float64), (n,))
+    diag = np.diag(h).copy()
+    active = diag > 0
+    grad = h @ w - g + lam  # kept up to date as coordinates change
+    for _ in range(sweeps):
+        biggest = 0.0
+        for j in range(n):
+            if not active[j]:
+                continue
+            new = min(max(w[j] - grad[j] / diag[j], lo), hi)
+            step = new - w[j]
+            if step != 0.0:
+                grad += h[:, j] * step
+                w[j] = new
+                biggest = max(biggest, abs(step))
+        if biggest <= tol:
+            break
+    return w
+
+
+def depth_equations(
+    rot: F64,
+    t_mm: F64,
+    neutral_mm: F64,
+    deltas_mm: F64,
+    points_mm: F64,
+    normals: F64,
+) -> tuple[F64, F64]:
+    """Point-to-plane rows for matched rig vertices.
+
+    Args:
+        rot, t_mm: head pose (3x3, mm).
+        neutral_mm: (M, 3) neutral positions of the matched vertices (head frame).
+        deltas_mm: (52, M, 3) their blendshape deltas.
+        points_mm: (M, 3) observed points (camera frame).
+        normals: (M, 3) unit normals at the observations (camera frame).
+
+    Returns ``(A, b)`` with ``A w - b`` the signed point-to-plane distances in mm.
+    """
+    # m . (R (n + D w) + t - p) = (R' m) . D w - m . (p - t - R n)
+    m_head = normals @ rot  # rows R' m
+    a = np.einsum("mk,smk->ms", m_head, deltas_mm, optimize=True)
+    posed = neutral_mm @ rot.T + t_mm
+    b = np.einsum("mk,mk->m", normals, points_mm - posed)
+    return a, b
+
+
+def landmark_equations(
+    rot: F64,
+    t_mm: F64,
+    neutral_mm: F64,
+    deltas_mm: F64,
+    observed_px: F64,
+    calibration: CameraCalibration,
+    confidence: F64 | None = None,
+) -> tuple[F64, F64]:
+    """Projective landmark rows: ``A w - b`` is the reprojection error in pixels (to first
+    order) of each landmark's u and v.
+
+    Args:
+        neutral_mm: (L, 3) landmark vertices at neutral (head frame).
+        deltas_mm: (52, L, 3) their blendshape deltas.
+        observed_px: (L, 2) where the landmarks are seen.
+        confidence: (L,) weights in [0, 1] (0 drops a landmark).
+    """
+    fx, fy, cx, cy = calibration.fx, calibration.fy, calibration.cx, calibration.cy
+    cam0 = neutral_mm @ rot.T + t_mm  # (L, 3) at w = 0
+    dcam = np.einsum("ij,slj->sli", rot, deltas_mm, optimize=True)  # (52, L, 3)
+    z = np.maximum(cam0[:, 2], 1.0)
+    du = observed_px[:, 0] - cx
+    dv = observed_px[:, 1] - cy
+    # row_u(w) = (fx X - du Z) / z ; X = cam0_x + dcam_x w, Z = cam0_z + dcam_z w
+    a_u = (fx * dcam[:, :, 0] - du[None] * dcam[:, :, 2]) / z[None]
+    a_v = (fy * dcam[:, :, 1] - dv[None] * dcam[:, :, 2]) / z[None]
+    b_u = -(fx * cam0[:, 0] - du * cam0[:, 2]) / z
+    b_v = -(fy * cam0[:, 1] - dv * cam0[:, 2]) / z
+    a = np.concatenate([a_u.T, a_v.T], axis=0)  # (2L, 52)
+    b = np.concatenate([b_u, b_v])
+    if confidence is not None:
+        c = np.sqrt(np.clip(np.concatenate([confidence, confidence]), 0.0, 1.0))
+        a = a * c[:, None]
+        b = b * c
+    return a, b
+
+
+def solve_blendshapes(
+    cfg: SolveConfig,
+    w0: F64,
+    depth: tuple[F64, F64] | None = None,
+    landmarks: tuple[F64, F64] | None = None,
+    prior: F64 | None = None,
+    l1_scale: F64 | None = None,
+) -> F64:
+    """One blendshape solve from the rows of the data terms, warm-started at ``w0``.
+
+    ``l1_scale`` (52,) scales the L1 weight per coefficient (e.g. less for shapes that must
+    reach 1). Terms that are ``None`` are left out.
+    """
+    n = w0.shape[0]
+    h = np.eye(n) * cfg.ridge
+    g = np.zeros(n)
+    if depth is not None and depth[0].shape[0]:
+        a, b = depth
+        h += cfg.w_depth * (a.T @ a)
+        g += cfg.w_depth * (a.T @ b)
+    if landmarks is not None and landmarks[0].shape[0]:
+        a, b = landmarks
+        h += cfg.w_landmark * (a.T @ a)
+        g += cfg.w_landmark * (a.T @ b)
+    if prior is not None and cfg.w_prior > 0:
+        h += cfg.w_prior * np.eye(n)
+        g += cfg.w_prior * prior
+    lam = cfg.w_l1 * (l1_scale if l1_scale is not None else 1.0) * 0.5
+    # 0.5 factor: the quadratic above is |Aw-b|^2 = w'Hw - 2g'w, i.e. twice the solver's form
+    return gauss_seidel_box_l1(h, g, lam, w0, sweeps=cfg.sweeps, tol=cfg.tol)
+
+
+def objective(
+    cfg: SolveConfig,
+    w: F64,
+    depth: tuple[F64, F64] | None = None,
+    landmarks: tuple[F64, F64] | None = None,
+) -> float:
+    """The objective :func:`solve_blendshapes` minimises (for tests and diagnostics)."""
+    total = cfg.w_l1 * float(np.sum(np.abs(w)))
+    if depth is not None:
+        total += cfg.w_depth * float(np.sum((depth[0] @ w - depth[1]) ** 2))
+    if landmarks is not None:
+        total += cfg.w_landmark * float(np.sum((landmarks[0] @ w - landmarks[1]) ** 2))
+    return total
