@@ -1,0 +1,413 @@
+"""Non-speech behaviour of a synthetic subject: blinks, brows, gaze and head motion.
+
+Everything is a pure function of time drawn once from a seed: the events of a whole take
+(blink times, brow raises, fixations, the head's sinusoids) are sampled when a
+:class:`Behaviour` is built, and evaluating at any array of times reads them, with no
+per-frame state. So two renders of the same seed agree bit for bit, whatever the frame rate.
+
+Controls written: eyes 0-13 and brows 41-45 (the paper's video-only ``x_v``); nose 49-50
+stay 0. Head pose follows the architecture's contract: ``rx ry rz`` axis-angle radians and
+``tx ty tz`` millimetres of the head in the RGB camera frame (x right, y down, z forward).
+The rig's head frame has the face pointing to -z, so the identity rotation faces the camera.
+
+The enrollment script (:func:`enrollment_script`) is the personalisation capture: held
+prototypical expressions with ramps while the head turns slowly, so depth sees the face
+from several sides.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from capture.errors import ConfigError
+from fitting.arkit import INDEX, N_BLENDSHAPES
+
+_DEG = np.pi / 180.0
+_SACCADE_S = 0.045  # a 10-20 degree saccade lasts about 40-50 ms
+
+
+@dataclass(frozen=True)
+class BehaviourConfig:
+    """Parameters of the non-speech behaviour (defaults: a calm, attentive speaker).
+
+    Blinks are a Poisson process (with a refractory gap) whose mean interval is drawn per
+    seed from ``blink_interval_s``; each blink lasts a value drawn from ``blink_duration_s``.
+    Brow events (raises and frowns) come every ``brow_interval_s`` on average, and with
+    probability ``brow_emphasis_p`` at each emphasis time given by the speech. Gaze fixates
+    for ``fixation_s`` on average, within ``gaze_range_deg`` of the camera. The head's
+    rotation is a sum of low-frequency sinusoids with the given peak amplitudes per axis
+    (yaw, pitch, roll), around a mean pose drawn within ``mean_rotation_deg`` (L1 over the
+    three angles); the rotation angle then passes a smooth limiter
+    ``L * tanh(angle / L)`` with ``L = max_rotation_deg``, so the bound holds always.
+    """
+
+    blink_interval_s: tuple[float, float] = (3.0, 5.0)
+    blink_duration_s: tuple[float, float] = (0.15, 0.25)
+    blink_refractory_s: float = 0.8
+    brow_interval_s: float = 7.0
+    brow_emphasis_p: float = 0.4
+    fixation_s: float = 1.2
+    gaze_range_deg: tuple[float, float] = (12.0, 8.0)
+    rotation_amplitude_deg: tuple[float, float, float] = (13.0, 8.0, 4.0)
+    mean_rotation_deg: float = 3.0
+    max_rotation_deg: float = 20.0
+    translation_amplitude_mm: tuple[float, float, float] = (20.0, 15.0, 30.0)
+    mean_distance_mm: float = 600.0
+    mean_offset_mm: float = 15.0
+    head_band_hz: tuple[float, float] = (0.04, 0.5)
+
+    def __post_init__(self) -> None:
+        lo, hi = self.blink_interval_s
+        if not 0.5 <= lo <= hi <= 30.0:
+            raise ConfigError(f"blink_interval_s={self.blink_interval_s}.", hint="Use e.g. (3, 5).")
+        lo, hi = self.blink_duration_s
+        if not 0.05 <= lo <= hi <= 0.6:
+            raise ConfigError(
+                f"blink_duration_s={self.blink_duration_s}.", hint="Use e.g. (0.15, 0.25)."
+            )
+        if self.blink_refractory_s >= self.blink_interval_s[0]:
+            raise ConfigError(
+                "blink_refractory_s must be below the shortest mean blink interval.",
+                hint="Use e.g. 0.8 s.",
+            )
+        if self.brow_interval_s <= 0 or self.fixation_s <= 0.2:
+            raise ConfigError(
+                "brow_interval_s must be > 0 and fixation_s > 0.2.", hint="Use the defaults."
+            )
+        if not 0.0 <= self.brow_emphasis_p <= 1.0:
+            raise ConfigError(f"brow_emphasis_p={self.brow_emphasis_p}.", hint="Use [0, 1].")
+        if min(self.rotation_amplitude_deg) < 0 or not 0 < self.max_rotation_deg <= 45:
+            raise ConfigError(
+                f"rotation_amplitude_deg={self.rotation_amplitude_deg}, max_rotation_deg="
+                f"{self.max_rotation_deg}.",
+                hint="Use amplitudes >= 0 and a bound of at most 45 deg (default 20).",
+            )
+        if self.mean_distance_mm < 200.0:
+            raise ConfigError(
+                f"mean_distance_mm={self.mean_distance_mm} is closer than the camera's range.",
+                hint="Use about 600 mm.",
+            )
+        lo, hi = self.head_band_hz
+        if not 0.0 < lo < hi <= 2.0:
+            raise ConfigError(f"head_band_hz={self.head_band_hz}.", hint="Use e.g. (0.04, 0.5).")
+
+
+def _bump(t: np.ndarray, t0: np.ndarray, rise_s: np.ndarray, hold_s: np.ndarray,
+          fall_s: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Raised-cosine rise, hold at 1, raised-cosine fall; (N,) x (E,) -> (N, E)."""
+    u = t[:, None] - t0[None, :]
+    rise = 0.5 - 0.5 * np.cos(np.pi * np.clip(u / rise_s, 0.0, 1.0))
+    fall = 0.5 + 0.5 * np.cos(np.pi * np.clip((u - rise_s - hold_s) / fall_s, 0.0, 1.0))
+    return np.where(u < rise_s, rise, fall)
+
+
+def _sum_envelopes(
+    t: np.ndarray, t0: np.ndarray, rise_s: np.ndarray, hold_s: np.ndarray,
+    fall_s: np.ndarray, amp: np.ndarray, combine: str = "max",
+) -> np.ndarray:  # fmt: skip
+    """Envelope of many events at times ``t``, evaluated only near each event (chunked)."""
+    out = np.zeros(len(t))
+    if len(t0) == 0:
+        return out
+    end = t0 + rise_s + hold_s + fall_s
+    order = np.argsort(t0)
+    t0, rise_s, hold_s, fall_s, amp, end = (
+        a[order] for a in (t0, rise_s, hold_s, fall_s, amp, end)
+    )
+    longest = float(np.max(end - t0))
+    for lo in range(0, len(t), 4096):
+        tc = t[lo : lo + 4096]
+        a = np.searchsorted(t0, tc.min() - longest, side="left")
+        b = np.searchsorted(t0, tc.max(), side="right")
+        if b <= a:
+            continue
+        v = _bump(tc, t0[a:b], rise_s[a:b], hold_s[a:b], fall_s[a:b]) * amp[a:b]
+        out[lo : lo + 4096] = v.max(axis=1) if combine == "max" else v.sum(axis=1)
+    return out
+
+
+class Behaviour:
+    """A subject's non-speech behaviour over ``[0, duration_s]``, drawn from ``seed``.
+
+    ``emphasis_times_s`` (e.g. the stressed vowels of the speech) make some brow raises
+    coincide with speech, as speakers do. Outside ``[0, duration_s]`` the face is still
+    defined (blinks and brows stop; gaze and head keep their smooth motion).
+    """
+
+    def __init__(
+        self,
+        seed: int,
+        duration_s: float,
+        config: BehaviourConfig | None = None,
+        emphasis_times_s: np.ndarray | None = None,
+    ) -> None:
+        if duration_s <= 0:
+            raise ConfigError(f"duration_s={duration_s} must be positive.", hint="Use e.g. 60.")
+        self.seed = seed
+        self.duration_s = float(duration_s)
+        self.config = cfg = config or BehaviourConfig()
+        rng = np.random.default_rng([seed, 0xB1E4])
+        # Blinks: Poisson with a refractory gap (intervals = refractory + exponential).
+        self.blink_interval_s = float(rng.uniform(*cfg.blink_interval_s))
+        scale = self.blink_interval_s - cfg.blink_refractory_s
+        n_max = int(self.duration_s / cfg.blink_refractory_s) + 2
+        gaps = cfg.blink_refractory_s + rng.exponential(scale, n_max)
+        times = rng.uniform(0.0, self.blink_interval_s) + np.cumsum(gaps) - gaps[0]
+        self.blink_t0_s = times[times < self.duration_s]
+        self.blink_dur_s = rng.uniform(*cfg.blink_duration_s, len(self.blink_t0_s))
+        # Brows: spontaneous events plus some at the speech's emphasis times.
+        n_sp = rng.poisson(self.duration_s / cfg.brow_interval_s)
+        spont = np.sort(rng.uniform(0.0, self.duration_s, n_sp))
+        emph = np.asarray(emphasis_times_s if emphasis_times_s is not None else [], float)
+        emph = emph[(emph >= 0) & (emph < self.duration_s)]
+        emph = emph[rng.random(len(emph)) < cfg.brow_emphasis_p] - 0.1  # brows lead a little
+        self.brow_t0_s = np.concatenate([spont, emph])
+        n_b = len(self.brow_t0_s)
+        self.brow_raise = np.concatenate([rng.random(n_sp) < 0.7, np.ones(len(emph), bool)])
+        self.brow_amp = rng.uniform(0.25, 0.8, n_b)
+        self.brow_rise_s = rng.uniform(0.12, 0.3, n_b)
+        self.brow_hold_s = rng.uniform(0.2, 1.2, n_b)
+        self.brow_fall_s = rng.uniform(0.25, 0.6, n_b)
+        # Gaze: fixations near the camera (0, 0), each with a saccade into it.
+        n_fix = int(self.duration_s / (0.4 * cfg.fixation_s)) + 2
+        fix = np.maximum(rng.exponential(cfg.fixation_s, n_fix), 0.25)
+        self.fixation_t0_s = np.concatenate([[-1e9], np.cumsum(fix)[:-1]])
+        at_camera = rng.random(n_fix) < 0.5
+        yaw = rng.normal(0.0, cfg.gaze_range_deg[0] / 2, n_fix) * ~at_camera
+        pitch = rng.normal(0.0, cfg.gaze_range_deg[1] / 2, n_fix) * ~at_camera
+        self.fixation_deg = np.stack(
+            [np.clip(yaw, -cfg.gaze_range_deg[0], cfg.gaze_range_deg[0]),
+             np.clip(pitch, -cfg.gaze_range_deg[1], cfg.gaze_range_deg[1])], axis=1,
+        )  # fmt: skip
+        # Head: per axis, 4 sinusoids with log-uniform frequencies in the band, amplitudes
+        # summing to the axis's peak (so the bound is a bound, not a typical value).
+        lo_hz, hi_hz = cfg.head_band_hz
+        self.head_freq_hz = np.exp(rng.uniform(np.log(lo_hz), np.log(hi_hz), (6, 4)))
+        self.head_phase = rng.uniform(0.0, 2 * np.pi, (6, 4))
+        w = rng.dirichlet(np.ones(4), 6) * rng.uniform(0.6, 1.0, (6, 1))
+        peaks = np.array([*cfg.rotation_amplitude_deg, *cfg.translation_amplitude_mm])
+        self.head_amp = w * peaks[:, None]
+        direction = rng.normal(size=3)
+        direction /= np.abs(direction).sum()
+        self.mean_rotation_deg = direction * rng.uniform(0.0, cfg.mean_rotation_deg)
+        offset = rng.normal(0.0, cfg.mean_offset_mm / 2, 3).clip(
+            -cfg.mean_offset_mm, cfg.mean_offset_mm
+        )
+        self.mean_translation_mm = np.array([0.0, 0.0, cfg.mean_distance_mm]) + offset
+
+    # --- blendshapes -------------------------------------------------------------------
+    def blink(self, t_s: np.ndarray) -> np.ndarray:
+        """Eye closure in [0, 1]: fast close (35%), slower open (65%), both eyes together."""
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        d = self.blink_dur_s
+        return _sum_envelopes(t, self.blink_t0_s, 0.35 * d, 0.0 * d, 0.65 * d, np.ones_like(d))
+
+    def gaze_deg(self, t_s: np.ndarray) -> np.ndarray:
+        """Eye-in-head direction ``(N, 2)``: yaw (+ = subject's left), pitch (+ = up)."""
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        k = np.clip(np.searchsorted(self.fixation_t0_s, t, side="right") - 1, 0, None)
+        prev = np.maximum(k - 1, 0)
+        u = np.clip((t - self.fixation_t0_s[k]) / _SACCADE_S, 0.0, 1.0)
+        s = u * u * (3 - 2 * u)  # smoothstep: a short, smooth saccade
+        fix = self.fixation_deg
+        return fix[prev] + s[:, None] * (fix[k] - fix[prev])
+
+    def blendshapes(self, t_s: np.ndarray) -> np.ndarray:
+        """``(N, 52)`` float32: eyes and brows (nose 0; speech controls 0)."""
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        out = np.zeros((len(t), N_BLENDSHAPES))
+        blink = self.blink(t)
+        gaze = self.gaze_deg(t)
+        h = np.clip(gaze[:, 0] / 30.0, -1.0, 1.0)  # full eyeLook at 30 deg sideways
+        v = np.clip(gaze[:, 1] / 25.0, -1.0, 1.0)
+        left, right = np.maximum(h, 0.0), np.maximum(-h, 0.0)
+        out[:, INDEX["eyeLookOutLeft"]] = left
+        out[:, INDEX["eyeLookInRight"]] = left
+        out[:, INDEX["eyeLookInLeft"]] = right
+        out[:, INDEX["eyeLookOutRight"]] = right
+        for side in ("Left", "Right"):
+            out[:, INDEX["eyeBlink" + side]] = blink
+            out[:, INDEX["eyeLookUp" + side]] = np.maximum(v, 0.0) * (1 - blink)
+            # Lids follow a downward gaze, and eyes roll down a little in a blink.
+            out[:, INDEX["eyeLookDown" + side]] = np.maximum(-v, 0.0) + 0.15 * blink
+        up, down = self._brow_envelope(t, self.brow_raise), self._brow_envelope(t, ~self.brow_raise)
+        out[:, INDEX["browInnerUp"]] = up
+        for side in ("Left", "Right"):
+            out[:, INDEX["browOuterUp" + side]] = 0.8 * up
+            out[:, INDEX["eyeWide" + side]] = 0.3 * up * (1 - blink)
+            out[:, INDEX["browDown" + side]] = down
+            out[:, INDEX["eyeSquint" + side]] = 0.3 * down
+        return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+    def _brow_envelope(self, t: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        return _sum_envelopes(
+            t, self.brow_t0_s[mask], self.brow_rise_s[mask], self.brow_hold_s[mask],
+            self.brow_fall_s[mask], self.brow_amp[mask],
+        )  # fmt: skip
+
+    # --- head --------------------------------------------------------------------------
+    def head_euler_deg(self, t_s: np.ndarray) -> np.ndarray:
+        """``(N, 3)`` yaw (about camera y), pitch (about x), roll (about z), degrees, before
+        the limiter of :meth:`head_pose`."""
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        phase = 2 * np.pi * t[:, None, None] * self.head_freq_hz[None, :3] + self.head_phase[:3]
+        return (self.head_amp[None, :3] * np.sin(phase)).sum(axis=2) + self.mean_rotation_deg
+
+    def head_pose(self, t_s: np.ndarray) -> np.ndarray:
+        """``(N, 6)`` float64: ``rx ry rz`` (axis-angle, rad) and ``tx ty tz`` (mm)."""
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        phase = 2 * np.pi * t[:, None, None] * self.head_freq_hz[None, 3:] + self.head_phase[3:]
+        trans = (self.head_amp[None, 3:] * np.sin(phase)).sum(axis=2) + self.mean_translation_mm
+        rotvec = euler_to_rotvec(self.head_euler_deg(t))
+        limit = self.config.max_rotation_deg * _DEG
+        angle = np.linalg.norm(rotvec, axis=1, keepdims=True)
+        scale = np.where(angle > 0, limit * np.tanh(angle / limit) / np.maximum(angle, 1e-12), 1.0)
+        return np.concatenate([rotvec * scale, trans], axis=1)
+
+
+def euler_to_rotvec(yaw_pitch_roll_deg: np.ndarray) -> np.ndarray:
+    """Head rotation R = Ry(yaw) Rx(pitch) Rz(roll) in camera axes, as axis-angle (rad)."""
+    from scipy.spatial.transform import Rotation
+
+    ypr = np.asarray(yaw_pitch_roll_deg, dtype=np.float64).reshape(-1, 3)
+    return Rotation.from_euler("YXZ", ypr, degrees=True).as_rotvec()
+
+
+# --- enrollment ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EnrollmentSegment:
+    """One held expression of the enrollment script, with the operator's prompt.
+
+    The weights ramp from 0 over ``ramp_s`` from ``start_s``, hold, and ramp back to 0 by
+    ``end_s``; ``hold_start_s``/``hold_end_s`` bound the part at full strength.
+    """
+
+    name: str
+    prompt: str
+    weights: dict[str, float]
+    start_s: float
+    end_s: float
+    ramp_s: float
+
+    @property
+    def hold_start_s(self) -> float:
+        return self.start_s + self.ramp_s
+
+    @property
+    def hold_end_s(self) -> float:
+        return self.end_s - self.ramp_s
+
+
+def _pair(stem: str, value: float) -> dict[str, float]:
+    return {f"{stem}Left": value, f"{stem}Right": value}
+
+
+class EnrollmentExpressions:
+    """The prototypical expressions (after example-based facial rigging's training poses)."""
+
+    TABLE: ClassVar[tuple[tuple[str, str, dict[str, float]], ...]] = (
+        ("neutral", "Relax your face and look at the camera.", {}),
+        ("jaw_open", "Open your jaw wide.", {"jawOpen": 0.9, **_pair("mouthLowerDown", 0.3)}),
+        ("smile", "Smile broadly, showing your teeth.",
+         {**_pair("mouthSmile", 0.9), **_pair("cheekSquint", 0.5), **_pair("eyeSquint", 0.3)}),
+        ("pucker", "Pucker your lips as if for a kiss.", {"mouthPucker": 0.9}),
+        ("funnel", "Round your lips into an 'oo', lips apart.",
+         {"mouthFunnel": 0.85, "jawOpen": 0.2}),
+        ("brows_up", "Raise your eyebrows as high as you can.",
+         {"browInnerUp": 0.9, **_pair("browOuterUp", 0.9), **_pair("eyeWide", 0.4)}),
+        ("frown", "Frown: pull your eyebrows down and together.",
+         {**_pair("browDown", 0.9), **_pair("eyeSquint", 0.3)}),
+        ("eyes_closed", "Close your eyes gently.", _pair("eyeBlink", 1.0)),
+        ("mouth_stretch", "Stretch your lips wide, as in 'eee'.",
+         {**_pair("mouthStretch", 0.8), "jawOpen": 0.1}),
+        ("cheek_puff", "Puff out your cheeks with air.", {"cheekPuff": 0.9, "mouthClose": 0.05,
+                                                          "jawOpen": 0.05}),
+        ("lips_pressed", "Press your lips together firmly.", _pair("mouthPress", 0.9)),
+        ("lips_rolled", "Roll both lips in over your teeth.",
+         {"mouthRollLower": 0.8, "mouthRollUpper": 0.8}),
+        ("mouth_frown", "Pull the corners of your mouth down.",
+         {**_pair("mouthFrown", 0.85), "mouthShrugLower": 0.3}),
+        ("jaw_left", "Slide your jaw to the left.", {"jawLeft": 0.8}),
+        ("jaw_right", "Slide your jaw to the right.", {"jawRight": 0.8}),
+        ("jaw_forward", "Push your jaw forward.", {"jawForward": 0.8}),
+        ("sneer", "Wrinkle your nose.", {**_pair("noseSneer", 0.8), **_pair("mouthUpperUp", 0.3)}),
+        ("tongue_out", "Stick out your tongue.", {"tongueOut": 0.9, "jawOpen": 0.35}),
+    )  # fmt: skip
+
+
+def enrollment_script(
+    seed: int, hold_s: tuple[float, float] = (2.0, 3.0), ramp_s: float = 0.4, gap_s: float = 0.6
+) -> list[EnrollmentSegment]:
+    """The enrollment take's segments: each expression ramps in, holds 2-3 s, ramps out.
+
+    Hold lengths are drawn from ``seed``; the order is fixed (neutral first) so an operator
+    always reads the same script. The head motion of the take is :func:`enrollment_head_pose`.
+
+    Raises:
+        ConfigError: a non-positive ramp, or a hold range outside (0, 10] s.
+    """
+    if ramp_s <= 0 or gap_s < 0 or not 0 < hold_s[0] <= hold_s[1] <= 10:
+        raise ConfigError(
+            f"enrollment timing ramp_s={ramp_s}, gap_s={gap_s}, hold_s={hold_s}.",
+            hint="Use ramp_s=0.4, gap_s=0.6, hold_s=(2, 3).",
+        )
+    rng = np.random.default_rng([seed, 0xE2011])
+    segments = []
+    t = gap_s
+    for name, prompt, weights in EnrollmentExpressions.TABLE:
+        hold = float(rng.uniform(*hold_s))
+        end = t + 2 * ramp_s + hold
+        segments.append(EnrollmentSegment(name, prompt, dict(weights), t, end, ramp_s))
+        t = end + gap_s
+    return segments
+
+
+def enrollment_duration_s(segments: list[EnrollmentSegment], gap_s: float = 0.6) -> float:
+    return segments[-1].end_s + gap_s if segments else 0.0
+
+
+def enrollment_blendshapes(segments: list[EnrollmentSegment], t_s: np.ndarray) -> np.ndarray:
+    """``(N, 52)`` float32: the held expressions with raised-cosine onset and offset ramps."""
+    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+    out = np.zeros((len(t), N_BLENDSHAPES))
+    for seg in segments:
+        if not seg.weights:
+            continue
+        env = _bump(
+            t, np.array([seg.start_s]), np.array([seg.ramp_s]),
+            np.array([seg.end_s - seg.start_s - 2 * seg.ramp_s]), np.array([seg.ramp_s]),
+        )[:, 0]  # fmt: skip
+        for name, value in seg.weights.items():
+            out[:, INDEX[name]] = np.maximum(out[:, INDEX[name]], value * env)
+    return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def enrollment_head_pose(
+    seed: int,
+    t_s: np.ndarray,
+    yaw_deg: float = 20.0,
+    pitch_deg: float = 10.0,
+    distance_mm: float = 600.0,
+) -> np.ndarray:
+    """``(N, 6)`` head pose of the enrollment take: slow yaw +-20 deg and pitch +-10 deg.
+
+    Yaw sweeps with a 9-11 s period and pitch with a 6-8 s one (drawn from ``seed``), so
+    every 2-3 s hold sees the face turned by at least about 10 degrees.
+    """
+    rng = np.random.default_rng([seed, 0x4EAD])
+    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+    yaw_period, pitch_period = rng.uniform(9.0, 11.0), rng.uniform(6.0, 8.0)
+    phase = rng.uniform(0, 2 * np.pi, 2)
+    ypr = np.stack(
+        [yaw_deg * np.sin(2 * np.pi * t / yaw_period + phase[0]),
+         pitch_deg * np.sin(2 * np.pi * t / pitch_period + phase[1]),
+         np.zeros_like(t)], axis=1,
+    )  # fmt: skip
+    trans = np.zeros((len(t), 3))
+    trans[:, 2] = distance_mm
+    return np.concatenate([euler_to_rotvec(ypr), trans], axis=1)

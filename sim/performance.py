@@ -1,0 +1,235 @@
+"""A performance: a take's timeline of speech, face controls and head pose, from a seed.
+
+``build_performance`` draws sentences from the corpus, synthesises them with Festival
+(cached), lays them out with seeded pauses, and combines the speech controls
+(:mod:`sim.visemes`) with the non-speech behaviour (:mod:`sim.behaviour`). The result is
+a set of arrays (audio, phones) plus vectorised functions of time (blendshapes, head pose)
+that the renderer and the sim microphone sample at their own clocks' times.
+
+Time is performance time in seconds: 0 = audio sample 0 of the clean track.
+
+Long takes loop: at most ``max_syntheses`` distinct sentences are synthesised (about 40
+for a 10-minute take); once all have been spoken, they are spoken again in a fresh seeded
+order with new pauses. Looping keeps synthesis bounded and the cache small; the looping is
+invisible to a model of lips from sound, since each repetition gets its own pauses and its
+own blinks, gaze and head motion.
+
+An enrollment take (``kind="enrollment"``) is the script of held expressions from
+:func:`sim.behaviour.enrollment_script` with the head turning; its clean audio is silence and
+the microphone hears only the room. The script lasts about 70 s
+(:func:`sim.behaviour.enrollment_duration_s`); a shorter ``duration_s`` cuts it, a longer
+one ends in neutral.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from capture.errors import ConfigError
+from sim import audio_mix, behaviour, corpus, speech, visemes
+from sim.speech import RATE_HZ, SILENCE_LABEL, Phone
+
+_MEAN_SLOT_S = 3.0  # a corpus sentence plus its pause, for sizing the synthesis batch
+
+
+@dataclass(frozen=True)
+class PerformanceConfig:
+    """What to perform. ``voice`` is a key of :data:`sim.speech.VOICES`; the babble (when
+    on) is the other voice at ``babble_db`` below the talker."""
+
+    seed: int
+    duration_s: float
+    voice: str = "kal"
+    lead_ms: float = 80.0
+    snr_db: float = 30.0
+    babble: bool = False
+    babble_db: float = -15.0
+    pause_range_s: tuple[float, float] = (0.3, 1.2)
+    kind: str = "speech"
+    max_syntheses: int = 40
+    style: visemes.SpeechStyle = field(default_factory=visemes.SpeechStyle)
+    behaviour: behaviour.BehaviourConfig = field(default_factory=behaviour.BehaviourConfig)
+
+    def __post_init__(self) -> None:
+        if not 0.5 <= self.duration_s <= 4 * 3600:
+            raise ConfigError(f"duration_s={self.duration_s}.", hint="Use 0.5 s to 4 h.")
+        if self.voice not in speech.VOICES:
+            raise ConfigError(f"voice={self.voice!r}.", hint=f"Use one of {sorted(speech.VOICES)}.")
+        if not 0.0 <= self.lead_ms <= 300.0:
+            raise ConfigError(f"lead_ms={self.lead_ms}.", hint="Use 0-300 ms (default 80).")
+        lo, hi = self.pause_range_s
+        if not 0.0 <= lo <= hi <= 10.0:
+            raise ConfigError(f"pause_range_s={self.pause_range_s}.", hint="Use e.g. (0.3, 1.2).")
+        if self.kind not in ("speech", "enrollment"):
+            raise ConfigError(f"kind={self.kind!r}.", hint="Use 'speech' or 'enrollment'.")
+        if not 1 <= self.max_syntheses <= len(corpus.sentences()):
+            raise ConfigError(
+                f"max_syntheses={self.max_syntheses}.",
+                hint=f"Use 1..{len(corpus.sentences())} (the corpus size).",
+            )
+        # Checked here so a bad level fails when the config is built, not mid-synthesis.
+        audio_mix.MixConfig(snr_db=self.snr_db, babble_db=self.babble_db if self.babble else None)
+
+
+@dataclass(frozen=True)
+class PlacedUtterance:
+    """A sentence as spoken in the take: its text and span in performance seconds."""
+
+    text: str
+    voice: str
+    start_s: float
+    end_s: float
+
+
+@dataclass(frozen=True, eq=False)
+class Performance:
+    """A take's timeline. Arrays are read-only; methods are pure functions of time."""
+
+    config: PerformanceConfig
+    audio: np.ndarray
+    mic_audio: np.ndarray
+    rate_hz: int
+    phones: tuple[Phone, ...]
+    utterances: tuple[PlacedUtterance, ...]
+    subject: behaviour.Behaviour
+    enrollment: tuple[behaviour.EnrollmentSegment, ...] = ()
+
+    @property
+    def duration_s(self) -> float:
+        return len(self.audio) / self.rate_hz
+
+    def blendshapes(self, t_s: np.ndarray) -> np.ndarray:
+        """``(N, 52)`` float32 in [0, 1]: speech controls plus behaviour at times ``t_s``."""
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        if self.config.kind == "enrollment":
+            held = behaviour.enrollment_blendshapes(list(self.enrollment), t)
+            blink = self.subject.blink(t)
+            for i in (0, 7):  # eyeBlinkLeft/Right: natural blinks over the held poses
+                held[:, i] = np.maximum(held[:, i], blink)
+            return np.clip(held, 0.0, 1.0).astype(np.float32)
+        w = visemes.speech_controls(self.phones, t, self.config.lead_ms, self.config.style)
+        w = w + self.subject.blendshapes(t)
+        return np.clip(w, 0.0, 1.0).astype(np.float32)
+
+    def head_pose(self, t_s: np.ndarray) -> np.ndarray:
+        """``(N, 6)`` float64: ``rx ry rz`` (rad, axis-angle) ``tx ty tz`` (mm), camera frame."""
+        if self.config.kind == "enrollment":
+            return behaviour.enrollment_head_pose(self.config.seed, t_s)
+        return self.subject.head_pose(t_s)
+
+    def phone_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``start_s``, ``end_s`` (float64) and ``label`` (str) arrays, for the truth file."""
+        return (
+            np.array([p.start_s for p in self.phones]),
+            np.array([p.end_s for p in self.phones]),
+            np.array([p.label for p in self.phones]),
+        )
+
+
+def build_performance(cfg: PerformanceConfig, cache_dir: Path | str | None = None) -> Performance:
+    """Build the take described by ``cfg`` (synthesising, or reading the speech cache).
+
+    Args:
+        cfg: the performance.
+        cache_dir: the speech cache (default :func:`sim.speech.default_cache_dir`).
+
+    Raises:
+        MissingBackend: festival or a voice is not installed (speech takes only).
+        ConfigError: an invalid config.
+    """
+    n_total = round(cfg.duration_s * RATE_HZ)
+    mix = audio_mix.MixConfig(snr_db=cfg.snr_db, babble_db=cfg.babble_db if cfg.babble else None)
+    if cfg.kind == "enrollment":
+        segments = tuple(behaviour.enrollment_script(cfg.seed))
+        clean = np.zeros(n_total, np.int16)
+        subject = behaviour.Behaviour(cfg.seed, cfg.duration_s, cfg.behaviour)
+        mic = audio_mix.mix_microphone(clean, audio_mix.MixConfig(snr_db=cfg.snr_db), cfg.seed)
+        phones = (Phone(0.0, cfg.duration_s, SILENCE_LABEL),)
+        return _frozen(Performance(cfg, clean, mic, RATE_HZ, phones, (), subject, segments))
+
+    rng = np.random.default_rng([cfg.seed, 0x5EEC])
+    k = min(cfg.max_syntheses, int(np.ceil(cfg.duration_s / _MEAN_SLOT_S)) + 1)
+    texts = corpus.draw(int(rng.integers(2**31)), k)
+    utts = speech.synthesize_many(list(texts), cfg.voice, cache_dir)
+    clean = np.zeros(n_total, np.int16)
+    phones: list[Phone] = []
+    placed: list[PlacedUtterance] = []
+    emphasis: list[float] = []
+    t = float(rng.uniform(*cfg.pause_range_s))
+    order: list[int] = []
+    while t < cfg.duration_s:
+        if not order:
+            order = list(rng.permutation(len(utts)))
+        u = utts[order.pop(0)]
+        a = round(t * RATE_HZ)
+        b = min(a + len(u.samples), n_total)
+        clean[a:b] = u.samples[: b - a]
+        start_s = a / RATE_HZ
+        for p in u.phones:
+            s, e = start_s + p.start_s, min(start_s + p.end_s, cfg.duration_s)
+            if s < cfg.duration_s:
+                phones.append(Phone(s, e, p.label))
+        placed.append(PlacedUtterance(u.text, u.voice, start_s, min(b / RATE_HZ, cfg.duration_s)))
+        emphasis.append(start_s + _stressed_vowel_s(u.phones))
+        t = start_s + u.duration_s + float(rng.uniform(*cfg.pause_range_s))
+    subject = behaviour.Behaviour(cfg.seed, cfg.duration_s, cfg.behaviour, np.array(emphasis))
+    babble = _babble(cfg, rng, cache_dir) if cfg.babble else None
+    mic = audio_mix.mix_microphone(clean, mix, cfg.seed, babble)
+    tiled = _tile_with_silence(phones, cfg.duration_s)
+    return _frozen(Performance(cfg, clean, mic, RATE_HZ, tiled, tuple(placed), subject))
+
+
+def _stressed_vowel_s(phones: tuple[Phone, ...]) -> float:
+    """Centre of the utterance's longest vowel: a cheap stand-in for its nuclear stress."""
+    vowels = [p for p in phones if p.label[0] in "aeiou"]
+    if not vowels:
+        return 0.5 * (phones[0].start_s + phones[-1].end_s)
+    p = max(vowels, key=lambda q: q.end_s - q.start_s)
+    return 0.5 * (p.start_s + p.end_s)
+
+
+def _babble(
+    cfg: PerformanceConfig, rng: np.random.Generator, cache_dir: Path | str | None
+) -> np.ndarray:
+    """A few sentences in the other voice, back to back (looped by the mixer)."""
+    other = next(v for v in speech.VOICES if v != cfg.voice)
+    texts = corpus.draw(int(rng.integers(2**31)), min(6, len(corpus.sentences())))
+    utts = speech.synthesize_many(list(texts), other, cache_dir)
+    return np.concatenate([u.samples for u in utts])
+
+
+def _tile_with_silence(phones: list[Phone], duration_s: float) -> tuple[Phone, ...]:
+    """Fill the gaps between utterances with ``pau`` and merge adjacent pauses, so the
+    phones tile ``[0, duration_s]`` and a long pause is one silence the face relaxes in."""
+    out: list[Phone] = []
+    t = 0.0
+    for p in [*phones, Phone(duration_s, duration_s, SILENCE_LABEL)]:
+        if p.start_s > t:
+            out.append(Phone(t, p.start_s, SILENCE_LABEL))
+        if p.end_s > p.start_s:
+            out.append(p)
+        t = max(t, p.end_s)
+    merged: list[Phone] = []
+    for p in out:
+        if merged and p.label == SILENCE_LABEL and merged[-1].label == SILENCE_LABEL:
+            merged[-1] = Phone(merged[-1].start_s, p.end_s, SILENCE_LABEL)
+        else:
+            merged.append(p)
+    return tuple(merged)
+
+
+def _frozen(perf: Performance) -> Performance:
+    for a in (perf.audio, perf.mic_audio):
+        a.flags.writeable = False
+    return perf
+
+
+__all__ = [
+    "Performance",
+    "PerformanceConfig",
+    "PlacedUtterance",
+    "build_performance",
+]
