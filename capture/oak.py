@@ -441,12 +441,14 @@ class SequenceCounter:
 class RgbPairer:
     """Joins the unencoded frame and the JPEG of the same sequence number into one frame.
 
-    Both come from the same ISP frame, so they share the sequence number and timestamps. A
-    half whose partner is more than ``max_pending`` frames behind (dropped from a full queue)
-    goes out alone; ``unpaired`` counts those.
+    Both come from the same ISP frame, so they share the sequence number and timestamps. Each
+    queue is first-in first-out, so once one side has delivered sequence number ``s``, a
+    frame of the other side older than ``s`` still waiting will never get its partner (it was
+    dropped from a full queue): it goes out alone. So does a half with more than
+    ``max_pending`` frames of its own side waiting behind it. ``unpaired`` counts those.
     """
 
-    max_pending: int = 4
+    max_pending: int = 8
     unpaired: int = 0
     _images: dict[int, VideoFrame] = field(default_factory=dict)
     _jpegs: dict[int, VideoFrame] = field(default_factory=dict)
@@ -454,28 +456,21 @@ class RgbPairer:
     def add(self, frame: VideoFrame) -> list[VideoFrame]:
         """Add one half; return the frames that are complete (or given up on), oldest first."""
         seq = frame.stamp.seq
-        mine, other = (
-            (self._images, self._jpegs)
-            if frame.image is not None
-            else (
-                self._jpegs,
-                self._images,
-            )
-        )
+        is_image = frame.image is not None
+        mine, other = (self._images, self._jpegs) if is_image else (self._jpegs, self._images)
         out: list[VideoFrame] = []
         partner = other.pop(seq, None)
         if partner is not None:
-            image_half, jpeg_half = (
-                (frame, partner) if frame.image is not None else (partner, frame)
-            )
+            image_half, jpeg_half = (frame, partner) if is_image else (partner, frame)
             out.append(replace(image_half, jpeg=jpeg_half.jpeg))
         else:
             mine[seq] = frame
-        for pending in (self._images, self._jpegs):
-            while len(pending) > self.max_pending:
-                oldest = min(pending)
-                out.append(pending.pop(oldest))
-                self.unpaired += 1
+        for orphan in [s for s in other if s < seq]:
+            out.append(other.pop(orphan))
+            self.unpaired += 1
+        while len(mine) > self.max_pending:
+            out.append(mine.pop(min(mine)))
+            self.unpaired += 1
         out.sort(key=lambda f: f.stamp.seq)
         return out
 
@@ -708,7 +703,9 @@ class OakStreams:
     ``queues`` maps stream names (:data:`RGB_JPEG`, :data:`RGB_LIVE`, :data:`DEPTH`) to
     ``dai.MessageQueue`` objects: the device's output queues in :class:`OakCamera`, a host-only
     pipeline's in the tests. Each message is stamped ``t_arrival_ns`` when it leaves its
-    queue; messages that arrive together are handed out in host-time order.
+    queue; messages that arrive together are handed out in host-time order. With both RGB
+    queues, an image and its JPEG become one :class:`VideoFrame` (see :class:`RgbPairer`;
+    ``pair_window`` is its ``max_pending``).
     """
 
     def __init__(
@@ -719,6 +716,7 @@ class OakStreams:
         rgb_size: tuple[int, int],
         device_id: str | None = None,
         depth_unit: str = "MILLIMETER",
+        pair_window: int = 8,
     ) -> None:
         unknown = set(queues) - {RGB_JPEG, RGB_LIVE, DEPTH}
         if unknown:
@@ -729,7 +727,8 @@ class OakStreams:
         self._device_id = device_id
         self._depth_unit = depth_unit
         self._ready: collections.deque[CameraMessage] = collections.deque()
-        self._pairer = RgbPairer() if RGB_JPEG in queues and RGB_LIVE in queues else None
+        both = RGB_JPEG in queues and RGB_LIVE in queues
+        self._pairer = RgbPairer(max_pending=pair_window) if both else None
         self.counters: dict[str, SequenceCounter] = {name: SequenceCounter() for name in queues}
         self.reported_fps: dict[str, float] = {}
 
