@@ -1,14 +1,28 @@
 """List what avrig can capture from: OAK cameras on USB, audio inputs, and the simulator.
 
-Discovery here is passive: OAK devices are found by their USB vendor id (libusb), never by
-depthai's discovery, which broadcasts on the network. The simulator is always listed.
+Discovery is passive: OAK cameras are found by their USB vendor id (libusb), never by
+depthai's discovery, which broadcasts on the network. Audio inputs come from PortAudio.
+A missing library is reported in the listing instead of failing it, and the simulator
+(which needs no hardware) is always listed. ``--json`` prints the same as data.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from typing import Any
+
+NO_OAK_HINT = """\
+  none found (USB vendor 03e7). Check:
+    - the cable, in a USB3 port (blue, or marked SS) with a USB3 cable;
+    - on Linux, the udev rule that lets you open it:
+        echo 'SUBSYSTEM=="usb", ATTRS{idVendor}=="03e7", MODE="0666"' \\
+          | sudo tee /etc/udev/rules.d/80-movidius.rules
+        sudo udevadm control --reload-rules && sudo udevadm trigger
+    then run `avrig devices` again. Without a camera, `sim` below works."""
+USB2_HINT = "on a USB2 link: move it to a USB3 port and use a USB3 cable for RGB + depth"
+NO_AUDIO_HINT = "No audio input found. Plug in the USB microphone and check `arecord -l`."
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -19,21 +33,133 @@ def sim_entry() -> dict[str, Any]:
     """The simulator backend: always available, needs no hardware."""
     return {
         "backend": "sim",
-        "name": "simulated OAK-D + microphone",
+        "kind": "camera+microphone",
+        "name": "simulator (synthetic talking faces with ground truth)",
+        "serial": "",
         "available": True,
+        "details": {"hardware": "none needed"},
     }
 
 
-def collect() -> dict[str, Any]:
-    """Everything avrig can open, as plain data (the JSON listing)."""
-    return {"oak": [], "audio": [], "sim": [sim_entry()]}
+def oak_entries(usb_backend: Any = None) -> tuple[list[dict[str, Any]], list[str]]:
+    """OAK cameras from libusb, and the problems met listing them."""
+    from capture.errors import MissingBackend
+    from capture.usb import find_oak_devices
+
+    try:
+        found = find_oak_devices(backend=usb_backend)
+    except MissingBackend as e:
+        return [], [f"OAK cameras not listed: {e}"]
+    entries = []
+    for d in found:
+        info = d.as_info()
+        entries.append(
+            {
+                "backend": "oak",
+                "kind": "camera",
+                "name": info.name,
+                "serial": d.serial,
+                "available": True,
+                "details": info.details,
+            }
+        )
+    return entries, []
 
 
-def run(args: argparse.Namespace) -> int:
-    listing = collect()
-    if args.json:
-        print(json.dumps(listing, indent=2))
-    else:
-        for entry in listing["sim"]:
-            print(f"sim  {entry['name']}")
+def audio_entries(
+    list_inputs: Callable[[], list[Any]] | None = None,
+) -> tuple[list[dict[str, Any]], list[str]]:
+    """Audio inputs from PortAudio, and the problems met listing them."""
+    from capture.errors import MissingBackend
+
+    if list_inputs is None:
+        from capture.microphone import list_input_devices
+
+        list_inputs = list_input_devices
+    try:
+        found = list_inputs()
+    except MissingBackend as e:
+        return [], [f"Audio inputs not listed: {e}"]
+    entries = [
+        {
+            "backend": "sounddevice",
+            "kind": "microphone",
+            "name": d.name,
+            "serial": d.serial,
+            "available": True,
+            "details": dict(d.details),
+        }
+        for d in found
+    ]
+    return entries, []
+
+
+def collect(
+    *,
+    usb_backend: Any = None,
+    list_audio_inputs: Callable[[], list[Any]] | None = None,
+) -> dict[str, Any]:
+    """Everything avrig can open, as plain data (what ``--json`` prints).
+
+    ``usb_backend`` (a pyusb backend) and ``list_audio_inputs`` replace the real libusb and
+    PortAudio listings, for tests.
+    """
+    oaks, oak_problems = oak_entries(usb_backend)
+    mics, audio_problems = audio_entries(list_audio_inputs)
+    return {
+        "devices": [*oaks, *mics, sim_entry()],
+        "problems": [*oak_problems, *audio_problems],
+    }
+
+
+def render(listing: dict[str, Any]) -> str:
+    """The listing as a short table for the operator, with what to do when something lacks."""
+    devices = listing["devices"]
+    oaks = [d for d in devices if d["backend"] == "oak"]
+    mics = [d for d in devices if d["backend"] == "sounddevice"]
+    lines = ["Cameras (OAK, USB):"]
+    for d in oaks:
+        det = d["details"]
+        serial = d["serial"] or f"(serial unreadable: {det.get('serial_error', '?')})"
+        lines.append(
+            f"  {det['usb_id']}  {det['state']:<12} {det['usb']} {det['speed']:<10} "
+            f"bus-port {det['location']:<8} {serial}"
+        )
+        if det["state"] == "unbooted":
+            # The Myriad X boot ROM enumerates at USB2 whatever the port; the link that
+            # counts is the one the booted device comes back on.
+            lines.append(
+                "    (unbooted: depthai uploads its firmware when avrig opens it; the speed "
+                "shown is the boot ROM's, the booted device re-enumerates)"
+            )
+        elif det["usb"] != "USB3":
+            lines.append(f"    ! {USB2_HINT}")
+    if not oaks:
+        lines.append(NO_OAK_HINT)
+    lines.append("Audio inputs (PortAudio):")
+    for d in mics:
+        det = d["details"]
+        lines.append(
+            f"  [{d['serial']:>2}] {d['name']:<40} {det.get('hostapi', '')}, "
+            f"{det.get('channels', '?')} ch, default {det.get('default_rate_hz', '?')} Hz"
+        )
+    if not mics:
+        lines.append(f"  none. {NO_AUDIO_HINT}")
+    lines.append("Simulator:")
+    for d in devices:
+        if d["backend"] == "sim":
+            lines.append(f"  sim  {d['name']}: always available")
+    for problem in listing["problems"]:
+        lines.append(f"! {problem}")
+    return "\n".join(lines)
+
+
+def run(
+    args: argparse.Namespace,
+    *,
+    usb_backend: Any = None,
+    list_audio_inputs: Callable[[], list[Any]] | None = None,
+) -> int:
+    listing = collect(usb_backend=usb_backend, list_audio_inputs=list_audio_inputs)
+    print(json.dumps(listing, indent=2) if args.json else render(listing))
     return 0
