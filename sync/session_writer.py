@@ -194,7 +194,8 @@ class SessionWriter:
         self._chunk_bytes = 0
         self._chunk_min_ns = 0
         self._chunk_max_ns = 0
-        self._chunk_opened_ns = 0
+        self._flushed_max_ns = 0  # largest log time in chunks already written
+        self._flushed_wall_ns = 0  # monotonic time of the last chunk write
         self._first_log_ns: int | None = None
         self.bytes_in = 0
         """Message payload bytes handed to the file so far (before compression)."""
@@ -444,20 +445,24 @@ class SessionWriter:
         with self._lock:
             self._check_usable()
             now_ns = time.monotonic_ns()
-            if self._chunk_messages:
-                span = max(log_ns, self._chunk_max_ns) - min(log_ns, self._chunk_min_ns)
-                if (
-                    span >= self.config.chunk_span_ns
-                    or now_ns - self._chunk_opened_ns >= self.config.chunk_span_ns
-                ):
-                    self._guard(self._flush_chunk)
+            span_ns = self.config.chunk_span_ns
+            if self._first_log_ns is None:
+                self._first_log_ns = self._flushed_max_ns = log_ns
+                self._flushed_wall_ns = now_ns
+            if self._chunk_messages and (
+                # the chunk would span the limit ...
+                max(log_ns, self._chunk_max_ns) - min(log_ns, self._chunk_min_ns) >= span_ns
+                # ... or hold more than the limit past what is already safe on disk (so a
+                # crash loses under chunk_span_ns of log time) ...
+                or log_ns - self._flushed_max_ns >= span_ns
+                # ... or has been open that long in wall time (messages trickling in)
+                or now_ns - self._flushed_wall_ns >= span_ns
+            ):
+                self._guard(self._flush_chunk)
             if self._chunk_messages == 0:
                 self._chunk_min_ns = self._chunk_max_ns = log_ns
-                self._chunk_opened_ns = now_ns
             self._chunk_min_ns = min(self._chunk_min_ns, log_ns)
             self._chunk_max_ns = max(self._chunk_max_ns, log_ns)
-            if self._first_log_ns is None:
-                self._first_log_ns = log_ns
 
             def add() -> None:
                 cid = self._channel(topic, meta)
@@ -481,6 +486,8 @@ class SessionWriter:
         if self._chunk_messages == 0:
             return
         self._mcap.flush()  # finishes the chunk, writes it and its message indexes
+        self._flushed_max_ns = max(self._flushed_max_ns, self._chunk_max_ns)
+        self._flushed_wall_ns = time.monotonic_ns()
         self._chunk_messages = 0
         self._chunk_bytes = 0
         self._sync_file(force=self.config.fsync == "chunk")
