@@ -68,6 +68,8 @@ from capture.messages import (
 if TYPE_CHECKING:
     import depthai as dai
 
+    from capture.protocols import RGBDCamera
+
 log = logging.getLogger(__name__)
 
 OAK_USB_VENDOR_ID = 0x03E7
@@ -1083,23 +1085,30 @@ class OakCamera:
 
     @property
     def mode(self) -> CameraMode:
-        """The mode the device granted (read back from its first frames)."""
-        if self._mode is None:
-            raise RuntimeError("OakCamera is not open")
-        return self._mode
+        """The mode the device granted (read back from its first frames); before ``open``,
+        the mode the config asks for."""
+        return self._mode if self._mode is not None else self.config.mode
 
     @property
     def calibration(self) -> CameraCalibration:
-        """RGB intrinsics at the RGB size; depth is registered to RGB."""
+        """RGB intrinsics at the RGB size, from the device; depth is registered to RGB.
+
+        Raises:
+            AttributeError: the camera has not been opened (the calibration lives on the
+                device), so ``isinstance(camera, RGBDCamera)`` is false until ``open``.
+        """
         if self._calibration is None:
-            raise RuntimeError("OakCamera is not open")
+            raise AttributeError("OakCamera.calibration is read from the device: open() it first")
         return self._calibration
 
     @property
     def info(self) -> DeviceInfo:
-        if self._info is None:
-            raise RuntimeError("OakCamera is not open")
-        return self._info
+        """What the opened device says about itself; before ``open``, what the config names."""
+        if self._info is not None:
+            return self._info
+        return DeviceInfo(
+            backend="oak", name="OAK-D (not open)", serial=self.config.device_id or ""
+        )
 
     @property
     def opened_config(self) -> OakConfig:
@@ -1121,3 +1130,9 @@ class OakCamera:
         if self._streams is None:
             raise RuntimeError("OakCamera is not open")
         return self._streams.read(timeout_s)
+
+
+if TYPE_CHECKING:
+
+    def _satisfies_protocol(camera: OakCamera) -> RGBDCamera:
+        return camera  # mypy checks OakCamera against the RGBDCamera protocol here
