@@ -36,7 +36,7 @@ from fitting.arkit import BLENDSHAPE_NAMES, INDEX, N_BLENDSHAPES, SPEECH_MASK
 
 LIPS_CLOSED_GAP = 0.02
 _REST_DOMINANCE = 1e-3  # the neutral pull that wins only far from any phone
-_NEIGHBOURS = 6  # phones either side that can influence a time (further ones are < 1e-6)
+_NEIGHBOURS = 6  # phones either side that can influence a time (30 differ by < 1e-18)
 _CHUNK = 4096  # evaluation times per block, to bound the (N, phones, 52) scratch array
 
 
