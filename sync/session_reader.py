@@ -513,7 +513,7 @@ def _json_map(values: dict[str, str]) -> dict[str, Any]:
     for k, v in values.items():
         try:
             out[k] = json.loads(v)
-        except ValueError:
+        except (ValueError, RecursionError):  # a hostile file may nest deeply
             out[k] = v
     return out
 
@@ -605,7 +605,7 @@ class SessionReader:
                 )
             try:
                 devices = json.loads(session.get("devices", "[]"))
-            except ValueError:
+            except (ValueError, RecursionError):
                 devices = [session["devices"]]
             cal = None
             for rec in self.messages([TOPIC_CALIBRATION]):

@@ -208,7 +208,7 @@ def _truncated_copy(src: Path, dst: Path, keep_bytes: int) -> None:
 def test_truncated_file_reads_up_to_its_last_complete_chunk_and_recovers(
     take: tuple[Path, dict], tmp_path: Path
 ) -> None:
-    path, written = take
+    path, _ = take
     size = path.stat().st_size
     cut = tmp_path / "cut.mcap"
     _truncated_copy(path, cut, int(size * 0.7))  # inside the data section, mid-chunk
@@ -257,7 +257,7 @@ def test_an_mcap_without_avrig_metadata_is_refused(tmp_path: Path) -> None:
         w = Writer(f)
         w.start()
         w.finish()
-    with SessionReader(p) as r, pytest.raises(SessionFormatError, match="avrig.session"):
+    with SessionReader(p) as r, pytest.raises(SessionFormatError, match=r"avrig\.session"):
         _ = r.info
 
 
@@ -281,7 +281,7 @@ class _FullDisk(io.RawIOBase):
     """A file on a disk with ``budget`` bytes free: a short write, then ENOSPC."""
 
     def __init__(self, path: Path, budget: int) -> None:
-        self._f = open(path, "xb", buffering=0)  # noqa: SIM115
+        self._f = open(path, "xb", buffering=0)
         self._left = budget
 
     def writable(self) -> bool:
