@@ -20,8 +20,8 @@ and ``getTimestampDevice(offset)`` move the stamp to START (``end - exposure``) 
 after the true middle). ``getTimestamp`` is already on the host's steady clock
 (``time.monotonic``); ``getTimestampDevice`` is the raw device clock. The Python binding hands
 both over as ``datetime.timedelta``, i.e. microsecond resolution: the ns values here are exact
-multiples of 1000, converted with integer arithmetic (a float ``total_seconds() * 1e9`` is off
-by up to a few hundred ns after days of uptime).
+multiples of 1000, converted with integer arithmetic (a float ``total_seconds() * 1e9`` is
+already off by nanoseconds once the host clock has run for a few weeks).
 
 depthai is imported lazily here and nowhere else. ``DEPTHAI_TELEMETRY`` is set to ``0`` before
 the import, which otherwise looks up a telemetry host. Device discovery broadcasts on the
@@ -575,8 +575,8 @@ def check_mode(asked: CameraMode, granted: CameraMode, *, fps_tolerance: float =
             "The OAK granted another mode: " + "; ".join(diffs) + ".",
             hint=(
                 "Ask for a mode the sensors offer (OAK-D: RGB 1280x720 or 1920x1080 at up to "
-                "60 fps, stereo 640x400 or 1280x800 at up to 60 fps), check the USB link with "
-                "`avrig devices`, and replug the camera if it persists."
+                "60 fps; stereo 640x400 or 1280x800), check the USB link with `avrig devices`, "
+                "and replug the camera if it persists."
             ),
         )
 

@@ -33,6 +33,7 @@ from capture.errors import (  # noqa: E402
 )
 from capture.messages import CameraMode  # noqa: E402
 from capture.oak import (  # noqa: E402
+    STEREO_PRESETS,
     USB2_BUDGET_MBYTES_S,
     OakCamera,
     OakConfig,
@@ -262,6 +263,13 @@ def test_bad_config_is_refused_with_a_hint(kwargs) -> None:
     with pytest.raises(ConfigError) as info:
         OakConfig(**kwargs)
     assert info.value.hint
+
+
+def test_config_names_are_depthai_names() -> None:
+    """The names OakConfig accepts resolve in depthai (open() looks them up with getattr)."""
+    assert set(STEREO_PRESETS) == set(dai.node.StereoDepth.PresetMode.__members__)
+    for socket in ("CAM_A", "CAM_B", "CAM_C", "CAM_D"):
+        assert hasattr(dai.CameraBoardSocket, socket)
 
 
 def test_unopened_camera_reports_the_asked_mode_and_no_calibration() -> None:
