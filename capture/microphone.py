@@ -147,7 +147,7 @@ class StreamingResampler:
     down)`` over the whole signal (same Kaiser-windowed FIR, same zero-phase alignment):
     output sample ``m`` is the signal at input position ``m * down / up``, so no clicks at
     block edges and no shift of the timeline. The price is a look-ahead of half the filter
-    (about 10 input samples at 48 kHz -> 16 kHz): an output sample is returned once the
+    (30 input samples, 0.6 ms, at 48 kHz -> 16 kHz): an output sample is returned once the
     input it depends on has arrived.
     """
 
@@ -403,6 +403,9 @@ class SoundDeviceMicrophone:
         rate = self._choose_capture_rate(sd, index, name, int(dev["default_samplerate"]))
         self._capture_rate_hz = rate
         self._capture_block = max(1, round(cfg.block_frames * rate / cfg.rate_hz))
+        # Before the stream starts: building the filter imports scipy, which can take longer
+        # than the queue holds on a loaded machine.
+        self._resampler = StreamingResampler(rate, cfg.rate_hz) if rate != cfg.rate_hz else None
         try:
             stream = sd.InputStream(
                 device=index,
@@ -432,8 +435,6 @@ class SoundDeviceMicrophone:
             stream.close()
             raise
         self._stream = stream
-        if rate != cfg.rate_hz:
-            self._resampler = StreamingResampler(rate, cfg.rate_hz)
         slug = "alsa" if self._on_alsa else hostapi.lower().replace(" ", "-")
         self._clock_id = f"{slug}:{name}:adc"
         self._info = DeviceInfo(

@@ -132,6 +132,7 @@ def test_48k_device_is_resampled_to_16k(tmp_path: Path) -> None:
         )
     assert "error" not in s, s
     assert s["capture_rate_hz"] == rate_in and s["info"]["details"]["resampled"] == "yes"
+    assert (s["overflows"], s["dropped_blocks"]) == (0, 0)
     z = np.load(tmp_path / "cap.npz")
     b, got = z["blocks"], z["samples"]
     np.testing.assert_array_equal(b[1:, FIRST], b[:-1, FIRST] + b[:-1, N])
