@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -45,10 +46,16 @@ def capture_2s():
     from capture.oak import OakCamera, OakConfig
 
     frames: list[VideoFrame | DepthFrame] = []
+    last_image = None  # index of the one frame that keeps its BGR image (2.7 MB each)
     with OakCamera(OakConfig(live_frames=True)) as cam:
         t_end = time.monotonic() + SECONDS
         while time.monotonic() < t_end:
-            frames.append(cam.read(1.0))
+            m = cam.read(1.0)
+            if isinstance(m, VideoFrame) and m.image is not None and m.jpeg is not None:
+                if last_image is not None:
+                    frames[last_image] = replace(frames[last_image], image=None)
+                last_image = len(frames)
+            frames.append(m)
         yield cam, frames, {k: v.missing for k, v in cam.counters.items()}
 
 
@@ -110,9 +117,8 @@ def test_depth_is_millimetres_in_range(capture_2s) -> None:
 def test_rgb_frames_carry_image_and_jpeg(capture_2s) -> None:
     cam, frames, _ = capture_2s
     rgb = [f for f in frames if isinstance(f, VideoFrame)]
-    paired = [f for f in rgb if f.image is not None and f.jpeg is not None]
-    assert len(paired) >= 0.9 * len(rgb)
-    f = paired[-1]
+    assert sum(f.jpeg is not None for f in rgb) >= 0.9 * len(rgb)
+    (f,) = [f for f in rgb if f.image is not None and f.jpeg is not None]  # the last pair
     assert f.image.shape == (720, 1280, 3) and f.jpeg[:2] == b"\xff\xd8"
     import cv2
 
