@@ -11,6 +11,7 @@ is not installed). Metadata (``metadata_props``): ``avrig.format``, ``avrig.vers
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -70,7 +71,9 @@ def export_onnx(
     crop = torch.zeros(1, 1, 128, 128)
     logmel = torch.zeros(1, 1, net.cfg.audio_frames, N_MELS)
     axes = {name: {0: "batch"} for name in (*INPUT_NAMES, *OUTPUT_NAMES)}
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        # The TorchScript exporter warns that it is legacy; it is the one that works offline.
+        warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(
             wrapped,
             (crop, logmel),
