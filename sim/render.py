@@ -261,7 +261,12 @@ class RenderConfig:
 
     ``cull_back_faces`` leaves faces turned away from the camera out of each frame's scene
     (exact for a closed mesh wound counter-clockwise seen from outside; turn it off for a
-    rig whose inner surfaces are wound the other way).
+    rig whose inner surfaces are wound the other way). ``cast_threads`` is open3d's
+    ``paint_features_only`` calls ``rig.paint`` only for hits on triangles where the rig
+    paints anything but skin (found once, per renderer, by painting sample points of every
+    triangle under extreme eye poses); elsewhere the label is skin. Off, every hit is
+    painted (slower, for checking). ``cast_threads`` is open3d's
+    ``nthreads`` for the cast (0: all cores; 1 in worker processes that each render a frame).
 
     Depth comes at the RGB resolution, as depthai's ``setDepthAlign(CAM_A)`` with the colour
     output size gives it: depth pixel (u, v) is colour pixel (u, v)'s ray, from the same cast.
@@ -281,6 +286,8 @@ class RenderConfig:
     blur_angle_deg: float = 20.0
     blur_defocus_px: float = 1.6
     cull_back_faces: bool = True
+    paint_features_only: bool = True
+    cast_threads: int = 0
     noise_bank_seed: int = 20200101
 
     def __post_init__(self) -> None:
@@ -303,6 +310,10 @@ class RenderConfig:
             raise ConfigError(
                 "noisy_gain must be in [1, 20] and dark_exposure in [0.01, 1]",
                 hint="Defaults: 3.5 and 0.22.",
+            )
+        if not 0 <= self.cast_threads <= 256:
+            raise ConfigError(
+                f"cast_threads {self.cast_threads} is out of 0..256", hint="0 uses every core."
             )
         if not 0.0 <= self.blur_motion_px <= 64.0:
             raise ConfigError(
@@ -331,6 +342,8 @@ class RenderResult:
             raised by a quarter of its height to take in the forehead, as detectors box a
             face.
         cast_box: (x0, y0, x1, y1) int pixels, half-open: where rays were cast this frame.
+        coverage: H x W uint8, what each pixel sees: 0 the wall, 1 the head, 2 the
+            occluder (ground truth for segmentation, and for the tests).
     """
 
     bgr: npt.NDArray[np.uint8]
@@ -340,6 +353,7 @@ class RenderResult:
     landmarks_cam_mm: npt.NDArray[np.float64]
     face_box: tuple[float, float, float, float]
     cast_box: tuple[int, int, int, int]
+    coverage: npt.NDArray[np.uint8]
 
 
 class FaceRigLike(Protocol):
@@ -529,6 +543,7 @@ class Renderer:
             _hand_mesh() if cfg.condition == "occluded" else (None, None)
         )
         self._bank: npt.NDArray[np.float32] | None = None
+        self._feature_faces = self._find_feature_faces() if cfg.paint_features_only else None
 
     # Pickling: the noise bank is regenerated from its seed, not shipped (it is 6 MB).
     def __getstate__(self) -> dict[str, Any]:
@@ -576,6 +591,56 @@ class Renderer:
         falloff = np.exp(-(((xx - 0.45 * w) / (0.9 * w)) ** 2 + ((yy - 0.35 * h) / (0.9 * h)) ** 2))
         shade = lit.ambient + 0.75 * lit.key_intensity * max(float(normal @ key), 0.0) * falloff
         return (albedo * shade[..., None]).astype(np.float32), z, cos_view
+
+    def _find_feature_faces(self) -> npt.NDArray[np.bool_]:
+        """Triangles on which ``rig.paint`` may return anything but skin (label 0).
+
+        Paint depends on the weights only through the eyes (lids, gaze), so the vertices,
+        edge midpoints and centroids of every triangle are painted under neutral and
+        extreme eye weights; a triangle any of whose samples is not skin, and every
+        triangle sharing a vertex with one (features smaller than a triangle), is a
+        feature triangle.
+        """
+        from fitting.arkit import index
+
+        f = self._faces_i
+        nv = self._neutral
+        tri = nv[f]
+        samples = np.concatenate(
+            [
+                nv,
+                tri.mean(axis=1),
+                0.5 * (tri[:, 0] + tri[:, 1]),
+                0.5 * (tri[:, 1] + tri[:, 2]),
+                0.5 * (tri[:, 2] + tri[:, 0]),
+            ]
+        ).astype(np.float64)
+        variants: list[dict[str, float]] = [
+            {},
+            {"eyeWide": 1.0, "eyeLookUp": 1.0},
+            {"eyeBlink": 0.35},
+            {"eyeBlink": 0.7},
+            {"eyeBlink": 1.0},
+            {"eyeSquint": 1.0, "eyeLookDown": 1.0},
+            {"eyeLookIn": 1.0},
+            {"eyeLookOut": 1.0},
+        ]
+        feature = np.zeros(samples.shape[0], bool)
+        for v in variants:
+            w = np.zeros(52)
+            for name, value in v.items():
+                for side in ("Left", "Right"):
+                    w[index(name + side)] = value
+            feature |= np.asarray(self.rig.paint(samples, w)) != 0
+        n_v, n_f = nv.shape[0], f.shape[0]
+        on_vertex = feature[:n_v]
+        face_feat = on_vertex[f].any(axis=1)
+        for k in range(4):
+            face_feat |= feature[n_v + k * n_f : n_v + (k + 1) * n_f]
+        # one ring: every triangle touching a vertex of a feature triangle
+        ring = np.zeros(n_v, bool)
+        ring[f[face_feat].reshape(-1)] = True
+        return ring[f].any(axis=1)
 
     def _noise_bank(self) -> npt.NDArray[np.float32]:
         """Standard normal samples drawn once; each frame reads it at an rng-drawn offset.
@@ -712,9 +777,10 @@ class Renderer:
         linear = self._bg_linear.copy()
         z_img = self._bg_z.copy() if with_depth else None
         cos_img = self._bg_cos.copy() if with_depth else None
+        coverage = np.zeros((cal.height, cal.width), np.uint8)
         if bh > 0 and bw > 0:
             rays = np.ascontiguousarray(self._rays[y0:y1, x0:x1]).reshape(-1, 6)
-            hit = scene.cast_rays(o3d.core.Tensor(rays))
+            hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.config.cast_threads)
             t_hit = hit["t_hit"].numpy()
             sel = np.flatnonzero(np.isfinite(t_hit))
             clock.lap("cast")
@@ -723,6 +789,9 @@ class Renderer:
                 box_lin = linear[y0:y1, x0:x1].reshape(-1, 3)
                 box_lin[sel] = rgb
                 linear[y0:y1, x0:x1] = box_lin.reshape(bh, bw, 3)
+                cov = np.zeros(bh * bw, np.uint8)
+                cov[sel] = hit["geometry_ids"].numpy()[sel].astype(np.uint8) + 1
+                coverage[y0:y1, x0:x1] = cov.reshape(bh, bw)
                 if z_img is not None and cos_img is not None:
                     zb = z_img[y0:y1, x0:x1].reshape(-1)
                     cb = cos_img[y0:y1, x0:x1].reshape(-1)
@@ -756,6 +825,7 @@ class Renderer:
             landmarks_cam_mm=lm_cam,
             face_box=face_box,
             cast_box=(x0, y0, x1, y1),
+            coverage=coverage,
         )
 
     def _shade(
@@ -792,7 +862,13 @@ class Renderer:
                 + b1 * self._neutral[tri[:, 1]]
                 + b2 * self._neutral[tri[:, 2]]
             )
-            labels = np.asarray(self.rig.paint(p_neutral.astype(np.float64), w52), dtype=np.intp)
+            if self._feature_faces is None:
+                labels = np.asarray(self.rig.paint(p_neutral.astype(np.float64), w52), np.intp)
+            else:
+                labels = np.zeros(hs.size, np.intp)
+                feat = np.flatnonzero(self._feature_faces[scene_faces[prim[hs]]])
+                if feat.size:
+                    labels[feat] = self.rig.paint(p_neutral[feat].astype(np.float64), w52)
             clock.lap("paint")
             vn = np.asarray(self._incidence @ face_normals, dtype=np.float32)
             nrm = b0 * vn[tri[:, 0]] + b1 * vn[tri[:, 1]] + b2 * vn[tri[:, 2]]
@@ -841,7 +917,9 @@ class Renderer:
         rays[:, 3] = lm_cam[:, 0] / zs
         rays[:, 4] = lm_cam[:, 1] / zs
         rays[:, 5] = 1.0
-        t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        t_hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.config.cast_threads)[
+            "t_hit"
+        ].numpy()
         # The landmark is a vertex of the surface: the first hit is at it, within tolerance.
         return inside & (t_hit >= zs - 2.0)
 
