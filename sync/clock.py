@@ -111,7 +111,7 @@ class ClockModel:
         The integer reference is subtracted first, so the float product only carries the
         distance from the reference (exact to well under a nanosecond for days).
         """
-        if isinstance(tick, int | np.integer):
+        if type(tick) is int or isinstance(tick, np.integer):
             return self.t_ref_host_ns + round((int(tick) - self.t_ref_tick) * self.ns_per_tick)
         d = np.asarray(tick, dtype=np.int64) - np.int64(self.t_ref_tick)
         return np.rint(d * self.ns_per_tick).astype(np.int64) + np.int64(self.t_ref_host_ns)
@@ -189,6 +189,8 @@ class ClockFitConfig:
             (impossible for a causal stream) is a clock jump, i.e. a reset.
         gap_ns: device or arrival time advancing by more than this between readings is
             reported as a gap.
+        refit_ns: once warmed up, the lines are refitted at most this often (device time);
+            the offset moves by drift * refit_ns in between, which is nanoseconds.
         max_events: events kept for inspection (counts are always complete).
     """
 
@@ -202,6 +204,7 @@ class ClockFitConfig:
     reset_backwards_ns: int = 100_000_000
     reset_ahead_ns: int = NS_PER_S
     gap_ns: int = 500_000_000
+    refit_ns: int = NS_PER_S
     max_events: int = 64
 
     def __post_init__(self) -> None:
@@ -223,7 +226,7 @@ class ClockFitConfig:
             )
         if min(self.latency_floor_ns, self.reset_backwards_ns, self.reset_ahead_ns) < 0:
             raise ConfigError("latency and reset thresholds must be >= 0", hint="Fix the sign.")
-        if self.gap_ns <= 0 or self.max_events < 0:
+        if self.gap_ns <= 0 or self.max_events < 0 or self.refit_ns < 0:
             raise ConfigError("gap_ns must be positive, max_events >= 0", hint="Fix the value.")
 
     @property
@@ -384,6 +387,7 @@ class OnlineClockFit:
         self._buckets = _Buckets(self.config.max_buckets)
         self._model: ClockModel | None = None
         self._stale = True
+        self._fit_x = 0.0
         self._n_total = 0
         self._newest_arrival = 0
 
@@ -438,9 +442,10 @@ class OnlineClockFit:
         x = (tick - self._tick0) * self.nominal
         yh = None if t_host_ns is None else float(t_host_ns - self._h0) - x
         b = int(x // cfg.bucket_ns)
-        if (
-            self._buckets.add(b, x_arr, y_arr, yh, x)
-            or len(self._buckets) < cfg.min_buckets_for_drift
+        opened = self._buckets.add(b, x_arr, y_arr, yh, x)
+        if len(self._buckets) <= 1 or (
+            opened
+            and (len(self._buckets) <= cfg.min_buckets_for_drift or x - self._fit_x >= cfg.refit_ns)
         ):
             self._stale = True
         elif self._model is not None and yh is None:
@@ -509,11 +514,12 @@ class OnlineClockFit:
             r = y - drift * x
             offset = float(np.quantile(r, cfg.envelope_quantile)) - cfg.latency_floor_ns
             source = "arrival_envelope"
-        lat = y - drift * x - offset
+        lat_q = np.quantile(y - drift * x - offset, [0.5, 0.99])
         # Reference at the newest reading, integer, so extrapolation is short and exact.
         assert self._tick0 is not None
         t_ref_tick = self._last_tick
         x_ref = (t_ref_tick - self._tick0) * self.nominal
+        self._fit_x = x_ref
         t_ref_host = self._h0 + round(offset + (1.0 + drift) * x_ref)
         return ClockModel(
             clock_id=self.clock_id,
@@ -526,8 +532,8 @@ class OnlineClockFit:
             n_points=int(bk.n[s].sum()),
             span_ns=int(x[-1] - x[0]) if len(x) else 0,
             source=source,
-            latency_p50_ns=float(np.quantile(lat, 0.5)),
-            latency_p99_ns=float(np.quantile(lat, 0.99)),
+            latency_p50_ns=float(lat_q[0]),
+            latency_p99_ns=float(lat_q[1]),
             host_jitter_ns=host_jitter,
             latency_floor_ns=cfg.latency_floor_ns,
             epoch=self.epoch,
