@@ -165,7 +165,7 @@ class SimConfig:
     def __post_init__(self) -> None:
         _check(self.pacing in PACINGS, "pacing", f"must be one of {PACINGS}")
         _check(self.kind in KINDS, "kind", f"must be one of {KINDS}")
-        _check(0 < self.duration_s <= 4 * 3600, "duration_s", "must be within 0..14400 s")
+        _check(0.5 <= self.duration_s <= 4 * 3600, "duration_s", "must be within 0.5..14400 s")
         exact_div(self.mic.rate_hz, 100)  # 10 ms hops must be whole samples
 
     def replace(self, **changes: Any) -> SimConfig:
