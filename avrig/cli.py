@@ -19,6 +19,7 @@ from capture.errors import AvrigError
 # (command, module under avrig.commands, one-line help)
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("devices", "devices", "list OAK cameras, audio inputs and the simulator"),
+    ("sim", "sim", "simulator tools: snapshot pictures, the default config"),
 )
 
 
