@@ -5,17 +5,20 @@ mapped it to; the writer owns chunking, schemas, metadata and durability.
 
 Crash guarantees (see ``docs/session_format.md``):
 
-* A chunk is closed and handed to the OS before it would span one second of log time (or
-  one second of wall time since it opened, if messages trickle), or when it reaches
-  ``chunk_bytes``. Everything in closed chunks survives ``kill -9`` of this process: it is in
-  the page cache, and the reader recovers a file without a footer up to its last complete
-  chunk. At most the chunk in progress (under one second) is lost.
-* With ``fsync="chunk"`` (the default) each closed chunk is also ``fsync``-ed, so a power
-  loss loses at most the chunk in progress plus the one being synced. ``"close"`` syncs only
-  at the end; ``"never"`` leaves it to the OS.
-* A full disk (``ENOSPC``) or another I/O error raises :class:`SessionWriteError`; the file
-  keeps every chunk written before the error and is recoverable with
-  :func:`sync.session.recover`.
+* A writer thread owns the file. It closes the chunk in progress before the chunk would
+  span ``chunk_span_ns`` (default 0.5 s) of log time, or hold that much log time past what
+  is already in the file, or stay open that long in wall time, or reach ``chunk_bytes``;
+  it then compresses it (zstd) and hands it to the OS.
+* Everything in written chunks survives ``kill -9`` of this process (it is in the page
+  cache), and the reader recovers a file without a footer up to its last complete chunk.
+  A crash loses the chunk in progress plus at most the one being compressed: under
+  ``chunk_span_ns`` plus one compression time, i.e. under one second at the default.
+* With ``fsync="chunk"`` (the default) each chunk is also ``fsync``-ed, so a power loss
+  loses no more than a crash. ``"close"`` syncs only at the end; ``"never"`` leaves it to
+  the OS (a power loss may then take the last ~30 s the kernel had not written back).
+* A full disk (``ENOSPC``) or another I/O error becomes :class:`SessionWriteError`, raised
+  from the next ``write_*``/``flush``/``close``; the file keeps every chunk written before
+  the error and is recoverable with :func:`sync.session.recover`.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import datetime
 import errno as errno_mod
 import json
 import os
+import queue
 import re
 import threading
 import time
@@ -72,18 +76,24 @@ class WriterConfig:
     Attributes:
         jpeg_quality: OpenCV JPEG quality (1-100) for frames that arrive without a JPEG
             (the simulator hands over images).
-        chunk_span_ns: a chunk is closed before its messages span this much log time, and
-            once it has been open this long in wall time. At most 1 s (the format's promise).
+        chunk_span_ns: a chunk is closed before its messages span this much log time, before
+            it holds this much log time past the last chunk on disk, and once it has been
+            open this long in wall time. At most 1 s (the format's promise). A crash loses at
+            most this plus the time to compress and write one chunk: half a second keeps
+            that under one second.
         chunk_bytes: a chunk is also closed when its uncompressed content reaches this size.
         fsync: when to ``fsync``: after every chunk, only at close, or never.
         overwrite: replace an existing file (a take is otherwise never rewritten).
+        max_pending_bytes: messages queued for the writer thread beyond this make
+            ``write_*`` wait (the disk or the compressor is not keeping up).
     """
 
     jpeg_quality: int = 90
-    chunk_span_ns: int = NS_PER_S
+    chunk_span_ns: int = NS_PER_S // 2
     chunk_bytes: int = 16 * 2**20
     fsync: FsyncPolicy = "chunk"
     overwrite: bool = False
+    max_pending_bytes: int = 128 * 2**20
 
     def __post_init__(self) -> None:
         if not 1 <= self.jpeg_quality <= 100:
@@ -92,6 +102,8 @@ class WriterConfig:
             raise ValueError(f"chunk_span_ns must be in (0, 1 s], got {self.chunk_span_ns}")
         if self.chunk_bytes < 1024:
             raise ValueError(f"chunk_bytes must be at least 1 KiB, got {self.chunk_bytes}")
+        if self.max_pending_bytes < self.chunk_bytes:
+            raise ValueError("max_pending_bytes must be at least chunk_bytes")
         if self.fsync not in ("chunk", "close", "never"):
             raise ValueError(f"fsync must be 'chunk', 'close' or 'never', got {self.fsync!r}")
 
@@ -154,6 +166,9 @@ def _check_times(what: str, t_host_ns: int, t_device_ns: int, seq: int) -> None:
         raise ValueError(f"{what}: sequence {seq} does not fit MCAP's uint32 sequence")
 
 
+_STOP = object()
+
+
 class SessionWriter:
     """Writes one take to ``path`` (see :func:`take_path`).
 
@@ -161,14 +176,21 @@ class SessionWriter:
     with its summary and footer. Thread-safe: the camera and microphone threads of a router
     may call the ``write_*`` methods concurrently.
 
+    The ``write_*`` methods only check, encode (JPEG for image-only frames) and serialise,
+    then queue the message: a writer thread owns the file, cuts and compresses the chunks
+    and writes them, so the caller never waits for zstd or the disk. The queue holds at most
+    ``max_pending_bytes``; beyond that ``write_*`` blocks (the disk cannot keep up, and the
+    router's own queues then count the drops).
+
     ``session_info`` must hold ``subject``, ``take`` and ``backend``; ``devices`` (a list of
     :class:`~capture.messages.DeviceInfo` or dicts) and any other keys are kept too. The
     writer adds ``software_version``, ``format_version``, ``started_utc`` and
     ``started_host_ns``.
 
     Raises (from the constructor): SessionWriteError (file exists, directory not writable);
-    ValueError (session_info incomplete). From ``write_*``/``close``: SessionWriteError
-    (disk full, I/O error), ValueError (a time or sequence number MCAP cannot hold).
+    ValueError (session_info incomplete). From ``write_*``/``flush``/``close``:
+    SessionWriteError (disk full, I/O error, reported on the first call after the writer
+    thread met it), ValueError (a time or sequence number MCAP cannot hold).
     """
 
     def __init__(
@@ -182,11 +204,12 @@ class SessionWriter:
         missing = [k for k in ("subject", "take", "backend") if k not in session_info]
         if missing:
             raise ValueError(f"session_info lacks {', '.join(missing)}")
-        self._lock = threading.Lock()
         self._file: IO[bytes] | None = None
         self._failed: SessionWriteError | None = None
+        self._reported = False
         self._closed = False
-        self._channels: dict[tuple[str, ...], int] = {}
+        # the writer thread's state
+        self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}
         self._written: dict[str, int] = {t: 0 for t in TOPIC_SCHEMAS}
         self._loss: dict[str, Any] = {}
@@ -198,7 +221,12 @@ class SessionWriter:
         self._flushed_wall_ns = 0  # monotonic time of the last chunk write
         self._first_log_ns: int | None = None
         self.bytes_in = 0
-        """Message payload bytes handed to the file so far (before compression)."""
+        """Message payload bytes written so far (before compression)."""
+        # the queue between callers and the writer thread
+        self._queue: queue.Queue[Any] = queue.Queue()
+        self._pending_bytes = 0
+        self._pending = threading.Condition()
+        self._api_lock = threading.Lock()
 
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -227,14 +255,18 @@ class SessionWriter:
         )
         info.setdefault("started_host_ns", str(time.monotonic_ns()))
         self.session_info = _string_map(info)
-        with self._lock:
-            self._guard(
-                lambda: self._mcap.start(
-                    profile=PROFILE, library=f"avrig/{info['software_version']}"
-                )
-            )
-            self._guard(lambda: self._mcap.add_metadata(META_SESSION, self.session_info))
-            self._guard(self._sync_file)
+        try:
+            # synchronously, so a bad directory or a full disk fails the constructor
+            self._mcap.start(profile=PROFILE, library=f"avrig/{info['software_version']}")
+            self._mcap.add_metadata(META_SESSION, self.session_info)
+            self._sync_file(force=self.config.fsync != "never")
+        except OSError as e:
+            self._close_file()
+            raise self._os_error("cannot write", e) from e
+        self._thread = threading.Thread(
+            target=self._run, name=f"SessionWriter {self.path.name}", daemon=True
+        )
+        self._thread.start()
 
     # -- lifetime -------------------------------------------------------------------------
 
@@ -250,27 +282,25 @@ class SessionWriter:
         self.close()
 
     def close(self) -> None:
-        """Finish the file: last chunk, final loss record, summary, footer, fsync, close.
+        """Finish the file: queued messages, last chunk, final loss record, summary, footer,
+        fsync, close. Blocks until the writer thread is done.
 
         After a write error it only closes what can be closed; the file then has no footer
         and is read (or recovered) up to its last complete chunk.
 
         Raises:
-            SessionWriteError: the disk filled up or failed while finishing; what was
-                written before stays readable.
+            SessionWriteError: the disk filled up or failed (and no earlier call reported
+                it); what was written before stays readable.
         """
-        with self._lock:
+        with self._api_lock:
             if self._closed:
                 return
             self._closed = True
-            try:
-                if self._failed is None:
-                    self._guard(self._flush_chunk)
-                    self._guard(lambda: self._mcap.add_metadata(META_LOSS, self._loss_map()))
-                    self._guard(self._mcap.finish)
-                    self._guard(self._sync_file, force=self.config.fsync != "never")
-            finally:
-                self._close_file()
+        self._queue.put(("close",))
+        self._thread.join()
+        if self._failed is not None and not self._reported:
+            self._reported = True
+            raise self._failed
 
     @property
     def closed(self) -> bool:
@@ -288,6 +318,7 @@ class SessionWriter:
 
         A frame without a JPEG (the simulator's) is encoded here at ``jpeg_quality``.
         """
+        self._check_usable()
         s = frame.stamp
         _check_times("rgb", t_host_ns, s.t_device_ns, s.seq)
         jpeg = frame.jpeg if frame.jpeg is not None else self._encode_jpeg(frame)
@@ -295,10 +326,11 @@ class SessionWriter:
             timestamp=ns_to_timestamp(t_host_ns), frame_id=RGB_FRAME_ID, data=jpeg, format="jpeg"
         )
         meta = {"clock_id": s.clock_id, "width": str(frame.width), "height": str(frame.height)}
-        self._add(TOPIC_RGB, meta, t_host_ns, s.t_device_ns, s.seq, msg.SerializeToString())
+        self._put(TOPIC_RGB, meta, t_host_ns, s.t_device_ns, s.seq, msg.SerializeToString())
 
     def write_depth(self, frame: DepthFrame, t_host_ns: int) -> None:
         """Write one depth frame (uint16 millimetres, ``16UC1``) at host time ``t_host_ns``."""
+        self._check_usable()
         s = frame.stamp
         _check_times("depth", t_host_ns, s.t_device_ns, s.seq)
         data = frame.depth_mm.astype("<u2", copy=False).tobytes()
@@ -312,11 +344,12 @@ class SessionWriter:
             data=data,
         )
         meta = {"clock_id": s.clock_id, "registered": str(frame.registered).lower(), "unit": "mm"}
-        self._add(TOPIC_DEPTH, meta, t_host_ns, s.t_device_ns, s.seq, msg.SerializeToString())
+        self._put(TOPIC_DEPTH, meta, t_host_ns, s.t_device_ns, s.seq, msg.SerializeToString())
 
     def write_audio(self, block: AudioBlock, t_host_ns: int) -> None:
         """Write one audio block; ``t_host_ns`` is the host time of its first sample, from
         the fitted audio clock model (not the block's arrival)."""
+        self._check_usable()
         s = block.stamp
         _check_times("audio", t_host_ns, s.t_device_ns, s.seq)
         msg = audio_message_class()(
@@ -330,18 +363,17 @@ class SessionWriter:
         # timestamp_pb2.Timestamp: fill the fields instead of passing one.
         msg.timestamp.seconds, msg.timestamp.nanos = divmod(t_host_ns, NS_PER_S)
         meta = {"clock_id": s.clock_id, "rate_hz": str(block.rate_hz)}
-        self._add(TOPIC_AUDIO, meta, t_host_ns, s.t_device_ns, s.seq, msg.SerializeToString())
+        self._put(TOPIC_AUDIO, meta, t_host_ns, s.t_device_ns, s.seq, msg.SerializeToString())
 
     def write_calibration(self, cal: CameraCalibration, t_host_ns: int | None = None) -> None:
         """Write the RGB intrinsics (depth is registered to RGB, so they serve both).
 
-        ``t_host_ns`` defaults to the first message's time (or now, before any message), so
-        Foxglove has the calibration from the start of the take.
+        ``t_host_ns`` defaults to now (host monotonic); the router calls this when the
+        camera opens, before the first frame, so Foxglove has it from the start.
         """
+        self._check_usable()
         if t_host_ns is None:
-            t_host_ns = (
-                self._first_log_ns if self._first_log_ns is not None else time.monotonic_ns()
-            )
+            t_host_ns = time.monotonic_ns()
         k = [cal.fx, 0.0, cal.cx, 0.0, cal.fy, cal.cy, 0.0, 0.0, 1.0]
         p = [cal.fx, 0.0, cal.cx, 0.0, 0.0, cal.fy, cal.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
         msg = foxglove_classes()["foxglove.CameraCalibration"](
@@ -355,7 +387,7 @@ class SessionWriter:
             R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
             P=p,
         )
-        self._add(TOPIC_CALIBRATION, {}, t_host_ns, t_host_ns, 0, msg.SerializeToString())
+        self._put(TOPIC_CALIBRATION, {}, t_host_ns, t_host_ns, 0, msg.SerializeToString())
 
     def set_clocks(self, clocks: Mapping[str, Any]) -> None:
         """Record the fitted clock model of each stream (``avrig.clocks``).
@@ -363,27 +395,60 @@ class SessionWriter:
         Each value (a dict, a dataclass or an object with ``to_dict()``) is stored as JSON.
         May be called again as the fit improves; the reader keeps the last record.
         """
-        self._metadata(META_CLOCKS, _string_map(clocks))
+        self._check_usable()
+        self._enqueue(("meta", META_CLOCKS, _string_map(clocks)), 0)
 
     def set_loss(self, loss: Mapping[str, Any]) -> None:
         """Record per-stream loss counts (``avrig.loss``): received, dropped by reason,
         sequence gaps, audio overflows. The writer adds ``written`` for ``rgb``, ``depth``
         and ``audio`` from its own counts. Written now and again at close."""
-        with self._lock:
-            self._loss = dict(loss)
-        self._metadata(META_LOSS, self._loss_map())
+        self._check_usable()
+        self._enqueue(("loss", {k: _jsonable(v) for k, v in loss.items()}), 0)
 
-    def flush(self) -> None:
-        """Close the chunk in progress now (and fsync it under ``fsync="chunk"``)."""
-        with self._lock:
+    def flush(self, timeout_s: float = 30.0) -> None:
+        """Write everything queued and close the chunk in progress; return when it is in the
+        file (and fsync-ed under ``fsync="chunk"``).
+
+        Raises:
+            SessionWriteError: writing failed, or did not finish within ``timeout_s``.
+        """
+        self._check_usable()
+        done = threading.Event()
+        self._enqueue(("flush", done), 0)
+        if not done.wait(timeout_s):
+            raise SessionWriteError(
+                f"{self.path}: flushing took longer than {timeout_s} s",
+                hint="The disk is too slow for this recording; check it or record less.",
+            )
+        self._check_usable()
+
+    # -- the caller side ----------------------------------------------------------------------
+
+    def _put(
+        self, topic: str, meta: dict[str, str], log_ns: int, pub_ns: int, seq: int, data: bytes
+    ) -> None:
+        self._enqueue(("msg", topic, meta, log_ns, pub_ns, seq, data), len(data))
+
+    def _enqueue(self, item: tuple[Any, ...], size: int) -> None:
+        with self._pending:
+            while (
+                self._pending_bytes > 0
+                and self._pending_bytes + size > self.config.max_pending_bytes
+                and self._failed is None
+            ):
+                self._pending.wait(0.1)
             self._check_usable()
-            self._guard(self._flush_chunk)
+            self._pending_bytes += size
+        self._queue.put((item, size))
 
-    # -- internals --------------------------------------------------------------------------
-
-    def _open_file(self, path: Path) -> IO[bytes]:
-        """The file the MCAP writer writes to (a test seam: a full disk can be simulated)."""
-        return open(path, "wb" if self.config.overwrite else "xb")
+    def _check_usable(self) -> None:
+        if self._failed is not None:
+            self._reported = True
+            raise SessionWriteError(
+                self._failed.message, hint=self._failed.hint, errno=self._failed.errno
+            )
+        if self._closed:
+            raise SessionWriteError(f"{self.path} is closed", hint="Open a new take to write more.")
 
     def _encode_jpeg(self, frame: VideoFrame) -> bytes:
         import cv2
@@ -396,20 +461,82 @@ class SessionWriter:
             raise ValueError(f"frame {frame.stamp.seq}: OpenCV could not encode a JPEG")
         return bytes(buf.tobytes())
 
+    # -- the writer thread ----------------------------------------------------------------------
+
+    def _run(self) -> None:
+        span_s = self.config.chunk_span_ns / NS_PER_S
+        while True:
+            try:
+                got = self._queue.get(timeout=span_s / 2)
+            except queue.Empty:
+                got = None
+            if got is not None and got[0] == "close":
+                self._finish()
+                return
+            item: tuple[Any, ...] = got[0] if got is not None else ("tick",)
+            size: int = got[1] if got is not None else 0
+            try:
+                if self._failed is None:
+                    self._handle(item)
+            except OSError as e:
+                self._fail(self._os_error("write failed on", e))
+            except Exception as e:  # a bug must not leave callers blocked forever
+                self._fail(SessionWriteError(f"writer thread failed on {self.path}: {e!r}"))
+            finally:
+                with self._pending:
+                    self._pending_bytes -= size
+                    self._pending.notify_all()
+                if item[0] == "flush":
+                    item[1].set()
+
+    def _handle(self, item: tuple[Any, ...]) -> None:
+        kind = item[0]
+        if kind == "msg":
+            self._add(*item[1:])
+        elif kind == "meta":
+            self._mcap.add_metadata(item[1], item[2])
+            self._stream_flush()
+        elif kind == "loss":
+            self._loss = item[1]
+            self._mcap.add_metadata(META_LOSS, self._loss_map())
+            self._stream_flush()
+        elif kind == "flush":
+            self._flush_chunk()
+        elif (
+            kind == "tick"
+            and self._chunk_messages
+            and time.monotonic_ns() - self._flushed_wall_ns >= self.config.chunk_span_ns
+        ):
+            self._flush_chunk()  # messages trickle in: do not keep a chunk open for long
+
+    def _finish(self) -> None:
+        try:
+            if self._failed is None:
+                self._flush_chunk()
+                self._mcap.add_metadata(META_LOSS, self._loss_map())
+                self._mcap.finish()
+                self._sync_file(force=self.config.fsync != "never")
+        except OSError as e:
+            self._fail(self._os_error("write failed on", e))
+        except Exception as e:
+            self._fail(SessionWriteError(f"writer thread failed on {self.path}: {e!r}"))
+        finally:
+            self._close_file()
+
+    def _fail(self, err: SessionWriteError) -> None:
+        self._failed = err
+        self._close_file()
+        with self._pending:
+            self._pending.notify_all()
+
     def _loss_map(self) -> dict[str, str]:
-        loss: dict[str, Any] = {k: _jsonable(v) for k, v in self._loss.items()}
+        loss: dict[str, Any] = dict(self._loss)
         for topic, stream in _STREAM_OF_TOPIC.items():
             entry = loss.get(stream)
             entry = dict(entry) if isinstance(entry, Mapping) else {}
             entry["written"] = self._written[topic]
             loss[stream] = entry
         return _string_map(loss)
-
-    def _metadata(self, name: str, values: dict[str, str]) -> None:
-        with self._lock:
-            self._check_usable()
-            self._guard(lambda: self._mcap.add_metadata(name, values))
-            self._guard(self._stream_flush)
 
     def _channel(self, topic: str, meta: dict[str, str]) -> int:
         key = (topic, json.dumps(meta, sort_keys=True))
@@ -434,53 +561,37 @@ class SessionWriter:
         return cid
 
     def _add(
-        self,
-        topic: str,
-        meta: dict[str, str],
-        log_ns: int,
-        publish_ns: int,
-        seq: int,
-        data: bytes,
+        self, topic: str, meta: dict[str, str], log_ns: int, publish_ns: int, seq: int, data: bytes
     ) -> None:
-        with self._lock:
-            self._check_usable()
-            now_ns = time.monotonic_ns()
-            span_ns = self.config.chunk_span_ns
-            if self._first_log_ns is None:
-                self._first_log_ns = self._flushed_max_ns = log_ns
-                self._flushed_wall_ns = now_ns
-            if self._chunk_messages and (
-                # the chunk would span the limit ...
-                max(log_ns, self._chunk_max_ns) - min(log_ns, self._chunk_min_ns) >= span_ns
-                # ... or hold more than the limit past what is already safe on disk (so a
-                # crash loses under chunk_span_ns of log time) ...
-                or log_ns - self._flushed_max_ns >= span_ns
-                # ... or has been open that long in wall time (messages trickling in)
-                or now_ns - self._flushed_wall_ns >= span_ns
-            ):
-                self._guard(self._flush_chunk)
-            if self._chunk_messages == 0:
-                self._chunk_min_ns = self._chunk_max_ns = log_ns
-            self._chunk_min_ns = min(self._chunk_min_ns, log_ns)
-            self._chunk_max_ns = max(self._chunk_max_ns, log_ns)
-
-            def add() -> None:
-                cid = self._channel(topic, meta)
-                self._mcap.add_message(
-                    channel_id=cid,
-                    log_time=log_ns,
-                    data=data,
-                    publish_time=publish_ns,
-                    sequence=seq,
-                )
-
-            self._guard(add)
-            self._chunk_messages += 1
-            self._chunk_bytes += len(data) + _MESSAGE_OVERHEAD_BYTES
-            self._written[topic] += 1
-            self.bytes_in += len(data)
-            if self._chunk_bytes >= self.config.chunk_bytes:
-                self._guard(self._flush_chunk)
+        now_ns = time.monotonic_ns()
+        span_ns = self.config.chunk_span_ns
+        if self._first_log_ns is None:
+            self._first_log_ns = self._flushed_max_ns = log_ns
+            self._flushed_wall_ns = now_ns
+        if self._chunk_messages and (
+            # the chunk would span the limit ...
+            max(log_ns, self._chunk_max_ns) - min(log_ns, self._chunk_min_ns) >= span_ns
+            # ... or hold more than the limit past what is already in the file (so a crash
+            # loses under chunk_span_ns of log time) ...
+            or log_ns - self._flushed_max_ns >= span_ns
+            # ... or has been open that long in wall time
+            or now_ns - self._flushed_wall_ns >= span_ns
+        ):
+            self._flush_chunk()
+        if self._chunk_messages == 0:
+            self._chunk_min_ns = self._chunk_max_ns = log_ns
+        self._chunk_min_ns = min(self._chunk_min_ns, log_ns)
+        self._chunk_max_ns = max(self._chunk_max_ns, log_ns)
+        cid = self._channel(topic, meta)
+        self._mcap.add_message(
+            channel_id=cid, log_time=log_ns, data=data, publish_time=publish_ns, sequence=seq
+        )
+        self._chunk_messages += 1
+        self._chunk_bytes += len(data) + _MESSAGE_OVERHEAD_BYTES
+        self._written[topic] += 1
+        self.bytes_in += len(data)
+        if self._chunk_bytes >= self.config.chunk_bytes:
+            self._flush_chunk()
 
     def _flush_chunk(self) -> None:
         if self._chunk_messages == 0:
@@ -492,6 +603,10 @@ class SessionWriter:
         self._chunk_bytes = 0
         self._sync_file(force=self.config.fsync == "chunk")
 
+    def _open_file(self, path: Path) -> IO[bytes]:
+        """The file the MCAP writer writes to (a test seam: a full disk can be simulated)."""
+        return open(path, "wb" if self.config.overwrite else "xb")
+
     def _stream_flush(self) -> None:
         assert self._file is not None
         self._file.flush()
@@ -501,26 +616,6 @@ class SessionWriter:
         self._file.flush()
         if force:
             os.fsync(self._file.fileno())
-
-    def _check_usable(self) -> None:
-        if self._failed is not None:
-            raise SessionWriteError(
-                f"{self.path}: writing stopped after an earlier error ({self._failed.message})",
-                hint="The file keeps what was written before the error; run `avrig recover`.",
-                errno=self._failed.errno,
-            )
-        if self._closed:
-            raise SessionWriteError(f"{self.path} is closed", hint="Open a new take to write more.")
-
-    def _guard(self, fn: Any, **kwargs: Any) -> None:
-        """Run one file operation; an OSError stops the writer and becomes ours."""
-        try:
-            fn(**kwargs)
-        except OSError as e:
-            err = self._os_error("write failed on", e)
-            self._failed = err
-            self._close_file()
-            raise err from e
 
     def _os_error(self, what: str, e: OSError) -> SessionWriteError:
         if e.errno == errno_mod.ENOSPC:

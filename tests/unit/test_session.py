@@ -459,3 +459,50 @@ def test_kill_9_loses_at_most_one_second(tmp_path: Path) -> None:
         s = r.summary()
     assert s.streams["/rgb"].seq_gaps == 0 and s.streams["/rgb"].count >= 60
     assert time.monotonic_ns() > last
+
+
+def test_a_lone_message_reaches_the_file_within_the_chunk_span(tmp_path: Path) -> None:
+    """A stream that trickles (or stalls) still gets its chunk written within the span in
+    wall time, so a crash then loses nothing of it."""
+    path = tmp_path / "trickle.mcap"
+    cfg = WriterConfig(chunk_span_ns=200_000_000)
+    with SessionWriter(path, {"subject": "s", "take": "t", "backend": "sim"}, cfg) as w:
+        block = AudioBlock(Stamp(0, 0, "sim:mic", 0), np.arange(160, dtype=np.int16), RATE_HZ, 0)
+        w.write_audio(block, T0_NS)
+        time.sleep(0.6)
+        with pytest.warns(SessionTruncatedWarning), SessionReader(path) as r:
+            got = [m.message for m in r.messages(["/audio"])]
+        assert len(got) == 1 and isinstance(got[0], AudioBlock)
+        np.testing.assert_array_equal(got[0].samples, block.samples)
+
+
+def test_concurrent_writers_and_flush(tmp_path: Path) -> None:
+    import threading
+
+    path = tmp_path / "threads.mcap"
+    with SessionWriter(path, {"subject": "s", "take": "t", "backend": "sim"}) as w:
+
+        def audio() -> None:
+            for b in range(200):
+                s = Stamp(b, b, "sim:mic", 0)
+                w.write_audio(
+                    AudioBlock(s, np.zeros(160, np.int16), RATE_HZ, 160 * b), T0_NS + b * 10**7
+                )
+
+        def video() -> None:
+            for i in range(60):
+                s = Stamp(i, i, "sim:camera", 0)
+                w.write_depth(DepthFrame(s, np.zeros((4, 4), np.uint16)), T0_NS + i * FRAME_NS)
+
+        threads = [threading.Thread(target=audio), threading.Thread(target=video)]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+        w.flush()
+        assert w.written["/audio"] == 200 and w.written["/depth"] == 60
+        with pytest.warns(SessionTruncatedWarning), SessionReader(path) as r:
+            assert r.summary().streams["/audio"].count == 200  # all on disk after flush()
+    with SessionReader(path) as r:
+        s = r.summary()
+    assert s.streams["/audio"].seq_gaps == 0 and s.streams["/depth"].count == 60
