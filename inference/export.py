@@ -168,7 +168,9 @@ def quantize_int8(
     try:
         OnnxModel(dst)
     except ModelError as e:
-        raise ModelError(f"quantised model {dst} failed its own check: {e.message}", hint=e.hint) from e
+        raise ModelError(
+            f"quantised model {dst} failed its own check: {e.message}", hint=e.hint
+        ) from e
     return dst
 
 

@@ -134,7 +134,9 @@ class AVNet(nn.Module):
         # cat([speech, other]) -> ARKit order: a gather by the inverse permutation.
         order = list(SPEECH_INDICES) + list(OTHER_INDICES)
         inverse = [order.index(i) for i in range(N_BLENDSHAPES)]
-        self.register_buffer("arkit_order", torch.tensor(inverse, dtype=torch.long), persistent=False)
+        self.register_buffer(
+            "arkit_order", torch.tensor(inverse, dtype=torch.long), persistent=False
+        )
         # Head pose comes out as mean + std * head output: translations are hundreds of mm,
         # which a linear head would take Adam at lr 1e-4 millions of steps to reach. The
         # training set's statistics are stored in the state dict (and so in the ONNX graph).

@@ -59,9 +59,13 @@ class OnnxModel:
         opts.inter_op_num_threads = 1
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         try:
-            self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(
+                str(self.path), opts, providers=["CPUExecutionProvider"]
+            )
         except Exception as e:  # onnxruntime raises its own Fail/InvalidProtobuf/... types
-            raise ModelError(f"{self.path} is not a readable ONNX model ({e}).", hint=_REEXPORT) from e
+            raise ModelError(
+                f"{self.path} is not a readable ONNX model ({e}).", hint=_REEXPORT
+            ) from e
         meta = dict(self.session.get_modelmeta().custom_metadata_map)
         self.metadata = {k: v for k, v in meta.items() if k.startswith("avrig.")}
         self._check(meta)
@@ -71,9 +75,13 @@ class OnnxModel:
             return ModelError(f"{self.path} is not a usable avrig model: {why}.", hint=_REEXPORT)
 
         if meta.get("avrig.format") != MODEL_FORMAT:
-            raise bad(f"metadata avrig.format is {meta.get('avrig.format')!r}, not {MODEL_FORMAT!r}")
+            raise bad(
+                f"metadata avrig.format is {meta.get('avrig.format')!r}, not {MODEL_FORMAT!r}"
+            )
         if meta.get("avrig.version") != MODEL_VERSION:
-            raise bad(f"format version {meta.get('avrig.version')!r}, this avrig reads {MODEL_VERSION}")
+            raise bad(
+                f"format version {meta.get('avrig.version')!r}, this avrig reads {MODEL_VERSION}"
+            )
         try:
             self.net_config: dict[str, Any] = json.loads(meta["avrig.net_config"])
             self.norm = NormStats.from_json(meta["avrig.norm_stats"])
@@ -86,11 +94,15 @@ class OnnxModel:
         inputs = {i.name: i.shape for i in self.session.get_inputs()}
         outputs = [o.name for o in self.session.get_outputs()]
         if set(inputs) != set(INPUT_NAMES) or tuple(outputs) != OUTPUT_NAMES:
-            raise bad(f"inputs {sorted(inputs)} / outputs {outputs}, expected {INPUT_NAMES} / {OUTPUT_NAMES}")
+            raise bad(
+                f"inputs {sorted(inputs)} / outputs {outputs}, expected {INPUT_NAMES} / {OUTPUT_NAMES}"
+            )
         if list(inputs["crop"][1:]) != [1, CROP_PX, CROP_PX]:
             raise bad(f"crop input shape {inputs['crop']}")
         if list(inputs["logmel"][1:]) != [1, self.audio_frames, N_MELS]:
-            raise bad(f"logmel input shape {inputs['logmel']} does not fit context {self.net_config['context']}")
+            raise bad(
+                f"logmel input shape {inputs['logmel']} does not fit context {self.net_config['context']}"
+            )
 
     def feeds(
         self,
@@ -126,9 +138,14 @@ class OnnxModel:
             c = np.zeros_like(c)
         if not audio_present:
             m = np.zeros_like(m)
-        return {"crop": np.ascontiguousarray(c[:, None]), "logmel": np.ascontiguousarray(m[:, None])}
+        return {
+            "crop": np.ascontiguousarray(c[:, None]),
+            "logmel": np.ascontiguousarray(m[:, None]),
+        }
 
-    def run_feeds(self, feeds: dict[str, npt.NDArray[np.float32]]) -> dict[str, npt.NDArray[np.float32]]:
+    def run_feeds(
+        self, feeds: dict[str, npt.NDArray[np.float32]]
+    ) -> dict[str, npt.NDArray[np.float32]]:
         """Run the session on ready inputs (from :meth:`feeds`)."""
         outs = self.session.run(list(OUTPUT_NAMES), feeds)
         return dict(zip(OUTPUT_NAMES, outs, strict=True))
@@ -149,5 +166,7 @@ class OnnxModel:
             ValueError: for shapes that do not fit the model.
         """
         single = np.ndim(crop) == 2
-        out = self.run_feeds(self.feeds(crop, logmel, audio_present=audio_present, video_present=video_present))
+        out = self.run_feeds(
+            self.feeds(crop, logmel, audio_present=audio_present, video_present=video_present)
+        )
         return {k: v[0] for k, v in out.items()} if single else out

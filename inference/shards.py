@@ -210,7 +210,9 @@ class ShardSet:
             )
         want = {k: {"dtype": d.str, "shape": list(s)} for k, (d, s) in FIELDS.items()}
         if index.get("fields") != want:
-            raise ConfigError(f"{index_path} has another field layout.", hint="Rebuild the dataset.")
+            raise ConfigError(
+                f"{index_path} has another field layout.", hint="Rebuild the dataset."
+            )
         self.subjects: list[str] = index["subjects"]
         self.takes: list[str] = index["takes"]
         self.fields: list[dict[str, npt.NDArray[Any]]] = []
@@ -228,7 +230,9 @@ class ShardSet:
         """A whole small field (subject, clip, ...) as one in-memory array."""
         return np.concatenate([np.asarray(f[field]) for f in self.fields])
 
-    def sample_starts(self, clip_len: int = 2, subjects: Sequence[str] | None = None) -> npt.NDArray[np.int64]:
+    def sample_starts(
+        self, clip_len: int = 2, subjects: Sequence[str] | None = None
+    ) -> npt.NDArray[np.int64]:
         """Global rows ``i`` where rows ``i .. i + clip_len - 1`` are one clip's consecutive frames.
 
         ``subjects`` restricts to those subjects' rows (names from ``self.subjects``).
@@ -433,7 +437,10 @@ def make_synthetic_shards(
                 m, f, s = (_smooth_walk(rng, n, p) for p in (8.0, 20.0, 40.0))
                 r = _smooth_walk(rng, n, 50.0)
                 b = (_smooth_walk(rng, n, 15.0) > 0.8).astype(np.float64)
-                dx, dy = (_smooth_walk(rng, n, 60.0) - 0.5) * 0.2, (_smooth_walk(rng, n, 60.0) - 0.5) * 0.1
+                dx, dy = (
+                    (_smooth_walk(rng, n, 60.0) - 0.5) * 0.2,
+                    (_smooth_walk(rng, n, 60.0) - 0.5) * 0.1,
+                )
                 crop = np.empty((n, CROP_PX, CROP_PX), np.uint8)
                 lms = np.empty((n, N_LANDMARKS, 2), np.float32)
                 logmel = np.empty((n, LOGMEL_FRAMES, N_MELS), np.float32)
@@ -441,13 +448,28 @@ def make_synthetic_shards(
                 for i in range(n):
                     img = np.full((CROP_PX, CROP_PX), background, np.float64)
                     c = (64 + dx[i] * 128, 60 + dy[i] * 128)
-                    P = lambda u, v, c=c: (int(round(c[0] + u * 128)), int(round(c[1] + v * 128)))  # noqa: E731
+                    P = lambda u, v, c=c: (round(c[0] + u * 128), round(c[1] + v * 128))  # noqa: E731
                     cv2.ellipse(img, P(0, 0.05), (46, 58), 0, 0, 360, skin, -1)
                     for ex in (-0.15, 0.15):
-                        cv2.ellipse(img, P(ex, -0.08), (9, max(1, int(4 * (1 - b[i])))), 0, 0, 360, 250, -1)
-                        cv2.line(img, P(ex - 0.1, -0.20 - 0.05 * r[i]), P(ex + 0.1, -0.20 - 0.05 * r[i]), 30, 2)
+                        cv2.ellipse(
+                            img, P(ex, -0.08), (9, max(1, int(4 * (1 - b[i])))), 0, 0, 360, 250, -1
+                        )
+                        cv2.line(
+                            img,
+                            P(ex - 0.1, -0.20 - 0.05 * r[i]),
+                            P(ex + 0.1, -0.20 - 0.05 * r[i]),
+                            30,
+                            2,
+                        )
                     cv2.ellipse(
-                        img, P(0, 0.22), (int(8 + 10 * (1 - f[i]) + 4 * s[i]), int(1 + 12 * m[i])), 0, 0, 360, 40, -1
+                        img,
+                        P(0, 0.22),
+                        (int(8 + 10 * (1 - f[i]) + 4 * s[i]), int(1 + 12 * m[i])),
+                        0,
+                        0,
+                        360,
+                        40,
+                        -1,
                     )
                     img += rng.normal(0, 4, img.shape)
                     crop[i] = np.clip(img, 0, 255).astype(np.uint8)

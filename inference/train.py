@@ -255,7 +255,9 @@ def load_model(path: Path | str) -> tuple[AVNet, NormStats, dict[str, Any]]:
 # ---- the loss plot (OpenCV; matplotlib is not installed) ------------------------------------
 
 
-def plot_losses(history: Sequence[dict[str, float]], path: Path, *, width: int = 800, height: int = 480) -> Path:
+def plot_losses(
+    history: Sequence[dict[str, float]], path: Path, *, width: int = 800, height: int = 480
+) -> Path:
     """Total loss against step on a log10 axis, as a PNG drawn with OpenCV."""
     import cv2
 
@@ -263,7 +265,9 @@ def plot_losses(history: Sequence[dict[str, float]], path: Path, *, width: int =
     left, right, top, bottom = 70, 20, 30, 50
     pw, ph = width - left - right, height - top - bottom
     cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
-    cv2.putText(img, "training loss (log10)", (left, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    cv2.putText(
+        img, "training loss (log10)", (left, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1
+    )
     if len(history) >= 1:
         steps = np.array([h["step"] for h in history], np.float64)
         y = np.log10(np.maximum([h["loss"] for h in history], 1e-12))
@@ -278,10 +282,20 @@ def plot_losses(history: Sequence[dict[str, float]], path: Path, *, width: int =
             cv2.putText(img, f"{v:.1f}", (8, yy + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
         for s in np.linspace(s0, s1, 5):
             xx = int(left + (s - s0) / (s1 - s0) * pw)
-            cv2.putText(img, f"{int(s)}", (xx - 10, top + ph + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+            cv2.putText(
+                img,
+                f"{int(s)}",
+                (xx - 10, top + ph + 18),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.4,
+                (0, 0, 0),
+                1,
+            )
         pts = np.stack([px, py], 1).round().astype(np.int32)
         cv2.polylines(img, [pts], False, (200, 80, 0), 2, cv2.LINE_AA)
-    cv2.putText(img, "step", (left + pw // 2 - 15, height - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    cv2.putText(
+        img, "step", (left + pw // 2 - 15, height - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), img)
     return path
@@ -379,7 +393,10 @@ class Trainer:
         return np.asarray(self._epoch_order[1][k * b : (k + 1) * b], np.int64)
 
     def _inputs(
-        self, batch: ClipBatch, audio_present: npt.NDArray[np.bool_], video_present: npt.NDArray[np.bool_]
+        self,
+        batch: ClipBatch,
+        audio_present: npt.NDArray[np.bool_],
+        video_present: npt.NDArray[np.bool_],
     ) -> tuple[torch.Tensor, torch.Tensor]:
         b, t = batch.crop.shape[:2]
         crop = torch.from_numpy(batch.crop).to(torch.float32).mul_(1.0 / 255.0)
@@ -398,7 +415,9 @@ class Trainer:
         cfg = self.cfg
         ids = self._sample_ids(self.step)
         batch = self.dataset.batch(ids)
-        audio_present, video_present = draw_dropout(cfg.seed, self.step, ids, cfg.audio_drop, cfg.video_drop)
+        audio_present, video_present = draw_dropout(
+            cfg.seed, self.step, ids, cfg.audio_drop, cfg.video_drop
+        )
         crop, logmel = self._inputs(batch, audio_present, video_present)
         self.model.train()
         out = self.model(crop, logmel)
@@ -409,7 +428,9 @@ class Trainer:
             "head_pose": torch.from_numpy(batch.head_pose),
             "landmarks": torch.from_numpy(batch.landmarks),
         }
-        terms = loss_terms(pred, target, torch.from_numpy(batch.valid), torch.from_numpy(video_present))
+        terms = loss_terms(
+            pred, target, torch.from_numpy(batch.valid), torch.from_numpy(video_present)
+        )
         loss = total_loss(terms)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -444,7 +465,11 @@ class Trainer:
                 "world_size": self.world_size,
                 "torch_version": torch.__version__,
             }
-            save_checkpoint(path, {"model": self.net.state_dict(), "optimizer": self.optimizer.state_dict()}, meta)
+            save_checkpoint(
+                path,
+                {"model": self.net.state_dict(), "optimizer": self.optimizer.state_dict()},
+                meta,
+            )
         return path
 
     def run(self) -> RunResult:
@@ -561,7 +586,15 @@ def _main(argv: Sequence[str] | None = None) -> int:
     cfg = TrainConfig(held_out_subjects=held, **a)
     result = train(cfg)
     if _dist_env()[0] == 0:
-        print(json.dumps({"steps": result.steps, "final_loss": result.final_loss, "checkpoint": str(result.checkpoint)}))
+        print(
+            json.dumps(
+                {
+                    "steps": result.steps,
+                    "final_loss": result.final_loss,
+                    "checkpoint": str(result.checkpoint),
+                }
+            )
+        )
     return 0
 
 

@@ -32,7 +32,9 @@ def _rank(rank: int, world: int, port: int, data: str, out: str) -> None:
     import torch.distributed as dist
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), GLOO_SOCKET_IFNAME="lo")
-    dist.init_process_group("gloo", rank=rank, world_size=world, init_method=f"tcp://127.0.0.1:{port}")
+    dist.init_process_group(
+        "gloo", rank=rank, world_size=world, init_method=f"tcp://127.0.0.1:{port}"
+    )
     try:
         tr = Trainer(config(Path(data), Path(out), batch_size=2), rank=rank, world_size=world)
         tr.run()
@@ -44,7 +46,11 @@ def _rank(rank: int, world: int, port: int, data: str, out: str) -> None:
 def test_two_ranks_agree_with_each_other_and_with_one_process(tmp_path):
     data = make_synthetic_shards(tmp_path / "data", n_subjects=2, n_frames=60, seed=2)
     mp.start_processes(
-        _rank, args=(2, free_port(), str(data), str(tmp_path / "ddp")), nprocs=2, join=True, start_method="spawn"
+        _rank,
+        args=(2, free_port(), str(data), str(tmp_path / "ddp")),
+        nprocs=2,
+        join=True,
+        start_method="spawn",
     )
     w0 = torch.load(tmp_path / "ddp" / "rank0.pt", weights_only=True)
     w1 = torch.load(tmp_path / "ddp" / "rank1.pt", weights_only=True)
@@ -55,6 +61,10 @@ def test_two_ranks_agree_with_each_other_and_with_one_process(tmp_path):
     moved = 0.0
     for k in w0:
         assert torch.equal(w0[k], w1[k]), f"ranks differ in {k}"
-        assert torch.allclose(w0[k], ws[k], atol=2e-6, rtol=1e-4), f"{k}: DDP != one process with batch 4"
+        assert torch.allclose(w0[k], ws[k], atol=2e-6, rtol=1e-4), (
+            f"{k}: DDP != one process with batch 4"
+        )
         moved = max(moved, float((ws[k] - init[k]).abs().max()))
-    assert moved > 1e-4  # the weights did move (Adam: about lr per step), so the match means something
+    assert (
+        moved > 1e-4
+    )  # the weights did move (Adam: about lr per step), so the match means something

@@ -26,9 +26,14 @@ def inputs(n: int, frames: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return crop, mel
 
 
-def torch_outputs(net: AVNet, norm: NormStats, crop: np.ndarray, mel: np.ndarray) -> dict[str, np.ndarray]:
+def torch_outputs(
+    net: AVNet, norm: NormStats, crop: np.ndarray, mel: np.ndarray
+) -> dict[str, np.ndarray]:
     with torch.no_grad():
-        out = net(torch.from_numpy(crop).float().div(255.0)[:, None], torch.from_numpy(norm.apply(mel))[:, None])
+        out = net(
+            torch.from_numpy(crop).float().div(255.0)[:, None],
+            torch.from_numpy(norm.apply(mel))[:, None],
+        )
     return {k: v.numpy() for k, v in out.items()}
 
 
@@ -37,7 +42,9 @@ def exported(request, tmp_path_factory):
     torch.manual_seed(1)
     net = AVNet(NetConfig(request.param)).eval()
     net.set_pose_stats([0.0, 0.1, 0.0, 5.0, -3.0, 600.0], [0.1, 0.2, 0.1, 20.0, 20.0, 40.0])
-    path = export_onnx(net, norm_stats(), tmp_path_factory.mktemp("onnx") / "m.onnx", train_config={"steps": 1})
+    path = export_onnx(
+        net, norm_stats(), tmp_path_factory.mktemp("onnx") / "m.onnx", train_config={"steps": 1}
+    )
     return net, path
 
 
@@ -71,7 +78,10 @@ def test_a_missing_modality_is_the_zero_input(exported):
     crop, mel = inputs(1, net.cfg.audio_frames)
     no_audio = model.predict(crop, mel, audio_present=False)
     with torch.no_grad():
-        ref = net(torch.from_numpy(crop).float().div(255)[:, None], torch.zeros(1, 1, net.cfg.audio_frames, 40))
+        ref = net(
+            torch.from_numpy(crop).float().div(255)[:, None],
+            torch.zeros(1, 1, net.cfg.audio_frames, 40),
+        )
     assert np.abs(no_audio["blendshapes"] - ref["blendshapes"].numpy()).max() < 1e-4
 
 
@@ -95,12 +105,12 @@ def test_corrupt_or_foreign_model_files_raise_model_error(exported, tmp_path):
     del m.metadata_props[:]
     bare = tmp_path / "bare.onnx"
     onnx.save(m, str(bare))
-    with pytest.raises(ModelError, match="avrig.format"):
+    with pytest.raises(ModelError, match=r"avrig\.format"):
         OnnxModel(bare)
 
 
 def test_wrong_input_shapes_are_refused(exported):
-    net, path = exported
+    _, path = exported
     model = OnnxModel(path)
     crop, _ = inputs(1, 21)
     with pytest.raises(ValueError, match="logmel"):

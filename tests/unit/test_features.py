@@ -43,7 +43,11 @@ def test_a_tone_peaks_in_the_band_whose_centre_is_nearest(freq_hz):
 def test_frame_count_and_centres():
     assert F.n_frames_for(399) == 0 and F.n_frames_for(400) == 1 and F.n_frames_for(16_000) == 98
     assert F.frame_centre_sample(0) == 200 and F.frame_centre_sample(3) == 680
-    assert F.frame_at_sample(680) == 3 and F.frame_at_sample(680 + 79) == 3 and F.frame_at_sample(680 + 81) == 4
+    assert (
+        F.frame_at_sample(680) == 3
+        and F.frame_at_sample(680 + 79) == 3
+        and F.frame_at_sample(680 + 81) == 4
+    )
     assert F.log_mel(np.zeros(100, np.int16)).shape == (0, 40)
 
 

@@ -91,7 +91,11 @@ def test_the_mean_over_a_split_batch_is_the_mean_of_the_halves():
     video = torch.tensor([True, False, True, True, False, True, True, True])
     whole = total_loss(loss_terms(p, y, valid, video))
     halves = [
-        total_loss(loss_terms({k: v[s] for k, v in p.items()}, {k: v[s] for k, v in y.items()}, valid[s], video[s]))
+        total_loss(
+            loss_terms(
+                {k: v[s] for k, v in p.items()}, {k: v[s] for k, v in y.items()}, valid[s], video[s]
+            )
+        )
         for s in (slice(0, 4), slice(4, 8))
     ]
     assert float(whole) == pytest.approx(float(sum(halves) / 2), rel=1e-6)

@@ -33,7 +33,9 @@ def test_parameters_and_macs_match_the_architecture_notes():
     net = AVNet()
     params = count_params(net)
     macs = count_macs(net)
-    print(f"\nparams {params:,}  MACs/frame {macs['total']:,}  video share {macs['video'] / macs['total']:.1%}")
+    print(
+        f"\nparams {params:,}  MACs/frame {macs['total']:,}  video share {macs['video'] / macs['total']:.1%}"
+    )
     assert 2.65e6 < params < 2.75e6  # "2.7 M"
     assert 133e6 < macs["total"] < 137e6  # "135 M MACs per frame"
     assert 0.93 < macs["video"] / macs["total"] < 0.95  # "video branch 94%"

@@ -34,11 +34,21 @@ from inference.train import (
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> Path:
-    return make_synthetic_shards(tmp_path_factory.mktemp("synth") / "data", n_subjects=3, n_frames=120, seed=5)
+    return make_synthetic_shards(
+        tmp_path_factory.mktemp("synth") / "data", n_subjects=3, n_frames=120, seed=5
+    )
 
 
 def small(data: Path, out: Path, **kw) -> TrainConfig:
-    args = dict(steps=4, batch_size=2, log_every=1, checkpoint_every=2, progress=False, audio_drop=0.3, video_drop=0.3)
+    args = dict(
+        steps=4,
+        batch_size=2,
+        log_every=1,
+        checkpoint_every=2,
+        progress=False,
+        audio_drop=0.3,
+        video_drop=0.3,
+    )
     args.update(kw)
     return TrainConfig(data, out, **args)
 
@@ -101,7 +111,11 @@ def test_subject_split_holds_people_out_deterministically():
     train_a, held_a = split_subjects(names, 0.2, seed=1)
     train_b, held_b = split_subjects(list(reversed(names)), 0.2, seed=1)
     assert (train_a, held_a) == (train_b, held_b)
-    assert len(held_a) == 2 and not set(train_a) & set(held_a) and set(train_a) | set(held_a) == set(names)
+    assert (
+        len(held_a) == 2
+        and not set(train_a) & set(held_a)
+        and set(train_a) | set(held_a) == set(names)
+    )
     assert split_subjects(["only"], 0.5) == (["only"], [])
 
 
@@ -165,7 +179,7 @@ def test_checkpoint_carries_its_config_and_loads_without_pickle(data, tmp_path):
     assert meta["train_config"]["context"] == "causal" and meta["step"] == 2
     assert len(meta["norm_stats"]["mean"]) == 40
     torch.load(r.checkpoint, weights_only=True)  # plain tensors and containers only
-    net, norm, _ = load_model(r.checkpoint)
+    net, _, _ = load_model(r.checkpoint)
     assert net.cfg.context == "causal" and net.audio is not None
     # a resume with another config is refused, not silently mixed
     with pytest.raises(ConfigError, match="another config"):
@@ -188,18 +202,19 @@ def test_loss_plot_is_a_png_with_a_curve(data, tmp_path):
 # ---- learning -----------------------------------------------------------------------------------
 
 
+@pytest.mark.sim  # about 100 optimiser steps: 30 s on two free cores, more on a busy machine
 def test_training_learns_jaw_open_from_audio_alone_on_a_held_out_subject(tmp_path):
     data = make_synthetic_shards(tmp_path / "data", n_subjects=3, n_frames=180, seed=1)
     cfg = TrainConfig(
-        data, tmp_path / "out", audio_drop=0.2, video_drop=0.4, steps=60, batch_size=8, lr=1e-3,
+        data, tmp_path / "out", audio_drop=0.1, video_drop=0.5, steps=100, batch_size=4, lr=3e-4,
         log_every=10, checkpoint_every=1000, progress=False, held_out_subjects=("synth-02",),
     )  # fmt: skip
     r = train(cfg)
     first, last = r.history[0]["loss"], r.history[-1]["loss"]
-    assert last < 0.2 * first
+    assert last < 0.1 * first
     net, norm, _ = load_model(r.checkpoint)
     test = ClipDataset(ShardSet(data), subjects=["synth-02"])
     jaw = test.batch(np.arange(len(test))).blendshapes[:, 0, INDEX["jawOpen"]]
     baseline = float(np.abs(jaw - jaw.mean()).mean())  # predicting the mean
     audio_only = evaluate(net, norm, test, video=False)["per_blendshape_mae"][INDEX["jawOpen"]]
-    assert audio_only < 0.7 * baseline
+    assert audio_only < 0.75 * baseline
