@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import numpy as np
 import pytest
@@ -76,8 +77,8 @@ def test_audio_sample_time_maps_the_sample_count() -> None:
 
 
 def _camera(
-    seed: int, n: int, drift_ppm: float, *, host: bool, latency=(5 * MS, 30 * MS)
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    seed: int, n: int, drift_ppm: float, *, host: bool, latency: tuple[int, int] = (5 * MS, 30 * MS)
+) -> tuple[Any, Any, Any, Any]:
     rng = np.random.default_rng(seed)
     dev = 40_000_000_000 + np.rint(np.arange(n) * 1e9 / 60).astype(np.int64)
     true = 9_000_000_000_000 + np.rint((dev - dev[0]) * (1 + drift_ppm * 1e-6)).astype(np.int64)
