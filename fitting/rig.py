@@ -162,14 +162,42 @@ class FaceRig:
 
     # ---- paint -------------------------------------------------------------------------
     def canonical(self, points_neutral_mm: np.ndarray) -> np.ndarray:
-        """Invert the personalization warp: canonical points for points in neutral coordinates."""
+        """Invert the personalization warp: canonical points for points in neutral coordinates.
+
+        Inside the face's box the inverse comes from a 4 mm grid (trilinear, error well under
+        0.1 mm for the warps of sim.subject); elsewhere from the fixed point q = p - W(q).
+        """
         p = np.asarray(points_neutral_mm, dtype=np.float64)
         if self.warp_centres_mm.shape[0] == 0:
             return p
+        from scipy.ndimage import map_coordinates
+
+        lo, step, grid = self._inverse_grid
+        f = (p - lo) / step
+        inside = np.all((f >= 0.0) & (f <= np.array(grid.shape[1:]) - 1.0), axis=1)
         q = p.copy()
-        for _ in range(3):  # fixed point q = p - W(q); |grad W| < 0.3, so 3 steps are < 0.05 mm
+        if np.any(inside):
+            c = f[inside].T
+            for k in range(3):
+                q[inside, k] -= map_coordinates(grid[k], c, order=1, mode="nearest")
+        if not np.all(inside):
+            q[~inside] = self._invert_exact(p[~inside])
+        return q
+
+    def _invert_exact(self, p: np.ndarray) -> np.ndarray:
+        q = p.copy()
+        for _ in range(3):  # fixed point q = p - W(q); |grad W| < 0.3 by construction
             q = p - _rbf(q, self.warp_centres_mm, self.warp_sigmas_mm, self.warp_vectors_mm)
         return q
+
+    @functools.cached_property
+    def _inverse_grid(self) -> tuple[np.ndarray, float, np.ndarray]:
+        lo = np.array([-96.0, -150.0, -150.0])
+        step = 4.0
+        axes = [np.arange(lo[k], hi + 1e-9, step) for k, hi in enumerate((96.0, 134.0, -22.0))]
+        g = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        disp = (g - self._invert_exact(g)).T.reshape(3, *(a.size for a in axes))
+        return lo, step, disp
 
     def paint(self, points_neutral_mm: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """Region label (uint8) of surface points given in neutral coordinates, at ``weights``.
@@ -299,10 +327,10 @@ def _paint_skin_features(lab: np.ndarray, x, y, z, seam: np.ndarray, nostrils: n
     half_len = 0.5 * (BROW_OUTER_X_MM - BROW_INNER_X_MM)
     ends = np.sqrt(np.clip(1.0 - ((ax - mid) / half_len) ** 6, 0.0, 1.0))
     lab[(np.abs(y - yc) < 0.5 * th * ends) & (z < -70.0)] = Region.BROW
-    # Lips: red lip heights above and below the seam, on the skin (in front of the seam).
-    sy, sz, half = _interp_seam(seam, x)
+    # Lips: red lip heights above and below the seam (the pocket is painted over it later).
+    sy, _, half = _interp_seam(seam, x)
     hu, hl = lip_heights(x, half)
-    lips = (ax < half) & (y > sy - hu) & (y < sy + hl) & (z <= sz + 0.05)
+    lips = (ax < half) & (y > sy - hu) & (y < sy + hl)
     lab[lips] = Region.LIPS
     for c in nostrils:
         r = ((x - c[0]) / 3.4) ** 2 + ((y - c[1]) / 2.6) ** 2 + ((z - c[2]) / 4.6) ** 2
@@ -353,7 +381,11 @@ def _paint_pocket(lab: np.ndarray, x, y, z, seam: np.ndarray) -> None:
     closest = a[None] + t[..., None] * ab[None]
     d2 = ((pts[:, None, :] - closest) ** 2).sum(-1)
     seg = np.argmin(d2, axis=1)
-    pos = seg + t[np.arange(ci.size), seg]  # control-point position along the loop
+    rows = np.arange(ci.size)
+    # On the pocket only: the skin below the lower lip also lies behind the seam's depth.
+    on = np.sqrt(d2[rows, seg]) * scale < 1.2
+    ci, seg, rows = ci[on], seg[on], rows[on]
+    pos = seg + t[rows, seg]  # control-point position along the loop
     reg = np.full(ci.size, Region.MOUTH_INTERIOR, dtype=np.uint8)
     for (lo, hi), r in (
         (POCKET_UPPER_LIP, Region.LIPS),
@@ -408,15 +440,18 @@ def _choose_landmarks(b: MeshBuild) -> np.ndarray:
         return int(cand[np.argmin(d)])
 
     # Jaw line 0-16: the face outline seen from the front, image left (-x) to image right.
-    sil = skin & (np.abs(n[:, 2]) < 0.45) & (v[:, 2] < 15.0) & (v[:, 1] < 112.0) & (v[:, 1] > -12.0)
+    # Candidates: skin turned at least half away from the camera, in front of the ears.
+    sil = skin & (n[:, 2] > -0.5) & (v[:, 2] < -8.0) & (v[:, 1] > -8.0) & (v[:, 1] < 110.0)
     sil_ids = np.nonzero(sil)[0]
-    cx, cy = 0.0, 0.0
+    cx, cy = 0.0, 10.0
     ang = np.arctan2(v[sil_ids, 1] - cy, v[sil_ids, 0] - cx)
     rad = np.hypot(v[sil_ids, 0] - cx, v[sil_ids, 1] - cy)
     for k in range(17):
-        a = np.pi - np.radians(10.0) - (np.pi - np.radians(20.0)) * k / 16.0  # 170 deg .. 10 deg
+        a = np.pi - np.radians(4.0) - (np.pi - np.radians(8.0)) * k / 16.0  # 176 deg .. 4 deg
         diff = np.abs(np.angle(np.exp(1j * (ang - a))))
-        win = diff < np.radians(2.5)
+        win = diff < np.radians(3.0)
+        if k == 8:  # the menton, on the midline (the mesh is symmetric)
+            win &= np.abs(v[sil_ids, 0]) < 0.5
         sel = sil_ids[win]
         ids[k] = int(sel[np.argmax(rad[win])])
     # Brows 17-21 (subject's right, outer to inner), 22-26 (left, inner to outer).

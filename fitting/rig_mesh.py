@@ -56,19 +56,19 @@ SEAM_ELEVATION_RAD = -float(np.arctan2(MOUTH_Y_MM, -MOUTH_Z_MM))
 POCKET_PROFILE_MM = np.array(
     [
         (0.0, 0.0), (-1.5, 2.5), (-2.5, 4.5),  # inner upper lip
-        (1.5, 5.5), (3.0, 6.5), (2.0, 8.5), (-5.0, 10.0),  # upper incisors
+        (5.0, 5.5), (5.0, 7.5), (-5.0, 10.0),  # upper incisors
         (-11.0, 16.0), (-13.0, 24.0), (-10.0, 32.0), (-3.0, 37.0),  # palate, back wall
         (4.0, 37.0), (10.0, 32.0), (13.0, 24.0), (11.0, 16.0),  # back wall, tongue
-        (6.0, 12.0), (0.5, 11.0), (1.0, 9.0), (6.0, 7.5),  # lower incisors
+        (7.0, 12.5), (-1.0, 11.0), (-0.5, 9.0), (6.0, 8.0),  # lower incisors
         (6.0, 4.5), (3.0, 2.0), (0.0, 0.0),  # inner lower lip
     ]
 )  # fmt: skip
 # Control-point index ranges of the painted parts of the pocket (see POCKET_PROFILE_MM).
 POCKET_UPPER_LIP = (0, 2)
-POCKET_UPPER_TEETH = (2, 6)
-POCKET_TONGUE = (12, 15)
-POCKET_LOWER_TEETH = (15, 18)
-POCKET_LOWER_LIP = (18, 21)
+POCKET_UPPER_TEETH = (2, 5)
+POCKET_TONGUE = (11, 14)
+POCKET_LOWER_TEETH = (14, 17)
+POCKET_LOWER_LIP = (17, 20)
 N_POCKET_ROWS = 30  # rows of the loop, both seam copies included
 
 
@@ -143,15 +143,15 @@ def head_field(p: np.ndarray) -> np.ndarray:
 def face_relief(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
     """Outward relief of the face (mm) over the base shape, as a function of the frontal x, y."""
     ax = np.abs(x)
-    # Nose: bridge 6 mm at the eyes, tip 24 mm, a steep underside to the subnasale at y 32.
+    # Nose: bridge 6 mm at the eyes, tip 21 mm, a steep underside to the subnasale at y 32.
     yt = np.clip((y + 22.0) / 44.0, 0.0, 1.0)
     ridge = np.where(
         y < -22.0,
         6.0 * _g(y, -22.0, 8.0),
         np.where(
             y <= 22.0,
-            6.0 + 18.0 * yt**1.6,
-            24.0 * np.clip(1.0 - ((y - 22.0) / 10.5) ** 2, 0.0, 1.0) ** 0.7,
+            6.0 + 15.0 * yt**1.6,
+            21.0 * np.clip(1.0 - ((y - 22.0) / 10.5) ** 2, 0.0, 1.0) ** 0.7,
         ),
     )
     half_w = 7.5 + 8.0 * smoothstep(-8.0, 24.0, y)

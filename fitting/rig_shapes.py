@@ -160,7 +160,9 @@ def _eye_fields(c: _Ctx) -> dict[str, np.ndarray]:
     ball = inside * np.exp(-0.5 * ((x - EYE_X_MM) ** 2 + (y - EYE_Y_MM) ** 2) / 5.0**2) * skin
     cheek = c.blob(35.0, 4.0, 11.0, 7.0)
     return {
-        "eyeBlink": c.vec(m_up, 0.0, opening * 1.03, -2.5 * s) + c.vec(m_low, 0.0, -0.8, 0.0),
+        # The lid's margin band lands on the lower lid (which rises 0.8 mm to meet it).
+        "eyeBlink": c.vec(m_up, 0.0, np.where(above < 2.0, bot - y, opening + 2.0) - 0.8, -2.5 * s)
+        + c.vec(m_low, 0.0, -0.8, 0.0),
         "eyeLookDown": c.vec(m_up, 0.0, 2.2, 0.0) + c.vec(ball, 0.0, 1.0, 0.0),
         "eyeLookUp": c.vec(m_up, 0.0, -1.8, 0.0) + c.vec(ball, 0.0, -1.0, 0.0),
         "eyeLookIn": c.vec(ball, -1.2, 0.0, 0.0) + c.vec(m_up, -0.3, 0.0, 0.0),
@@ -227,8 +229,10 @@ def _symmetric_fields(b: MeshBuild, c: _Ctx, jaw_open: np.ndarray) -> dict[str, 
         + c.vec(c.blob(-42.0, 42.0, 15.0, 15.0), -4.4, 0.8, -6.6),
     }
     tongue = np.where(
-        b.is_pocket & (b.pocket_index > 11.0),
-        np.exp(-0.5 * ((b.pocket_index - 14.2) / 1.8) ** 2) * np.exp(-0.5 * (c.mx / 11.0) ** 2),
+        b.is_pocket & (b.pocket_index > 10.0),
+        smoothstep(10.0, 12.5, b.pocket_index)
+        * smoothstep(14.0, 13.3, b.pocket_index)
+        * np.exp(-0.5 * (c.mx / 11.0) ** 2),
         0.0,
     )
     out["tongueOut"] = c.vec(tongue, 0.0, -9.0, -34.0) + c.vec(c.lip_low_wide, 0.0, 3.0, 0.0)
