@@ -743,9 +743,16 @@ class SessionReader:
     # -- internals ----------------------------------------------------------------------------
 
     def _records_of(self, ref: _ChunkRef) -> Iterator[Any]:
-        if self._mm is None:
-            raise SessionFormatError(f"{self.path} is closed")
-        for rec in _chunk_records(self._mm, ref, self.validate_crcs):
+        mm = self._mm
+        if mm is None:
+            raise SessionFormatError(f"{self.path} is closed", hint="Open the reader again.")
+        try:
+            records = list(_chunk_records(mm, ref, self.validate_crcs))
+        except ValueError as e:  # the mmap was closed by another thread meanwhile
+            if self._mm is None:
+                raise SessionFormatError(f"{self.path} was closed while reading") from e
+            raise
+        for rec in records:
             if not hasattr(rec, "log_time"):
                 # schema or channel: the chunk that first uses one carries it
                 target = self._scan.channels if hasattr(rec, "topic") else self._scan.schemas
