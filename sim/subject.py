@@ -10,7 +10,8 @@ residual that personalization can recover:
   smooth random field and turned slightly, about 10-25% away from the generic one. mouthClose
   is then rebuilt from the subject's own jawOpen, so lips still meet at jawOpen = mouthClose.
 
-Same seed, same subject, bit for bit (numpy's PCG64 seeded with the seed).
+Same seed, same subject, bit for bit (numpy's PCG64 seeded with the seed, one stream each
+for identity, expressions and palette).
 """
 
 from __future__ import annotations
@@ -156,9 +157,8 @@ def _smooth_field(points: np.ndarray, rng: np.random.Generator, n: int = 6) -> n
     """A smooth random scalar field of about unit amplitude over the head (RBF sum)."""
     centres = rng.uniform((-70, -100, -110), (70, 110, 20), size=(n, 3))
     sig = rng.uniform(25.0, 45.0, size=n)
-    amp = rng.normal(0.0, 1.0, size=n)
-    d2 = ((points[:, None, :] - centres[None]) ** 2).sum(-1)
-    return np.exp(-0.5 * d2 / sig**2) @ amp
+    amp = rng.normal(0.0, 1.0, size=(n, 1))
+    return warp_field(points, centres, sig, amp)[:, 0]
 
 
 def _vary_deltas(generic: FaceRig, cfg: SubjectConfig, rng: np.random.Generator) -> np.ndarray:
@@ -177,6 +177,16 @@ def _vary_deltas(generic: FaceRig, cfg: SubjectConfig, rng: np.random.Generator)
         out[i] = d + np.cross(axis, d)
     out[INDEX["mouthClose"]] = close_lips_delta(out[INDEX["jawOpen"]])
     return out
+
+
+def subject_palette(seed: int) -> dict[Region, tuple[int, int, int]]:
+    """The albedo palette (BGR per Region) of subject ``seed``; cheap, no rig built."""
+    return _palette(_rng(seed, 3))
+
+
+def _rng(seed: int, stream: int) -> np.random.Generator:
+    # One stream per aspect, so e.g. a change to the shape variation keeps the skin tones.
+    return np.random.default_rng(np.random.PCG64([0x5EED, seed, stream]))
 
 
 def _palette(rng: np.random.Generator) -> dict[Region, tuple[int, int, int]]:
@@ -218,12 +228,11 @@ def make_subject(seed: int, config: SubjectConfig | None = None) -> Subject:
         raise ConfigError(
             f"make_subject({seed}) got a config for seed {cfg.seed}", hint="Pass matching seeds."
         )
-    rng = np.random.default_rng(np.random.PCG64([0x5EED, seed]))
     gen = generic_rig()
-    centres, sigmas, vectors = _identity_rbf(cfg, rng)
+    centres, sigmas, vectors = _identity_rbf(cfg, _rng(seed, 1))
     neutral = gen.neutral_mm + warp_field(gen.neutral_mm, centres, sigmas, vectors)
-    deltas = _vary_deltas(gen, cfg, rng)
-    palette = _palette(rng)
+    deltas = _vary_deltas(gen, cfg, _rng(seed, 2))
+    palette = subject_palette(seed)
     name = f"sim-{seed:04d}"
     prov = {
         "generator": "sim.subject.make_subject",
