@@ -321,7 +321,7 @@ class Synchroniser:
                 c.drop("sample_overlap")
                 return False
         fit.add(tick, stamp.t_arrival_ns, stamp.t_host_ns, span_ticks=span)
-        self._models[name] = fit.model
+        self._refresh_model(name)
         c.clock_resets = fit.n_resets
         c.time_gaps = fit.n_gaps
         if st.last_seq is not None and stamp.seq > st.last_seq + 1:
@@ -376,9 +376,35 @@ class Synchroniser:
                 break
             self._forward("audio", self._audio_blocks.popleft())
 
+    def _refresh_model(self, name: StreamName) -> None:
+        """Update the model each stream is mapped with after ``name``'s fit took a reading.
+
+        RGB and depth frames of one camera share its clock (same ``clock_id``): depth is then
+        mapped through the RGB fit, which has twice the readings, so the two streams agree
+        exactly (the RGB-depth offsets are device-clock differences times the drift) and the
+        depth mapping converges as fast as the RGB one. Each stream keeps its own fit for
+        resets and as a cross-check; while their epochs differ (one saw a reset, the other
+        not yet), each maps through its own.
+        """
+        fit = self._streams[name].fit
+        assert fit is not None
+        self._models[name] = fit.model
+        if name == "audio":
+            return
+        rgb, depth = self._streams["rgb"].fit, self._streams["depth"].fit
+        if depth is None:
+            return
+        shared = (
+            rgb is not None
+            and rgb.clock_id == depth.clock_id
+            and rgb.epoch == depth.epoch
+            and rgb.n_points > 0
+        )
+        self._models["depth"] = rgb.model if shared and rgb is not None else depth.model
+
     def _on_reset(self, name: StreamName, fit: OnlineClockFit) -> None:
         """Fix the host times of this stream's buffered messages with the old model."""
-        old = fit.model
+        old = self._models[name]
         assert old is not None
         if name == "rgb":
             items: deque[_Item] = self._rgb
@@ -571,7 +597,11 @@ class Synchroniser:
         )
 
     def models(self) -> dict[str, ClockModel]:
-        """The current clock model of each stream that has one."""
+        """The model each stream is mapped with now (depth: the RGB fit on a shared clock)."""
+        return {name: m for name, m in self._models.items() if m is not None}
+
+    def own_models(self) -> dict[str, ClockModel]:
+        """Each stream's own fit, also where depth is mapped through the RGB fit."""
         out: dict[str, ClockModel] = {}
         for name, st in self._streams.items():
             model = None if st.fit is None else st.fit.model

@@ -229,7 +229,9 @@ def test_drift_estimated_within_5_ppm(ten_minutes) -> None:
     take, sync, *_ = ten_minutes
     models = sync.models()
     assert abs(models["rgb"].drift_ppm - take.cam_drift_ppm) < 5.0
-    assert abs(models["depth"].drift_ppm - take.cam_drift_ppm) < 5.0
+    # Depth is mapped through the RGB fit (one camera clock); its own fit agrees.
+    assert models["depth"] == models["rgb"]
+    assert abs(sync.own_models()["depth"].drift_ppm - take.cam_drift_ppm) < 5.0
     assert abs(models["audio"].drift_ppm - take.mic_drift_ppm) < 5.0
     # The audio model's rate is the true sample rate measured in host time.
     true_rate = 1e9 / take.audio_period_true_ns
@@ -260,16 +262,18 @@ def test_bundles_carry_the_right_audio_and_nearest_depth(ten_minutes) -> None:
     wrong_depth = 0
     lead_err: list[float] = []
     warm = take.rgb_true[min(take.rgb_true)] + WARM_UP_NS
-    for b in bundles[::7]:
+    for b in bundles[::3]:
         t_true = take.rgb_true[b.rgb.stamp.seq]
-        if t_true < warm:
-            continue
         k = int(np.argmin(np.abs(depth_t - t_true)))
         if abs(depth_t[k] - t_true) <= 50 * MS:
             assert b.depth is not None
             # Ties (equal distance to two depth frames) cannot happen here: offsets are 4/12 ms.
             wrong_depth += b.depth.stamp.seq != depth_seqs[k]
-            assert abs(b.depth_offset_ns - (depth_t[k] - t_true)) < 1 * MS
+            # RGB and depth share the camera clock and so one fit: their offset is a
+            # device-clock difference times (1 + drift), exact to nanoseconds, from the start.
+            assert abs(b.depth_offset_ns - (depth_t[k] - t_true)) < 20_000
+        if t_true < warm:
+            continue
         if b.audio is not None and b.audio.missing_samples == 0:
             w = b.audio
             assert len(w.samples) == 3200
