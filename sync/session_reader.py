@@ -361,6 +361,21 @@ def _decompress(ref: _ChunkRef, data: bytes) -> bytes:
         import zstandard
 
         try:
+            declared = zstandard.frame_content_size(data)
+            if declared >= 0:
+                # the frame states its size: one allocation, of a size checked above
+                if declared != ref.uncompressed_size:
+                    raise SessionFormatError(
+                        f"chunk {ref.index}: zstd frame holds {declared} bytes, the chunk "
+                        f"declares {ref.uncompressed_size}",
+                        hint=_HINT_DAMAGED,
+                    )
+                out = zstandard.ZstdDecompressor().decompress(data)
+                if len(out) != ref.uncompressed_size:
+                    raise SessionFormatError(
+                        f"chunk {ref.index} decompresses to {len(out)} bytes", hint=_HINT_DAMAGED
+                    )
+                return out
             reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data))
             parts: list[bytes] = []
             got = 0
