@@ -10,6 +10,12 @@ Drop reasons (the only ones used):
 * ``bad_timestamp``: device time stepped back a little (less than a clock reset).
 * ``sample_overlap``: an audio block starts before the end of the previous one.
 * ``buffer_full``: the router's queue from a reader thread to the pump was full.
+
+Gaps: for video, ``seq_gaps`` counts jumps in the sequence number and ``seq_missing`` the
+frames they skip. For audio they are counted on the sample timeline, since drivers number
+blocks differently (a block count, or the first sample index): ``seq_gaps`` counts
+discontinuities of ``first_sample``, ``audio_missing_samples`` the samples they skip, and
+``seq_missing`` stays 0. ``audio_overflows`` counts blocks flagged ``overflow``.
 """
 
 from __future__ import annotations

@@ -324,7 +324,9 @@ class Synchroniser:
         self._refresh_model(name)
         c.clock_resets = fit.n_resets
         c.time_gaps = fit.n_gaps
-        if st.last_seq is not None and stamp.seq > st.last_seq + 1:
+        # Audio gaps are counted on the sample timeline (in _push_audio): drivers number
+        # audio blocks differently (block count, or first sample index).
+        if name != "audio" and st.last_seq is not None and stamp.seq > st.last_seq + 1:
             c.seq_gaps += 1
             c.seq_missing += stamp.seq - st.last_seq - 1
         st.last_seq = stamp.seq
@@ -363,6 +365,7 @@ class Synchroniser:
         if block.overflow:
             c.audio_overflows += 1
         if self._audio_next is not None and block.first_sample > self._audio_next:
+            c.seq_gaps += 1
             c.audio_missing_samples += block.first_sample - self._audio_next
         self._ring.write(block.first_sample, block.samples)
         self._audio_next = block.first_sample + block.n_samples

@@ -300,8 +300,10 @@ def test_accounting_balances_on_the_take(ten_minutes) -> None:
     n_rgb_lost = 36_000 - len(take.rgb_true)
     assert loss.streams["rgb"].seq_missing == n_rgb_lost
     audio = loss.streams["audio"]
-    assert audio.audio_overflows == audio.seq_gaps
-    assert audio.audio_missing_samples == 160 * audio.seq_missing
+    firsts = np.array([m.first_sample for m in take.messages if isinstance(m, AudioBlock)])
+    jumps = np.diff(firsts) - 160
+    assert audio.seq_gaps == np.count_nonzero(jumps) == audio.audio_overflows > 0
+    assert audio.audio_missing_samples == jumps.sum() and audio.seq_missing == 0
     assert loss.as_dict()["rgb"]["received"] == len(take.rgb_true)
 
 
