@@ -20,6 +20,10 @@ from capture.errors import AvrigError
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("devices", "devices", "list OAK cameras, audio inputs and the simulator"),
     ("sim", "sim", "simulator tools: snapshot pictures, the default config"),
+    ("record", "record", "record a take (RGB, depth, audio) into an MCAP file"),
+    ("inspect", "inspect", "show a take's streams, gaps, drops, clocks and coverage"),
+    ("export", "export", "export a take as an MP4 with the audio aligned"),
+    ("recover", "recover", "rewrite a take that lost its end as a proper file"),
 )
 
 

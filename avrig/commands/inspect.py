@@ -1,0 +1,115 @@
+"""Show what a take holds: streams, durations, rates, gaps, drops, clock models and how much
+of the take's time span each stream covers. ``--json`` prints the same as data.
+
+A take that lost its end (the recording was killed, the power or the disk failed) is read up
+to its last complete chunk and marked TRUNCATED; `avrig recover TAKE` rewrites it as a
+proper file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("take", type=Path, help="the take's .mcap file")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def _fmt_dropped(d: Any) -> str:
+    if not isinstance(d, dict) or not d:
+        return "0"
+    return (
+        f"{sum(int(v) for v in d.values())} (" + ", ".join(f"{k} {v}" for k, v in d.items()) + ")"
+    )
+
+
+def format_report(r: dict[str, Any]) -> str:
+    """The report as the table ``avrig inspect`` prints."""
+    s = r["session"]
+    state = "complete" if r["complete"] else "TRUNCATED: run `avrig recover " + r["path"] + "`"
+    lines = [
+        f"{r['path']}  {r['file_bytes'] / 2**20:.1f} MiB  {r['chunks']} chunks  {state}",
+        f"subject {s.get('subject', '?')}  take {s.get('take', '?')}  backend "
+        f"{s.get('backend', '?')}  avrig {s.get('software_version', '?')}  started "
+        f"{s.get('started_utc', '?')}",
+        f"span {r['span']['seconds']:.2f} s of host time",
+        "",
+        f"  {'stream':<13}{'msgs':>8}{'duration':>11}{'rate':>12}{'seq gaps':>10}"
+        f"{'max step':>11}{'coverage':>10}",
+    ]
+    for topic, e in r["streams"].items():
+        cov = e.get("coverage")
+        lines.append(
+            f"  {topic:<13}{e['count']:>8}{e['duration_s']:>9.2f} s{e['rate_hz']:>9.2f} Hz"
+            f"{e['seq_gaps']:>10}{e['max_step_ms']:>8.1f} ms"
+            + (f"{100 * cov:>9.1f}%" if cov is not None else f"{'-':>10}")
+        )
+        if "samples" in e:
+            lines.append(
+                f"  {'':<13}{e['samples']} samples at {e['sample_rate_hz']:.2f} Hz host time, "
+                f"{e['sample_gaps']} samples missing, {e['overflows']} overflows"
+            )
+    if r["loss"]:
+        lines += ["", "  loss (avrig.loss)"]
+        for name, e in r["loss"].items():
+            if not isinstance(e, dict):
+                lines.append(f"    {name:<7}{e}")
+                continue
+            lines.append(
+                f"    {name:<7}received {e.get('received', '?')}  written {e.get('written', '?')}"
+                f"  dropped {_fmt_dropped(e.get('dropped'))}  seq gaps {e.get('seq_gaps', 0)}"
+                f" ({e.get('seq_missing', 0)} missing)"
+                + (
+                    f"  overflows {e.get('audio_overflows', 0)}"
+                    f"  samples missing {e.get('audio_missing_samples', 0)}"
+                    if name == "audio"
+                    else ""
+                )
+            )
+    else:
+        lines += ["", "  loss: no avrig.loss record (the recording did not finish)"]
+    if r["clocks"]:
+        lines += ["", "  clocks (avrig.clocks)"]
+        for name, c in r["clocks"].items():
+            if not isinstance(c, dict):
+                lines.append(f"    {name:<7}{c}")
+                continue
+            drift = c.get("drift_ppm", float("nan"))
+            rate = ""
+            if c.get("unit") == "sample" and c.get("ns_per_tick"):
+                rate = f"  rate {1e9 / float(c['ns_per_tick']):.3f} Hz"
+            lines.append(
+                f"    {name:<7}{c.get('clock_id', '?')}  drift {drift:+.2f} ppm{rate}  offset from "
+                f"{c.get('source', '?')}  jitter {float(c.get('host_jitter_ns', 0)) / 1e6:.2f} ms"
+                f"  latency p50 {float(c.get('latency_p50_ns', 0)) / 1e6:.1f} ms"
+                f"  epoch {c.get('epoch', 0)}  {c.get('n_points', 0)} points"
+            )
+    else:
+        lines += ["", "  clocks: no avrig.clocks record"]
+    return "\n".join(lines)
+
+
+def _json_safe(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_json_safe(x) for x in v]
+    return v
+
+
+def run(args: argparse.Namespace) -> int:
+    from sync.export import inspect_take
+
+    report = inspect_take(args.take)
+    if args.json:
+        print(json.dumps(_json_safe(report), indent=2, sort_keys=True))
+    else:
+        print(format_report(report))
+    return 0

@@ -1,0 +1,120 @@
+"""Record a take: RGB, depth and audio on one host timeline, into DIR/SUBJECT/TAKE.mcap.
+
+A status line shows frames per second per stream, drops, the audio level, each clock's
+drift and the disk rate. Ctrl-C ends the take cleanly (exit code 130); a full disk or an
+unplugged device ends it with a message and keeps what was written (exit code 2). From the
+simulator the ground truth goes beside the take as TAKE.truth.npz. See docs/recording.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--backend", choices=("oak", "sim"), required=True, help="what to record from"
+    )
+    parser.add_argument("--subject", required=True, help="subject name (a folder under --out)")
+    parser.add_argument("--take", required=True, help="take name (the file name)")
+    parser.add_argument(
+        "--seconds", type=float, default=None, help="stop after N seconds (default: until Ctrl-C)"
+    )
+    parser.add_argument("--out", type=Path, required=True, help="recordings folder")
+    parser.add_argument("--sim-config", type=Path, default=None, help="sim config TOML (sim only)")
+    parser.add_argument(
+        "--mic", default=None, help="audio input: index or part of its name (oak backend)"
+    )
+    parser.add_argument("--device", default=None, help="OAK device id or name (default: first)")
+    parser.add_argument(
+        "--status-interval", type=float, default=1.0, help="seconds between status updates"
+    )
+
+
+class StatusPrinter:
+    """One updating line on a terminal (carriage return), plain lines otherwise."""
+
+    def __init__(self, stream: Any = None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._width = 0
+
+    def __call__(self, status: Any) -> None:
+        line = status.line()
+        if self.tty:
+            pad = max(0, self._width - len(line))
+            self.stream.write("\r" + line + " " * pad)
+            self._width = len(line)
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def end(self) -> None:
+        if self.tty and self._width:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._width = 0
+
+
+def run(args: argparse.Namespace) -> int:
+    from avrig.pipelines import open_backend
+    from sync.recorder import RecordConfig, Recorder
+    from sync.session_reader import SessionReader
+
+    mic: int | str | None = args.mic
+    if isinstance(mic, str) and mic.isdigit():
+        mic = int(mic)
+    backend = open_backend(
+        args.backend,
+        args.sim_config,
+        seconds=args.seconds,
+        mic_device=mic,
+        oak_device=args.device,
+        progress=lambda m: print(f"  {m}", file=sys.stderr),
+    )
+    cfg = RecordConfig(
+        out_dir=args.out,
+        subject=args.subject,
+        take=args.take,
+        seconds=args.seconds,
+        backend=backend.name,
+        status_interval_s=args.status_interval,
+        virtual_time=backend.virtual_time,
+        session_extra=backend.session_extra or {},
+    )
+    printer = StatusPrinter()
+    print(f"recording {cfg.path} from {backend.name}; Ctrl-C ends the take", file=sys.stderr)
+    try:
+        result = Recorder(backend.camera, backend.microphone, cfg, status=printer).run()
+    finally:
+        printer.end()
+    truth = None
+    if backend.world is not None:
+        truth = backend.write_truth(cfg.path.with_name(f"{cfg.take}.truth.npz"))
+    import warnings
+
+    from capture.errors import AvrigError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with SessionReader(result.path) as reader:
+                print(reader.summary().format())
+    except (AvrigError, OSError) as e:
+        print(f"(the take cannot be summarised: {e})")
+    print(
+        f"{result.stopped}: {result.duration_s:.1f} s recorded; "
+        + "  ".join(
+            f"{k} {v.get('written', 0)}/{v.get('received', 0)} written"
+            for k, v in result.counts.items()
+        )
+    )
+    print(f"take: {result.path}")
+    if truth is not None:
+        print(f"truth: {truth}")
+    if result.error is not None:
+        raise result.error
+    return 130 if result.stopped == "interrupted" else 0

@@ -1,0 +1,104 @@
+"""Wiring: the backends the CLI records from, built from their configs.
+
+This is the one place outside ``sim/`` and ``tests/`` that imports the simulator (lazily),
+so production code (``capture/``, ``sync/``, ...) never depends on it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from capture.errors import ConfigError
+from capture.protocols import Microphone, RGBDCamera
+
+BACKENDS = ("oak", "sim")
+
+
+@dataclass
+class Backend:
+    """A camera and a microphone to record from, and what the backend adds.
+
+    Attributes:
+        name: ``oak`` or ``sim``.
+        camera, microphone: not yet opened.
+        virtual_time: the devices run on a virtual host clock (the sim with virtual pacing).
+        world: the sim's ``SimWorld`` (ground truth, its own counts); ``None`` for hardware.
+        session_extra: entries for the take's ``avrig.session`` record.
+    """
+
+    name: str
+    camera: RGBDCamera
+    microphone: Microphone
+    virtual_time: bool = False
+    world: Any = None
+    session_extra: dict[str, Any] | None = None
+
+    def write_truth(self, path: Path) -> Path | None:
+        """The sim's ground truth sidecar (``<take>.truth.npz``); nothing for hardware."""
+        if self.world is None:
+            return None
+        written: Path = self.world.write_truth(path)
+        return written
+
+    def counts(self) -> dict[str, Any] | None:
+        """The sim's own per-stream counts (generated, delivered, dropped)."""
+        return None if self.world is None else self.world.counts()
+
+
+def open_backend(
+    name: str,
+    sim_config_path: Path | None = None,
+    *,
+    seconds: float | None = None,
+    mic_device: int | str | None = None,
+    oak_device: str | None = None,
+    cache_dir: Path | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> Backend:
+    """Build the devices of backend ``name`` (they are opened by whoever records).
+
+    For the sim, ``seconds`` becomes the performance's length, so the simulated devices end
+    where the take should.
+
+    Raises:
+        ConfigError: an unknown backend, a bad sim config, or sim-only options for ``oak``.
+    """
+    if name == "oak":
+        if sim_config_path is not None:
+            raise ConfigError(
+                "--sim-config is for the sim backend", hint="Drop it, or use --backend sim."
+            )
+        from capture.microphone import MicrophoneConfig, SoundDeviceMicrophone
+        from capture.oak import OakCamera, OakConfig
+
+        return Backend(
+            name="oak",
+            camera=OakCamera(OakConfig(device_id=oak_device)),
+            microphone=SoundDeviceMicrophone(MicrophoneConfig(device=mic_device)),
+        )
+    if name == "sim":
+        from sim.config import load_sim_config
+        from sim.devices import SimWorld
+
+        overrides: dict[str, Any] = {}
+        if seconds is not None:
+            overrides["duration_s"] = float(seconds)
+        cfg = load_sim_config(sim_config_path, **overrides)
+        world = SimWorld(cfg, cache_dir=cache_dir, progress=progress)
+        return Backend(
+            name="sim",
+            camera=world.camera,
+            microphone=world.microphone,
+            virtual_time=cfg.pacing == "virtual",
+            world=world,
+            session_extra={
+                "sim_config": str(sim_config_path) if sim_config_path else "(defaults)",
+                "sim_seed": str(cfg.seed),
+                "sim_subject_seed": str(cfg.subject.seed),
+                "sim_pacing": cfg.pacing,
+            },
+        )
+    raise ConfigError(f"unknown backend {name!r}", hint=f"Use one of {', '.join(BACKENDS)}.")
