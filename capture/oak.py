@@ -444,16 +444,18 @@ class RgbPairer:
     """Joins the unencoded frame and the JPEG of the same sequence number into one frame.
 
     Both come from the same ISP frame, so they share the sequence number and timestamps. Each
-    queue is first-in first-out, so once one side has delivered sequence number ``s``, a
-    frame of the other side older than ``s`` still waiting will never get its partner (it was
-    dropped from a full queue): it goes out alone. So does a half with more than
-    ``max_pending`` frames of its own side waiting behind it. ``unpaired`` counts those.
+    queue is first-in first-out, so once one side has delivered sequence number ``s``, it
+    will never deliver an older one: a frame of the other side older than ``s`` (waiting, or
+    arriving late) lost its partner to a full queue and goes out alone. So does a half with
+    more than ``max_pending`` frames of its own side waiting behind it. ``unpaired`` counts
+    those.
     """
 
     max_pending: int = 8
     unpaired: int = 0
     _images: dict[int, VideoFrame] = field(default_factory=dict)
     _jpegs: dict[int, VideoFrame] = field(default_factory=dict)
+    _last_seq: dict[bool, int] = field(default_factory=dict)  # by side: is_image
 
     def add(self, frame: VideoFrame) -> list[VideoFrame]:
         """Add one half; return the frames that are complete (or given up on), oldest first."""
@@ -465,8 +467,12 @@ class RgbPairer:
         if partner is not None:
             image_half, jpeg_half = (frame, partner) if is_image else (partner, frame)
             out.append(replace(image_half, jpeg=jpeg_half.jpeg))
+        elif self._last_seq.get(not is_image, -1) > seq:
+            out.append(frame)  # the other side is already past this frame: no partner coming
+            self.unpaired += 1
         else:
             mine[seq] = frame
+        self._last_seq[is_image] = max(seq, self._last_seq.get(is_image, -1))
         for orphan in [s for s in other if s < seq]:
             out.append(other.pop(orphan))
             self.unpaired += 1

@@ -302,6 +302,35 @@ def test_live_frames_pair_with_their_jpeg(host_streams) -> None:
         streams.read(0.1)  # nothing left over
 
 
+@pytest.mark.parametrize("order", ["jpegs_first", "images_first", "interleaved"])
+def test_pairing_does_not_depend_on_which_queue_is_read_first(order) -> None:
+    """Whatever the interleaving of two FIFO queues, each frame comes out once, paired
+    where its partner exists; a frame whose partner was dropped still comes out."""
+    from capture.messages import Stamp
+    from capture.oak import RgbPairer
+
+    def half(seq: int, image: bool) -> VideoFrame:
+        stamp = Stamp(t_device_ns=seq, seq=seq, clock_id=CLOCK, t_arrival_ns=0, t_host_ns=seq)
+        if image:
+            return VideoFrame(stamp, 4, 2, image=np.zeros((2, 4, 3), np.uint8))
+        return VideoFrame(stamp, 4, 2, jpeg=b"\xff\xd8%d" % seq)
+
+    images = [half(s, True) for s in range(10) if s != 7]  # image 7 dropped
+    jpegs = [half(s, False) for s in range(10) if s != 2]  # JPEG 2 dropped
+    if order == "jpegs_first":
+        arrivals = jpegs + images
+    elif order == "images_first":
+        arrivals = images + jpegs
+    else:
+        arrivals = [f for pair in zip(images, jpegs, strict=True) for f in pair]
+    pairer = RgbPairer(max_pending=16)
+    out = [f for a in arrivals for f in pairer.add(a)]
+    assert sorted(f.stamp.seq for f in out) == list(range(10))
+    lone = {f.stamp.seq: f for f in out if f.image is None or f.jpeg is None}
+    assert sorted(lone) == [2, 7] and lone[2].image is not None and lone[7].jpeg is not None
+    assert pairer.unpaired == 2
+
+
 def test_granted_mode_read_from_frames_and_checked(host_streams) -> None:
     asked = CameraMode(rgb_width=128, rgb_height=72, rgb_fps=60, depth_width=64, depth_height=40)
     depth = np.full((40, 64), 800, np.uint16)
