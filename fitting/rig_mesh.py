@@ -125,9 +125,9 @@ def head_field(p: np.ndarray) -> np.ndarray:
     """Implicit head: negative inside, about a signed distance in mm near the skin."""
     x, y, z = p[..., 0], p[..., 1], p[..., 2]
     ax = np.abs(x)
-    cranium = (
-        np.sqrt((x / 76.0) ** 2 + ((y + 30.0) / 105.0) ** 2 + ((z - 2.0) / 97.0) ** 2) - 1.0
-    ) * 90.0
+    # Cranium: a superquadric, squarer than an ellipsoid so the crown is not an egg's tip.
+    qh_cr = (np.abs(x / 76.0) ** 2.2 + np.abs((z - 2.0) / 97.0) ** 2.2) ** (2.8 / 2.2)
+    cranium = ((qh_cr + np.abs((y + 30.0) / 105.0) ** 2.8) ** (1.0 / 2.8) - 1.0) * 90.0
     rx = 63.0 - 16.0 * smoothstep(30.0, 100.0, y)
     qh = (np.abs(x / rx) ** 2.4 + np.abs((z + 35.0) / 62.0) ** 2.4) ** (4.0 / 2.4)
     lower_face = ((qh + np.abs((y - 25.0) / 72.0) ** 4) ** 0.25 - 1.0) * 60.0

@@ -160,9 +160,9 @@ def _eye_fields(c: _Ctx) -> dict[str, np.ndarray]:
     ball = inside * np.exp(-0.5 * ((x - EYE_X_MM) ** 2 + (y - EYE_Y_MM) ** 2) / 5.0**2) * skin
     cheek = c.blob(35.0, 4.0, 11.0, 7.0)
     return {
-        # The lid's margin band lands on the lower lid (which rises 0.8 mm to meet it).
+        # Both lids' margin bands land on one line, 0.8 mm above the neutral lower lid.
         "eyeBlink": c.vec(m_up, 0.0, np.where(above < 2.0, bot - y, opening + 2.0) - 0.8, -2.5 * s)
-        + c.vec(m_low, 0.0, -0.8, 0.0),
+        + c.vec(m_low, 0.0, np.where(below < 1.5, -below, -1.5) - 0.8, 0.0),
         "eyeLookDown": c.vec(m_up, 0.0, 2.2, 0.0) + c.vec(ball, 0.0, 1.0, 0.0),
         "eyeLookUp": c.vec(m_up, 0.0, -1.8, 0.0) + c.vec(ball, 0.0, -1.0, 0.0),
         "eyeLookIn": c.vec(ball, -1.2, 0.0, 0.0) + c.vec(m_up, -0.3, 0.0, 0.0),
@@ -235,7 +235,11 @@ def _symmetric_fields(b: MeshBuild, c: _Ctx, jaw_open: np.ndarray) -> dict[str, 
         * np.exp(-0.5 * (c.mx / 11.0) ** 2),
         0.0,
     )
-    out["tongueOut"] = c.vec(tongue, 0.0, -9.0, -34.0) + c.vec(c.lip_low_wide, 0.0, 3.0, 0.0)
+    # The tip (front of the floor) comes up more than the back, so the tongue faces the camera.
+    tip = np.clip((b.pocket_index - 11.0) / 2.5, 0.0, 1.0)
+    out["tongueOut"] = c.vec(tongue, 0.0, -4.0 - 12.0 * tip, -22.0 - 14.0 * tip) + c.vec(
+        c.lip_low_wide, 0.0, 3.0, 0.0
+    )
     return out
 
 

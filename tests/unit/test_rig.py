@@ -238,7 +238,7 @@ def test_blink_left_closes_the_left_upper_lid_only(rig: FaceRig) -> None:
     assert np.all(d[lm[[43, 44]], 1] > 6.0)  # left (+x) upper lid comes down
     assert np.abs(d[lm[[37, 38]]]).max() < 1e-3  # the right eye's lid stays
     closed = rig.landmarks(rig.shape(w_of(eyeBlinkLeft=1.0)))
-    assert np.all(np.abs(closed[[43, 44], 1] - closed[[47, 46], 1]) < 2.0)  # lids meet
+    assert np.all(np.abs(closed[[43, 44], 1] - closed[[47, 46], 1]) < 1.0)  # lids meet
 
 
 def test_smile_left_raises_the_left_corner(rig: FaceRig) -> None:
