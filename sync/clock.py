@@ -15,15 +15,17 @@ The fit follows LSL/pyxdf's reasoning, one-way: a message can never arrive befor
 instant it describes, and transport latency is always positive, so the arrival stamps lie
 *above* the true line and the lowest-latency readings are the ones to trust.
 :class:`OnlineClockFit` keeps, per bucket of device time (250 ms by default), the reading
-with the lowest ``arrival - device`` and fits a lower envelope through those minima
-(a robust regression with a lower-quantile criterion). That fixes the **drift** tightly.
+with the lowest ``arrival - device`` and the sums of the host stamps, and fits:
 
-Arrivals alone cannot fix the **offset** below the transport latency's floor (one-way
-latency is unobservable without a round trip), so where the device or its SDK reports a
-host-clock stamp for the same instant (depthai's ``getTimestamp()``, which depthai keeps on
-the host clock with its own round-trip sync; PortAudio's ``inputBufferAdcTime``) the offset is
-the robust mean of those stamps around the envelope's slope: they are jittery but unbiased.
-Without them the offset is the envelope minus ``latency_floor_ns``.
+* without host stamps, a lower envelope through the bucket minima (a robust regression with
+  a lower-quantile criterion) for the **drift**; arrivals alone cannot fix the **offset**
+  below the transport latency's floor (one-way latency is unobservable without a round
+  trip), so the offset is the envelope minus ``latency_floor_ns``;
+* where the device or its SDK reports a host-clock stamp for the same instant (depthai's
+  ``getTimestamp()``, kept on the host clock by depthai's own round-trip sync; PortAudio's
+  ``inputBufferAdcTime``), those stamps are jittery but unbiased: a robust weighted
+  least-squares line through the buckets' mean stamps gives drift and offset together (the
+  least-variance line at the newest reading, where a wrong slope would hurt most).
 
 Arithmetic: host and device times near 1e18 ns lose precision in float64, so points are
 kept relative to the first reading of the epoch (floats of at most ~1e14 ns over days, sub-ns

@@ -184,9 +184,9 @@ def run_virtual(
 def ten_minutes() -> tuple[Take, Synchroniser, list[Bundle], list[Forwarded], float]:
     take = make_take(600.0, seed=11, cam_drift_ppm=280.0, mic_drift_ppm=-300.0, block=160)
     sync = Synchroniser()
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # CPU time: the build machine is shared, wall time is noisy
     bundles, fwd = run_virtual(sync, take.messages)
-    return take, sync, bundles, fwd, time.perf_counter() - t0
+    return take, sync, bundles, fwd, time.process_time() - t0
 
 
 def test_ten_minute_take_sizes_and_speed(ten_minutes) -> None:
@@ -196,8 +196,8 @@ def test_ten_minute_take_sizes_and_speed(ten_minutes) -> None:
     # Every delivered RGB frame has exactly one bundle, in order.
     assert [b.rgb.stamp.seq for b in bundles] == sorted(take.rgb_true)
     assert len(fwd) == len(take.messages)
-    # 114k messages; the synchroniser must be far faster than real time (600 s).
-    assert elapsed_s < 15.0, f"{elapsed_s:.1f} s for a 10-minute take"
+    # 114k messages; the synchroniser must be far faster than real time (600 s of take).
+    assert elapsed_s < 15.0, f"{elapsed_s:.1f} s of CPU for a 10-minute take"
 
 
 def test_rgb_and_depth_host_times_within_half_a_millisecond(ten_minutes) -> None:
