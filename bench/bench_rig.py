@@ -3,6 +3,7 @@
     python bench/bench_rig.py                       # figures
     python bench/bench_rig.py --preview out.png     # plus a sheet of expressions
     python bench/bench_rig.py --preview out.png --seed 3   # a synthetic subject's rig
+    python bench/bench_rig.py --subjects subjects.png      # subjects 0-5 side by side
 
 The preview is an orthographic raycast (open3d) of the posed mesh, coloured by ``paint`` at
 the hits' neutral coordinates and shaded by a frontal key light: what a renderer does, without
@@ -146,6 +147,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preview", help="write a PNG sheet of expressions here")
     ap.add_argument("--seed", type=int, default=None, help="preview a synthetic subject instead")
+    ap.add_argument("--subjects", help="write a PNG row of subjects 0-5 (neutral, smile) here")
     args = ap.parse_args()
 
     from fitting import rig as rig_mod
@@ -182,6 +184,23 @@ def main() -> None:
     if args.preview:
         preview_sheet(rig, palette, args.preview)
         print(f"wrote {args.preview}")
+    if args.subjects:
+        import cv2
+
+        from sim.subject import make_subject
+
+        rows = []
+        for expr in ({}, {"mouthSmileLeft": 0.8, "mouthSmileRight": 0.8, "jawOpen": 0.15}):
+            tiles = []
+            for seed in range(6):
+                subj = make_subject(seed)
+                pal = {int(k): v for k, v in subj.palette.items()}
+                tiles.append(
+                    render_ortho(subj.rig, weights_of(expr), pal, size_px=260)[10:250, 30:230]
+                )
+            rows.append(np.concatenate(tiles, axis=1))
+        cv2.imwrite(args.subjects, np.concatenate(rows, axis=0))
+        print(f"wrote {args.subjects}")
 
 
 if __name__ == "__main__":

@@ -47,6 +47,7 @@ IRIS_BGR: tuple[tuple[int, int, int], ...] = (
     (150, 120, 80),  # blue-grey
     (170, 120, 60),  # blue
 )
+IRIS_P = (0.45, 0.2, 0.1, 0.07, 0.08, 0.1)  # brown eyes are the most common
 HAIR_BGR: tuple[tuple[int, int, int], ...] = (
     (20, 22, 25),  # black
     (30, 40, 60),  # dark brown
@@ -55,6 +56,7 @@ HAIR_BGR: tuple[tuple[int, int, int], ...] = (
     (40, 60, 140),  # red
     (150, 150, 155),  # grey
 )
+HAIR_P = (0.35, 0.3, 0.2, 0.07, 0.04, 0.04)
 
 
 @dataclass(frozen=True)
@@ -196,9 +198,9 @@ def _palette(rng: np.random.Generator) -> dict[Region, tuple[int, int, int]]:
     skin = (1.0 - f) * np.array(SKIN_TONES_BGR[k]) + f * np.array(SKIN_TONES_BGR[k + 1])
     # Lips: darker and redder than the skin (more red, less blue/green, BGR).
     lips = skin * np.array([0.62, 0.58, 0.80]) + np.array([10.0, 5.0, 20.0])
-    iris = np.array(IRIS_BGR[rng.integers(len(IRIS_BGR))]) * rng.uniform(0.85, 1.15)
-    hair = np.array(HAIR_BGR[rng.integers(len(HAIR_BGR))]) * rng.uniform(0.85, 1.15)
-    hair = np.minimum(hair, skin * 0.7)  # brows darker than the skin, so they show
+    iris = np.array(IRIS_BGR[rng.choice(len(IRIS_BGR), p=IRIS_P)]) * rng.uniform(0.85, 1.15)
+    hair = np.array(HAIR_BGR[rng.choice(len(HAIR_BGR), p=HAIR_P)]) * rng.uniform(0.85, 1.15)
+    hair = np.minimum(hair, skin * 0.55)  # brows darker than the skin, so they show
     sclera = np.array([225.0, 232.0, 238.0]) * rng.uniform(0.94, 1.0)
     mouth = np.minimum(skin * 0.25, 60.0) * np.array([0.8, 0.7, 1.2])
     pal = {
