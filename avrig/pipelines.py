@@ -27,6 +27,9 @@ class Backend:
         virtual_time: the devices run on a virtual host clock (the sim with virtual pacing).
         world: the sim's ``SimWorld`` (ground truth, its own counts); ``None`` for hardware.
         session_extra: entries for the take's ``avrig.session`` record.
+        read_timeout_s: how long a device read may wait before the take fails with
+            DeviceTimeout: a second for hardware (60 fps; a silent second is a dead link),
+            longer for the sim, whose first frames wait for its renderer under CPU load.
     """
 
     name: str
@@ -35,6 +38,7 @@ class Backend:
     virtual_time: bool = False
     world: Any = None
     session_extra: dict[str, Any] | None = None
+    read_timeout_s: float = 1.0
 
     def write_truth(self, path: Path) -> Path | None:
         """The sim's ground truth sidecar (``<take>.truth.npz``); nothing for hardware."""
@@ -94,6 +98,7 @@ def open_backend(
             microphone=world.microphone,
             virtual_time=cfg.pacing == "virtual",
             world=world,
+            read_timeout_s=15.0,
             session_extra={
                 "sim_config": str(sim_config_path) if sim_config_path else "(defaults)",
                 "sim_seed": str(cfg.seed),

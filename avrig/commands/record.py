@@ -25,6 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", type=Path, required=True, help="recordings folder")
     parser.add_argument("--sim-config", type=Path, default=None, help="sim config TOML (sim only)")
+    parser.add_argument("--cache", type=Path, default=None, help="speech cache folder (sim only)")
     parser.add_argument(
         "--mic", default=None, help="audio input: index or part of its name (oak backend)"
     )
@@ -62,7 +63,7 @@ class StatusPrinter:
 def run(args: argparse.Namespace) -> int:
     from avrig.pipelines import open_backend
     from sync.recorder import RecordConfig, Recorder
-    from sync.session_reader import SessionReader
+    from sync.router import RouterConfig
 
     mic: int | str | None = args.mic
     if isinstance(mic, str) and mic.isdigit():
@@ -73,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
         seconds=args.seconds,
         mic_device=mic,
         oak_device=args.device,
+        cache_dir=args.cache,
         progress=lambda m: print(f"  {m}", file=sys.stderr),
     )
     cfg = RecordConfig(
@@ -84,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         status_interval_s=args.status_interval,
         virtual_time=backend.virtual_time,
         session_extra=backend.session_extra or {},
+        router=RouterConfig(read_timeout_s=backend.read_timeout_s),
     )
     printer = StatusPrinter()
     print(f"recording {cfg.path} from {backend.name}; Ctrl-C ends the take", file=sys.stderr)
@@ -94,15 +97,12 @@ def run(args: argparse.Namespace) -> int:
     truth = None
     if backend.world is not None:
         truth = backend.write_truth(cfg.path.with_name(f"{cfg.take}.truth.npz"))
-    import warnings
-
+    from avrig.commands.inspect import format_report
     from capture.errors import AvrigError
+    from sync.export import inspect_take
 
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            with SessionReader(result.path) as reader:
-                print(reader.summary().format())
+        print(format_report(inspect_take(result.path)))
     except (AvrigError, OSError) as e:
         print(f"(the take cannot be summarised: {e})")
     print(
