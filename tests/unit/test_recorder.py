@@ -469,3 +469,92 @@ def test_an_existing_take_is_never_overwritten(tmp_path: Path) -> None:
         record(tmp_path, s, cam=cam, mic=mic)
     assert (tmp_path / "S01" / "t1.mcap").read_bytes() == b"keep me"
     assert cam.closed and mic.closed  # the devices were released
+
+
+# -- the command, in-process, with the stand-ins as its backend --------------------------------
+
+
+@pytest.fixture()
+def standin_backend(monkeypatch: pytest.MonkeyPatch) -> dict[str, object]:
+    """``avrig record --backend oak`` wired to the stand-ins (``opts`` tunes them)."""
+    import avrig.pipelines
+
+    opts: dict[str, object] = {"seconds": 1.5, "disconnect_after": None}
+
+    def fake_open(name: str, sim_config_path: object = None, **kw: object) -> object:
+        s = script(float(opts["seconds"]))  # type: ignore[arg-type]
+        return avrig.pipelines.Backend(
+            name=name,
+            camera=StandInCamera(s, disconnect_after=opts["disconnect_after"]),  # type: ignore[arg-type]
+            microphone=StandInMicrophone(s),
+        )
+
+    monkeypatch.setattr(avrig.pipelines, "open_backend", fake_open)
+    return opts
+
+
+def _record_cli(tmp_path: Path, *extra: str) -> int:
+    from avrig.cli import main
+
+    return main(["record", "--backend", "oak", "--subject", "S01", "--take", "t1",
+                 "--out", str(tmp_path), "--status-interval", "0.2", *extra])  # fmt: skip
+
+
+def test_record_command_writes_the_take_and_says_where(
+    tmp_path: Path, standin_backend: dict[str, object], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert _record_cli(tmp_path) == 0
+    out = capsys.readouterr()
+    take = tmp_path / "S01" / "t1.mcap"
+    assert f"take: {take}" in out.out and "complete" in out.out
+    assert "rgb 90/90 written" in out.out  # 1.5 s at 60 fps, every frame
+    # not a terminal: plain status lines, no carriage returns
+    lines = [ln for ln in out.err.splitlines() if "drift ppm" in ln]
+    assert len(lines) >= 3 and "\r" not in out.err
+    with SessionReader(take) as r:
+        assert r.complete and r.info.backend == "oak"
+
+
+def test_record_command_exit_2_on_an_unplugged_device_keeping_the_take(
+    tmp_path: Path, standin_backend: dict[str, object], capsys: pytest.CaptureFixture[str]
+) -> None:
+    standin_backend.update(seconds=10.0, disconnect_after=60)
+    assert _record_cli(tmp_path) == 2
+    out = capsys.readouterr()
+    assert "unplugged" in out.err and "Plug it back in" in out.err
+    assert f"take: {tmp_path / 'S01' / 't1.mcap'}" in out.out
+    with SessionReader(tmp_path / "S01" / "t1.mcap") as r:
+        assert r.complete and r.info.loss["rgb"]["written"] == 40
+
+
+def test_record_command_exit_130_on_ctrl_c_after_a_clean_close(
+    tmp_path: Path, standin_backend: dict[str, object], capsys: pytest.CaptureFixture[str]
+) -> None:
+    standin_backend.update(seconds=10.0)
+    threading.Timer(1.0, _thread.interrupt_main).start()
+    assert _record_cli(tmp_path) == 130
+    assert "interrupted" in capsys.readouterr().out
+    with SessionReader(tmp_path / "S01" / "t1.mcap") as r:
+        assert r.complete and r.info.clocks and r.info.loss["rgb"]["written"] > 30
+
+
+def test_status_printer_rewrites_one_line_on_a_terminal() -> None:
+    from avrig.commands.record import StatusPrinter
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    class Line:
+        def __init__(self, text: str) -> None:
+            self.text = text
+
+        def line(self) -> str:
+            return self.text
+
+    tty = Tty()
+    p = StatusPrinter(tty)
+    p(Line("a long first line"))
+    p(Line("short"))
+    p.end()
+    assert tty.getvalue() == "\ra long first line\rshort            \n"
