@@ -53,6 +53,8 @@ EXPRESSIONS: tuple[tuple[str, dict[str, float]], ...] = (
         "sneer+squint",
         {"noseSneerLeft": 1.0, "noseSneerRight": 1.0, "eyeSquintLeft": 1.0, "eyeSquintRight": 1.0},
     ),
+    ("cheekPuff", {"cheekPuff": 1.0}),
+    ("jawLeft+mouthLeft", {"jawLeft": 1.0, "mouthLeft": 1.0, "jawOpen": 0.15}),
 )
 
 DEFAULT_PALETTE = {
@@ -122,17 +124,17 @@ def render_ortho(
     return np.clip(img, 0, 255).astype(np.uint8).reshape(size_px, size_px, 3)
 
 
-def preview_sheet(rig, palette: dict, path: str) -> None:
+def preview_sheet(rig, palette: dict, path: str, size_px: int = 256) -> None:
     import cv2
 
     tiles = []
     for name, expr in EXPRESSIONS:
-        im = render_ortho(rig, weights_of(expr), palette)
+        im = render_ortho(rig, weights_of(expr), palette, size_px=size_px)
         cv2.putText(
             im, name, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA
         )
         tiles.append(im)
-    side = render_ortho(rig, weights_of({}), palette, yaw_deg=60.0)
+    side = render_ortho(rig, weights_of({}), palette, size_px=size_px, yaw_deg=60.0)
     cv2.putText(
         side, "yaw 60", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA
     )
@@ -140,7 +142,7 @@ def preview_sheet(rig, palette: dict, path: str) -> None:
     while len(tiles) % 5:
         tiles.append(np.zeros_like(tiles[0]))
     rows = [np.concatenate(tiles[i : i + 5], axis=1) for i in range(0, len(tiles), 5)]
-    cv2.imwrite(path, np.concatenate(rows, axis=0))
+    cv2.imwrite(path, np.concatenate(rows, axis=0), [cv2.IMWRITE_PNG_COMPRESSION, 9])
 
 
 def main() -> None:
@@ -199,7 +201,7 @@ def main() -> None:
                     render_ortho(subj.rig, weights_of(expr), pal, size_px=260)[10:250, 30:230]
                 )
             rows.append(np.concatenate(tiles, axis=1))
-        cv2.imwrite(args.subjects, np.concatenate(rows, axis=0))
+        cv2.imwrite(args.subjects, np.concatenate(rows, axis=0), [cv2.IMWRITE_PNG_COMPRESSION, 9])
         print(f"wrote {args.subjects}")
 
 
