@@ -15,6 +15,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections.abc import Iterator, Sequence
 
@@ -52,10 +53,14 @@ class Emit(dai.node.ThreadedHostNode):
         super().__init__()
         self.out = self.createOutput()
         self.messages: list[object] = []
+        self.done = threading.Event()
 
     def run(self) -> None:
-        for m in self.messages:
-            self.out.send(m)
+        try:
+            for m in self.messages:
+                self.out.send(m)
+        finally:
+            self.done.set()
 
 
 def _meta(
@@ -121,23 +126,28 @@ test_pattern.__test__ = False  # type: ignore[attr-defined] - a helper, not a te
 @pytest.fixture
 def host_streams() -> Iterator[callable]:
     """Builds a started host-only pipeline with one Emit node per stream name."""
-    pipelines: list[object] = []
+    pipelines: list[tuple[object, list[Emit]]] = []
 
     def make(
         messages: dict[str, Sequence[object]], *, rgb_size: tuple[int, int] = (128, 72), **kw
     ) -> OakStreams:
         p = dai.Pipeline(False)
-        queues = {}
+        queues, nodes = {}, []
         for name, msgs in messages.items():
             node = p.create(Emit)
             node.messages = list(msgs)
+            nodes.append(node)
             queues[name] = node.out.createOutputQueue(maxSize=64, blocking=True)
         p.start()
-        pipelines.append(p)
+        pipelines.append((p, nodes))
         return OakStreams(queues, clock_id=CLOCK, rgb_size=rgb_size, **kw)
 
     yield make
-    for p in pipelines:
+    # Stop only once every generator has sent all it had: a node thread still inside
+    # send() when the pipeline is torn down deadlocks with the destructor (seen 1 run in 12).
+    for p, nodes in pipelines:
+        for node in nodes:
+            assert node.done.wait(10), "a generator node did not finish sending"
         p.stop()
 
 
