@@ -279,6 +279,36 @@ def test_unopened_camera_reports_the_asked_mode_and_no_calibration() -> None:
         _ = cam.calibration
 
 
+class RecordingDevice:
+    """Stands in for a ``dai.Device`` on a USB2 link (no OAK here); records ``close()``."""
+
+    def __init__(self) -> None:
+        self.closed = 0
+
+    def getDeviceId(self) -> str:
+        return "14442C10D13EABCE00"
+
+    def getUsbSpeed(self):
+        return dai.UsbSpeed.HIGH
+
+    def close(self) -> None:
+        self.closed += 1
+
+
+def test_a_half_done_open_releases_the_device(monkeypatch) -> None:
+    device = RecordingDevice()
+    monkeypatch.setattr(OakCamera, "_connect", lambda self: device)
+    cam = OakCamera(OakConfig())
+    with pytest.raises(UsbLinkTooSlow):
+        cam.open()
+    assert device.closed == 1  # released before the error went up
+    cam.close()
+    assert device.closed == 1  # and not twice
+    with pytest.raises(UsbLinkTooSlow), OakCamera(OakConfig()) as _:
+        pass  # the context manager raises from __enter__ the same way
+    assert device.closed == 2
+
+
 # -- with depthai's own discovery, in a network namespace of its own -----------------------------
 
 
