@@ -3,10 +3,11 @@
 Read in data-flow order:
 
 1. :class:`OakConfig` says what to ask of the camera.
-2. Conversions (:func:`timedelta_to_ns`, :func:`stamp_from_frame`, :func:`video_frame_from_encoded`,
-   :func:`video_frame_from_image`, :func:`depth_frame_from_imgframe`, :class:`SequenceCounter`,
-   :class:`RgbPairer`) turn depthai messages into avrig's messages. They take real depthai
-   objects but no device, so the unit tests drive them from a host-only ``dai.Pipeline(False)``.
+2. Conversions (:func:`timedelta_to_ns`, :func:`stamp_from_frame`,
+   :func:`video_frame_from_encoded`, :func:`video_frame_from_image`,
+   :func:`depth_frame_from_imgframe`, :class:`SequenceCounter`, :class:`RgbPairer`) turn
+   depthai messages into avrig's messages. They take real depthai objects but no device, so
+   the unit tests drive them from a host-only ``dai.Pipeline(False)``.
 3. Checks (:func:`check_usb_link`, :func:`check_mode`, :func:`calibration_from_handler`,
    :func:`translate_error`) decide, from values a device reports, whether to go on.
 4. :class:`OakStreams` reads a set of depthai output queues in arrival order; it is the part
@@ -1125,6 +1126,11 @@ class OakCamera:
     def counters(self) -> dict[str, SequenceCounter]:
         """Per stream: frames received, sequence numbers missing, out of order."""
         return dict(self._streams.counters) if self._streams is not None else {}
+
+    @property
+    def unpaired(self) -> int:
+        """RGB frames handed out with only their image or only their JPEG (live_frames)."""
+        return self._streams.unpaired if self._streams is not None else 0
 
     def read(self, timeout_s: float) -> CameraMessage:
         """The next VideoFrame or DepthFrame, in arrival order.
