@@ -180,6 +180,11 @@ def main() -> None:
         rig = subj.rig
         palette = {int(k): v for k, v in subj.palette.items()}
         t0 = time.perf_counter()
+        rig.paint(pts[:10], w)
+        print(
+            f"subject paint() first call (builds the warp's inverse table): {time.perf_counter() - t0:.2f} s"
+        )
+        t0 = time.perf_counter()
         for _ in range(10):
             rig.paint(pts, w)
         print(f"subject paint() 40k points: {(time.perf_counter() - t0) / 10 * 1e3:.1f} ms")

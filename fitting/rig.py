@@ -231,11 +231,24 @@ class FaceRig:
         if idx.size == 0:
             return out
         x, y, z = q[:, 0], q[:, 1], q[:, 2]
+        ax = np.abs(x)
         lab = np.zeros(idx.size, dtype=np.uint8)
-        _paint_skin_features(lab, x, y, z, self.seam_mm, self.nostril_mm)
+
+        def region(box: np.ndarray, painter, *args) -> None:
+            # Each feature is evaluated only inside its bounding box: paint runs per frame.
+            sel = np.nonzero(box)[0]
+            if sel.size:
+                sub = lab[sel]
+                painter(sub, x[sel], y[sel], z[sel], *args)
+                lab[sel] = sub
+
+        region((np.abs(ax - 33.0) < 23.0) & (y > -52.0) & (y < -24.0), _paint_brows)
+        region((ax < 32.0) & (y > 28.0) & (y < 75.0), _paint_lips, self.seam_mm)
+        region((ax < 16.0) & (y > 16.0) & (y < 42.0), _paint_nostrils, self.nostril_mm)
         for sgn, side in ((1.0, "Left"), (-1.0, "Right")):
-            _paint_eye(lab, x, y, sgn, side, w)
-        _paint_pocket(lab, x, y, z, self.seam_mm)
+            eye_box = (np.abs(x - sgn * EYE_X_MM) < 18.0) & (y > -34.0) & (y < -6.0)
+            region(eye_box, _paint_eye, sgn, side, w)
+        region((ax < 32.0) & (y > 25.0) & (y < 80.0), _paint_pocket, self.seam_mm)
         out[idx] = lab
         return out
 
@@ -319,25 +332,30 @@ def _interp_seam(seam: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return np.interp(x, seam[:, 0], seam[:, 1]), np.interp(x, seam[:, 0], seam[:, 2]), half
 
 
-def _paint_skin_features(lab: np.ndarray, x, y, z, seam: np.ndarray, nostrils: np.ndarray) -> None:
+def _paint_brows(lab: np.ndarray, x, y, z) -> None:
+    """A band along brow_curve with rounded ends."""
     ax = np.abs(x)
-    # Brows: a band along brow_curve with rounded ends.
     yc, th = brow_curve(ax)
     mid = 0.5 * (BROW_INNER_X_MM + BROW_OUTER_X_MM)
     half_len = 0.5 * (BROW_OUTER_X_MM - BROW_INNER_X_MM)
     ends = np.sqrt(np.clip(1.0 - ((ax - mid) / half_len) ** 6, 0.0, 1.0))
     lab[(np.abs(y - yc) < 0.5 * th * ends) & (z < -70.0)] = Region.BROW
-    # Lips: red lip heights above and below the seam (the pocket is painted over it later).
+
+
+def _paint_lips(lab: np.ndarray, x, y, z, seam: np.ndarray) -> None:
+    """Red lip heights above and below the seam (the pocket is painted over it later)."""
     sy, _, half = _interp_seam(seam, x)
     hu, hl = lip_heights(x, half)
-    lips = (ax < half) & (y > sy - hu) & (y < sy + hl)
-    lab[lips] = Region.LIPS
+    lab[(np.abs(x) < half) & (y > sy - hu) & (y < sy + hl)] = Region.LIPS
+
+
+def _paint_nostrils(lab: np.ndarray, x, y, z, nostrils: np.ndarray) -> None:
     for c in nostrils:
         r = ((x - c[0]) / 3.4) ** 2 + ((y - c[1]) / 2.6) ** 2 + ((z - c[2]) / 4.6) ** 2
         lab[r < 1.0] = Region.NOSTRIL
 
 
-def _paint_eye(lab: np.ndarray, x, y, sgn: float, side: str, w: np.ndarray) -> None:
+def _paint_eye(lab: np.ndarray, x, y, z, sgn: float, side: str, w: np.ndarray) -> None:
     blink = w[INDEX["eyeBlink" + side]]
     squint = w[INDEX["eyeSquint" + side]]
     wide = w[INDEX["eyeWide" + side]]

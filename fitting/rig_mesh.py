@@ -222,14 +222,15 @@ class MeshBuild:
 
 
 def _ray_radius(dirs: np.ndarray) -> np.ndarray:
-    """Outermost root of head_field along rays from the origin (2 mm scan, then bisection)."""
-    t = np.arange(20.0, 262.0, 2.0)
+    """Outermost root of head_field along rays from the origin (3 mm scan, then bisection)."""
+    step_mm = 3.0  # thinner than every feature along a ray (the ears are the thinnest, ~8 mm)
+    t = np.arange(40.0, 262.0, step_mm)
     f = head_field(dirs[:, None, :] * t[None, :, None])
     inside = f < 0.0
     last = inside.shape[1] - 1 - np.argmax(inside[:, ::-1], axis=1)
     lo = t[last]
-    hi = lo + 2.0
-    for _ in range(14):
+    hi = lo + step_mm
+    for _ in range(13):
         mid = 0.5 * (lo + hi)
         fm = head_field(dirs * mid[:, None])
         lo = np.where(fm < 0.0, mid, lo)

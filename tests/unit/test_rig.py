@@ -241,6 +241,31 @@ def test_blink_left_closes_the_left_upper_lid_only(rig: FaceRig) -> None:
     assert np.all(np.abs(closed[[43, 44], 1] - closed[[47, 46], 1]) < 1.0)  # lids meet
 
 
+def test_a_blink_covers_the_eye_with_the_lid_geometry(rig: FaceRig) -> None:
+    """Not only paint: rays at the closed eye meet lid skin, not the eye's own surface."""
+    o3d = pytest.importorskip("open3d")
+
+    def seen_opening(blink: float) -> float:
+        verts = rig.shape(w_of(eyeBlinkLeft=blink))
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(verts.astype(np.float32), rig.faces.astype(np.uint32))
+        xs, ys = np.meshgrid(
+            np.linspace(-13.0, 13.0, 40) + EYE_X_MM, np.linspace(-5.0, 4.0, 20) + EYE_Y_MM
+        )
+        rays = np.zeros((xs.size, 6), dtype=np.float32)
+        rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = xs.ravel(), ys.ravel(), -300.0, 1.0
+        hit = scene.cast_rays(o3d.core.Tensor(rays))
+        tri = rig.faces[hit["primitive_ids"].numpy().astype(np.int64)]
+        uv = hit["primitive_uvs"].numpy()
+        bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+        p = np.einsum("nk,nkj->nj", bary, rig.neutral_mm[tri])
+        u, top, bot = eye_lid_curves(p[:, 0], EYE_X_MM)
+        return float(np.mean((np.abs(u) < 1.0) & (p[:, 1] > top) & (p[:, 1] < bot)))
+
+    open_, half, closed = seen_opening(0.0), seen_opening(0.5), seen_opening(1.0)
+    assert open_ > 0.6 and 0.3 * open_ < half < 0.8 * open_ and closed < 0.03
+
+
 def test_smile_left_raises_the_left_corner(rig: FaceRig) -> None:
     d = rig.deltas_mm[INDEX["mouthSmileLeft"]]
     lm = rig.landmark_vertices
