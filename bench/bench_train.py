@@ -1,10 +1,11 @@
 """Training throughput of the paper's network on the CPU (samples/s), variants side by side.
 
-    python bench/bench_train.py [--threads 2] [--batch 32] [--steps 6] [--profile] [--learn 0]
+    python bench/bench_train.py [--threads 2] [--batch 32] [--steps 6] [--profile] [--compile] [--learn 0]
 
 A sample is one clip of 2 consecutive frames (the network runs on both), so frames/s is twice
-clips/s. Variants: eager, channels_last, torch.compile (where inductor works offline), and
-``torch.set_float32_matmul_precision("medium")``. ``--profile`` prints the top operators of
+clips/s. Variants: eager NCHW with the for-loop Adam, channels_last, fused Adam, both (the default),
+``torch.set_float32_matmul_precision("medium")`` and, with ``--compile``, torch.compile
+(inductor works offline here but compiles for minutes). ``--profile`` prints the top operators of
 one eager step (torch.profiler). ``--learn N`` also trains N steps on synthetic subjects and
 prints the held-out subject's jawOpen error with audio only, video only and both, against
 predicting the mean. Figures depend on how busy the machine's cores are: it prints the load.
@@ -26,22 +27,13 @@ from inference.shards import ClipDataset, ShardSet, make_synthetic_shards
 from inference.train import TrainConfig, Trainer, evaluate, load_model, train
 
 
-def measure(tr: Trainer, steps: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        tr.train_step()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        tr.train_step()
-    return steps * tr.cfg.batch_size / (time.perf_counter() - t0)
-
-
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--steps", type=int, default=6)
     p.add_argument("--profile", action="store_true")
-    p.add_argument("--no-compile", action="store_true")
+    p.add_argument("--compile", action="store_true", help="also torch.compile (minutes to compile)")
     p.add_argument("--learn", type=int, default=0, help="also train this many steps and evaluate")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
@@ -55,25 +47,45 @@ def main() -> None:
                               audio_drop=0.2, video_drop=0.2, progress=False, **kw)  # fmt: skip
             return Trainer(cfg)
 
-        results: list[tuple[str, float]] = []
-        results.append(("eager", measure(trainer("eager"), a.steps)))
-        results.append(("channels_last", measure(trainer("cl", channels_last=True), a.steps)))
-        torch.set_float32_matmul_precision("medium")
-        results.append(("matmul precision medium", measure(trainer("medium"), a.steps)))
-        torch.set_float32_matmul_precision("highest")
-        if not a.no_compile:
+        # Variants step in turn (round robin) and the median step time counts, so a change
+        # in the machine's load hits them all alike.
+        variants: dict[str, Trainer] = {
+            "eager (NCHW, Adam for-loop)": trainer("eager", channels_last=False, fused_adam=False),
+            "channels_last": trainer("cl", channels_last=True, fused_adam=False),
+            "fused Adam": trainer("fused", channels_last=False, fused_adam=True),
+            "channels_last + fused (default)": trainer("default"),
+        }
+        if a.compile:
+            tr = trainer("compiled")
             try:
-                tr = trainer("compiled")
                 t0 = time.perf_counter()
                 tr.model = torch.compile(tr.net)
                 tr.train_step()
-                print(f"torch.compile: first step {time.perf_counter() - t0:.1f} s")
-                results.append(("torch.compile", measure(tr, a.steps, warmup=1)))
+                print(f"torch.compile: first step (compiling) {time.perf_counter() - t0:.0f} s")
+                variants["default + torch.compile"] = tr
             except Exception as e:  # inductor needs a working C++ toolchain
                 print(f"torch.compile failed: {type(e).__name__}: {str(e).splitlines()[0][:200]}")
-        print(f"\n{'variant':<26}{'clips/s':>10}{'frames/s':>10}")
-        for name, clips_s in results:
-            print(f"{name:<26}{clips_s:>10.1f}{2 * clips_s:>10.1f}")
+        times: dict[str, list[float]] = {k: [] for k in variants}
+        for tr in variants.values():
+            tr.train_step()  # warm-up
+        for _ in range(a.steps):
+            for name, tr in variants.items():
+                t0 = time.perf_counter()
+                tr.train_step()
+                times[name].append(time.perf_counter() - t0)
+        torch.set_float32_matmul_precision("medium")
+        tr = variants["channels_last + fused (default)"]
+        times["default + matmul precision medium"] = []
+        for _ in range(a.steps):
+            t0 = time.perf_counter()
+            tr.train_step()
+            times["default + matmul precision medium"].append(time.perf_counter() - t0)
+        torch.set_float32_matmul_precision("highest")
+        print(f"\n{'variant':<36}{'s/step':>8}{'clips/s':>10}{'frames/s':>10}")
+        for name, ts in times.items():
+            step_s = float(np.median(ts))
+            print(f"{name:<36}{step_s:>8.3f}{a.batch / step_s:>10.1f}{2 * a.batch / step_s:>10.1f}")
+        print(f"load average after: {os.getloadavg()[0]:.1f}")
 
         if a.profile:
             from torch.profiler import ProfilerActivity, profile

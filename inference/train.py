@@ -85,7 +85,8 @@ class TrainConfig:
         log_every, checkpoint_every: in steps.
         clip_len: consecutive frames per sample (2 for the temporal loss).
         held_out_subjects: subjects kept out of training (see ``shards.split_subjects``).
-        channels_last: run the convolutions in NHWC memory layout.
+        channels_last: run the convolutions in NHWC memory layout (faster with oneDNN).
+        fused_adam: Adam's fused CPU kernel.
         progress: show a tqdm bar (rank 0).
 
     Raises:
@@ -107,7 +108,8 @@ class TrainConfig:
     checkpoint_every: int = 500
     clip_len: int = 2
     held_out_subjects: tuple[str, ...] = ()
-    channels_last: bool = False
+    channels_last: bool = True
+    fused_adam: bool = True
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -347,7 +349,9 @@ class Trainer:
         self.net = AVNet(cfg.net_config)
         if cfg.channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
+        # fused: one kernel per parameter instead of ~10 elementwise passes (about 20 % of an
+        # eager CPU step went to Adam's sqrt/addcmul/lerp before).
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, fused=cfg.fused_adam)
         self.step = 0
         self.history: list[dict[str, float]] = []
         self.resumed_from = 0

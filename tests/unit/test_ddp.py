@@ -38,6 +38,7 @@ def _rank(rank: int, world: int, port: int, data: str, out: str) -> None:
     try:
         tr = Trainer(config(Path(data), Path(out), batch_size=2), rank=rank, world_size=world)
         tr.run()
+        Path(out).mkdir(parents=True, exist_ok=True)  # rank 0 makes it when it checkpoints
         torch.save(tr.net.state_dict(), Path(out) / f"rank{rank}.pt")
     finally:
         dist.destroy_process_group()
