@@ -45,6 +45,8 @@ import numpy.typing as npt
 from capture.errors import ConfigError
 from capture.messages import NS_PER_S
 
+_YOUNG_BUCKETS = 120  # a fit over fewer buckets than this is refitted at every bucket close
+
 TickUnit = Literal["ns", "sample"]
 ClockSource = Literal["host_stamps", "arrival_envelope"]
 EventKind = Literal["reset", "gap"]
@@ -182,7 +184,10 @@ class ClockFitConfig:
             residuals (0 would be the strict lower hull, sensitive to one bad stamp).
         max_drift_ppm: a drift estimate beyond this is clamped (early fits over a second are
             noisy; no crystal is this far off).
-        min_buckets_for_drift: buckets needed before the drift is estimated at all.
+        drift_prior_ppm: the spread of a crystal's drift assumed before any reading (a
+            Gaussian prior on the host-stamp fit's slope; it matters for seconds only).
+        min_buckets_for_drift: buckets the arrival envelope needs before it estimates the
+            drift at all (the host-stamp fit has its prior instead).
         latency_floor_ns: the minimum transport latency, subtracted from the envelope of a
             stream without host stamps (unobservable one-way; 0 unless measured).
         reset_backwards_ns: device time stepping back by more than this is a clock reset; a
@@ -201,6 +206,7 @@ class ClockFitConfig:
     envelope_keep: float = 0.25
     envelope_quantile: float = 0.02
     max_drift_ppm: float = 1000.0
+    drift_prior_ppm: float = 300.0
     min_buckets_for_drift: int = 8
     latency_floor_ns: int = 0
     reset_backwards_ns: int = 100_000_000
@@ -221,10 +227,10 @@ class ClockFitConfig:
                 "envelope_keep must be in (0, 1] and envelope_quantile in [0, 0.5)",
                 hint="Use the defaults (0.25 and 0.02) unless you measured better ones.",
             )
-        if self.max_drift_ppm <= 0 or self.min_buckets_for_drift < 2:
+        if self.max_drift_ppm <= 0 or self.drift_prior_ppm <= 0 or self.min_buckets_for_drift < 2:
             raise ConfigError(
-                "max_drift_ppm must be positive and min_buckets_for_drift at least 2",
-                hint="Use the defaults (1000 ppm, 8 buckets).",
+                "max_drift_ppm and drift_prior_ppm must be positive, min_buckets_for_drift >= 2",
+                hint="Use the defaults (1000 ppm, 300 ppm, 8 buckets).",
             )
         if min(self.latency_floor_ns, self.reset_backwards_ns, self.reset_ahead_ns) < 0:
             raise ConfigError("latency and reset thresholds must be >= 0", hint="Fix the sign.")
@@ -319,27 +325,43 @@ def _robust_line(
     y: npt.NDArray[np.float64],
     w: npt.NDArray[np.float64],
     *,
-    fit_slope: bool,
+    prior_slope_sd: float,
 ) -> tuple[float, float, float]:
-    """Weighted least squares ``y = offset + slope * x`` with outliers (> 4 MAD) removed.
+    """Weighted least squares ``y = offset + slope * x``, outliers (> 4 MAD) removed, with a
+    Gaussian prior of ``prior_slope_sd`` on the slope (ridge).
+
+    The prior matters only in the first seconds, when a few noisy readings would otherwise
+    give any slope (2 ms jitter over 2 s of 60 fps pins the drift to only +-300 ppm); after
+    a minute it weighs nothing.
 
     Returns (slope, offset, jitter): jitter is the per-reading spread implied by the
     buckets' robust spread (a bucket mean of n readings spreads by sigma / sqrt(n)).
     """
-    sel = np.ones(len(x), bool)
-    slope, offset, jitter = 0.0, float(np.average(y, weights=w)), 0.0
-    for _ in range(3):
+
+    def spread(slope: float, offset: float) -> tuple[npt.NDArray[np.float64], float]:
+        r = (y - offset - slope * x) * np.sqrt(w)
+        return r, float(np.median(np.abs(r - np.median(r)))) * 1.4826
+
+    def wls(sel: npt.NDArray[np.bool_], penalty: float) -> tuple[float, float]:
         ws, xs, ys = w[sel], x[sel], y[sel]
         xm, ym = float(np.average(xs, weights=ws)), float(np.average(ys, weights=ws))
-        if fit_slope:
-            xc = xs - xm
-            denom = float((ws * xc) @ xc)
-            slope = float((ws * xc) @ (ys - ym)) / denom if denom > 0 else 0.0
-        offset = ym - slope * xm
-        r = (y - offset - slope * x) * np.sqrt(w)
-        mad = float(np.median(np.abs(r - np.median(r)))) * 1.4826
-        jitter = mad
-        new = np.abs(r) <= 4.0 * mad + 1e3
+        xc = xs - xm
+        denom = float((ws * xc) @ xc) + penalty
+        slope = float((ws * xc) @ (ys - ym)) / denom if denom > 0 else 0.0
+        return slope, ym - slope * xm
+
+    sel = np.ones(len(x), bool)
+    # The jitter that weighs the prior: from an unpenalised line once there are enough
+    # buckets (the drift would inflate a flat line's residuals over a long window), from a
+    # flat line before (an unpenalised line through 2-5 points fits their noise).
+    _, jitter = (
+        spread(*wls(sel, 0.0)) if len(x) >= 6 else spread(0.0, float(np.average(y, weights=w)))
+    )
+    slope, offset = 0.0, 0.0
+    for _ in range(3):
+        slope, offset = wls(sel, (jitter / prior_slope_sd) ** 2)
+        r, jitter = spread(slope, offset)
+        new = np.abs(r) <= 4.0 * jitter + 1e3
         if np.array_equal(new, sel) or not new.any():
             break
         sel = new
@@ -445,10 +467,10 @@ class OnlineClockFit:
         yh = None if t_host_ns is None else float(t_host_ns - self._h0) - x
         b = int(x // cfg.bucket_ns)
         opened = self._buckets.add(b, x_arr, y_arr, yh, x)
-        if len(self._buckets) <= 1 or (
-            opened
-            and (len(self._buckets) <= cfg.min_buckets_for_drift or x - self._fit_x >= cfg.refit_ns)
-        ):
+        # Refit at every bucket close while the fit is young (it changes fast), then every
+        # refit_ns of device time.
+        young = len(self._buckets) <= max(cfg.min_buckets_for_drift, _YOUNG_BUCKETS)
+        if len(self._buckets) <= 1 or (opened and (young or x - self._fit_x >= cfg.refit_ns)):
             self._stale = True
         elif self._model is not None and yh is None:
             # The open bucket's minimum may have moved; the model is still fine between
@@ -507,7 +529,9 @@ class OnlineClockFit:
             # newest reading, where the lever arm of a wrong slope would hurt most).
             w = n_h[has_h].astype(np.float64)
             mx, my = sx_h[has_h] / w, sy_h[has_h] / w
-            drift, offset, host_jitter = _robust_line(mx, my, w, fit_slope=enough)
+            drift, offset, host_jitter = _robust_line(
+                mx, my, w, prior_slope_sd=cfg.drift_prior_ppm * 1e-6
+            )
             drift = min(max(drift, -lim), lim)
             source: ClockSource = "host_stamps"
         else:

@@ -12,8 +12,11 @@ lifetimes) and runs
   streams at full rate, each with its mapped host time) and every bundle to ``on_bundle``
   (the labeller's queue while recording; the inference consumer in live or playback mode).
 
-"now" comes from ``now_ns``: ``time.monotonic_ns`` live; ``None`` means virtual time, the
-largest arrival stamp seen (a simulator or replay running faster than real time).
+"now" comes from ``now_ns``: ``time.monotonic_ns`` live; ``None`` means virtual time (a
+simulator or replay running faster than real time): the pump then merges the devices in
+arrival order (a message goes in once every running device has one queued) and "now" is the
+latest arrival pushed, so a reader that runs ahead cannot time out the other device's
+bundles, and the run is deterministic.
 
 Stopping: :meth:`Router.stop` (or the end of every device) ends the readers, then the pump
 drains the queue, flushes the synchroniser (pending bundles go out marked ``flush``) and
@@ -80,8 +83,8 @@ class RouterConfig:
         sync: the synchroniser's config.
         read_timeout_s: each device ``read`` waits at most this; also bounds how long
             ``stop`` takes. A device that times out raises DeviceTimeout, which stops the run.
-        queue_size: messages buffered between the readers and the pump (about 4 s of
-            60 + 30 fps video and 100 audio blocks/s at the default).
+        queue_size: messages buffered between each reader and the pump (about 11 s of
+            60 + 30 fps video, or 10 s of 100 audio blocks/s, at the default).
         poll_s: how long the idle pump waits for a message before checking timeouts.
         metadata_interval_ns: how often (in the router's "now") clocks and loss are
             written to the sink during a run; 0 writes them only at the end.
@@ -134,12 +137,14 @@ class RouterResult:
 class _Reader:
     """One device's reader thread state (its counters are written by that thread only)."""
 
-    def __init__(self, name: str, device: RGBDCamera | Microphone) -> None:
+    def __init__(self, name: str, device: RGBDCamera | Microphone, queue_size: int) -> None:
         self.name = name
         self.device = device
         self.dropped: dict[StreamName, int] = {}
         self.thread: threading.Thread | None = None
         self.ended = False
+        self.queue: queue.Queue[Message] = queue.Queue(queue_size)
+        self.head: Message | None = None  # the pump's next message from this device
 
 
 class Router:
@@ -176,13 +181,13 @@ class Router:
         self._now_ns = now_ns
         block = self.config.block_when_full
         self._block_when_full = (now_ns is None) if block is None else block
-        self._queue: queue.Queue[Message] = queue.Queue(self.config.queue_size)
+        self._wake = threading.Event()
         self._stop = threading.Event()
         self._done = threading.Event()
         self._error: BaseException | None = None
         self._error_lock = threading.Lock()
         self._readers = [
-            _Reader(name, dev)
+            _Reader(name, dev, self.config.queue_size)
             for name, dev in (("camera", camera), ("microphone", microphone))
             if dev is not None
         ]
@@ -285,23 +290,26 @@ class Router:
                 if self._block_when_full:
                     while not self._stop.is_set():
                         try:
-                            self._queue.put(msg, timeout=self.config.poll_s)
+                            r.queue.put(msg, timeout=self.config.poll_s)
                             break
                         except queue.Full:
                             continue
                     else:
                         self._count_drop(r, msg)  # stopping with a full queue
+                    self._wake.set()
                     continue
                 try:
-                    self._queue.put_nowait(msg)
+                    r.queue.put_nowait(msg)
                 except queue.Full:
                     self._count_drop(r, msg)
+                self._wake.set()
         except EndOfStream:
             pass
         except BaseException as e:  # DeviceDisconnected, DeviceTimeout, a backend's bug
             self._fail(e)
         finally:
             r.ended = True
+            self._wake.set()
 
     @staticmethod
     def _count_drop(r: _Reader, msg: Message) -> None:
@@ -310,6 +318,50 @@ class Router:
 
     def _now(self) -> int:
         return self._now_ns() if self._now_ns is not None else self.sync.latest_arrival_ns
+
+    def _take(self, r: _Reader) -> Message | None:
+        """The next message of ``r``: its head, or its queue's next, or None."""
+        if r.head is None:
+            try:
+                r.head = r.queue.get_nowait()
+            except queue.Empty:
+                return None
+        return r.head
+
+    def _next(self) -> Message | None:
+        """The next queued message to push, or None for now.
+
+        Under virtual time the devices are merged in arrival order: a message is pushed only
+        once every running device has one queued (or has ended), and the earliest goes first.
+        So "now" (the latest arrival pushed) never runs ahead of a device whose reader is
+        slower, and a run is deterministic whatever the threads do. Under a real clock
+        whatever is queued goes, device by device.
+        """
+        if self._now_ns is not None:
+            for r in self._readers:
+                if (m := self._take(r)) is not None:
+                    r.head = None
+                    return m
+            return None
+        best: _Reader | None = None
+        best_t = 0
+        for r in self._readers:
+            m = self._take(r)
+            if m is None:
+                if not r.ended:
+                    return None  # wait for this device
+                m = self._take(r)  # ended: its last put may have landed just now
+                if m is None:
+                    continue
+            if best is None or m.stamp.t_arrival_ns < best_t:
+                best, best_t = r, m.stamp.t_arrival_ns
+        if best is None:
+            return None
+        m, best.head = best.head, None
+        return m
+
+    def _drained(self) -> bool:
+        return all(r.ended and r.head is None and r.queue.empty() for r in self._readers)
 
     def _dispatch(self, bundles: list[Bundle]) -> None:
         sink = self._sink
@@ -349,21 +401,21 @@ class Router:
         sync = self.sync
         try:
             while True:
-                try:
-                    msg = self._queue.get(timeout=cfg.poll_s)
-                except queue.Empty:
-                    if all(r.ended for r in self._readers) and self._queue.empty():
-                        break
-                else:
+                self._wake.clear()
+                # One message at a time, each followed by pop_ready: a batch would move
+                # "now" past bundles whose inputs were in the same batch.
+                pushed = 0
+                while pushed < 512 and (msg := self._next()) is not None:
                     sync.push(msg)
-                    for _ in range(255):  # take what is queued before popping
-                        try:
-                            sync.push(self._queue.get_nowait())
-                        except queue.Empty:
-                            break
+                    pushed += 1
+                    self._dispatch(sync.pop_ready(self._now()))
                 now = self._now()
                 self._dispatch(sync.pop_ready(now))
                 self._write_metadata(now, final=False)
+                if self._drained():
+                    break
+                if not pushed:
+                    self._wake.wait(cfg.poll_s)
             self._dispatch(sync.flush())
             self._write_metadata(self._now(), final=True)
         except BaseException as e:  # the sink or the consumer failed

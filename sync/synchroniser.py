@@ -141,8 +141,9 @@ class Bundle:
 
     ``missing`` holds ``"depth"`` (no depth frame within tolerance) and/or ``"audio"`` (no
     audio model yet, or some samples of the window missing). ``reason`` says why the bundle
-    went out: every input arrived (``complete``), ``timeout``, ``overflow`` of the pending
-    queue, or ``flush`` at the end.
+    went out: everything it waits for had arrived (``complete``: the next depth frame and
+    the audio past the window's end; samples lost in a gap are still marked missing),
+    ``timeout``, ``overflow`` of the pending queue, or ``flush`` at the end.
     """
 
     rgb: VideoFrame
@@ -276,7 +277,9 @@ class Synchroniser:
         self._win_cache: dict[int, tuple[int, int]] = {}
         self._audio_window_n = 0
         self.latest_arrival_ns = 0
-        """The largest arrival stamp pushed: "now" for a virtual-time simulation."""
+        """The largest arrival stamp pushed: "now" for a single-threaded virtual-time run."""
+        self.latest_arrival_by_stream: dict[StreamName, int] = {}
+        """The largest arrival stamp pushed per stream (for a watermark across devices)."""
 
     # --- input ---------------------------------------------------------------------------
 
@@ -293,6 +296,8 @@ class Synchroniser:
         c.received += 1
         stamp = msg.stamp
         self.latest_arrival_ns = max(self.latest_arrival_ns, stamp.t_arrival_ns)
+        prev = self.latest_arrival_by_stream.get(name, stamp.t_arrival_ns)
+        self.latest_arrival_by_stream[name] = max(prev, stamp.t_arrival_ns)
         if isinstance(msg, AudioBlock):
             tick, span = msg.first_sample, msg.n_samples
             if st.fit is None:
@@ -457,18 +462,18 @@ class Synchroniser:
             self._win_cache[t_host_ns] = w
         return w
 
-    def _ready(self, t: int, now_host_ns: int) -> bool:
+    def _ready(self, t: int, now_host_ns: int) -> EmitReason | None:
+        """``complete`` when every input a bundle at ``t`` waits for is in, ``timeout``
+        when not but its time is up, else None (wait)."""
         cfg = self.config
-        if now_host_ns >= t + cfg.timeout_ns:
-            return True
         if cfg.expect_depth:
             if not self._depth or self._host("depth", self._depth[-1]) < t:
-                return False
+                return "timeout" if now_host_ns >= t + cfg.timeout_ns else None
         if cfg.expect_audio:
             w = self._audio_window_start(t)
             if w is None or self._ring is None or self._ring.end < w[0] + w[1]:
-                return False
-        return True
+                return "timeout" if now_host_ns >= t + cfg.timeout_ns else None
+        return "complete"
 
     def _emit(self, item: _Item, now_host_ns: int, reason: EmitReason) -> Bundle:
         cfg = self.config
@@ -502,8 +507,6 @@ class Synchroniser:
                 missing.add("audio")
         elif cfg.expect_audio:
             missing.add("audio")
-        if reason == "complete" and missing:
-            reason = "timeout" if now_host_ns >= t + cfg.timeout_ns else reason
         assert isinstance(item.msg, VideoFrame)
         depth = None if depth_item is None else depth_item.msg
         assert depth is None or isinstance(depth, DepthFrame)
@@ -533,12 +536,10 @@ class Synchroniser:
         while self._rgb:
             item = self._rgb[0]
             t = self._host("rgb", item)
-            if not self._ready(t, now_host_ns):
+            reason = self._ready(t, now_host_ns)
+            if reason is None:
                 break
             self._rgb.popleft()
-            reason: EmitReason = (
-                "complete" if now_host_ns < t + self.config.timeout_ns else "timeout"
-            )
             self._emit(item, now_host_ns, reason)
         self._release()
         return out + self._take_bundles()

@@ -13,6 +13,7 @@ from collections.abc import Mapping
 from types import TracebackType
 from typing import Any, Self
 
+import numpy as np
 import pytest
 
 from capture.errors import DeviceDisconnected, DeviceTimeout
@@ -29,8 +30,8 @@ from capture.messages import (
 from capture.protocols import Microphone, RGBDCamera
 from sync.replay import EndOfStream
 from sync.router import Router, RouterConfig, Sink
-from sync.synchroniser import Bundle, Message
-from tests.unit.test_synchroniser import MS, make_take
+from sync.synchroniser import Bundle, Message, Synchroniser
+from tests.unit.test_synchroniser import MS, make_take, run_virtual
 
 
 class ListDevice:
@@ -186,6 +187,14 @@ def test_record_writes_every_message_and_bundles_every_rgb_frame() -> None:
     for s in result.loss.streams.values():
         assert s.pending == 0 and s.received == s.forwarded
     assert result.n_bundles == len(bundles)
+    # The readers race each other, but under virtual time the pump merges the devices in
+    # arrival order: the bundles are exactly those of a single-threaded run.
+    alone, _ = run_virtual(Synchroniser(), take.messages)
+    key = [(b.rgb.stamp.seq, b.t_host_ns, b.missing, b.reason, b.depth_offset_ns) for b in alone]
+    assert [
+        (b.rgb.stamp.seq, b.t_host_ns, b.missing, b.reason, b.depth_offset_ns) for b in bundles
+    ] == key
+    assert sum(b.complete for b in bundles) > 0.8 * len(bundles)
 
 
 def test_a_device_error_surfaces_and_what_was_read_is_kept() -> None:
@@ -275,3 +284,52 @@ def test_a_failing_consumer_stops_the_run_with_its_error() -> None:
     router.start()
     with pytest.raises(RuntimeError, match="consumer broke"):
         router.wait(timeout_s=30)
+
+
+def test_record_to_a_session_then_replay_through_the_same_path(tmp_path) -> None:
+    from sync.replay import SessionReplay
+    from sync.session_reader import SessionReader
+    from sync.session_writer import SessionWriter
+
+    take = make_take(30.0, seed=27)
+    cam_msgs, mic_msgs = _split(take.messages)
+    path = tmp_path / "take.mcap"
+    recorded: list[Bundle] = []
+    info = {"subject": "s", "take": "t", "backend": "test"}
+    with SessionWriter(path, info) as writer:
+        router = Router(
+            camera=ListCamera(cam_msgs),
+            microphone=ListMicrophone(mic_msgs),
+            sink=writer,
+            on_bundle=recorded.append,
+        )
+        router.start()
+        rec = router.wait(timeout_s=60)
+    with SessionReader(path) as reader:
+        meta = reader.info
+        meta = meta() if callable(meta) else meta
+        assert set(meta.clocks) >= {"rgb", "depth", "audio"}
+        assert meta.loss["rgb"]["received"] == len(take.rgb_true)
+    replayed: list[Bundle] = []
+    with SessionReplay(path, speed=None) as replay, replay.camera, replay.microphone:
+        router = Router(
+            camera=replay.camera, microphone=replay.microphone, on_bundle=replayed.append
+        )
+        router.start()
+        rep = router.wait(timeout_s=60)
+    assert rep.loss.balanced and rec.loss.balanced
+    assert [b.rgb.stamp.seq for b in replayed] == [b.rgb.stamp.seq for b in recorded]
+    # Replay re-bases host time by a constant. The replayed fit is a line through the
+    # recorded (online) times, so it follows them within the recording's own warm-up error,
+    # and after the warm-up both are as close to the truth as a live run.
+    a = np.array([x.t_host_ns for x in recorded], np.int64)
+    b = np.array([x.t_host_ns for x in replayed], np.int64)
+    assert np.percentile(np.abs(b - a - np.median(b - a)), 99) < 1.0 * MS
+    truth = np.array([take.rgb_true[x.rgb.stamp.seq] for x in replayed], np.int64)
+    for got in (a, b):
+        err = (got - truth)[600:]
+        assert np.percentile(np.abs(err - np.median(err)), 99) < 0.5 * MS
+    # The recorded times are far smoother than the live 2 ms stamps they were fitted from.
+    assert rep.clocks["rgb"]["host_jitter_ns"] < 1.0 * MS
+    d = [x.depth.stamp.seq if x.depth else -1 for x in recorded]
+    assert [x.depth.stamp.seq if x.depth else -1 for x in replayed][60:] == d[60:]
