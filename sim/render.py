@@ -92,7 +92,7 @@ class Lighting:
     """Studio lighting, in the RGB camera frame.
 
     Directions point from the subject towards the light (a key light upper left of the
-    camera is about ``(-0.35, -0.45, -1)``: left, up, towards the camera). Intensities are
+    camera is about ``(-0.45, -0.6, -1)``: left, up, towards the camera). Intensities are
     in linear units where a white surface facing the key light at full intensity reaches
     ``key_intensity + ambient`` of the sensor's white.
 
@@ -102,11 +102,11 @@ class Lighting:
     ``wobble_deg``; both are functions of ``t_s`` only, so a take is reproducible.
     """
 
-    key_direction: tuple[float, float, float] = (-0.35, -0.45, -1.0)
-    key_intensity: float = 0.78
+    key_direction: tuple[float, float, float] = (-0.45, -0.6, -1.0)
+    key_intensity: float = 0.85
     fill_direction: tuple[float, float, float] = (0.8, -0.1, -0.6)
-    fill_intensity: float = 0.16
-    ambient: float = 0.22
+    fill_intensity: float = 0.14
+    ambient: float = 0.16
     specular: float = 0.10
     shininess: float = 28.0
     variation: float = 0.04
@@ -142,11 +142,23 @@ class SensorNoise:
     ``exposure`` maps linear scene white to raw DN (0.8 leaves headroom for highlights).
     Defaults are in the range of small-pixel CMOS sensors (IMX378: 1.55 um pixels, full
     well of a few thousand electrons, read noise of a few electrons) at moderate gain.
+
+    ``auto_exposure`` meters on the face, as the OAK's auto-exposure with its region set
+    to the face box does: the exposure is chosen once per renderer so the lit skin's mean
+    linear luminance is ``ae_target`` (0.30: about sRGB 150), within
+    [``ae_min``, ``ae_max``]. Exposure above ``ae_max_time`` is analog gain, not time, so
+    it raises the noise (fewer electrons per DN): a dark-skinned subject gets a brighter,
+    noisier frame and a blown-out wall, as in a real studio. Off, ``exposure`` is used.
     """
 
     exposure: float = 0.8
     electrons_per_dn: float = 1.2
     read_noise_dn: float = 4.0
+    auto_exposure: bool = True
+    ae_target: float = 0.30
+    ae_min: float = 0.35
+    ae_max: float = 6.0
+    ae_max_time: float = 1.5
 
     def __post_init__(self) -> None:
         if not 0.0 < self.exposure <= 4.0:
@@ -159,6 +171,13 @@ class SensorNoise:
                 "electrons_per_dn must be positive and read_noise_dn >= 0",
                 hint="Defaults: 1.2 e-/DN, 4 DN.",
             )
+        if not (0.0 < self.ae_min <= self.ae_max <= 20.0 and 0.0 < self.ae_target < 1.0):
+            raise ConfigError(
+                "auto-exposure needs 0 < ae_min <= ae_max <= 20 and ae_target in (0, 1)",
+                hint="Defaults: 0.35, 6.0, 0.30.",
+            )
+        if self.ae_max_time <= 0.0:
+            raise ConfigError("ae_max_time must be positive", hint="Default 1.5.")
 
 
 @dataclass(frozen=True, slots=True)
@@ -442,6 +461,145 @@ class _StageClock:
         self._last = now
 
 
+def _ambient_occlusion(
+    neutral: npt.NDArray[np.float32],
+    faces: npt.NDArray[np.uint32],
+    incidence: Any,
+    n_dirs: int = 24,
+    reach_mm: float = 40.0,
+) -> npt.NDArray[np.float32]:
+    """Per-vertex ambient occlusion of the neutral mesh, baked once: the fraction of a
+    cosine-weighted hemisphere of rays that escapes within ``reach_mm``.
+
+    No shadow rays are cast per frame (that would double the cast); baked occlusion
+    darkens eye sockets, nostrils, the mouth corners and under the chin, which is most of
+    what a face detector reads as relief, and moves with the mesh since it is
+    interpolated like the paint.
+    """
+    import open3d as o3d
+
+    nv = neutral
+    f = faces.astype(np.intp)
+    fn = np.cross(nv[f[:, 1]] - nv[f[:, 0]], nv[f[:, 2]] - nv[f[:, 0]])
+    vn = _normalise_rows(np.asarray(incidence @ fn, dtype=np.float32))
+    gen = np.random.default_rng(12345)
+    u1, u2 = gen.random(n_dirs), gen.random(n_dirs)
+    local = np.stack(
+        [
+            np.sqrt(u1) * np.cos(2 * np.pi * u2),
+            np.sqrt(u1) * np.sin(2 * np.pi * u2),
+            np.sqrt(1.0 - u1),
+        ],
+        axis=1,
+    ).astype(np.float32)
+    # an orthonormal frame per vertex around its normal
+    helper = np.where(np.abs(vn[:, 0:1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    t1 = _normalise_rows(np.cross(vn, helper).astype(np.float32))
+    t2 = np.cross(vn, t1)
+    dirs = (
+        local[None, :, 0:1] * t1[:, None]
+        + local[None, :, 1:2] * t2[:, None]
+        + local[None, :, 2:3] * vn[:, None]
+    )
+    origins = np.broadcast_to((nv + 0.3 * vn)[:, None, :], dirs.shape)
+    rays = np.concatenate([origins, dirs], axis=-1).reshape(-1, 6).astype(np.float32)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(nv), o3d.core.Tensor(faces))
+    t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(-1, n_dirs)
+    return (t_hit > reach_mm).mean(axis=1).astype(np.float32)
+
+
+def _feature_faces(
+    rig: FaceRigLike, neutral: npt.NDArray[np.float32], faces: npt.NDArray[np.intp]
+) -> npt.NDArray[np.bool_]:
+    """Triangles on which ``rig.paint`` may return anything but skin (label 0).
+
+    Paint depends on the weights only through the eyes (lids, gaze), so the vertices,
+    edge midpoints and centroids of every triangle are painted under neutral and
+    extreme eye weights; a triangle any of whose samples is not skin, and every
+    triangle sharing a vertex with one (features smaller than a triangle), is a
+    feature triangle.
+    """
+    from fitting.arkit import index
+
+    f = faces
+    nv = neutral
+    tri = nv[f]
+    samples = np.concatenate(
+        [
+            nv,
+            tri.mean(axis=1),
+            0.5 * (tri[:, 0] + tri[:, 1]),
+            0.5 * (tri[:, 1] + tri[:, 2]),
+            0.5 * (tri[:, 2] + tri[:, 0]),
+        ]
+    ).astype(np.float64)
+    variants: list[dict[str, float]] = [
+        {},
+        {"eyeWide": 1.0, "eyeLookUp": 1.0},
+        {"eyeBlink": 0.35},
+        {"eyeBlink": 0.7},
+        {"eyeBlink": 1.0},
+        {"eyeSquint": 1.0, "eyeLookDown": 1.0},
+        {"eyeLookIn": 1.0},
+        {"eyeLookOut": 1.0},
+    ]
+    feature = np.zeros(samples.shape[0], bool)
+    for v in variants:
+        w = np.zeros(52)
+        for name, value in v.items():
+            for side in ("Left", "Right"):
+                w[index(name + side)] = value
+        feature |= np.asarray(rig.paint(samples, w)) != 0
+    n_v, n_f = nv.shape[0], f.shape[0]
+    on_vertex = feature[:n_v]
+    face_feat = on_vertex[f].any(axis=1)
+    for k in range(4):
+        face_feat |= feature[n_v + k * n_f : n_v + (k + 1) * n_f]
+    # one ring: every triangle touching a vertex of a feature triangle
+    ring = np.zeros(n_v, bool)
+    ring[f[face_feat].reshape(-1)] = True
+    return ring[f].any(axis=1)
+
+
+@dataclass(frozen=True, slots=True)
+class RigBake:
+    """What a renderer precomputes from a rig alone; bake once per rig with :func:`bake_rig`
+    and hand it to every renderer of that rig (one per condition, one per worker).
+
+    Attributes:
+        feature_faces: (F,) bool, triangles where ``paint`` may return anything but skin.
+        vertex_occlusion: (V,) float32 in [0, 1], baked ambient occlusion (1 = open).
+    """
+
+    feature_faces: npt.NDArray[np.bool_]
+    vertex_occlusion: npt.NDArray[np.float32]
+
+
+def bake_rig(rig: FaceRigLike) -> RigBake:
+    """Find the feature triangles and bake the ambient occlusion of ``rig`` (about a
+    second for the generic rig: it paints ~1 M sample points and casts ~280 k rays)."""
+    neutral = np.ascontiguousarray(rig.neutral_mm, dtype=np.float32)
+    faces = np.ascontiguousarray(rig.faces, dtype=np.uint32)
+    incidence = _vertex_face_incidence(faces, neutral.shape[0])
+    return RigBake(
+        feature_faces=_feature_faces(rig, neutral, faces.astype(np.intp)),
+        vertex_occlusion=_ambient_occlusion(neutral, faces, incidence),
+    )
+
+
+def _vertex_face_incidence(faces: npt.NDArray[np.uint32], n_vertices: int) -> Any:
+    """(V x F) sparse 0/1 matrix: area-weighted face normals summed per vertex by one
+    product per frame instead of a Python loop."""
+    from scipy import sparse
+
+    rows = faces.astype(np.intp).reshape(-1)
+    cols = np.repeat(np.arange(faces.shape[0]), 3)
+    return sparse.csr_matrix(
+        (np.ones(rows.size, np.float32), (rows, cols)), shape=(n_vertices, faces.shape[0])
+    )
+
+
 # --------------------------------------------------------------------------- renderer
 
 
@@ -453,9 +611,12 @@ class Renderer:
         rig: the face rig (``fitting.rig.FaceRig`` or anything with its interface).
         palette: albedo per region label, ``{Region: (b, g, r)}`` in sRGB 0-255.
         config: what to render; defaults to a clean 640x400 studio frame.
+        bake: the rig's :func:`bake_rig` result, shared between renderers of one rig;
+            baked here when not given.
 
     Raises:
-        ConfigError: calibration and config sizes differ, or the rig's arrays are malformed.
+        ConfigError: calibration and config sizes differ, the rig's arrays are malformed,
+            or ``bake`` belongs to another mesh.
     """
 
     def __init__(
@@ -464,6 +625,7 @@ class Renderer:
         rig: FaceRigLike,
         palette: Mapping[Any, tuple[int, int, int]],
         config: RenderConfig | None = None,
+        bake: RigBake | None = None,
     ) -> None:
         self.calibration = calibration
         self.rig = rig
@@ -488,16 +650,17 @@ class Renderer:
         self._neutral = np.ascontiguousarray(neutral, dtype=np.float32)
         n_vertices = neutral.shape[0]
 
-        # Vertex normals as a sparse (V x F) incidence product: area-weighted face normals
-        # summed per vertex, one matrix product per frame instead of a Python loop.
-        from scipy import sparse
-
-        n_faces = faces.shape[0]
-        rows = self._faces_i.reshape(-1)
-        cols = np.repeat(np.arange(n_faces), 3)
-        self._incidence = sparse.csr_matrix(
-            (np.ones(rows.size, np.float32), (rows, cols)), shape=(n_vertices, n_faces)
-        )
+        self._incidence = _vertex_face_incidence(self._faces, n_vertices)
+        if bake is None:
+            bake = bake_rig(rig)
+        elif bake.feature_faces.shape != (faces.shape[0],) or bake.vertex_occlusion.shape != (
+            n_vertices,
+        ):
+            raise ConfigError(
+                "the rig bake does not match the rig's mesh",
+                hint="Bake with bake_rig(rig) for this very rig.",
+            )
+        self.bake = bake
 
         # Albedo (linear) and specular weight per region label.
         self._albedo = np.full((_N_REGION_SLOTS, 3), 0.35, np.float32)
@@ -509,8 +672,18 @@ class Renderer:
                     f"palette region {region!r} is out of 0..{_N_REGION_SLOTS - 1}",
                     hint="Palette keys are fitting.rig.Region labels.",
                 )
-            self._albedo[idx] = _srgb_to_linear(bgr)
             name = getattr(region, "name", "")
+            # Light the paint cannot get: the eyeball sits in its socket under the lid and
+            # the teeth and tongue inside the mouth, which shadow rays would show; the rig's
+            # surface is painted flat, so their albedo is dimmed by a fixed factor instead.
+            recess = {
+                "SCLERA": 0.62,
+                "IRIS": 0.8,
+                "MOUTH_INTERIOR": 0.6,
+                "TEETH": 0.7,
+                "TONGUE": 0.75,
+            }.get(name, 1.0)
+            self._albedo[idx] = _srgb_to_linear(bgr) * np.float32(recess)
             self._spec_weight[idx] = {
                 "SCLERA": 3.0,
                 "IRIS": 3.5,
@@ -543,7 +716,9 @@ class Renderer:
             _hand_mesh() if cfg.condition == "occluded" else (None, None)
         )
         self._bank: npt.NDArray[np.float32] | None = None
-        self._feature_faces = self._find_feature_faces() if cfg.paint_features_only else None
+        self._feature_faces = bake.feature_faces if cfg.paint_features_only else None
+        self._ao = bake.vertex_occlusion
+        self._exposure = self._metered_exposure()
 
     # Pickling: the noise bank is regenerated from its seed, not shipped (it is 6 MB).
     def __getstate__(self) -> dict[str, Any]:
@@ -592,55 +767,16 @@ class Renderer:
         shade = lit.ambient + 0.75 * lit.key_intensity * max(float(normal @ key), 0.0) * falloff
         return (albedo * shade[..., None]).astype(np.float32), z, cos_view
 
-    def _find_feature_faces(self) -> npt.NDArray[np.bool_]:
-        """Triangles on which ``rig.paint`` may return anything but skin (label 0).
-
-        Paint depends on the weights only through the eyes (lids, gaze), so the vertices,
-        edge midpoints and centroids of every triangle are painted under neutral and
-        extreme eye weights; a triangle any of whose samples is not skin, and every
-        triangle sharing a vertex with one (features smaller than a triangle), is a
-        feature triangle.
-        """
-        from fitting.arkit import index
-
-        f = self._faces_i
-        nv = self._neutral
-        tri = nv[f]
-        samples = np.concatenate(
-            [
-                nv,
-                tri.mean(axis=1),
-                0.5 * (tri[:, 0] + tri[:, 1]),
-                0.5 * (tri[:, 1] + tri[:, 2]),
-                0.5 * (tri[:, 2] + tri[:, 0]),
-            ]
-        ).astype(np.float64)
-        variants: list[dict[str, float]] = [
-            {},
-            {"eyeWide": 1.0, "eyeLookUp": 1.0},
-            {"eyeBlink": 0.35},
-            {"eyeBlink": 0.7},
-            {"eyeBlink": 1.0},
-            {"eyeSquint": 1.0, "eyeLookDown": 1.0},
-            {"eyeLookIn": 1.0},
-            {"eyeLookOut": 1.0},
-        ]
-        feature = np.zeros(samples.shape[0], bool)
-        for v in variants:
-            w = np.zeros(52)
-            for name, value in v.items():
-                for side in ("Left", "Right"):
-                    w[index(name + side)] = value
-            feature |= np.asarray(self.rig.paint(samples, w)) != 0
-        n_v, n_f = nv.shape[0], f.shape[0]
-        on_vertex = feature[:n_v]
-        face_feat = on_vertex[f].any(axis=1)
-        for k in range(4):
-            face_feat |= feature[n_v + k * n_f : n_v + (k + 1) * n_f]
-        # one ring: every triangle touching a vertex of a feature triangle
-        ring = np.zeros(n_v, bool)
-        ring[f[face_feat].reshape(-1)] = True
-        return ring[f].any(axis=1)
+    def _metered_exposure(self) -> float:
+        """The exposure: face-metered (see :class:`SensorNoise`) or the configured one."""
+        sens, lit = self.config.sensor, self.config.lighting
+        if not sens.auto_exposure:
+            return sens.exposure
+        b, g, r = (float(c) for c in self._albedo[0])
+        luma = 0.0722 * b + 0.7152 * g + 0.2126 * r
+        # mean shading over a frontal face: the key and fill at their average incidence
+        shade = 0.9 * lit.ambient + 0.6 * lit.key_intensity + 0.3 * lit.fill_intensity
+        return float(np.clip(sens.ae_target / max(luma * shade, 1e-6), sens.ae_min, sens.ae_max))
 
     def _noise_bank(self) -> npt.NDArray[np.float32]:
         """Standard normal samples drawn once; each frame reads it at an rng-drawn offset.
@@ -849,6 +985,7 @@ class Renderer:
         normal = np.empty((n_hits, 3), np.float32)
         albedo = np.empty((n_hits, 3), np.float32)
         spec_w = np.ones(n_hits, np.float32)
+        occlusion = np.ones(n_hits, np.float32)
 
         hs = np.flatnonzero(on_head)
         if hs.size:
@@ -873,6 +1010,12 @@ class Renderer:
             vn = np.asarray(self._incidence @ face_normals, dtype=np.float32)
             nrm = b0 * vn[tri[:, 0]] + b1 * vn[tri[:, 1]] + b2 * vn[tri[:, 2]]
             normal[hs] = _normalise_rows(nrm)
+            ao = (
+                b0[:, 0] * self._ao[tri[:, 0]]
+                + b1[:, 0] * self._ao[tri[:, 1]]
+                + b2[:, 0] * self._ao[tri[:, 2]]
+            )
+            occlusion[hs] = ao
             albedo[hs] = self._albedo[labels]
             spec_w[hs] = self._spec_weight[labels]
         os_ = np.flatnonzero(~on_head)
@@ -893,9 +1036,10 @@ class Renderer:
         half = _normalise_rows(view + key[None, :])
         nh = np.clip(np.einsum("ij,ij->i", normal, half), 0.0, None)
         spec = lit.specular * lit.key_intensity * spec_w * np.power(nh, lit.shininess) * (nk > 0)
-        diffuse = (
-            lit.ambient * (0.55 + 0.45 * nv) + lit.key_intensity * nk + lit.fill_intensity * nf
-        )
+        # occlusion dims the ambient fully and the lights partly (no cast shadows)
+        diffuse = lit.ambient * (0.55 + 0.45 * nv) * occlusion + (
+            lit.key_intensity * nk + lit.fill_intensity * nf
+        ) * (0.35 + 0.65 * occlusion)
         rgb = albedo * diffuse[:, None] + spec[:, None]
         return rgb.astype(np.float32), nv.astype(np.float32)
 
@@ -950,8 +1094,10 @@ class Renderer:
             linear = self._blur(linear)
 
         sens = cfg.sensor
-        exposure = sens.exposure * self.light_gain(t_s)
+        exposure = self._exposure * self.light_gain(t_s)
         e_per_dn, read = sens.electrons_per_dn, sens.read_noise_dn
+        if self._exposure > sens.ae_max_time:
+            e_per_dn *= sens.ae_max_time / self._exposure  # the rest is analog gain
         if cfg.condition == "dark":
             exposure *= cfg.dark_exposure
             e_per_dn *= cfg.dark_exposure  # the gain rises to keep the DN scale
@@ -1014,10 +1160,14 @@ class Renderer:
         cos_hard = math.cos(math.radians(dn.grazing_deg))
         cos_soft = math.cos(math.radians(dn.grazing_deg - dn.grazing_ramp_deg))
         flat_valid = valid.reshape(-1)
-        ramp = np.flatnonzero(cos_view.reshape(-1) < cos_soft)
-        if ramp.size:
-            p_drop = (cos_soft - cos_view.reshape(-1)[ramp]) / (cos_soft - cos_hard)
-            flat_valid[ramp[rng.random(ramp.size, dtype=np.float32) < p_drop]] = False
+        flat_cos = cos_view.reshape(-1)
+        if cos_soft > cos_hard:
+            ramp = np.flatnonzero(flat_cos < cos_soft)
+            if ramp.size:
+                p_drop = (cos_soft - flat_cos[ramp]) / (cos_soft - cos_hard)
+                flat_valid[ramp[rng.random(ramp.size, dtype=np.float32) < p_drop]] = False
+        else:
+            flat_valid[flat_cos < cos_hard] = False
         # Speckle: isolated failed matches, a binomial count at uniform positions.
         n_speckle = int(rng.binomial(flat_valid.size, dn.dropout)) if dn.dropout > 0.0 else 0
         if n_speckle:

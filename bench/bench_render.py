@@ -1,0 +1,141 @@
+"""How fast the sim renders against the camera's real-time schedule (60 RGB + 30 depth fps).
+
+Run: ``python bench/bench_render.py`` (``--help`` for the options). Prints, for the default
+640x400 clean render of a talking, moving subject:
+
+* per-stage milliseconds per frame (pose, cast, paint, shade, sensor, depth, landmarks);
+* frames per second for RGB only, for RGB + depth on every frame, and for the device's
+  schedule (depth on every other RGB frame), with the real-time ratio against 60 fps;
+* the same schedule rendered by a pool of worker processes (``render`` is pure and the
+  renderer pickles), which is how the sim device can keep ahead of real time.
+
+The machine's cores may be shared: the figures are wall time, and CPU time per frame is
+printed beside them so a loaded machine shows as CPU time below wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import multiprocessing as mp
+import os
+import time
+
+import numpy as np
+
+os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
+
+RGB_FPS = 60.0
+DEPTH_EVERY = 2  # 30 depth fps: a depth frame with every other RGB frame
+
+_WORKER: dict[str, object] = {}
+
+
+def performance(i: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Weights and pose of frame ``i`` at 60 fps: speech-like jaw and lips, blinks, a head
+    that sways by up to 12 deg of yaw."""
+    t = i / RGB_FPS
+    w = np.zeros(52)
+    w[17] = 0.25 + 0.25 * math.sin(2 * math.pi * 3.1 * t)  # jawOpen
+    w[19] = 0.3 * max(0.0, math.sin(2 * math.pi * 1.3 * t))  # mouthFunnel
+    w[23] = w[24] = 0.3 + 0.2 * math.sin(2 * math.pi * 0.4 * t)  # smile
+    w[0] = w[7] = 1.0 if (t % 3.0) < 0.12 else 0.0  # blink every 3 s
+    w[43] = 0.2 + 0.2 * math.sin(2 * math.pi * 0.3 * t)  # browInnerUp
+    pose = np.array(
+        [
+            0.08 * math.sin(2 * math.pi * 0.21 * t),
+            math.radians(12) * math.sin(2 * math.pi * 0.17 * t),
+            0.05 * math.sin(2 * math.pi * 0.13 * t),
+            20 * math.sin(2 * math.pi * 0.11 * t),
+            10 * math.sin(2 * math.pi * 0.07 * t),
+            600 + 30 * math.sin(2 * math.pi * 0.05 * t),
+        ]
+    )
+    return w, pose, t
+
+
+def build(condition: str, width: int, height: int, subject_seed: int, threads: int):  # noqa: ANN201
+    from sim.render import RenderConfig, Renderer, oak_d_calibration
+    from sim.subject import make_subject
+
+    subject = make_subject(subject_seed)
+    cfg = RenderConfig(width=width, height=height, condition=condition, cast_threads=threads)
+    return Renderer(oak_d_calibration(width, height), subject.rig, subject.palette, cfg)
+
+
+def run_loop(renderer, n: int, depth_every: int) -> tuple[float, float, dict[str, float]]:  # noqa: ANN001
+    """Render n frames; depth on every ``depth_every``-th (0: never). Returns wall s, CPU s,
+    stage seconds."""
+    rng = np.random.default_rng(0)
+    stages: dict[str, float] = {}
+    renderer.render(*performance(0), rng, True)  # warm-up (imports, noise bank)
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    for i in range(n):
+        w, pose, t = performance(i)
+        with_depth = depth_every > 0 and i % depth_every == 0
+        renderer.render(w, pose, t, rng, with_depth, timings=stages)
+    return time.perf_counter() - wall0, time.process_time() - cpu0, stages
+
+
+def _init_worker(renderer) -> None:  # noqa: ANN001
+    _WORKER["renderer"] = renderer
+
+
+def _render_one(i: int) -> int:
+    r = _WORKER["renderer"]
+    w, pose, t = performance(i)
+    res = r.render(w, pose, t, np.random.default_rng(i), i % DEPTH_EVERY == 0)  # type: ignore[attr-defined]
+    return int(res.bgr[0, 0, 0])
+
+
+def run_pool(renderer, n: int, workers: int) -> float:  # noqa: ANN001
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(renderer,)) as pool:
+        pool.map(_render_one, range(workers * 2))  # warm-up
+        t0 = time.perf_counter()
+        for _ in pool.imap(_render_one, range(n), chunksize=4):
+            pass
+        return time.perf_counter() - t0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=240)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=400)
+    ap.add_argument("--condition", default="clean")
+    ap.add_argument("--subject", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=2, help="processes for the pool run (0: skip)")
+    args = ap.parse_args()
+
+    r = build(args.condition, args.width, args.height, args.subject, threads=0)
+    n_faces = len(r.rig.faces)
+    print(
+        f"renderer {args.width}x{args.height} {args.condition}, rig {len(r.rig.neutral_mm)} "
+        f"vertices / {n_faces} faces, {os.cpu_count()} CPUs, {args.frames} frames"
+    )
+    results = {}
+    for name, every in (("rgb only", 0), ("rgb + depth", 1), ("60+30 schedule", DEPTH_EVERY)):
+        wall, cpu, stages = run_loop(r, args.frames, every)
+        ms = 1e3 * wall / args.frames
+        results[name] = ms
+        br = "  ".join(f"{k} {1e3 * v / args.frames:.2f}" for k, v in stages.items())
+        print(
+            f"{name:15s} {ms:6.2f} ms/frame wall ({1e3 / ms:5.1f} fps), "
+            f"{1e3 * cpu / args.frames:6.2f} ms CPU | {br}"
+        )
+    ratio = (1e3 / results["60+30 schedule"]) / RGB_FPS
+    print(f"real-time ratio, one process (60 RGB + 30 depth fps): {ratio:.2f}x")
+    if args.workers > 0:
+        r1 = build(args.condition, args.width, args.height, args.subject, threads=1)
+        wall = run_pool(r1, args.frames, args.workers)
+        fps = args.frames / wall
+        print(
+            f"pool of {args.workers} workers (1 cast thread each): {1e3 / fps:.2f} ms/frame, "
+            f"{fps:.1f} fps, real-time ratio {fps / RGB_FPS:.2f}x"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
