@@ -277,9 +277,7 @@ class Synchroniser:
         self._win_cache: dict[int, tuple[int, int]] = {}
         self._audio_window_n = 0
         self.latest_arrival_ns = 0
-        """The largest arrival stamp pushed: "now" for a single-threaded virtual-time run."""
-        self.latest_arrival_by_stream: dict[StreamName, int] = {}
-        """The largest arrival stamp pushed per stream (for a watermark across devices)."""
+        """The largest arrival stamp pushed: "now" for a virtual-time run."""
 
     # --- input ---------------------------------------------------------------------------
 
@@ -296,8 +294,6 @@ class Synchroniser:
         c.received += 1
         stamp = msg.stamp
         self.latest_arrival_ns = max(self.latest_arrival_ns, stamp.t_arrival_ns)
-        prev = self.latest_arrival_by_stream.get(name, stamp.t_arrival_ns)
-        self.latest_arrival_by_stream[name] = max(prev, stamp.t_arrival_ns)
         if isinstance(msg, AudioBlock):
             tick, span = msg.first_sample, msg.n_samples
             if st.fit is None:
