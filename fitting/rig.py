@@ -377,7 +377,7 @@ def _paint_eye(lab: np.ndarray, x, y, z, sgn: float, side: str, w: np.ndarray) -
     lab[inside & (r < IRIS_RADIUS_MM)] = Region.IRIS
     lab[inside & (r < PUPIL_RADIUS_MM)] = Region.PUPIL
     u_out = np.clip(u * sgn, -1.0, 1.0)
-    line_mm = 0.9 + 0.6 * np.clip(u_out, 0.0, 1.0)
+    line_mm = 1.2 + 0.7 * np.clip(u_out, 0.0, 1.0)  # lashes thicken toward the outer corner
     lid_line = (np.abs(u) < 1.06) & (y <= top_w) & (y > top_w - line_mm) & ~inside
     lab[lid_line & (lab == Region.SKIN)] = Region.EYELID_LINE
 
@@ -443,6 +443,14 @@ def _normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
 
 
+def _mirror_vertex(v: np.ndarray, b: MeshBuild, i: int) -> int:
+    """The vertex at the mirror image of vertex ``i`` through x = 0 (same side of the seam)."""
+    target = v[i] * np.array([-1.0, 1.0, 1.0])
+    same = (b.is_pocket == b.is_pocket[i]) & (np.abs(b.upper - b.upper[i]) < 1e-9)
+    cand = np.nonzero(same)[0]
+    return int(cand[np.argmin(np.linalg.norm(v[cand] - target, axis=1))])
+
+
 def _choose_landmarks(b: MeshBuild) -> np.ndarray:
     """iBUG-68 vertex ids on the generic mesh (see docs/rig.md for the layout)."""
     v = b.vertices
@@ -458,20 +466,30 @@ def _choose_landmarks(b: MeshBuild) -> np.ndarray:
         return int(cand[np.argmin(d)])
 
     # Jaw line 0-16: the face outline seen from the front, image left (-x) to image right.
-    # Candidates: skin turned at least half away from the camera, in front of the ears.
-    sil = skin & (n[:, 2] > -0.5) & (v[:, 2] < -8.0) & (v[:, 1] > -8.0) & (v[:, 1] < 110.0)
+    # The outline seen from the front: per direction from (0, 10) in the image plane, the
+    # outermost skin vertex turned at least half away from the camera, in front of the ears;
+    # then 17 points at equal arc length from 16 degrees above the horizontal on the image
+    # left (about the outer eye corners' height, where iBUG's point 0 sits) round the chin.
+    sil = skin & (n[:, 2] > -0.5) & (v[:, 2] < -8.0) & (v[:, 1] > -30.0) & (v[:, 1] < 110.0)
     sil_ids = np.nonzero(sil)[0]
     cx, cy = 0.0, 10.0
     ang = np.arctan2(v[sil_ids, 1] - cy, v[sil_ids, 0] - cx)
     rad = np.hypot(v[sil_ids, 0] - cx, v[sil_ids, 1] - cy)
-    for k in range(17):
-        a = np.pi - np.radians(4.0) - (np.pi - np.radians(8.0)) * k / 16.0  # 176 deg .. 4 deg
-        diff = np.abs(np.angle(np.exp(1j * (ang - a))))
-        win = diff < np.radians(3.0)
-        if k == 8:  # the menton, on the midline (the mesh is symmetric)
-            win &= np.abs(v[sil_ids, 0]) < 0.5
-        sel = sil_ids[win]
-        ids[k] = int(sel[np.argmax(rad[win])])
+    start = np.pi + np.radians(16.0)
+    outline = []
+    for a in np.linspace(start, -np.radians(16.0), 401):
+        win = np.abs(np.angle(np.exp(1j * (ang - a)))) < np.radians(2.0)
+        outline.append(int(sil_ids[win][np.argmax(rad[win])]))
+    half = np.array(outline[:201])  # image left to the midline; the right half mirrors it
+    pts = v[half, :2]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    for k in range(8):
+        ids[k] = int(half[np.argmin(np.abs(arc - arc[-1] * k / 8.0))])
+    mid = np.nonzero(sil & (np.abs(v[:, 0]) < 0.5))[0]
+    ids[8] = int(mid[np.argmax(v[mid, 1])])  # the menton, on the midline
+    mirror = {i: _mirror_vertex(v, b, i) for i in ids[:8]}
+    for k in range(9, 17):
+        ids[k] = mirror[ids[16 - k]]
     # Brows 17-21 (subject's right, outer to inner), 22-26 (left, inner to outer).
     for k, bx in enumerate((-52.0, -43.0, -33.0, -23.0, -14.0, 14.0, 23.0, 33.0, 43.0, 52.0)):
         yc, th = brow_curve(np.array([abs(bx)]))

@@ -301,7 +301,10 @@ def test_landmarks_follow_the_ibug_layout(rig: FaceRig) -> None:
     assert np.all(np.diff(y[27:31]) > 0.0)  # the bridge runs down to the tip
     assert np.all(np.diff(x[31:36]) > 0.0)
     assert x[0] < -55.0 and x[16] > 55.0 and np.argmax(y[:17]) == 8 and abs(x[8]) < 1.0
-    assert np.all(np.diff(x[:17]) > 0.0)
+    assert np.all(np.diff(x[:17]) > -0.5) and np.all(
+        np.diff(y[:9]) > 0.0
+    )  # down one side, up the other
+    assert y[0] < y[36] + 10.0  # the outline starts near the eyes' height, as in iBUG
     assert x[48] < x[60] < 0.0 < x[64] < x[54]
     assert y[51] < y[62] <= y[66] < y[57]  # outer upper, inner upper, inner lower, outer lower
     assert y[33] < y[51]
