@@ -500,3 +500,57 @@ def test_config_rejects_a_timeout_shorter_than_the_lookahead() -> None:
         SyncConfig(timeout_ns=50 * MS, audio_future_ns=100 * MS)
     with pytest.raises(ConfigError):
         SyncConfig(audio_buffer_ns=300 * MS)
+
+
+def test_blocks_of_256_samples_map_and_window_exactly() -> None:
+    take = make_take(60.0, seed=12, block=256, mic_drift_ppm=150.0)
+    sync = Synchroniser()
+    bundles, fwd = run_virtual(sync, take.messages)
+    aud = [f for f in fwd if f.stream == "audio"]
+    err = np.array([f.t_host_ns for f in aud]) - take.audio_true([f.msg.first_sample for f in aud])
+    assert np.percentile(np.abs(err), 99) < 0.5 * MS
+    assert abs(sync.models()["audio"].drift_ppm - 150.0) < 5.0
+    full = [b.audio for b in bundles if b.audio is not None and b.audio.missing_samples == 0]
+    assert len(full) > 0.7 * len(bundles)
+    for w in full[::50]:
+        assert np.array_equal(w.samples, audio_value(np.arange(3200) + w.first_sample))
+
+
+def test_stored_clock_models_map_as_the_live_ones() -> None:
+    from sync.clock import ClockModel, audio_sample_time
+
+    take = make_take(20.0, seed=13)
+    sync = Synchroniser()
+    run_virtual(sync, take.messages)
+    stored = {k: ClockModel.from_dict(v) for k, v in sync.clocks().items()}
+    assert stored == sync.models()
+    idx = np.arange(0, 300_000, 1_000)
+    assert np.array_equal(
+        audio_sample_time(stored["audio"], idx), sync.models()["audio"].to_host(idx)
+    )
+    # Offline, the final model maps the whole take's second half within 0.5 ms.
+    seqs = np.array(sorted(take.rgb_true))[600:]
+    dev_by_seq = {
+        m.stamp.seq: m.stamp.t_device_ns for m in take.messages if isinstance(m, VideoFrame)
+    }
+    mapped = stored["rgb"].to_host(np.array([dev_by_seq[s] for s in seqs]))
+    truth = np.array([take.rgb_true[s] for s in seqs])
+    assert np.percentile(np.abs(mapped - truth), 99) < 0.5 * MS
+
+
+def test_arrivals_alone_give_the_drift_and_an_offset_late_by_the_latency_floor() -> None:
+    from sync.clock import ClockFitConfig
+
+    take = make_take(60.0, seed=14, host_stamps=False)
+    floor = 5 * MS
+    sync = Synchroniser(SyncConfig(clock=ClockFitConfig(latency_floor_ns=floor)))
+    bundles, _ = run_virtual(sync, take.messages)
+    m = sync.models()
+    assert m["rgb"].source == "arrival_envelope"
+    assert abs(m["rgb"].drift_ppm - take.cam_drift_ppm) < 5.0
+    assert abs(m["audio"].drift_ppm - take.mic_drift_ppm) < 5.0
+    err = np.array([b.t_host_ns - take.rgb_true[b.rgb.stamp.seq] for b in bundles])[600:]
+    # Causal: never early by more than the envelope's quantile; late by at most ~1 ms (the
+    # lowest latency seen in a bucket lies a little above the floor).
+    assert np.percentile(err, 1) > -0.3 * MS
+    assert 0 <= np.median(err) < 1.0 * MS
