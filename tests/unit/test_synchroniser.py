@@ -541,7 +541,7 @@ def test_stored_clock_models_map_as_the_live_ones() -> None:
 def test_arrivals_alone_give_the_drift_and_an_offset_late_by_the_latency_floor() -> None:
     from sync.clock import ClockFitConfig
 
-    take = make_take(60.0, seed=14, host_stamps=False)
+    take = make_take(120.0, seed=14, host_stamps=False)
     floor = 5 * MS
     sync = Synchroniser(SyncConfig(clock=ClockFitConfig(latency_floor_ns=floor)))
     bundles, _ = run_virtual(sync, take.messages)
