@@ -50,6 +50,7 @@ from fitting.rig_mesh import (
     build_mesh,
     eye_lid_curves,
     lip_heights,
+    smoothstep,
 )
 from fitting.rig_shapes import build_deltas, mouth_close_from_jaw
 
@@ -366,9 +367,16 @@ def _paint_eye(lab: np.ndarray, x, y, z, sgn: float, side: str, w: np.ndarray) -
     near = np.abs(u) < 1.1
     if not np.any(near):
         return
-    close = float(np.clip(blink + 0.15 * down - 0.1 * up + 0.18 * squint - 0.25 * wide, -0.3, 1.0))
-    top_w = top + (bot - top) * close
-    bot_w = bot - (bot - top) * 0.2 * squint + 0.5 * wide
+    # The lids' skin covers the eye geometrically; paint only hides what the lids cover, so
+    # the opening never grows here (eyeWide shows more eye by lifting the lid's skin).
+    # Paint hides a little less than the lids travel (squint, look-down), so a lid that a
+    # subject moves less than the generic one still shows eye, not skin, under its edge.
+    close = float(np.clip(blink + 0.1 * down - 0.1 * up + 0.1 * squint - 0.1 * wide, 0.0, 1.0))
+    # eyeBlink brings the lid's edge to 0.8 mm above the lower lid, which rises to meet it at
+    # the end: follow that edge, so paint and geometry agree half way too.
+    opening = bot - top
+    top_w = top + close * (opening - 0.8) + 0.8 * float(smoothstep(0.85, 1.0, np.array(close)))
+    bot_w = bot - (bot - top) * 0.15 * squint
     inside = (np.abs(u) < 1.0) & (y > top_w) & (y < bot_w)
     ix = ex + sgn * (look_out - look_in) * GAZE_X_MM
     iy = EYE_Y_MM + (down - up) * GAZE_Y_MM
@@ -376,9 +384,11 @@ def _paint_eye(lab: np.ndarray, x, y, z, sgn: float, side: str, w: np.ndarray) -
     lab[inside] = Region.SCLERA
     lab[inside & (r < IRIS_RADIUS_MM)] = Region.IRIS
     lab[inside & (r < PUPIL_RADIUS_MM)] = Region.PUPIL
+    # The lash line is painted on the upper lid's margin band (on the skin, so it rides down
+    # with the lid when the eye closes).
     u_out = np.clip(u * sgn, -1.0, 1.0)
     line_mm = 1.2 + 0.7 * np.clip(u_out, 0.0, 1.0)  # lashes thicken toward the outer corner
-    lid_line = (np.abs(u) < 1.06) & (y <= top_w) & (y > top_w - line_mm) & ~inside
+    lid_line = (np.abs(u) < 1.06) & (y <= top) & (y > top - line_mm) & ~inside
     lab[lid_line & (lab == Region.SKIN)] = Region.EYELID_LINE
 
 
@@ -512,10 +522,10 @@ def _choose_landmarks(b: MeshBuild) -> np.ndarray:
             _, top, bot = eye_lid_curves(np.array([x]), ex)
             if k in (0, 3):
                 ids[base + k] = nearest_xy(x, float(top[0]), front)
-            elif k in (1, 2):
-                ids[base + k] = nearest_xy(x, float(top[0]) - 0.6, front & (v[:, 1] <= top[0]))
+            elif k in (1, 2):  # on the lid margin (rows are snapped to it), lid side
+                ids[base + k] = nearest_xy(x, float(top[0]), front & (v[:, 1] <= top[0]))
             else:
-                ids[base + k] = nearest_xy(x, float(bot[0]) + 0.5, front & (v[:, 1] >= bot[0]))
+                ids[base + k] = nearest_xy(x, float(bot[0]), front & (v[:, 1] >= bot[0]))
     # Lips: outer contour 48-59 and inner contour 60-67 (the seam's two copies).
     seam_x = v[b.seam_upper, 0]
     half = 0.5 * (abs(seam_x[0]) + abs(seam_x[-1]))

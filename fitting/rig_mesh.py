@@ -238,6 +238,62 @@ def _ray_radius(dirs: np.ndarray) -> np.ndarray:
     return 0.5 * (lo + hi)
 
 
+def _snap_lid_rows(verts: np.ndarray, az: np.ndarray, el: np.ndarray, grid: np.ndarray) -> None:
+    """Move the grid vertex nearest each lid margin (per eye column) onto the margin.
+
+    The lid curves cross the grid's rows at arbitrary heights; with a vertex on the margin a
+    blink folds the lid exactly at its edge, and the eyelid landmarks lie on the lids. Each
+    such vertex slides along its own column (elevation), between its neighbours, so the grid
+    stays a grid.
+    """
+    jobs = []  # (vertex id, azimuth, elevation toward the margin, own elevation, eye x, upper?)
+    for ex in (-EYE_X_MM, EYE_X_MM):
+        for j in range(grid.shape[1]):
+            col = grid[:, j]
+            v = verts[col]
+            near = (v[:, 2] < -60.0) & (np.abs(v[:, 1] - EYE_Y_MM) < 12.0)
+            if not near.any():
+                continue
+            u, top, bot = eye_lid_curves(np.array([v[near, 0].mean()]), ex)
+            if abs(u[0]) >= 0.97:
+                continue
+            for target, upper in ((top[0], True), (bot[0], False)):
+                side = (v[:, 1] < target) if upper else (v[:, 1] > target)
+                cand = np.nonzero(near & side & (np.abs(v[:, 1] - target) < 3.0))[0]
+                if cand.size == 0:
+                    continue
+                k = int(cand[np.argmin(np.abs(v[cand, 1] - target))])
+                k_other = k - 1 if upper else k + 1  # the neighbour across the margin
+                e_far = el[k] + 0.9 * (el[k_other] - el[k])
+                jobs.append((col[k], az[j], e_far, el[k], ex, upper))
+    if not jobs:
+        return
+    ids = np.array([jb[0] for jb in jobs])
+    a = np.array([jb[1] for jb in jobs])
+    lo = np.array([jb[3] for jb in jobs])  # on the vertex's own side of the margin
+    hi = np.array([jb[2] for jb in jobs])  # across it
+    ex = np.array([jb[4] for jb in jobs])
+    upper = np.array([jb[5] for jb in jobs])
+
+    def side_of(e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d = _directions(a, e)
+        p = d * _ray_radius(d)[:, None]
+        _, top, bot = eye_lid_curves(p[:, 0], ex)
+        # keep 0.05 mm on the vertex's own side
+        own = np.where(upper, p[:, 1] < top - 0.05, p[:, 1] > bot + 0.05)
+        return own, p
+
+    own_far, _ = side_of(hi)
+    ok = ~own_far  # the margin lies between the vertex and 90% of the way to its neighbour
+    for _ in range(16):
+        mid = 0.5 * (lo + hi)
+        own, _ = side_of(mid)
+        lo = np.where(own, mid, lo)
+        hi = np.where(own, hi, mid)
+    _, p = side_of(lo)
+    verts[ids[ok]] = p[ok]
+
+
 def _directions(az: np.ndarray, el: np.ndarray) -> np.ndarray:
     return np.stack([np.cos(el) * np.sin(az), -np.sin(el), -np.cos(el) * np.cos(az)], axis=-1)
 
@@ -271,6 +327,7 @@ def build_mesh() -> MeshBuild:
     n_rows, n_cols = el.size, az.size
     grid = np.arange(n_rows * n_cols).reshape(n_rows, n_cols)
     pole_id = n_rows * n_cols
+    _snap_lid_rows(verts, az, el, grid)
 
     # Lip seam: seam-row columns strictly between the corners get a lower copy.
     seam_row = grid[k_seam]

@@ -160,8 +160,9 @@ def _eye_fields(c: _Ctx) -> dict[str, np.ndarray]:
     ball = inside * np.exp(-0.5 * ((x - EYE_X_MM) ** 2 + (y - EYE_Y_MM) ** 2) / 5.0**2) * skin
     cheek = c.blob(35.0, 4.0, 11.0, 7.0)
     return {
-        # Both lids' margin bands land on one line, 0.8 mm above the neutral lower lid.
-        "eyeBlink": c.vec(m_up, 0.0, np.where(above < 2.0, bot - y, opening + 2.0) - 0.8, -2.5 * s)
+        # The upper lid's edge lands 0.8 mm above the neutral lower lid, its margin band (with
+        # the lash line painted on it) keeping its width; the lower lid's band rises to meet it.
+        "eyeBlink": c.vec(m_up, 0.0, opening - 0.8, -2.5 * s)
         + c.vec(m_low, 0.0, np.where(below < 1.5, -below, -1.5) - 0.8, 0.0),
         "eyeLookDown": c.vec(m_up, 0.0, 2.2, 0.0) + c.vec(ball, 0.0, 1.0, 0.0),
         "eyeLookUp": c.vec(m_up, 0.0, -1.8, 0.0) + c.vec(ball, 0.0, -1.0, 0.0),

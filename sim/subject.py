@@ -7,8 +7,9 @@ residual that personalization can recover:
 - identity: the generic neutral moved by a smooth warp (gaussian RBFs): face width and
   length, jaw width, nose size, lip thickness, eye spacing, plus a small random field;
 - expression: every blendshape's field is scaled (with a left/right asymmetry), modulated by a
-  smooth random field and turned slightly, about 10-25% away from the generic one. mouthClose
-  is then rebuilt from the subject's own jawOpen, so lips still meet at jawOpen = mouthClose.
+  smooth random field and turned slightly, about 10-25% away from the generic one (eyeBlink
+  only ever travels further, see ``_vary_deltas``). mouthClose is then rebuilt from the
+  subject's own jawOpen, so lips still meet at jawOpen = mouthClose.
 
 Same seed, same subject, bit for bit (numpy's PCG64 seeded with the seed, one stream each
 for identity, expressions and palette).
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from capture.errors import ConfigError
-from fitting.arkit import INDEX, N_BLENDSHAPES
+from fitting.arkit import BLENDSHAPE_NAMES, INDEX, N_BLENDSHAPES
 from fitting.rig import FaceRig, Region, close_lips_delta, generic_rig, warp_field
 
 # Skin tones (BGR), light to dark, roughly along the Monk scale; a subject is sampled between
@@ -175,7 +176,12 @@ def _vary_deltas(generic: FaceRig, cfg: SubjectConfig, rng: np.random.Generator)
         field = 1.0 + cfg.delta_field * np.clip(_smooth_field(v, rng), -2.0, 2.0)
         axis = rng.normal(size=3)
         axis *= cfg.delta_turn_rad / np.linalg.norm(axis)
-        d = d * (scale * asym * field)[:, None]
+        factor = scale * asym * field
+        if BLENDSHAPE_NAMES[i].startswith("eyeBlink"):
+            # A lid travels at least as far as the generic one: paint closes the eye by the
+            # generic lid's travel, and a shorter one would bare a strip of painted skin.
+            factor = 1.0 + np.abs(factor - 1.0)
+        d = d * factor[:, None]
         out[i] = d + np.cross(axis, d)
     out[INDEX["mouthClose"]] = close_lips_delta(out[INDEX["jawOpen"]])
     return out

@@ -238,15 +238,16 @@ def test_blink_left_closes_the_left_upper_lid_only(rig: FaceRig) -> None:
     assert np.all(d[lm[[43, 44]], 1] > 6.0)  # left (+x) upper lid comes down
     assert np.abs(d[lm[[37, 38]]]).max() < 1e-3  # the right eye's lid stays
     closed = rig.landmarks(rig.shape(w_of(eyeBlinkLeft=1.0)))
-    assert np.all(np.abs(closed[[43, 44], 1] - closed[[47, 46], 1]) < 1.0)  # lids meet
+    assert np.all(np.abs(closed[[43, 44], 1] - closed[[47, 46], 1]) < 0.5)  # lids meet
 
 
 def test_a_blink_covers_the_eye_with_the_lid_geometry(rig: FaceRig) -> None:
     """Not only paint: rays at the closed eye meet lid skin, not the eye's own surface."""
     o3d = pytest.importorskip("open3d")
 
-    def seen_opening(blink: float) -> float:
-        verts = rig.shape(w_of(eyeBlinkLeft=blink))
+    def seen_opening(blink: float, wide: float = 0.0, squint: float = 0.0) -> float:
+        w = w_of(eyeBlinkLeft=blink, eyeWideLeft=wide, eyeSquintLeft=squint)
+        verts = rig.shape(w)
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(verts.astype(np.float32), rig.faces.astype(np.uint32))
         xs, ys = np.meshgrid(
@@ -260,10 +261,13 @@ def test_a_blink_covers_the_eye_with_the_lid_geometry(rig: FaceRig) -> None:
         bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
         p = np.einsum("nk,nkj->nj", bary, rig.neutral_mm[tri])
         u, top, bot = eye_lid_curves(p[:, 0], EYE_X_MM)
-        return float(np.mean((np.abs(u) < 1.0) & (p[:, 1] > top) & (p[:, 1] < bot)))
+        eye = np.isin(rig.paint(p, w), [Region.SCLERA, Region.IRIS, Region.PUPIL])
+        return float(np.mean((np.abs(u) < 1.0) & (p[:, 1] > top) & (p[:, 1] < bot) & eye))
 
     open_, half, closed = seen_opening(0.0), seen_opening(0.5), seen_opening(1.0)
     assert open_ > 0.6 and 0.3 * open_ < half < 0.8 * open_ and closed < 0.03
+    wide, squint = seen_opening(0.0, wide=1.0), seen_opening(0.0, squint=1.0)
+    assert wide > 1.1 * open_ and squint < 0.9 * open_
 
 
 def test_smile_left_raises_the_left_corner(rig: FaceRig) -> None:
@@ -368,9 +372,8 @@ def test_blink_hides_that_eye_only(rig: FaceRig) -> None:
     half = w_of(eyeBlinkLeft=0.5)
     n_open = np.isin(rig.paint(left, w_of()), eye_regions).sum()
     n_half = np.isin(rig.paint(left, half), eye_regions).sum()
-    n_wide = np.isin(rig.paint(left, w_of(eyeWideLeft=1.0)), eye_regions).sum()
     n_squint = np.isin(rig.paint(left, w_of(eyeSquintLeft=1.0)), eye_regions).sum()
-    assert n_half < 0.75 * n_open and n_squint < n_open < n_wide
+    assert n_half < 0.75 * n_open and n_squint < 0.9 * n_open
 
 
 def test_gaze_moves_the_iris(rig: FaceRig) -> None:
