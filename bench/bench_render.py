@@ -20,15 +20,19 @@ import math
 import multiprocessing as mp
 import os
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from sim.render import Renderer
 
 os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
 
 RGB_FPS = 60.0
 DEPTH_EVERY = 2  # 30 depth fps: a depth frame with every other RGB frame
 
-_WORKER: dict[str, object] = {}
+_WORKER: dict[str, Renderer] = {}
 
 
 def performance(i: int) -> tuple[np.ndarray, np.ndarray, float]:
@@ -54,7 +58,7 @@ def performance(i: int) -> tuple[np.ndarray, np.ndarray, float]:
     return w, pose, t
 
 
-def build(condition: str, width: int, height: int, subject_seed: int, threads: int):  # noqa: ANN201
+def build(condition: str, width: int, height: int, subject_seed: int, threads: int) -> Renderer:
     from sim.render import RenderConfig, Renderer, oak_d_calibration
     from sim.subject import make_subject
 
@@ -63,7 +67,7 @@ def build(condition: str, width: int, height: int, subject_seed: int, threads: i
     return Renderer(oak_d_calibration(width, height), subject.rig, subject.palette, cfg)
 
 
-def run_loop(renderer, n: int, depth_every: int) -> tuple[float, float, dict[str, float]]:  # noqa: ANN001
+def run_loop(renderer: Renderer, n: int, depth_every: int) -> tuple[float, float, dict[str, float]]:
     """Render n frames; depth on every ``depth_every``-th (0: never). Returns wall s, CPU s,
     stage seconds."""
     rng = np.random.default_rng(0)
@@ -77,18 +81,18 @@ def run_loop(renderer, n: int, depth_every: int) -> tuple[float, float, dict[str
     return time.perf_counter() - wall0, time.process_time() - cpu0, stages
 
 
-def _init_worker(renderer) -> None:  # noqa: ANN001
+def _init_worker(renderer: Renderer) -> None:
     _WORKER["renderer"] = renderer
 
 
 def _render_one(i: int) -> int:
     r = _WORKER["renderer"]
     w, pose, t = performance(i)
-    res = r.render(w, pose, t, np.random.default_rng(i), i % DEPTH_EVERY == 0)  # type: ignore[attr-defined]
+    res = r.render(w, pose, t, np.random.default_rng(i), i % DEPTH_EVERY == 0)
     return int(res.bgr[0, 0, 0])
 
 
-def run_pool(renderer, n: int, workers: int) -> float:  # noqa: ANN001
+def run_pool(renderer: Renderer, n: int, workers: int) -> float:
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers, initializer=_init_worker, initargs=(renderer,)) as pool:
         pool.map(_render_one, range(workers * 2))  # warm-up
@@ -96,6 +100,38 @@ def run_pool(renderer, n: int, workers: int) -> float:  # noqa: ANN001
         for _ in pool.imap(_render_one, range(n), chunksize=4):
             pass
         return time.perf_counter() - t0
+
+
+def write_grid(path: str, subject_seed: int) -> None:
+    """The five conditions side by side (top: colour with landmarks, bottom: depth)."""
+    import cv2
+
+    from sim.render import CONDITIONS, RenderConfig, Renderer, bake_rig, oak_d_calibration
+    from sim.subject import make_subject
+
+    subject = make_subject(subject_seed)
+    bake = bake_rig(subject.rig)
+    cal = oak_d_calibration()
+    w, pose, t = performance(50)
+    top, bottom = [], []
+    for condition in CONDITIONS:
+        r = Renderer(cal, subject.rig, subject.palette, RenderConfig(condition=condition), bake)
+        res = r.render(w, pose, t, np.random.default_rng(0), True)
+        img = res.bgr.copy()
+        for (x, y), seen in zip(res.landmarks_2d, res.landmarks_visible, strict=True):
+            cv2.circle(img, (round(x), round(y)), 1, (0, 255, 0) if seen else (0, 0, 255), -1)
+        assert res.depth_mm is not None
+        d = res.depth_mm.astype(np.float32)
+        depth = cv2.applyColorMap(
+            np.clip((d - 450.0) / 1500.0 * 255.0, 0, 255).astype(np.uint8), cv2.COLORMAP_TURBO
+        )
+        depth[d == 0] = 0
+        for im, row in ((img, top), (depth, bottom)):
+            crop = im[40:360, 160:480].copy()
+            cv2.putText(crop, condition, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255))
+            row.append(crop)
+    cv2.imwrite(path, np.vstack([np.hstack(top), np.hstack(bottom)]))
+    print(f"wrote {path}")
 
 
 def main() -> int:
@@ -106,13 +142,21 @@ def main() -> int:
     ap.add_argument("--condition", default="clean")
     ap.add_argument("--subject", type=int, default=1)
     ap.add_argument("--workers", type=int, default=2, help="processes for the pool run (0: skip)")
+    ap.add_argument(
+        "--threads", type=int, default=0, help="open3d cast threads in-process (0: all cores)"
+    )
+    ap.add_argument("--grid", help="write the conditions grid PNG here and exit")
     args = ap.parse_args()
+    if args.grid:
+        write_grid(args.grid, args.subject)
+        return 0
 
-    r = build(args.condition, args.width, args.height, args.subject, threads=0)
+    r = build(args.condition, args.width, args.height, args.subject, threads=args.threads)
     n_faces = len(r.rig.faces)
     print(
         f"renderer {args.width}x{args.height} {args.condition}, rig {len(r.rig.neutral_mm)} "
-        f"vertices / {n_faces} faces, {os.cpu_count()} CPUs, {args.frames} frames"
+        f"vertices / {n_faces} faces, {os.cpu_count()} CPUs, {args.frames} frames, "
+        f"load average {os.getloadavg()[0]:.1f}"
     )
     results = {}
     for name, every in (("rgb only", 0), ("rgb + depth", 1), ("60+30 schedule", DEPTH_EVERY)):

@@ -434,10 +434,11 @@ def _hand_mesh() -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint32]]:
         v = v @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T + np.asarray(centre)
         parts.append((v, np.asarray(m.triangles)))
 
-    ellipsoid((0.0, 0.0, 0.0), (42.0, 48.0, 14.0))  # palm
-    for i, (x, length) in enumerate(((-27.0, 36.0), (-9.0, 42.0), (9.0, 40.0), (26.0, 32.0))):
-        ellipsoid((x, -48.0 - length * 0.8, 1.0), (8.5, length, 8.0), tilt_deg=(i - 1.5) * 4.0)
-    ellipsoid((-48.0, 8.0, -2.0), (10.0, 30.0, 9.0), tilt_deg=-45.0)  # thumb
+    ellipsoid((0.0, 0.0, 0.0), (40.0, 52.0, 14.0))  # palm
+    for i, (x, length) in enumerate(((-26.0, 34.0), (-8.5, 40.0), (8.5, 38.0), (25.0, 30.0))):
+        # rooted inside the palm, side by side, a little spread
+        ellipsoid((x, -36.0 - length * 0.75, 1.0), (9.5, length, 8.5), tilt_deg=(i - 1.5) * 2.5)
+    ellipsoid((-44.0, 2.0, -3.0), (11.0, 30.0, 10.0), tilt_deg=-40.0)  # thumb
     vs, fs, base = [], [], 0
     for v, f in parts:
         vs.append(v)
@@ -989,33 +990,35 @@ class Renderer:
 
         hs = np.flatnonzero(on_head)
         if hs.size:
-            tri = self._faces_i[scene_faces[prim[hs]]]
+            face_ids = scene_faces[prim[hs]]
+            tri = self._faces_i[face_ids]
             uv = hit["primitive_uvs"].numpy()[sel[hs]]
-            b1 = uv[:, 0:1]
-            b2 = uv[:, 1:2]
-            b0 = 1.0 - b1 - b2
-            p_neutral = (
-                b0 * self._neutral[tri[:, 0]]
-                + b1 * self._neutral[tri[:, 1]]
-                + b2 * self._neutral[tri[:, 2]]
-            )
+            bary = np.empty((hs.size, 3), np.float32)
+            bary[:, 1:] = uv
+            bary[:, 0] = 1.0 - uv[:, 0] - uv[:, 1]
+
+            def interpolate(attr: npt.NDArray[np.float32], rows: Any = slice(None)) -> Any:
+                return np.einsum("nk,nkc->nc", bary[rows], attr[tri[rows]])
+
+            # paint: neutral coordinates of the hits, only where anything but skin can be
             if self._feature_faces is None:
-                labels = np.asarray(self.rig.paint(p_neutral.astype(np.float64), w52), np.intp)
+                labels = np.asarray(
+                    self.rig.paint(interpolate(self._neutral).astype(np.float64), w52), np.intp
+                )
             else:
                 labels = np.zeros(hs.size, np.intp)
-                feat = np.flatnonzero(self._feature_faces[scene_faces[prim[hs]]])
+                feat = np.flatnonzero(self._feature_faces[face_ids])
                 if feat.size:
-                    labels[feat] = self.rig.paint(p_neutral[feat].astype(np.float64), w52)
+                    p_neutral = interpolate(self._neutral, feat).astype(np.float64)
+                    labels[feat] = self.rig.paint(p_neutral, w52)
             clock.lap("paint")
-            vn = np.asarray(self._incidence @ face_normals, dtype=np.float32)
-            nrm = b0 * vn[tri[:, 0]] + b1 * vn[tri[:, 1]] + b2 * vn[tri[:, 2]]
-            normal[hs] = _normalise_rows(nrm)
-            ao = (
-                b0[:, 0] * self._ao[tri[:, 0]]
-                + b1[:, 0] * self._ao[tri[:, 1]]
-                + b2[:, 0] * self._ao[tri[:, 2]]
-            )
-            occlusion[hs] = ao
+            # smooth normals and baked occlusion in one gather: (V, 4) = normal, occlusion
+            per_vertex = np.empty((self._ao.size, 4), np.float32)
+            per_vertex[:, :3] = self._incidence @ face_normals
+            per_vertex[:, 3] = self._ao
+            smooth = interpolate(per_vertex)
+            normal[hs] = _normalise_rows(smooth[:, :3])
+            occlusion[hs] = smooth[:, 3]
             albedo[hs] = self._albedo[labels]
             spec_w[hs] = self._spec_weight[labels]
         os_ = np.flatnonzero(~on_head)
