@@ -4,6 +4,7 @@
     python bench/bench_rig.py --preview out.png     # plus a sheet of expressions
     python bench/bench_rig.py --preview out.png --seed 3   # a synthetic subject's rig
     python bench/bench_rig.py --subjects subjects.png      # subjects 0-5 side by side
+    python bench/bench_rig.py --mediapipe --seed 3          # what MediaPipe reads off the renders
 
 The preview is an orthographic raycast (open3d) of the posed mesh, coloured by ``paint`` at
 the hits' neutral coordinates and shaded by a frontal key light: what a renderer does, without
@@ -145,11 +146,67 @@ def preview_sheet(rig, palette: dict, path: str, size_px: int = 256) -> None:
     cv2.imwrite(path, np.concatenate(rows, axis=0), [cv2.IMWRITE_PNG_COMPRESSION, 9])
 
 
+def mediapipe_check(seed: int) -> None:
+    """An independent reading of the rig: MediaPipe's FaceLandmarker on sim.render frames."""
+    from pathlib import Path
+
+    from fitting.arkit import BLENDSHAPE_NAMES
+    from fitting.landmarks import MediaPipeLandmarks
+    from sim.render import RenderConfig, Renderer, oak_d_calibration
+    from sim.subject import make_subject
+
+    model = (
+        Path(__file__).resolve().parent.parent.parent / "shared" / "models" / "face_landmarker.task"
+    )
+    subj = make_subject(seed)
+    renderer = Renderer(oak_d_calibration(), subj.rig, subj.palette, RenderConfig())
+    pose = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 550.0])
+    base = None
+    with MediaPipeLandmarks(model, video=False) as mp:
+        for i, (name, expr) in enumerate((("neutral", {}), *MEDIAPIPE_EXPRESSIONS)):
+            res = renderer.render(
+                weights_of(expr), pose, 0.5, np.random.default_rng(i), with_depth=False
+            )
+            lm = mp.detect(res.bgr, i * 33)
+            if lm is None:
+                print(f"{name:12s} face NOT found")
+                continue
+            err = np.linalg.norm(lm.points_px - res.landmarks_2d, axis=1)
+            scores = np.asarray(lm.blendshapes)
+            base = scores if base is None else base
+            d = scores - base
+            top = ", ".join(f"{BLENDSHAPE_NAMES[j]} {d[j]:+.2f}" for j in np.argsort(-d)[:3])
+            print(
+                f"{name:12s} landmark error median {np.median(err[17:]):.1f} px "
+                f"(jaw line {np.median(err[:17]):.1f} px) | strongest rises: {top}"
+            )
+
+
+MEDIAPIPE_EXPRESSIONS: tuple[tuple[str, dict[str, float]], ...] = (
+    ("jawOpen", {"jawOpen": 0.7}),
+    ("blinkLeft", {"eyeBlinkLeft": 1.0}),
+    ("smile", {"mouthSmileLeft": 1.0, "mouthSmileRight": 1.0}),
+    ("pucker", {"mouthPucker": 1.0}),
+    ("browsUp", {"browInnerUp": 1.0, "browOuterUpLeft": 1.0, "browOuterUpRight": 1.0}),
+    ("lookLeft", {"eyeLookOutLeft": 1.0, "eyeLookInRight": 1.0}),
+    ("squint", {"eyeSquintLeft": 1.0, "eyeSquintRight": 1.0}),
+    ("wide", {"eyeWideLeft": 1.0, "eyeWideRight": 1.0}),
+    ("stretch", {"mouthStretchLeft": 1.0, "mouthStretchRight": 1.0}),
+    ("browDown", {"browDownLeft": 1.0, "browDownRight": 1.0}),
+)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preview", help="write a PNG sheet of expressions here")
     ap.add_argument("--seed", type=int, default=None, help="preview a synthetic subject instead")
     ap.add_argument("--subjects", help="write a PNG row of subjects 0-5 (neutral, smile) here")
+    ap.add_argument(
+        "--mediapipe",
+        action="store_true",
+        help="render expressions with sim.render and print MediaPipe's landmark error and "
+        "its strongest blendshape responses (needs mediapipe and ../shared/models)",
+    )
     args = ap.parse_args()
 
     from fitting import rig as rig_mod
@@ -191,6 +248,8 @@ def main() -> None:
     if args.preview:
         preview_sheet(rig, palette, args.preview)
         print(f"wrote {args.preview}")
+    if args.mediapipe:
+        mediapipe_check(3 if args.seed is None else args.seed)
     if args.subjects:
         import cv2
 
