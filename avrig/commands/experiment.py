@@ -1,0 +1,95 @@
+"""The paper's experiment on a simulated corpus: ``avrig experiment paper --out DIR``.
+
+Records a small corpus from the simulator (virtual pacing: as fast as the renderer goes),
+clean and challenging video, builds the dataset with the sim's ground truth as targets,
+trains the video-only baseline and the audiovisual systems (no dropout; audio dropout 0.25,
+0.4, 0.5; causal 0.4 / 0.5), evaluates them on the held-out subjects and writes
+``DIR/report.md``, ``report.json`` and ``report.png``. Resumable: what is in DIR is reused.
+``--quick`` is a few-minute smoke run. See docs/experiments.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="experiment", metavar="EXPERIMENT")
+    sub.required = True
+    p = sub.add_parser("paper", help="modality dropout, ICMI 2020", description=__doc__)
+    p.add_argument("--out", type=Path, required=True, help="experiment folder")
+    p.add_argument(
+        "--minutes", type=float, default=None, help="corpus length in minutes (all takes)"
+    )
+    p.add_argument("--steps", type=int, default=None, help="training steps per system")
+    p.add_argument("--batch", type=int, default=None, help="clips per step")
+    p.add_argument("--train-subjects", type=int, default=None)
+    p.add_argument("--held-out-subjects", type=int, default=None)
+    p.add_argument("--systems", default=None, help="comma-separated subset of the systems")
+    p.add_argument("--quick", action="store_true", help="a few-minute smoke version")
+    p.add_argument("--cache", type=Path, default=None, help="festival speech cache folder")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-progress", action="store_true")
+
+
+def record_sim_take(spec: Any, sim_config: Path, takes_dir: Path, cache_dir: Path) -> Path:
+    """Record one simulated take with the same wiring as ``avrig record --backend sim``."""
+    from avrig.pipelines import open_backend
+    from sync.recorder import RecordConfig, Recorder
+    from sync.router import RouterConfig
+
+    backend = open_backend("sim", sim_config, seconds=spec.seconds, cache_dir=cache_dir)
+    cfg = RecordConfig(
+        out_dir=takes_dir,
+        subject=spec.subject,
+        take=spec.take,
+        seconds=spec.seconds,
+        backend=backend.name,
+        virtual_time=backend.virtual_time,
+        session_extra=backend.session_extra or {},
+        router=RouterConfig(read_timeout_s=backend.read_timeout_s),
+        status_interval_s=60.0,
+    )
+    result = Recorder(backend.camera, backend.microphone, cfg).run()
+    if result.error is not None:
+        raise result.error
+    backend.write_truth(cfg.path.with_name(f"{spec.take}.truth.npz"))
+    return Path(result.path)
+
+
+def run(args: argparse.Namespace) -> int:
+    from inference.experiment import QUICK, ExperimentConfig, run_experiment
+
+    kw: dict[str, Any] = dict(QUICK) if args.quick else {}
+    for key, value in (
+        ("steps", args.steps),
+        ("batch_size", args.batch),
+        ("n_train", args.train_subjects),
+        ("n_held_out", args.held_out_subjects),
+    ):
+        if value is not None:
+            kw[key] = value
+    if args.systems:
+        kw["systems"] = tuple(s for s in args.systems.split(",") if s)
+    if args.minutes is not None:
+        n = kw.get("n_train", 4) + kw.get("n_held_out", 2)
+        kw["take_seconds"] = round(args.minutes * 60.0 / (2 * n), 1)
+    cfg = ExperimentConfig(
+        out_dir=args.out,
+        cache_dir=args.cache,
+        threads=args.threads,
+        progress=not args.no_progress,
+        **kw,
+    )
+    command = "avrig " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv else ""
+    if not command.strip() or "experiment" not in command:
+        command = f"avrig experiment paper --out {args.out}"
+    rep = run_experiment(cfg, record_sim_take, command=command)
+    print((args.out / "report.md").read_text())
+    acc = rep["acceptance"]
+    print(f"report: {args.out / 'report.md'} (acceptance: {acc})")
+    return 0

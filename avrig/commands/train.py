@@ -1,0 +1,78 @@
+"""Train the audiovisual network on a dataset: ``avrig train --data DS --out RUN``.
+
+Builds an ``inference.train.TrainConfig`` and calls ``inference.train.train``: modality
+dropout per clip (``--audio-drop``, ``--video-drop``), the paper's video-only baseline
+(``--video-only``), causal or non-causal audio context. Resumes when RUN already has a
+checkpoint (same settings required). Held-out subjects come from the dataset's split
+(``dataset.json``) unless ``--holdout`` names them. Exports ``RUN/model.onnx`` at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", type=Path, required=True, help="dataset folder")
+    parser.add_argument("--out", type=Path, required=True, help="run folder")
+    parser.add_argument("--audio-drop", type=float, default=0.0, help="P(audio dropped) per clip")
+    parser.add_argument("--video-drop", type=float, default=0.0, help="P(video dropped) per clip")
+    parser.add_argument("--context", choices=("causal", "noncausal"), default="noncausal")
+    parser.add_argument("--steps", type=int, default=1000, help="total optimiser steps")
+    parser.add_argument("--batch", type=int, default=32, help="clips per step")
+    parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument("--video-only", action="store_true", help="the paper's baseline")
+    parser.add_argument(
+        "--holdout", default=None, help="held-out subjects, comma-separated (default: the split)"
+    )
+    parser.add_argument("--checkpoint-every", type=int, default=500, help="steps")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def held_out_of(data: Path, holdout: str | None) -> tuple[str, ...]:
+    """``--holdout`` if given, else the dataset's split (none for data without dataset.json)."""
+    if holdout is not None:
+        return tuple(s for s in holdout.split(",") if s)
+    if not (data / "dataset.json").is_file():
+        return ()
+    from inference.dataset import read_dataset_meta
+
+    return tuple(read_dataset_meta(data)["split"]["held_out"])
+
+
+def run(args: argparse.Namespace) -> int:
+    from inference.export import export_checkpoint
+    from inference.train import TrainConfig, train
+
+    cfg = TrainConfig(
+        data_dir=args.data,
+        out_dir=args.out,
+        audio_drop=args.audio_drop,
+        video_drop=args.video_drop,
+        context=args.context,
+        steps=args.steps,
+        batch_size=args.batch,
+        lr=args.lr,
+        seed=args.seed,
+        video_only=args.video_only,
+        num_threads=args.threads,
+        checkpoint_every=args.checkpoint_every,
+        held_out_subjects=held_out_of(args.data, args.holdout),
+        progress=not args.no_progress,
+    )
+    result = train(cfg)
+    if result.resumed_from:
+        print(f"resumed from step {result.resumed_from}")
+    print(
+        f"{result.steps} steps, final loss {result.final_loss:.4g}, "
+        f"{result.frames_per_s:.1f} frames/s; held out: "
+        f"{', '.join(cfg.held_out_subjects) or '(none)'}"
+    )
+    if result.checkpoint is None:
+        return 0
+    onnx = export_checkpoint(result.checkpoint, args.out / "model.onnx")
+    print(f"checkpoint {result.checkpoint}\nmodel {onnx}")
+    return 0

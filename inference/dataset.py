@@ -1,0 +1,646 @@
+"""The dataset builder: recorded takes + labels -> training shards (``inference/shards.py``).
+
+Per RGB frame of a take, in data-flow order:
+
+1. **Crop.** The JPEG is decoded and fed to :class:`inference.face_track.FaceTracker`, the same
+   tracker (and config) live inference uses, one tracker per take, frames in order. Its 128 x
+   128 grey crop is stored as it is; frames where the tracker has no face are left out (the
+   clip breaks there). Jitter augmentation (``face_track.jitter_box``) is *not* baked into
+   the shards: it needs the full frame, and ``inference.train`` has no augmentation stage, so
+   the stored crop is exactly the live framing (see docs/experiments.md).
+2. **Audio.** The take's audio blocks are laid on their sample timeline (``first_sample``);
+   missing samples (dropped blocks, overflows) are zeros and remembered. The frame's host time
+   (MCAP log time, mid-exposure) maps to a fractional sample index through the take's fitted
+   audio clock model (``sync.clock.audio_sample_index``), never ``index / fps``; the log-mel
+   window around it (``features.extract_window``) is stored raw, 21 x 40 (the causal window is
+   rows 0..10). A frame whose window leaves the take or touches missing samples is left out.
+   With ``context="causal"`` frames near the take's end whose *future* frames are missing are
+   kept, their rows 11..20 filled with the log floor: such a dataset trains causal models only.
+3. **Targets** from the labels sidecar ``<take>.labels.mcap`` (``fitting.labels``), matched by
+   RGB sequence number: 52 blendshapes in ARKit order (the network's heads split them into
+   ``fitting.arkit.SPEECH_INDICES`` (31) and ``OTHER_INDICES`` (21)), head pose, landmarks
+   converted from RGB pixels to crop-normalised coordinates ``(p - box_origin) / box_side``.
+   A frame whose label is untrusted is kept with ``valid = 0`` (the losses mask it, the clip
+   stays whole for the temporal terms); a frame with no label at all breaks the clip.
+   ``targets="truth"`` takes the labels from a sim take's ``<take>.truth.npz`` instead, via
+   :func:`truth_to_labels` (source ``"sim-truth"``), written into the dataset folder: for
+   tests and for experiments that must not depend on the labeller's accuracy.
+
+Beside the shards the builder writes ``DS/dataset.json`` (the build config, the subject split,
+per take its condition, lead, counts of frames kept and dropped by reason) and
+``DS/frames.npz``, one entry per shard row in row order: ``t_host_ns``, ``audio_sample``
+(fractional, on the take's audio timeline), ``audio_s`` (seconds from audio sample 0 in host time,
+through the fitted rate: the time base of the truth's phones) and ``bilabial`` (the frame lies in a
+/p b m/ phone shifted by the lead, see :func:`bilabial_frames`; false without phones).
+Utterances (the shards' ``utterance`` field) come from the phones too: runs of phones between
+pauses longer than ``UTTERANCE_PAUSE_S``; -1 outside speech or without phones.
+
+Subject split: ``holdout`` names the held-out subjects; otherwise ``shards.split_subjects``
+holds out a deterministic fraction. ``avrig train`` reads the split from ``dataset.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from capture.errors import AvrigError, ConfigError
+from fitting.arkit import OTHER_INDICES, SPEECH_INDICES
+from inference.face_track import FaceTrackConfig
+from inference.features import (
+    CONTEXT_FRAMES,
+    HOP_SAMPLES,
+    LOG_FLOOR,
+    N_MELS,
+    SAMPLE_RATE_HZ,
+    WIN_SAMPLES,
+    log_mel,
+    window_bounds,
+)
+from inference.shards import CROP_PX, N_LANDMARKS, ShardWriter, split_subjects
+
+DATASET_FORMAT = "avrig.dataset"
+DATASET_VERSION = 1
+CONTEXTS = ("both", "causal")
+TARGETS = ("labels", "truth")
+BILABIALS = ("p", "b", "m")
+PAUSE_LABELS = ("pau", "sil", "#", "h#")
+UTTERANCE_PAUSE_S = 0.3  # a pause at least this long separates two utterances
+DEFAULT_LEAD_MS = 80.0  # the sim's default speech.lead_ms (lips lead the sound)
+TRUTH_SOURCE = "sim-truth"
+
+
+class DatasetError(AvrigError):
+    """A take cannot become training data (no audio, no labels, no face, ...)."""
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """One dataset build.
+
+    Attributes:
+        takes: take files (``DIR/SUBJECT/TAKE.mcap``).
+        out_dir: the dataset folder (must not hold shards yet).
+        context: "both" (21-frame windows; trains causal and non-causal models) or "causal"
+            (11 frames needed; keeps frames up to the take's end).
+        targets: "labels" (``<take>.labels.mcap``) or "truth" (a sim take's truth sidecar).
+        holdout: held-out subject names; empty: ``holdout_fraction`` of the subjects.
+        holdout_fraction, split_seed: the deterministic split when ``holdout`` is empty.
+        lead_ms: lips-lead-sound shift for the /p b m/ frames; None: the take's sim config
+            ``speech.lead_ms`` when it can be read, else ``DEFAULT_LEAD_MS``.
+        face: the tracker config (keep the live default unless live inference uses another).
+        frames_per_shard: rows per shard file.
+        progress: a tqdm bar over frames.
+
+    Raises:
+        ConfigError: for an unknown context/targets, no takes, or a fraction out of range.
+    """
+
+    takes: tuple[Path, ...]
+    out_dir: Path
+    context: str = "both"
+    targets: str = "labels"
+    holdout: tuple[str, ...] = ()
+    holdout_fraction: float = 0.34
+    split_seed: int = 0
+    lead_ms: float | None = None
+    face: FaceTrackConfig = field(default_factory=FaceTrackConfig)
+    frames_per_shard: int = 4096
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "takes", tuple(Path(t) for t in self.takes))
+        object.__setattr__(self, "out_dir", Path(self.out_dir))
+        object.__setattr__(self, "holdout", tuple(self.holdout))
+        if not self.takes:
+            raise ConfigError("no takes given", hint="Pass one or more DIR/SUBJECT/TAKE.mcap.")
+        if self.context not in CONTEXTS:
+            raise ConfigError(f"context must be one of {CONTEXTS}, got {self.context!r}")
+        if self.targets not in TARGETS:
+            raise ConfigError(f"targets must be one of {TARGETS}, got {self.targets!r}")
+        if not 0.0 <= self.holdout_fraction < 1.0:
+            raise ConfigError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
+        if self.lead_ms is not None and not -50.0 <= self.lead_ms <= 300.0:
+            raise ConfigError(f"lead_ms must be within -50..300, got {self.lead_ms}")
+
+
+@dataclass(frozen=True)
+class TakeStats:
+    """What one take gave: frames kept, and frames left out by reason."""
+
+    path: str
+    subject: str
+    take: str
+    condition: str
+    lead_ms: float
+    rgb_frames: int
+    kept: int
+    untrusted: int
+    no_face: int
+    no_label: int
+    audio_outside: int
+    audio_missing: int
+    clips: int
+    utterances: int
+
+    @property
+    def face_found_frac(self) -> float:
+        return 1.0 - self.no_face / self.rgb_frames if self.rgb_frames else 0.0
+
+
+@dataclass(frozen=True)
+class DatasetSummary:
+    """The result of :func:`build_dataset`."""
+
+    out_dir: Path
+    n_frames: int
+    train_subjects: tuple[str, ...]
+    held_out_subjects: tuple[str, ...]
+    takes: tuple[TakeStats, ...]
+
+
+# ---- sim truth -> labels ------------------------------------------------------------------
+
+
+def truth_path(take: Path | str) -> Path:
+    """``DIR/S/T.mcap`` -> ``DIR/S/T.truth.npz`` (the sim's ground-truth sidecar)."""
+    p = Path(take)
+    return p.with_name(p.name.removesuffix(".mcap") + ".truth.npz")
+
+
+def load_truth(path: Path | str) -> dict[str, Any]:
+    """A truth sidecar as a dict of arrays (``np.load`` without pickle).
+
+    Raises:
+        DatasetError: if the file is missing.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise DatasetError(
+            f"No sim truth sidecar at {p}.",
+            hint="--targets truth works for sim takes only; for others label the take "
+            "(`avrig label TAKE`) and use --targets labels.",
+        )
+    with np.load(p, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def truth_to_labels(
+    truth: Path | str,
+    out_path: Path | str,
+    frame_times_ns: dict[int, int] | None = None,
+) -> Path:
+    """Write a labels sidecar from a sim truth file, every frame trusted, source "sim-truth".
+
+    ``frame_times_ns`` maps RGB sequence numbers to the take's recorded host times (MCAP log
+    time), the time labels are stamped with; without it the true render times are used.
+    Frames the sim dropped in transport are not in the take and get no label.
+
+    Raises:
+        DatasetError: if the truth file is missing.
+    """
+    from fitting.labels import FrameLabel, LabelsWriter
+
+    t = load_truth(truth)
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    dropped = t.get("rgb_dropped", np.zeros(len(t["rgb_seq"]), bool))
+    writer = LabelsWriter(out, {"source": TRUTH_SOURCE, "truth": str(truth)})
+    try:
+        for i, seq in enumerate(t["rgb_seq"].tolist()):
+            if dropped[i] or (frame_times_ns is not None and seq not in frame_times_ns):
+                continue
+            t_ns = frame_times_ns[seq] if frame_times_ns is not None else int(t["rgb_t_true_ns"][i])
+            writer.write(
+                FrameLabel(
+                    t_host_ns=int(t_ns),
+                    rgb_seq=int(seq),
+                    blendshapes=t["blendshapes"][i].astype(np.float32),
+                    head_pose=t["head_pose"][i].astype(np.float64),
+                    landmarks_px=t["landmarks_2d"][i].astype(np.float64),
+                    trusted=True,
+                    source=TRUTH_SOURCE,
+                )
+            )
+    except BaseException:
+        writer.abort()
+        raise
+    return writer.close()
+
+
+# ---- phones: utterances and bilabial closures ----------------------------------------------
+
+
+def utterance_spans(
+    phones: Sequence[tuple[float, float, str]], pause_s: float = UTTERANCE_PAUSE_S
+) -> list[tuple[float, float]]:
+    """(start_s, end_s) of each utterance: runs of phones between pauses >= ``pause_s``."""
+    spans: list[tuple[float, float]] = []
+    cur: list[float] | None = None
+    for s, e, label in phones:
+        is_pause = str(label) in PAUSE_LABELS
+        if is_pause and e - s >= pause_s:
+            if cur is not None:
+                spans.append((cur[0], cur[1]))
+                cur = None
+            continue
+        if is_pause:
+            continue
+        if cur is None:
+            cur = [float(s), float(e)]
+        else:
+            cur[1] = float(e)
+    if cur is not None:
+        spans.append((cur[0], cur[1]))
+    return spans
+
+
+def utterance_of(
+    times_s: npt.ArrayLike, spans: Sequence[tuple[float, float]]
+) -> npt.NDArray[np.int32]:
+    """Utterance number of each time (seconds from audio sample 0), -1 outside them."""
+    t = np.asarray(times_s, np.float64)
+    out = np.full(t.shape, -1, np.int32)
+    for i, (s, e) in enumerate(spans):
+        out[(t >= s) & (t < e)] = i
+    return out
+
+
+def bilabial_frames(
+    times_s: npt.ArrayLike, phones: Sequence[tuple[float, float, str]], lead_ms: float
+) -> npt.NDArray[np.bool_]:
+    """Whether each video time (seconds from audio sample 0) falls in a /p b m/ phone.
+
+    The lips lead the sound (sim/visemes.py: the mouth shape of a phone appears ``lead_ms``
+    before the phone is heard), so a video frame at ``t`` shows the phone heard at
+    ``t + lead``. Evaluation counts a closure frame where this holds *and* the true lips are
+    closed (``inference.evaluate.lips_closed``), which leaves out the ramps into and out of
+    the closure.
+    """
+    t = np.asarray(times_s, np.float64) + lead_ms / 1000.0
+    out = np.zeros(t.shape, bool)
+    for s, e, label in phones:
+        if str(label) in BILABIALS:
+            out |= (t >= s) & (t < e)
+    return out
+
+
+def _phones_list(truth: dict[str, Any]) -> list[tuple[float, float, str]]:
+    ph = truth.get("phones")
+    if ph is None:
+        return []
+    return [(float(p["start_s"]), float(p["end_s"]), str(p["label"])) for p in ph]
+
+
+# ---- one take ------------------------------------------------------------------------------
+
+
+@dataclass
+class _TakeAudio:
+    samples: npt.NDArray[np.int16]
+    present: npt.NDArray[np.bool_]  # per sample: recorded (not a gap)
+
+
+def _read_audio(reader: Any, path: Path) -> _TakeAudio:
+    from capture.messages import AudioBlock
+
+    blocks: list[AudioBlock] = []
+    for rec in reader.messages(["/audio"]):
+        assert isinstance(rec.message, AudioBlock)
+        blocks.append(rec.message)
+    if not blocks:
+        raise DatasetError(
+            f"{path} has no audio.",
+            hint="The network needs the take's audio: record with a microphone (check "
+            "`avrig inspect TAKE` shows an /audio stream).",
+        )
+    rates = {b.rate_hz for b in blocks}
+    if rates != {SAMPLE_RATE_HZ}:
+        raise DatasetError(
+            f"{path} has audio at {sorted(rates)} Hz; the features need {SAMPLE_RATE_HZ} Hz.",
+            hint="Record at 16 kHz (the microphone's default mode).",
+        )
+    n = max(b.first_sample + b.n_samples for b in blocks)
+    samples = np.zeros(n, np.int16)
+    present = np.zeros(n, bool)
+    for b in blocks:
+        samples[b.first_sample : b.first_sample + b.n_samples] = b.samples
+        present[b.first_sample : b.first_sample + b.n_samples] = True
+    return _TakeAudio(samples, present)
+
+
+def _condition(info: Any) -> str:
+    for d in info.devices:
+        if isinstance(d, dict):
+            c = (d.get("details") or {}).get("condition")
+            if c:
+                return str(c)
+    return "real" if info.backend != "sim" else "clean"
+
+
+def _take_lead_ms(info: Any, override: float | None) -> float:
+    """The lead from the sim config the take names (read as TOML; ``sim/`` is not imported)."""
+    if override is not None:
+        return override
+    p = info.session.get("sim_config", "")
+    if p and Path(p).is_file():
+        try:
+            data = tomllib.loads(Path(p).read_text())
+            return float(data.get("speech", {}).get("lead_ms", DEFAULT_LEAD_MS))
+        except (tomllib.TOMLDecodeError, OSError, ValueError):
+            pass
+    return DEFAULT_LEAD_MS
+
+
+class _Rows:
+    """Per-frame arrays of the clip being collected."""
+
+    def __init__(self) -> None:
+        self.cols: dict[str, list[Any]] = {}
+
+    def add(self, **values: Any) -> None:
+        for k, v in values.items():
+            self.cols.setdefault(k, []).append(v)
+
+    def __len__(self) -> int:
+        return len(self.cols.get("frame", []))
+
+    def take(self) -> dict[str, npt.NDArray[Any]]:
+        out = {k: np.asarray(v) for k, v in self.cols.items()}
+        self.cols = {}
+        return out
+
+
+def _build_take(
+    path: Path,
+    cfg: DatasetConfig,
+    writer: ShardWriter,
+    extra: dict[str, list[npt.NDArray[Any]]],
+    tick: Callable[[int], None],
+) -> TakeStats:
+    from fitting.labels import labels_path, read_labels
+    from inference.face_track import FaceTracker
+    from sync.clock import ClockModel, audio_sample_index
+    from sync.session_reader import SessionReader
+
+    if not path.is_file():
+        raise DatasetError(f"No take at {path}.", hint="Pass DIR/SUBJECT/TAKE.mcap files.")
+    with SessionReader(path) as reader:
+        info = reader.info
+        subject = info.subject or path.parent.name
+        take = info.take or path.name.removesuffix(".mcap")
+        take_key = f"{subject}/{take}"
+        audio = _read_audio(reader, path)
+        if "audio" not in info.clocks:
+            raise DatasetError(
+                f"{path} has no fitted audio clock model (avrig.clocks).",
+                hint="The take was not closed properly: run `avrig recover` on it.",
+            )
+        clock = ClockModel.from_dict(info.clocks["audio"])
+        truth: dict[str, Any] = {}
+        tp = truth_path(path)
+        if tp.is_file():
+            truth = load_truth(tp)
+        if cfg.targets == "truth":
+            if not truth:
+                load_truth(tp)  # raises the explanatory DatasetError
+            times = {
+                int(m.sequence): int(m.log_time) for _s, _c, m in reader.raw_messages(["/rgb"])
+            }
+            lp = truth_to_labels(
+                tp, cfg.out_dir / "labels" / subject / f"{take}.labels.mcap", times
+            )
+        else:
+            lp = labels_path(path)
+            if not lp.is_file():
+                raise DatasetError(
+                    f"{path} has no labels ({lp.name} is missing).",
+                    hint="Label it first (`avrig label TAKE`), or for a sim take use "
+                    "--targets truth.",
+                )
+        labels = read_labels(lp)
+        by_seq = {int(s): i for i, s in enumerate(labels.rgb_seq.tolist())}
+        lead_ms = _take_lead_ms(info, cfg.lead_ms)
+        phones = _phones_list(truth)
+        spans = utterance_spans(phones)
+
+        logmel = log_mel(audio.samples)
+        # Frames touching a gap: a frame k covers samples [160k, 160k + 400).
+        gap = ~audio.present
+        gap_frames = np.zeros(logmel.shape[0], bool)
+        if gap.any():
+            c = np.concatenate([[0], np.cumsum(gap)])
+            starts = np.arange(logmel.shape[0]) * HOP_SAMPLES
+            gap_frames = (c[np.minimum(starts + WIN_SAMPLES, gap.size)] - c[starts]) > 0
+        gap_cum = np.concatenate([[0], np.cumsum(gap_frames)])
+        # Phones are in seconds from audio sample 0 in host time: the fitted rate converts.
+        host_rate_hz = clock.rate_hz
+        need = "causal" if cfg.context == "causal" else "noncausal"
+
+        stats = dict(rgb_frames=0, kept=0, untrusted=0, no_face=0, no_label=0,
+                     audio_outside=0, audio_missing=0, clips=0)  # fmt: skip
+        rows = _Rows()
+        prev_seq: int | None = None
+
+        def flush() -> None:
+            if len(rows) == 0:
+                return
+            r = rows.take()
+            writer.append_clip(
+                subject,
+                take_key,
+                crop=r["crop"],
+                logmel=r["logmel"],
+                blendshapes=r["blendshapes"],
+                head_pose=r["head_pose"],
+                landmarks=r["landmarks"],
+                valid=r["valid"],
+                frame=r["frame"],
+                utterance=r["utterance"],
+            )
+            for k in ("t_host_ns", "audio_sample", "audio_s", "bilabial"):
+                extra[k].append(r[k])
+            stats["clips"] += 1
+
+        with FaceTracker(cfg.face) as tracker:
+            from capture.messages import VideoFrame
+
+            for rec in reader.messages(["/rgb"]):
+                frame = rec.message
+                assert isinstance(frame, VideoFrame)
+                stats["rgb_frames"] += 1
+                tick(1)
+                seq = frame.stamp.seq
+                # The tracker sees every frame, kept or not, as it would live.
+                track = tracker.update(frame.bgr(), rec.t_host_ns)
+                if prev_seq is not None and seq != prev_seq + 1:
+                    flush()
+                prev_seq = seq
+                reason = None
+                li = by_seq.get(seq)
+                s = audio_sample_index(clock, rec.t_host_ns)
+                first, stop = window_bounds(s, need)
+                if not track.found or track.crop is None or track.box is None:
+                    reason = "no_face"
+                elif li is None:
+                    reason = "no_label"
+                elif first < 0 or stop > logmel.shape[0]:
+                    reason = "audio_outside"
+                elif gap_cum[stop] - gap_cum[first] > 0:
+                    reason = "audio_missing"
+                if reason is not None:
+                    stats[reason] += 1
+                    flush()
+                    continue
+                assert li is not None and track.box is not None
+                window = np.full((CONTEXT_FRAMES["noncausal"], N_MELS), math.log(LOG_FLOOR))
+                have = logmel[first : min(first + CONTEXT_FRAMES["noncausal"], logmel.shape[0])]
+                window[: have.shape[0]] = have
+                x0, y0, x1, _ = track.box
+                side = x1 - x0
+                lm = (labels.landmarks_px[li] - np.array([x0, y0])) / side
+                trusted = bool(labels.trusted[li])
+                stats["untrusted"] += int(not trusted)
+                t_s = s / host_rate_hz
+                rows.add(
+                    crop=track.crop,
+                    logmel=window.astype(np.float16),
+                    blendshapes=labels.blendshapes[li],
+                    head_pose=labels.head_pose[li].astype(np.float32),
+                    landmarks=lm.astype(np.float32),
+                    valid=np.uint8(7 if trusted else 0),
+                    frame=seq,
+                    utterance=int(utterance_of([t_s], spans)[0]),
+                    t_host_ns=rec.t_host_ns,
+                    audio_sample=s,
+                    audio_s=t_s,
+                    bilabial=bool(bilabial_frames([t_s], phones, lead_ms)[0]) if phones else False,
+                )
+                stats["kept"] += 1
+            flush()
+    if stats["rgb_frames"] == 0:
+        raise DatasetError(f"{path} has no RGB frames.", hint="Check `avrig inspect TAKE`.")
+    if stats["no_face"] == stats["rgb_frames"]:
+        raise DatasetError(
+            f"No face found in any of the {stats['rgb_frames']} frames of {path}.",
+            hint="Check the framing (`avrig export TAKE` to look at it): the face should be "
+            "frontal, lit and at least ~120 px tall.",
+        )
+    return TakeStats(
+        path=str(path),
+        subject=subject,
+        take=take_key,
+        condition=_condition(info),
+        lead_ms=lead_ms,
+        utterances=len(spans),
+        **stats,
+    )
+
+
+def _count_rgb(paths: Iterable[Path]) -> int:
+    from sync.session_reader import SessionReader
+
+    total = 0
+    for p in paths:
+        if not p.is_file():
+            continue
+        with SessionReader(p) as r:
+            total += sum(1 for _ in r.raw_messages(["/rgb"]))
+    return total
+
+
+def build_dataset(cfg: DatasetConfig) -> DatasetSummary:
+    """Build the shards, ``dataset.json`` and ``frames.npz`` for ``cfg.takes``.
+
+    Raises:
+        DatasetError: a take without audio, labels, RGB frames or any face found.
+        ConfigError: an output folder that already holds shards; held-out subjects not in
+            the takes.
+    """
+    from tqdm import tqdm
+
+    out = cfg.out_dir
+    if (out / "index.json").exists():
+        raise ConfigError(f"{out} already holds a dataset.", hint="Choose an empty --out folder.")
+    extra: dict[str, list[npt.NDArray[Any]]] = {
+        k: [] for k in ("t_host_ns", "audio_sample", "audio_s", "bilabial")
+    }
+    bar = tqdm(total=_count_rgb(cfg.takes), disable=not cfg.progress, desc="dataset", unit="frame")
+    stats: list[TakeStats] = []
+    try:
+        with ShardWriter(out, cfg.frames_per_shard) as writer:
+            for p in cfg.takes:
+                bar.set_postfix_str(p.name)
+                stats.append(_build_take(p, cfg, writer, extra, bar.update))
+    finally:
+        bar.close()
+    subjects = sorted({s.subject for s in stats})
+    if cfg.holdout:
+        unknown = sorted(set(cfg.holdout) - set(subjects))
+        if unknown:
+            raise ConfigError(
+                f"held-out subjects {unknown} are not among the takes' subjects {subjects}.",
+                hint="Check --holdout.",
+            )
+        held = sorted(cfg.holdout)
+        train_s = [s for s in subjects if s not in held]
+    else:
+        train_s, held = split_subjects(subjects, cfg.holdout_fraction, cfg.split_seed)
+    cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in extra.items()}
+    np.savez(
+        out / "frames.npz",
+        t_host_ns=cat["t_host_ns"].astype(np.int64),
+        audio_sample=cat["audio_sample"].astype(np.float64),
+        audio_s=cat["audio_s"].astype(np.float64),
+        bilabial=cat["bilabial"].astype(bool),
+    )
+    n = sum(s.kept for s in stats)
+    meta = {
+        "format": DATASET_FORMAT,
+        "version": DATASET_VERSION,
+        "context": cfg.context,
+        "targets": cfg.targets,
+        "crop_px": CROP_PX,
+        "n_landmarks": N_LANDMARKS,
+        "landmarks": "crop-normalised: (p_px - box_origin_px) / box_side_px",
+        "augmentation": "none stored (the live tracker's crop as it is)",
+        "face_track": {k: str(v) for k, v in vars(cfg.face).items()},
+        "speech_indices": list(SPEECH_INDICES),
+        "other_indices": list(OTHER_INDICES),
+        "split": {
+            "train": train_s,
+            "held_out": held,
+            "seed": cfg.split_seed,
+            "fraction": None if cfg.holdout else cfg.holdout_fraction,
+        },
+        "n_frames": n,
+        "takes": [dict(vars(s)) for s in stats],
+    }
+    (out / "dataset.json").write_text(json.dumps(meta, indent=1))
+    return DatasetSummary(out, n, tuple(train_s), tuple(held), tuple(stats))
+
+
+def read_dataset_meta(data_dir: Path | str) -> dict[str, Any]:
+    """``DS/dataset.json`` (split, takes, conditions).
+
+    Raises:
+        ConfigError: if it is missing or of another format.
+    """
+    p = Path(data_dir) / "dataset.json"
+    if not p.is_file():
+        raise ConfigError(
+            f"No dataset.json in {data_dir}.",
+            hint="Build the data with `avrig dataset build` (synthetic shards have none).",
+        )
+    meta: dict[str, Any] = json.loads(p.read_text())
+    if meta.get("format") != DATASET_FORMAT or meta.get("version") != DATASET_VERSION:
+        raise ConfigError(f"{p} is not {DATASET_FORMAT} v{DATASET_VERSION}.", hint="Rebuild it.")
+    return meta
