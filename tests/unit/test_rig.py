@@ -190,6 +190,56 @@ def mirror_index(rig: FaceRig) -> np.ndarray:
     return j
 
 
+# Which way a shape moves its strongest region, as a unit vector in the head frame
+# (x = subject's left, y down, z away from the camera).
+EXPECTED_DIRECTION = {
+    "jawForward": (0.0, 0.0, -1.0),
+    "jawLeft": (1.0, 0.0, 0.0),
+    "jawRight": (-1.0, 0.0, 0.0),
+    "mouthPucker": (0.0, 0.0, -1.0),
+    "mouthFunnel": (0.0, 0.0, -1.0),
+    "mouthLeft": (1.0, 0.0, 0.0),
+    "mouthRight": (-1.0, 0.0, 0.0),
+    "mouthFrownLeft": (0.0, 1.0, 0.0),
+    "mouthDimpleLeft": (0.0, 0.0, 1.0),
+    "mouthRollLower": (0.0, 0.0, 1.0),
+    "mouthRollUpper": (0.0, 0.0, 1.0),
+    "mouthShrugLower": (0.0, -1.0, 0.0),
+    "mouthShrugUpper": (0.0, -1.0, 0.0),
+    "mouthLowerDownLeft": (0.0, 1.0, 0.0),
+    "mouthUpperUpLeft": (0.0, -1.0, 0.0),
+    "browDownLeft": (0.0, 1.0, 0.0),
+    "browInnerUp": (0.0, -1.0, 0.0),
+    "browOuterUpLeft": (0.0, -1.0, 0.0),
+    "cheekSquintLeft": (0.0, -1.0, 0.0),
+    "noseSneerLeft": (0.0, -1.0, 0.0),
+    "eyeWideLeft": (0.0, -1.0, 0.0),
+    "eyeLookDownLeft": (0.0, 1.0, 0.0),
+    "eyeLookUpLeft": (0.0, -1.0, 0.0),
+    "tongueOut": (0.0, 0.0, -1.0),
+}
+
+
+def test_shapes_move_the_way_their_names_say(rig: FaceRig) -> None:
+    for name, direction in EXPECTED_DIRECTION.items():
+        d = rig.deltas_mm[INDEX[name]].astype(np.float64)
+        mag = np.linalg.norm(d, axis=1)
+        strong = mag > 0.7 * mag.max()
+        mean_dir = d[strong].sum(axis=0)
+        mean_dir /= np.linalg.norm(mean_dir)
+        assert mean_dir @ np.array(direction) > 0.7, f"{name}: moves along {mean_dir.round(2)}"
+
+
+def test_cheek_puff_inflates_the_cheeks(rig: FaceRig) -> None:
+    d = rig.deltas_mm[INDEX["cheekPuff"]]
+    n = rig.vertex_normals()
+    mag = np.linalg.norm(d, axis=1)
+    strong = mag > 0.5 * mag.max()
+    outward = np.einsum("ij,ij->i", d[strong], n[strong]) / mag[strong]
+    assert np.median(outward) > 0.7 and mag.max() > 5.0
+    assert np.all(np.abs(rig.neutral_mm[strong, 0]) > 25.0)  # both cheeks, not the lips
+
+
 def test_left_and_right_twins_mirror_each_other(rig: FaceRig) -> None:
     mirror = mirror_index(rig)
     for name in BLENDSHAPE_NAMES:
