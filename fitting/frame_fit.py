@@ -1,64 +1,101 @@
-"""Per-frame fitting (paper §3): rigid ICP with point-to-plane constraints, then the
-blendshape solve, alternating, warm-started from the previous frame.
+"""Per-frame fitting (paper §3): rigid ICP with point-to-plane constraints and the
+blendshape solve, warm-started from the previous frame.
 
-The observation of a frame is its registered depth (millimetres, the RGB camera's geometry)
-and, where a landmark source ran, 2-D landmarks in RGB pixels. A frame without its own depth
-(60 fps colour, 30 fps depth) is fitted from the landmarks alone, with the pose and weights
-started from the neighbouring depth fits (see :mod:`fitting.labeller`).
+The observation of a frame is its registered depth (millimetres, the RGB camera's geometry),
+optionally 2-D landmarks in RGB pixels, and the colour image (for the gaze: the iris moves in
+the texture, not in the geometry).
 
-ICP returns a result even when it failed, so every fit carries its quality (ICP fitness,
-inlier RMSE, landmark residual) and a flag saying whether to trust it.
+Correspondences are by ray: every depth pixel inside the face's projected box (every
+``depth_stride``-th) is cast into the posed rig mesh (open3d's RaycastingScene, back faces
+culled), and the rig point it hits is paired with the point the sensor measured on the same
+ray. That is exactly how a registered depth camera sees the surface, so a lip, a tooth or the
+tongue seen through an open mouth pairs with the part of the rig that would be seen there,
+and nothing hidden (inner lips, the back of the pocket) takes part. The rig point is a
+barycentric mix of three vertices, so it is affine in the weights; with the pose linearised
+(``R' = exp([w]x) R``, ``t' = t + tau``) each pair gives one point-to-plane row
+``m . (p_rig(w, pose) - p_obs)`` in the 6 pose and 52 weight unknowns (``m``: the rig's
+triangle normal). Gauss-Newton iterations re-cast and re-solve (:func:`fitting.solve.
+gauss_seidel_box_l1` with the pose as an exactly solved block); a Geman-McClure weight per pair
+keeps hair, hands and the background out. This is ICP (iterate: correspond, solve) with
+the blendshapes inside it; the first frame, or a frame whose warm start is lost, starts with
+open3d's rigid point-to-plane ICP from a coarse pose.
+
+ICP returns a result even when it failed, so every fit carries its quality (fitness: the
+share of the rig's visible face pixels with a depth inlier; inlier RMSE; landmark residual)
+and a flag saying whether to trust it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from capture.messages import CameraCalibration
+from fitting.arkit import INDEX, N_BLENDSHAPES
 from fitting.geometry import axis_angle_to_matrix, matrix_to_axis_angle, project
-from fitting.solve import SolveConfig, depth_equations, landmark_equations, solve_blendshapes
+from fitting.rig import FaceRig, Region
+from fitting.solve import SolveConfig, gauss_seidel_box_l1
 
 F64 = npt.NDArray[np.float64]
+N_POSE = 6
+
+# Shapes whose effect is mainly in the texture (the iris) or under the lids: the depth sees
+# little of them, the gaze step estimates them from the colour image.
+GAZE_SHAPES = tuple(
+    INDEX[f"eyeLook{d}{s}"] for s in ("Left", "Right") for d in ("Down", "In", "Out", "Up")
+)
 
 
 @dataclass(frozen=True)
 class FitConfig:
     """How a frame is fitted.
 
-    Distances in mm; ``max_depth_mm`` bounds the face region; ICP stops after
-    ``icp_iterations`` or when it converges. The quality gate flags a frame whose ICP
-    fitness (share of rig points with a depth match) or inlier RMSE, or whose landmark
+    Distances in mm. ``iterations`` Gauss-Newton steps (cast, solve) per depth frame;
+    ``robust_mm`` the Geman-McClure scale of the depth pairs and ``max_residual_mm`` the
+    distance beyond which a pair is not a match at all. Terms, per 1000 depth pairs:
+    ``solve.w_depth`` (mm^2), ``solve.w_landmark`` (px^2, per landmark), ``solve.w_l1``
+    (sum of weights), ``solve.w_prior`` (squared change from the previous frame).
+
+    The quality gate flags a frame whose ICP fitness or inlier RMSE, or whose landmark
     residual (pixels, median), is worse than its bound.
     """
 
-    solve: SolveConfig = field(default_factory=SolveConfig)
-    alternations: int = 3
-    icp_iterations: int = 8
-    icp_max_distance_mm: float = 12.0
-    match_max_distance_mm: float = 8.0
+    solve: SolveConfig = field(
+        default_factory=lambda: SolveConfig(
+            w_depth=1.0, w_landmark=0.02, w_l1=0.02, w_prior=0.002, sweeps=40, tol=1e-5
+        )
+    )
+    iterations: int = 4
     depth_stride: int = 2
+    robust_mm: float = 3.0
+    max_residual_mm: float = 15.0
+    box_margin_px: int = 6
     min_depth_mm: float = 200.0
-    max_depth_mm: float = 1500.0
-    gate_min_fitness: float = 0.5
-    gate_max_rmse_mm: float = 4.0
-    gate_max_landmark_px: float = 6.0
+    max_depth_mm: float = 3000.0
+    gaze: bool = True
+    gate_min_fitness: float = 0.6
+    gate_max_rmse_mm: float = 3.0
+    gate_max_landmark_px: float = 8.0
+    gate_min_pairs: int = 300
 
     def __post_init__(self) -> None:
-        if self.alternations < 1 or self.icp_iterations < 1:
-            raise ValueError("alternations and icp_iterations must be >= 1")
+        if self.iterations < 1 or self.depth_stride < 1:
+            raise ValueError("iterations and depth_stride must be >= 1")
         if not 0 < self.min_depth_mm < self.max_depth_mm:
             raise ValueError("need 0 < min_depth_mm < max_depth_mm")
+        if self.robust_mm <= 0 or self.max_residual_mm <= 0:
+            raise ValueError("robust_mm and max_residual_mm must be > 0")
 
 
 @dataclass(frozen=True)
 class FitQuality:
     """How well a frame was fitted, and whether to trust it."""
 
-    fitness: float  # ICP fitness: share of rig face points with a match (nan: no depth)
-    rmse_mm: float  # ICP inlier RMSE, mm
+    fitness: float  # share of the rig's face pixels with a depth inlier (nan: no depth)
+    rmse_mm: float  # inlier point-to-plane RMSE, mm
     landmark_px: float  # median landmark reprojection error (nan: no landmarks)
     trusted: bool
     reason: str = ""  # why not trusted
@@ -69,144 +106,177 @@ class FitResult:
     weights: F64  # (52,)
     pose: F64  # (6,) rx ry rz (rad) tx ty tz (mm)
     quality: FitQuality
-    source: str  # "depth+landmarks", "depth", "landmarks"
+    source: str  # "depth+landmarks", "depth", "landmarks", plus "+gaze" when the iris was seen
+
+
+def face_triangles(rig: FaceRig) -> npt.NDArray[np.int64]:
+    """Indices of the triangles a camera in front can see: the face and the mouth pocket,
+    not the back of the head (which halves the scene built every iteration)."""
+    v = rig.neutral_mm
+    centroid_z = v[rig.faces].mean(axis=1)[:, 2]
+    return np.nonzero(centroid_z < 10.0)[0]
 
 
 class FrameFitter:
-    """Fits one rig to frames of one camera.
+    """Fits one rig to the frames of one camera.
 
     Args:
-        neutral_mm, deltas_mm: the rig (``(V, 3)`` and ``(52, V, 3)``), usually a subject's
-            personalized rig.
-        face_vertices: indices of the vertices that take part (the face, not the back of
-            the head or the neck).
-        landmark_vertices: the rig's landmark vertex indices, in the landmark source's order.
+        rig: the rig, usually the subject's personalized one.
         calibration: the RGB camera (depth is registered to it).
+        cfg: the fit's settings.
     """
 
     def __init__(
-        self,
-        neutral_mm: F64,
-        deltas_mm: npt.NDArray[np.floating],
-        face_vertices: npt.NDArray[np.integer],
-        landmark_vertices: npt.NDArray[np.integer],
-        calibration: CameraCalibration,
-        cfg: FitConfig | None = None,
+        self, rig: FaceRig, calibration: CameraCalibration, cfg: FitConfig | None = None
     ) -> None:
         self.cfg = cfg or FitConfig()
+        self.rig = rig
         self.calibration = calibration
-        self.face = np.asarray(face_vertices, dtype=np.int64)
-        self.neutral = np.asarray(neutral_mm, dtype=np.float64)[self.face]
-        self.deltas = np.asarray(deltas_mm, dtype=np.float64)[:, self.face]
-        self.lm_neutral = np.asarray(neutral_mm, dtype=np.float64)[landmark_vertices]
-        self.lm_deltas = np.asarray(deltas_mm, dtype=np.float64)[:, landmark_vertices]
-        self._deltas_flat = self.deltas.reshape(self.deltas.shape[0], -1)
-        self._cache_depth_id: int | None = None
-
-    # -- observation -------------------------------------------------------------------
-
-    def depth_points(
-        self, depth_mm: npt.NDArray[np.uint16]
-    ) -> tuple[F64, F64, npt.NDArray[np.bool_]]:
-        """Back-project a depth image: camera-frame points (H, W, 3), normals (H, W, 3) from
-        the image's neighbours, and where both are valid."""
-        cal = self.calibration.scaled(depth_mm.shape[1], depth_mm.shape[0])
-        z = depth_mm.astype(np.float64)
-        h, w = z.shape
-        u = np.arange(w, dtype=np.float64)[None, :]
-        v = np.arange(h, dtype=np.float64)[:, None]
-        pts = np.empty((h, w, 3))
-        pts[..., 0] = (u - cal.cx) / cal.fx * z
-        pts[..., 1] = (v - cal.cy) / cal.fy * z
-        pts[..., 2] = z
-        valid = (z > self.cfg.min_depth_mm) & (z < self.cfg.max_depth_mm)
-        # normals from central differences; a step of more than 20 mm is a depth edge
-        du = np.zeros_like(pts)
-        dv = np.zeros_like(pts)
-        du[:, 1:-1] = pts[:, 2:] - pts[:, :-2]
-        dv[1:-1] = pts[2:] - pts[:-2]
-        n = np.cross(du, dv)
-        norm = np.linalg.norm(n, axis=-1)
-        ok = valid.copy()
-        ok[:, 1:-1] &= valid[:, 2:] & valid[:, :-2]
-        ok[1:-1] &= valid[2:] & valid[:-2]
-        ok[:, 0] = ok[:, -1] = ok[0] = ok[-1] = False
-        ok &= (np.abs(du[..., 2]) < 20) & (np.abs(dv[..., 2]) < 20) & (norm > 1e-9)
-        n = n / np.where(norm > 1e-9, norm, 1.0)[..., None]
-        n[n[..., 2] > 0] *= -1  # face the camera
-        return pts, n, ok
+        self.neutral = np.asarray(rig.neutral_mm, dtype=np.float64)
+        d = np.asarray(rig.deltas_mm, dtype=np.float32)
+        self._deltas_flat = d.reshape(N_BLENDSHAPES, -1)
+        self._deltas_vcs = np.ascontiguousarray(d.transpose(1, 2, 0))  # (V, 3, 52)
+        self.tris = face_triangles(rig)
+        self.faces = rig.faces.astype(np.int64)
+        self.lm_idx = np.asarray(rig.landmark_vertices, dtype=np.int64)
+        self.lm_neutral = self.neutral[self.lm_idx]
+        self.lm_deltas = np.asarray(rig.deltas_mm, dtype=np.float64)[:, self.lm_idx]
+        fv = np.unique(self.faces[self.tris])
+        self._box_vertices = fv[self.neutral[fv, 2] < -40.0]  # the face's outline for the box
+        self._l1_scale = np.ones(N_BLENDSHAPES)
+        self._eye_cache: dict[str, Any] = {}
 
     # -- model -------------------------------------------------------------------------
 
     def vertices(self, weights: F64) -> F64:
-        """Face vertices in the head frame for ``weights``."""
-        return self.neutral + (weights @ self._deltas_flat).reshape(-1, 3)
+        """All rig vertices in the head frame for ``weights``."""
+        return self.neutral + (weights.astype(np.float32) @ self._deltas_flat).reshape(-1, 3)
 
-    # -- fitting -----------------------------------------------------------------------
-
-    def _associate(
-        self, cam: F64, pts: F64, normals: F64, ok: npt.NDArray[np.bool_], max_dist: float
-    ) -> tuple[npt.NDArray[np.int64], F64, F64]:
-        """Projective association: each posed rig vertex meets the depth pixel it projects to.
-
-        Returns the indices of matched vertices and their observed points and normals.
-        """
-        h, w = ok.shape
-        cal = self.calibration.scaled(w, h)
-        uv = project(cam, cal)
-        ui = np.round(uv[:, 0]).astype(np.int64)
-        vi = np.round(uv[:, 1]).astype(np.int64)
-        inside = (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h) & (cam[:, 2] > 0)
-        idx = np.nonzero(inside)[0]
-        ui, vi = ui[idx], vi[idx]
-        good = ok[vi, ui]
-        idx, ui, vi = idx[good], ui[good], vi[good]
-        p = pts[vi, ui]
-        m = normals[vi, ui]
-        dist = np.einsum("ij,ij->i", cam[idx] - p, m)
-        close = (np.abs(dist) < max_dist) & (np.linalg.norm(cam[idx] - p, axis=1) < 3 * max_dist)
-        return idx[close], p[close], m[close]
-
-    def _target_cloud(self, pts: F64, normals: F64, ok: npt.NDArray[np.bool_]) -> object:
-        """The observed depth as an open3d point cloud with the image-gradient normals
-        (cheaper than open3d's KD-tree normal estimation, and as good on a range image)."""
-        import open3d as o3d
-
-        s = self.cfg.depth_stride
-        sel = ok[::s, ::s]
-        cloud = o3d.geometry.PointCloud()
-        cloud.points = o3d.utility.Vector3dVector(pts[::s, ::s][sel])
-        cloud.normals = o3d.utility.Vector3dVector(normals[::s, ::s][sel])
-        return cloud
-
-    def _rigid(self, weights: F64, pose: F64, target: object) -> tuple[F64, float, float]:
-        """Point-to-plane ICP (open3d's legacy pipeline) of the rig's face at ``weights`` onto
-        the depth, from ``pose``. Returns the new pose, ICP fitness and inlier RMSE (mm).
-
-        A robust (Tukey) kernel keeps hair, hands and the background from pulling.
-        """
-        import open3d as o3d
-
-        reg = o3d.pipelines.registration
+    def posed(self, weights: F64, pose: F64) -> F64:
         rot = axis_angle_to_matrix(pose[:3])
-        cam = self.vertices(weights) @ rot.T + pose[3:]
-        source = o3d.geometry.PointCloud()
-        source.points = o3d.utility.Vector3dVector(cam)
-        result = reg.registration_icp(
-            source,
-            target,
-            self.cfg.icp_max_distance_mm,
-            np.eye(4),
-            reg.TransformationEstimationPointToPlane(
-                reg.TukeyLoss(k=self.cfg.icp_max_distance_mm / 2)
-            ),
-            reg.ICPConvergenceCriteria(max_iteration=self.cfg.icp_iterations),
+        return self.vertices(weights) @ rot.T + pose[3:]
+
+    # -- correspondences -----------------------------------------------------------------
+
+    def _cast(
+        self, cam: F64, depth_mm: npt.NDArray[np.uint16]
+    ) -> tuple[dict[str, Any], tuple[int, int, int, int]]:
+        """Cast the depth pixels of the face's box into the posed mesh ``cam`` (camera frame).
+
+        Returns per pixel with a measurement and a hit: the pixel's ray (z = 1), the
+        measured and the rig's depth, the hit triangle and its barycentrics.
+        """
+        import open3d as o3d
+
+        cfg = self.cfg
+        h, w = depth_mm.shape
+        cal = self.calibration.scaled(w, h)
+        uv = project(cam[self._box_vertices], cal)
+        m = cfg.box_margin_px
+        x0 = int(max(0, np.floor(uv[:, 0].min()) - m))
+        x1 = int(min(w, np.ceil(uv[:, 0].max()) + m + 1))
+        y0 = int(max(0, np.floor(uv[:, 1].min()) - m))
+        y1 = int(min(h, np.ceil(uv[:, 1].max()) + m + 1))
+        box = (x0, y0, x1, y1)
+        empty: dict[str, Any] = {"n": 0}
+        if x1 - x0 < 4 or y1 - y0 < 4:
+            return empty, box
+        s = cfg.depth_stride
+        zs = depth_mm[y0:y1:s, x0:x1:s].astype(np.float64)
+        vv, uu = np.nonzero((zs > cfg.min_depth_mm) & (zs < cfg.max_depth_mm))
+        if vv.size == 0:
+            return empty, box
+        z_obs = zs[vv, uu]
+        u = (x0 + uu * s).astype(np.float64)
+        v = (y0 + vv * s).astype(np.float64)
+        dirs = np.stack([(u - cal.cx) / cal.fx, (v - cal.cy) / cal.fy, np.ones_like(u)], axis=1)
+        f = self.faces[self.tris]
+        a, b, c = cam[f[:, 0]], cam[f[:, 1]], cam[f[:, 2]]
+        facing = np.einsum("ij,ij->i", np.cross(b - a, c - a), a) < 0.0
+        tri_ids = self.tris[facing]
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(
+            o3d.core.Tensor(cam.astype(np.float32)),
+            o3d.core.Tensor(np.ascontiguousarray(self.faces[tri_ids]).astype(np.uint32)),
         )
-        delta = np.asarray(result.transformation)
-        new_rot = delta[:3, :3] @ rot
-        new_t = delta[:3, :3] @ pose[3:] + delta[:3, 3]
-        new_pose = np.concatenate([matrix_to_axis_angle(new_rot), new_t])
-        return new_pose, float(result.fitness), float(result.inlier_rmse)
+        rays = np.concatenate([np.zeros_like(dirs), dirs], axis=1).astype(np.float32)
+        hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=1)
+        t_hit = hit["t_hit"].numpy()
+        ok = np.isfinite(t_hit)
+        prim = hit["primitive_ids"].numpy()[ok]
+        bary = hit["primitive_uvs"].numpy()[ok].astype(np.float64)
+        return {
+            "n": int(ok.sum()),
+            "dirs": dirs[ok],
+            "z_obs": z_obs[ok],
+            "z_rig": t_hit[ok].astype(np.float64),
+            "tri": tri_ids[prim],
+            "bary": np.stack([1.0 - bary[:, 0] - bary[:, 1], bary[:, 0], bary[:, 1]], axis=1),
+            "normal": hit["primitive_normals"].numpy()[ok].astype(np.float64),
+            "u": u[ok],
+            "v": v[ok],
+        }, box
+
+    # -- rows of the linearised problem ---------------------------------------------------
+
+    def _depth_rows(
+        self, hits: dict[str, Any], rot: F64, t: F64, weights: F64
+    ) -> tuple[F64, F64, F64]:
+        """Point-to-plane rows ``A [dpose, w] - b`` and each pair's residual (mm)."""
+        d = hits["dirs"]
+        m = hits["normal"]
+        m = m / np.linalg.norm(m, axis=1, keepdims=True)
+        p_rig = d * hits["z_rig"][:, None]
+        p_obs = d * hits["z_obs"][:, None]
+        r0 = np.einsum("ij,ij->i", m, p_rig - p_obs)
+        arm = p_rig - t
+        a_pose = np.concatenate([np.cross(arm, m), m], axis=1)
+        m_head = (m @ rot).astype(np.float32)  # R' m
+        vids = self.faces[hits["tri"]]  # (N, 3)
+        bary = hits["bary"].astype(np.float32)
+        a_w = np.zeros((len(r0), N_BLENDSHAPES), dtype=np.float32)
+        for k in range(3):
+            dk = self._deltas_vcs[vids[:, k]]  # (N, 3, 52)
+            a_w += bary[:, k : k + 1] * np.einsum("nc,ncs->ns", m_head, dk, optimize=True)
+        a_w64 = a_w.astype(np.float64)
+        a = np.concatenate([a_pose, a_w64], axis=1)
+        b = -r0 + a_w64 @ weights
+        return a, b, r0
+
+    def _landmark_rows(
+        self,
+        rot: F64,
+        t: F64,
+        weights: F64,
+        observed_px: F64,
+        confidence: F64 | None,
+    ) -> tuple[F64, F64]:
+        """Projective landmark rows (pixels, first order) in ``[dpose, w]``."""
+        cal = self.calibration
+        head = self.lm_neutral + np.einsum("s,slk->lk", weights, self.lm_deltas)
+        cam = head @ rot.T + t
+        z = np.maximum(cam[:, 2], 1.0)
+        du = observed_px[:, 0] - cal.cx
+        dv = observed_px[:, 1] - cal.cy
+        zero = np.zeros_like(du)
+        cu = np.stack([np.full_like(du, cal.fx), zero, -du], axis=1) / z[:, None]
+        cv = np.stack([zero, np.full_like(dv, cal.fy), -dv], axis=1) / z[:, None]
+        arm = cam - t
+        dcam = np.einsum("ij,slj->lis", rot, self.lm_deltas, optimize=True)  # (L, 3, 52)
+        rows, rhs = [], []
+        for c in (cu, cv):
+            r0 = np.einsum("ij,ij->i", c, cam)  # the residual now, px
+            a_w = np.einsum("lc,lcs->ls", c, dcam)
+            rows.append(np.concatenate([np.cross(arm, c), c, a_w], axis=1))
+            rhs.append(-r0 + a_w @ weights)
+        a = np.concatenate(rows)
+        b = np.concatenate(rhs)
+        if confidence is not None:
+            cc = np.sqrt(np.clip(np.concatenate([confidence, confidence]), 0.0, 1.0))
+            a, b = a * cc[:, None], b * cc
+        return a, b
+
+    # -- the fit -------------------------------------------------------------------------
 
     def fit(
         self,
@@ -216,96 +286,288 @@ class FrameFitter:
         landmarks_px: F64 | None = None,
         landmark_confidence: F64 | None = None,
         prior: F64 | None = None,
+        bgr: npt.NDArray[np.uint8] | None = None,
+        prior_weight: float | None = None,
     ) -> FitResult:
         """Fit one frame, warm-started at ``(weights0, pose0)``.
 
-        At least one of ``depth_mm`` and ``landmarks_px`` must be given.
+        ``prior`` (default: ``weights0``) is what the weights are pulled towards with
+        ``prior_weight`` (default ``cfg.solve.w_prior``); a frame without depth is fitted
+        from its landmarks with a strong prior (the interpolation of its depth neighbours).
+
+        Raises:
+            ValueError: neither depth nor landmarks were given.
         """
         if depth_mm is None and landmarks_px is None:
             raise ValueError("a frame fit needs depth or landmarks")
         cfg = self.cfg
+        sc = cfg.solve
         w = np.clip(np.asarray(weights0, dtype=np.float64), 0.0, 1.0)
         pose = np.asarray(pose0, dtype=np.float64).copy()
-        depth_obs = self.depth_points(depth_mm) if depth_mm is not None else None
-        target = self._target_cloud(*depth_obs) if depth_obs is not None else None
-        icp = (float("nan"), float("nan"))
-        for _ in range(cfg.alternations):
-            if target is not None:
-                pose, *stats = self._rigid(w, pose, target)
-                icp = (stats[0], stats[1])
+        prior_w = w.copy() if prior is None else np.asarray(prior, dtype=np.float64)
+        k_prior = sc.w_prior if prior_weight is None else prior_weight
+        n = N_POSE + N_BLENDSHAPES
+        lo = np.concatenate([np.full(N_POSE, -np.inf), np.zeros(N_BLENDSHAPES)])
+        hi = np.concatenate([np.full(N_POSE, np.inf), np.ones(N_BLENDSHAPES)])
+        lam = np.concatenate([np.zeros(N_POSE), 0.5 * sc.w_l1 * self._l1_scale])
+        if bgr is not None and cfg.gaze:
+            # gaze is the colour image's to say (below); the depth would only fit noise to it
+            gi = N_POSE + np.asarray(GAZE_SHAPES)
+            lo[gi] = hi[gi] = w[list(GAZE_SHAPES)]
+        stats = (float("nan"), float("nan"), 0)
+        iters = cfg.iterations if depth_mm is not None else 3
+        for it in range(iters):
             rot = axis_angle_to_matrix(pose[:3])
             t = pose[3:]
-            depth_rows = None
-            if depth_obs is not None:
-                cam = self.vertices(w) @ rot.T + t
-                idx, p, m = self._associate(cam, *depth_obs, cfg.match_max_distance_mm)
-                depth_rows = depth_equations(rot, t, self.neutral[idx], self.deltas[:, idx], p, m)
-                # average over matches so the weights of the terms do not depend on resolution
-                depth_rows = (depth_rows[0] / np.sqrt(max(len(idx), 1) / 1000.0),
-                              depth_rows[1] / np.sqrt(max(len(idx), 1) / 1000.0))  # fmt: skip
-            lm_rows = None
+            h = np.eye(n) * sc.ridge
+            g = np.zeros(n)
+            if depth_mm is not None:
+                hits, _box = self._cast(self.posed(w, pose), depth_mm)
+                if hits["n"] < 10:
+                    stats = (0.0, float("nan"), 0)
+                    break
+                a, b, r0 = self._depth_rows(hits, rot, t, w)
+                inl = np.abs(r0) < cfg.max_residual_mm
+                # Geman-McClure IRLS weight: ~1 inside robust_mm, falling off beyond
+                s2 = cfg.robust_mm**2
+                wt = np.where(inl, (s2 / (s2 + r0**2)) ** 2, 0.0)
+                scale = sc.w_depth * 1000.0 / max(int(inl.sum()), 1)
+                aw = a * (wt * scale)[:, None]
+                h += aw.T @ a
+                g += aw.T @ b
+                close = np.abs(r0) < cfg.robust_mm
+                rmse = float(np.sqrt(np.mean(r0[close] ** 2))) if close.any() else float("nan")
+                stats = (float(close.mean()), rmse, int(close.sum()))
             if landmarks_px is not None:
-                lm_rows = landmark_equations(
-                    rot,
-                    t,
-                    self.lm_neutral,
-                    self.lm_deltas,
-                    landmarks_px,
-                    self.calibration,
-                    landmark_confidence,
-                )
-            w = solve_blendshapes(cfg.solve, w, depth=depth_rows, landmarks=lm_rows, prior=prior)
-            if depth_obs is None:
-                pose = self._pose_from_landmarks(w, pose, landmarks_px, landmark_confidence)
-        quality = self.quality(w, pose, icp, landmarks_px)
+                a, b = self._landmark_rows(rot, t, w, landmarks_px, landmark_confidence)
+                kl = sc.w_landmark if depth_mm is not None else 1.0
+                h += kl * (a.T @ a)
+                g += kl * (a.T @ b)
+            if k_prior > 0:
+                h[N_POSE:, N_POSE:] += k_prior * 1000.0 * np.eye(N_BLENDSHAPES)
+                g[N_POSE:] += k_prior * 1000.0 * prior_w
+            if depth_mm is None:
+                # landmarks alone: keep the weights near the prior, the pose free
+                pass
+            x0 = np.concatenate([np.zeros(N_POSE), w])
+            x = gauss_seidel_box_l1(
+                h, g, lam, x0, lo=lo, hi=hi, sweeps=sc.sweeps, tol=sc.tol, free=N_POSE
+            )
+            dp = x[:N_POSE]
+            w = x[N_POSE:]
+            new_rot = axis_angle_to_matrix(dp[:3]) @ rot
+            pose = np.concatenate([matrix_to_axis_angle(new_rot), t + dp[3:]])
+            if np.abs(dp[:3]).max() < 1e-5 and np.abs(dp[3:]).max() < 0.01 and it >= 1:
+                break
         source = "+".join(
             s for s, x in (("depth", depth_mm), ("landmarks", landmarks_px)) if x is not None
         )
+        if bgr is not None and cfg.gaze:
+            gz = self.estimate_gaze(bgr, w, pose)
+            if gz is not None:
+                w = gz
+                source += "+gaze"
+        quality = self.quality(w, pose, stats, landmarks_px, depth_mm is not None)
         return FitResult(weights=w, pose=pose, quality=quality, source=source)
 
-    def _pose_from_landmarks(
-        self, w: F64, pose: F64, landmarks_px: F64 | None, confidence: F64 | None
-    ) -> F64:
-        """Refine the pose from 2-D landmarks alone (Gauss-Newton on reprojection error)."""
-        if landmarks_px is None:
-            return pose
-        import cv2
+    # -- rigid start -----------------------------------------------------------------------
 
-        lm_head = self.lm_neutral + np.einsum("s,slk->lk", w, self.lm_deltas)
-        keep = np.ones(len(lm_head), dtype=bool) if confidence is None else confidence > 0.3
-        if keep.sum() < 6:
-            return pose
-        rvec = pose[:3].reshape(3, 1).copy()
-        tvec = pose[3:].reshape(3, 1).copy()
-        ok, rvec, tvec = cv2.solvePnP(
-            lm_head[keep], landmarks_px[keep].astype(np.float64), self.calibration.K, None,
-            rvec, tvec, useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE,
-        )  # fmt: skip
-        if not ok:
-            return pose
-        return np.concatenate([rvec.ravel(), tvec.ravel()])
+    def coarse_pose(self, depth_mm: npt.NDArray[np.uint16], pose0: F64, weights: F64) -> F64:
+        """A rigid start for the first frame or a lost track: open3d's point-to-plane ICP
+        (Tukey kernel) of the rig's face onto the depth around ``pose0``, coarse to fine."""
+        import open3d as o3d
+
+        reg = o3d.pipelines.registration
+        h, w = depth_mm.shape
+        cal = self.calibration.scaled(w, h)
+        z = depth_mm.astype(np.float64)
+        vv, uu = np.nonzero((z > self.cfg.min_depth_mm) & (z < self.cfg.max_depth_mm))
+        if vv.size < 100:
+            return pose0
+        zz = z[vv, uu]
+        pts = np.stack([(uu - cal.cx) / cal.fx * zz, (vv - cal.cy) / cal.fy * zz, zz], axis=1)
+        # the near part of the scene: the face is what is closest to the camera
+        near = zz < np.percentile(zz, 2) + 250.0
+        target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[near][::3]))
+        target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=8.0, max_nn=20))
+        target.orient_normals_towards_camera_location(np.zeros(3))
+        fv = self._box_vertices
+        pose = np.asarray(pose0, dtype=np.float64).copy()
+        for dist in (40.0, 15.0, 6.0):
+            rot = axis_angle_to_matrix(pose[:3])
+            src = o3d.geometry.PointCloud(
+                o3d.utility.Vector3dVector(self.vertices(weights)[fv] @ rot.T + pose[3:])
+            )
+            res = reg.registration_icp(
+                src, target, dist, np.eye(4),
+                reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2)),
+                reg.ICPConvergenceCriteria(max_iteration=30),
+            )  # fmt: skip
+            dlt = np.asarray(res.transformation)
+            pose = np.concatenate(
+                [matrix_to_axis_angle(dlt[:3, :3] @ rot), dlt[:3, :3] @ pose[3:] + dlt[:3, 3]]
+            )
+        return pose
+
+    # -- gaze ----------------------------------------------------------------------------
+
+    def estimate_gaze(
+        self,
+        bgr: npt.NDArray[np.uint8],
+        weights: F64,
+        pose: F64,
+        debug: dict[str, Any] | None = None,
+    ) -> F64 | None:
+        """The eyeLook* weights from where the iris is in the colour image.
+
+        The rig paints the iris as a dark disc that slides over the eye opening (canonical
+        coordinates: ``GAZE_X_MM``/``GAZE_Y_MM`` of travel at weight 1), so depth cannot see
+        gaze. Each eye's opening is cast into the posed rig; every pixel there gets its
+        canonical surface point, and the iris centre is the disc position that best splits
+        the opening's pixels into iris (coloured or dark) and sclera (bright grey), by a grid
+        search with a parabolic refinement. An eye
+        with too small an opening (a blink) keeps the weights it had. Returns the new 52
+        weights, or ``None`` when neither eye was seen.
+        """
+        from fitting.rig_mesh import (
+            EYE_X_MM,
+            EYE_Y_MM,
+            GAZE_X_MM,
+            GAZE_Y_MM,
+            IRIS_RADIUS_MM,
+        )
+
+        import open3d as o3d
+
+        rig = self.rig
+        cam = self.posed(weights, pose)
+        cal = self.calibration.scaled(bgr.shape[1], bgr.shape[0])
+        img = bgr.astype(np.float32)
+        # one grid of conjugate iris shifts (both eyes move together), in canonical mm
+        sx = np.linspace(-1.0, 1.0, 33) * GAZE_X_MM
+        sy = np.linspace(-1.0, 1.0, 25) * GAZE_Y_MM
+        gx, gy = np.meshgrid(sx, sy, indexing="ij")
+        total = np.zeros(gx.size)
+        eyes = 0
+        scene = None
+        for sgn, side in ((1.0, "Left"), (-1.0, "Right")):
+            ex = sgn * EYE_X_MM
+            if side not in self._eye_cache:
+                q = rig.canonical(self.neutral)
+                near = (np.abs(q[:, 0] - ex) < 18.0) & (np.abs(q[:, 1] - EYE_Y_MM) < 14.0)
+                near &= q[:, 2] < -60.0
+                self._eye_cache[side] = np.nonzero(near)[0]
+            ids = self._eye_cache[side]
+            if ids.size < 10:
+                continue
+            uv = project(cam[ids], cal)
+            x0, y0 = np.floor(uv.min(axis=0)).astype(int)
+            x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 1
+            x0, y0 = max(x0, 0), max(y0, 0)
+            x1, y1 = min(x1, bgr.shape[1]), min(y1, bgr.shape[0])
+            if x1 - x0 < 6 or y1 - y0 < 4:
+                continue
+            if scene is None:
+                scene = o3d.t.geometry.RaycastingScene()
+                scene.add_triangles(
+                    o3d.core.Tensor(cam.astype(np.float32)),
+                    o3d.core.Tensor(self.faces[self.tris].astype(np.uint32)),
+                )
+            vv, uu = np.mgrid[y0:y1, x0:x1]
+            uu = uu.ravel().astype(np.float64)
+            vv = vv.ravel().astype(np.float64)
+            dirs = np.stack(
+                [(uu - cal.cx) / cal.fx, (vv - cal.cy) / cal.fy, np.ones_like(uu)], axis=1
+            )
+            rays = np.concatenate([np.zeros_like(dirs), dirs], axis=1).astype(np.float32)
+            hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=1)
+            ok = np.isfinite(hit["t_hit"].numpy())
+            if ok.sum() < 20:
+                continue
+            tri = self.tris[hit["primitive_ids"].numpy()[ok]]
+            bc = hit["primitive_uvs"].numpy()[ok].astype(np.float64)
+            bary = np.stack([1.0 - bc[:, 0] - bc[:, 1], bc[:, 0], bc[:, 1]], axis=1)
+            p_neutral = np.einsum("nk,nkc->nc", bary, self.neutral[self.faces[tri]])
+            lab = rig.paint(p_neutral, weights)
+            opening = np.isin(lab, (Region.SCLERA, Region.IRIS, Region.PUPIL))
+            if opening.sum() < 25:
+                continue  # closed or too small to see: keep the solve's values
+            q = rig.canonical(p_neutral[opening])
+            val = img[vv[ok][opening].astype(int), uu[ok][opening].astype(int)]  # (K, 3) BGR
+            # score of each shift: the split's between-class spread in colour (Otsu's
+            # criterion with a soft-edged disc as the split), which needs no model of the
+            # iris colour and survives a specular highlight on it
+            d = np.sqrt(
+                (q[None, :, 0] - ex - gx.reshape(-1, 1)) ** 2
+                + (q[None, :, 1] - EYE_Y_MM - gy.reshape(-1, 1)) ** 2
+            )
+            inside = np.clip((IRIS_RADIUS_MM - d) / 1.2 + 0.5, 0.0, 1.0).astype(np.float32)
+            n_in = inside.sum(axis=1)
+            n_out = inside.shape[1] - n_in
+            s_in = inside @ val
+            mean_in = s_in / np.maximum(n_in, 1e-6)[:, None]
+            mean_out = (val.sum(axis=0)[None] - s_in) / np.maximum(n_out, 1e-6)[:, None]
+            score = np.linalg.norm(mean_in - mean_out, axis=1) * np.sqrt(n_in * n_out)
+            score /= inside.shape[1]
+            score[(n_in < 3) | (n_out < 3)] = 0.0
+            if debug is not None:
+                debug[side] = (q, val, score.reshape(gx.shape))
+            total += score
+            eyes += 1
+        if eyes == 0:
+            return None
+        sc2 = total.reshape(gx.shape)
+        i, j = np.unravel_index(int(np.argmax(sc2)), gx.shape)
+        ix = sx[i] + _parabola(sc2[max(i - 1, 0) : i + 2, j], i, len(sx)) * (sx[1] - sx[0])
+        iy = sy[j] + _parabola(sc2[i, max(j - 1, 0) : j + 2], j, len(sy)) * (sy[1] - sy[0])
+        out = weights.copy()
+        for sgn, side in ((1.0, "Left"), (-1.0, "Right")):
+            horiz = float(np.clip(sgn * ix / GAZE_X_MM, -1.0, 1.0))  # out - in
+            vert = float(np.clip(iy / GAZE_Y_MM, -1.0, 1.0))  # down - up
+            out[INDEX["eyeLookOut" + side]] = max(horiz, 0.0)
+            out[INDEX["eyeLookIn" + side]] = max(-horiz, 0.0)
+            out[INDEX["eyeLookDown" + side]] = max(vert, 0.0)
+            out[INDEX["eyeLookUp" + side]] = max(-vert, 0.0)
+        return out
+
+    # -- quality -------------------------------------------------------------------------
 
     def quality(
-        self, w: F64, pose: F64, icp: tuple[float, float], landmarks_px: F64 | None
+        self,
+        w: F64,
+        pose: F64,
+        icp: tuple[float, float, int],
+        landmarks_px: F64 | None,
+        had_depth: bool = True,
     ) -> FitQuality:
-        """The quality gate: ICP fitness and inlier RMSE of the last rigid step, and the
-        median landmark reprojection error."""
+        """The quality gate: the depth fit's fitness and inlier RMSE, and the median
+        landmark reprojection error."""
         cfg = self.cfg
-        fitness, rmse = icp
+        fitness, rmse, pairs = icp
         reasons = []
-        if not np.isnan(fitness):
-            if fitness < cfg.gate_min_fitness:
+        if had_depth:
+            if pairs < cfg.gate_min_pairs:
+                reasons.append(f"{pairs} depth pairs < {cfg.gate_min_pairs} (no face in depth?)")
+            if not fitness >= cfg.gate_min_fitness:
                 reasons.append(f"ICP fitness {fitness:.2f} < {cfg.gate_min_fitness}")
-            if rmse > cfg.gate_max_rmse_mm:
+            if not rmse <= cfg.gate_max_rmse_mm:
                 reasons.append(f"ICP inlier RMSE {rmse:.1f} mm > {cfg.gate_max_rmse_mm}")
         lm_px = float("nan")
         if landmarks_px is not None:
             rot = axis_angle_to_matrix(pose[:3])
-            lm_cam = (self.lm_neutral + np.einsum("s,slk->lk", w, self.lm_deltas)) @ rot.T + pose[
-                3:
-            ]
-            err = np.linalg.norm(project(lm_cam, self.calibration) - landmarks_px, axis=1)
+            head = self.lm_neutral + np.einsum("s,slk->lk", w, self.lm_deltas)
+            err = np.linalg.norm(
+                project(head @ rot.T + pose[3:], self.calibration) - landmarks_px, axis=1
+            )
             lm_px = float(np.median(err))
             if lm_px > cfg.gate_max_landmark_px:
                 reasons.append(f"landmark residual {lm_px:.1f} px > {cfg.gate_max_landmark_px}")
         return FitQuality(fitness, rmse, lm_px, trusted=not reasons, reason="; ".join(reasons))
+
+
+def _parabola(y: F64, i: int, n: int) -> float:
+    """Sub-step offset of a peak from three samples (0 at the edges of the grid)."""
+    if len(y) < 3 or i == 0 or i == n - 1 or not np.all(np.isfinite(y)):
+        return 0.0
+    den = y[0] - 2 * y[1] + y[2]
+    return float(np.clip(0.5 * (y[0] - y[2]) / den, -0.5, 0.5)) if den < 0 else 0.0

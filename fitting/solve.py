@@ -60,33 +60,55 @@ def gauss_seidel_box_l1(
     l1: float | F64,
     w0: F64,
     *,
-    lo: float = 0.0,
-    hi: float = 1.0,
+    lo: float | F64 = 0.0,
+    hi: float | F64 = 1.0,
     sweeps: int = 50,
     tol: float = 1e-6,
+    free: int = 0,
 ) -> F64:
     """Minimise ``0.5 w'Hw - g'w + l1 . w`` over ``lo <= w <= hi`` by projected Gauss-Seidel.
 
     Each coordinate step is the exact minimiser along that axis, clipped to the box, so the
     objective never rises; it stops when a sweep moves no coefficient more than ``tol``.
+
+    ``lo``, ``hi`` and ``l1`` may be per coordinate. The first ``free`` coordinates (the head
+    pose update of a joint solve: strongly coupled among themselves, unbounded, no L1) are
+    one block, solved exactly at the start of each sweep (block Gauss-Seidel), which keeps
+    the rotation/translation coupling from slowing the coordinate sweeps down.
     """
-    w = np.clip(np.asarray(w0, dtype=np.float64).copy(), lo, hi)
-    n = w.shape[0]
-    lam = np.broadcast_to(np.asarray(l1, dtype=np.float64), (n,))
+    n = np.asarray(w0).shape[0]
+    lo_v = np.broadcast_to(np.asarray(lo, dtype=np.float64), (n,)).copy()
+    hi_v = np.broadcast_to(np.asarray(hi, dtype=np.float64), (n,)).copy()
+    w = np.clip(np.asarray(w0, dtype=np.float64).copy(), lo_v, hi_v)
+    lam = np.broadcast_to(np.asarray(l1, dtype=np.float64), (n,)).copy()
     diag = np.diag(h).copy()
-    active = diag > 0
+    active = [j for j in range(free, n) if diag[j] > 0]
     grad = h @ w - g + lam  # kept up to date as coordinates change
+    hcols = np.ascontiguousarray(h.T)  # row j = column j, contiguous
+    block = None
+    if free:
+        hb = h[:free, :free]
+        block = np.linalg.inv(hb + np.eye(free) * 1e-12 * max(1.0, float(np.trace(hb))))
     for _ in range(sweeps):
         biggest = 0.0
-        for j in range(n):
-            if not active[j]:
-                continue
-            new = min(max(w[j] - grad[j] / diag[j], lo), hi)
-            step = new - w[j]
+        if block is not None:
+            step_b = -block @ grad[:free]
+            w[:free] += step_b
+            grad += h[:, :free] @ step_b
+            biggest = float(np.abs(step_b).max()) * 1e-3  # pose steps count less (rad, mm)
+        for j in active:
+            wj = w[j]
+            new = wj - grad[j] / diag[j]
+            if new < lo_v[j]:
+                new = lo_v[j]
+            elif new > hi_v[j]:
+                new = hi_v[j]
+            step = new - wj
             if step != 0.0:
-                grad += h[:, j] * step
+                grad += hcols[j] * step
                 w[j] = new
-                biggest = max(biggest, abs(step))
+                if abs(step) > biggest:
+                    biggest = abs(step)
         if biggest <= tol:
             break
     return w
