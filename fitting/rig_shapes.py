@@ -204,7 +204,7 @@ def _left_fields(c: _Ctx) -> dict[str, np.ndarray]:
 def _symmetric_fields(b: MeshBuild, c: _Ctx, jaw_open: np.ndarray) -> dict[str, np.ndarray]:
     j = jaw_weight(b)
     lips = c.lip_up + c.lip_low
-    centre = np.exp(-0.5 * (c.mx / 12.0) ** 2)
+    funnel = np.exp(-0.5 * (c.mx / 10.0) ** 2)
     mouth = c.blob(0.0, 52.0, 22.0, 14.0, mouth=True)
     chin = c.blob(0.0, 80.0, 16.0, 12.0)
     out = {
@@ -213,9 +213,10 @@ def _symmetric_fields(b: MeshBuild, c: _Ctx, jaw_open: np.ndarray) -> dict[str, 
         "jawLeft": c.vec(j, 7.0, 0.0, 0.0),
         "jawRight": c.vec(j, -7.0, 0.0, 0.0),
         "mouthClose": mouth_close_from_jaw(b, jaw_open),
-        "mouthFunnel": c.vec(lips, -0.22 * c.mx, 0.0, -5.0)
-        + c.vec(c.lip_up * centre, 0.0, -2.5, 0.0)
-        + c.vec(c.lip_low * centre, 0.0, 3.0, 0.0),
+        # A funnel: lips forward, corners in, and a round opening in the middle.
+        "mouthFunnel": c.vec(lips, -0.28 * c.mx, 0.0, -6.0)
+        + c.vec(c.lip_up_wide * funnel, 0.0, -4.0, -1.0)
+        + c.vec(c.lip_low_wide * funnel, 0.0, 5.0, -1.0),
         "mouthPucker": c.vec(lips, -0.35 * c.mx, 0.0, -8.0),
         "mouthLeft": c.vec(mouth, 7.0, 0.0, 0.0),
         "mouthRight": c.vec(mouth, -7.0, 0.0, 0.0),
