@@ -1,0 +1,877 @@
+"""Live inference: devices (or a replayed take) -> synchroniser -> face crop + log-mel -> network ->
+smoothing -> outputs, one result per RGB frame.
+
+Stages, in data-flow order (threads in brackets):
+
+1. **Devices and the synchroniser** [router: one reader per device, one pump]: the same
+   :class:`~sync.router.Router` as recording, in live/playback mode (no sink). A bundle is
+   one RGB frame with its mid-exposure host time and the audio clock model around it; live
+   inference uses no depth, so bundles do not wait for it. The microphone is wrapped in a
+   tap whose ``read`` also hands each block to the worker (enqueue, nothing more), so the
+   worker's log-mel runs on the audio as it arrives rather than on the synchroniser's
+   fixed window.
+2. **Face crop** [worker]: :class:`BackgroundDetectTracker`, the shared
+   :class:`~inference.face_track.FaceTracker` with its periodic re-detection (tens of ms
+   with Haar) moved to a thread of its own, so no frame waits for the detector while the
+   face is tracked. Detection still runs in line when there is no face to track.
+3. **Audio features** [worker]: :class:`~inference.features.StreamingLogMel` over the
+   tapped blocks, frames numbered on the audio timeline exactly as the training set's
+   (frame ``k`` covers samples ``[160 k, 160 k + 400)``). The frame's time maps to a sample
+   index through the audio clock model in its bundle; the causal window (11 frames) ends
+   at most 17.5 ms after mid-exposure, the non-causal one (21 frames) 117.5 ms after. The
+   worker waits for exactly the block that completes the window, or gives up at
+   ``audio_wait_ns`` after the frame's arrival (the frame then goes out video-only).
+4. **Network** [worker]: :class:`~inference.runtime.OnnxModel`. A missing input degrades
+   instead of failing, as the model was trained with modality dropout: no microphone (or
+   no audio in time) -> zero audio input; face lost -> zero video input (the mouth then
+   comes from the audio alone).
+5. **Smoothing** [worker]: :class:`~inference.smoothing.OutputSmoother` (One-Euro per
+   control; while the face is lost the video-only controls and the head rotation ease to
+   neutral).
+6. **Outputs** [worker]: anything with ``send(LiveFrame)`` (VMC, Live Link, CSV from
+   :mod:`inference.outputs`), then the preview page (``publish``, a one-slot mailbox).
+
+Latency (host monotonic ns, per frame; only under a real clock):
+
+* ``added``: avrig's share, from the arrival on the host of the LAST input the frame's
+  output depends on (the later of the RGB frame's arrival and the arrival of the audio
+  block that holds the end of its window) to its outputs sent (after every output's
+  ``send`` and the preview's ``publish``);
+* ``end_to_end``: from the frame's mid-exposure (through the camera's clock model) to its
+  outputs sent;
+* ``camera``: the frame's arrival minus its mid-exposure (the camera's own latency:
+  half the exposure, readout, USB);
+* ``microphone``: the completing block's arrival minus the host time of that block's last
+  sample (the microphone's own latency: its block length is on top of this, in the window).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Protocol, Self
+
+import numpy as np
+import numpy.typing as npt
+
+from capture.errors import ConfigError, DeviceDisconnected, DeviceTimeout, EndOfStream
+from capture.messages import AudioBlock, AudioMode, DeviceInfo
+from capture.protocols import Microphone, RGBDCamera
+from inference.face_track import FaceTrackConfig, FaceTracker, Track
+from inference.features import (
+    HOP_SAMPLES,
+    N_MELS,
+    WIN_SAMPLES,
+    StreamingLogMel,
+    context_frames,
+    window_bounds,
+)
+from inference.outputs import LiveFrame
+from inference.runtime import CROP_PX, ModelError, OnnxModel
+from inference.smoothing import OutputSmoother, SmoothingConfig
+from sync.replay import EndOfStream as ReplayEnd
+from sync.router import Router, RouterConfig, RouterResult
+from sync.synchroniser import Bundle, SyncConfig
+
+log = logging.getLogger(__name__)
+
+_MS = 1_000_000
+# Audio kept for the log-mel windows: 2.56 s of frames, far more than a window plus a wait.
+_RING_FRAMES = 256
+# After a wait for audio gave up, frames go out video-only without waiting until a new block
+# arrives: a microphone that stopped must not add audio_wait_ns to every frame.
+
+
+class LiveOutput(Protocol):
+    """A live output: :class:`~inference.outputs.VmcSender`, ``LiveLinkSender``, ``CsvWriter``."""
+
+    def send(self, frame: LiveFrame) -> None: ...
+
+
+class Preview(Protocol):
+    """The preview page's side the pipeline uses (:class:`~inference.preview.PreviewServer`)."""
+
+    def publish(
+        self,
+        live_frame: LiveFrame,
+        bgr: npt.NDArray[np.uint8] | None = None,
+        audio_level_db: float | None = None,
+        stats: Mapping[str, Any] | None = None,
+    ) -> None: ...
+
+
+@dataclass(frozen=True)
+class LiveConfig:
+    """One live (or playback) run.
+
+    Attributes:
+        model_path: the exported ONNX model (``inference.export``).
+        context: "causal" (default: 11 log-mel frames, nothing after the frame) or
+            "noncausal" (21 frames, 105 ms of look-ahead: each frame then waits for the
+            audio about 100 ms ahead). Must be the model's own context.
+        threads: ONNX Runtime intra-op threads.
+        face: the face tracker's config (the same framing as the training crops).
+        background_detection: run the tracker's periodic re-detection on its own thread.
+        smoothing: temporal smoothing of the outputs.
+        audio_wait_ns: how long after a frame's arrival the worker waits for the audio that
+            completes its window before sending the frame video-only; None: 60 ms causal,
+            170 ms non-causal.
+        seconds: stop after this much host time (None: until the devices end or ``stop``).
+        virtual_time: the devices run on a virtual host clock (sim with virtual pacing, a
+            replay as fast as possible): no waiting on the wall clock, no latency figures.
+        read_timeout_s: a device read waits at most this (DeviceTimeout beyond it).
+        status_interval_s: how often ``status`` is called.
+
+    Raises:
+        ConfigError: an unknown context or a value out of range.
+    """
+
+    model_path: Path
+    context: str = "causal"
+    threads: int = 1
+    face: FaceTrackConfig = field(default_factory=FaceTrackConfig)
+    background_detection: bool = True
+    smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
+    audio_wait_ns: int | None = None
+    seconds: float | None = None
+    virtual_time: bool = False
+    read_timeout_s: float = 1.0
+    status_interval_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "model_path", Path(self.model_path))
+        if self.context not in ("causal", "noncausal"):
+            raise ConfigError(
+                f"context must be 'causal' or 'noncausal', got {self.context!r}",
+                hint="Use causal for the lowest latency, noncausal for the 100 ms look-ahead.",
+            )
+        if not 1 <= self.threads <= 64:
+            raise ConfigError(f"threads must be 1..64, got {self.threads}", hint="Use 1 or 2.")
+        if self.audio_wait_ns is not None and not 0 <= self.audio_wait_ns <= 2_000 * _MS:
+            raise ConfigError(
+                f"audio_wait_ns must be 0..2 s, got {self.audio_wait_ns}", hint="Use None."
+            )
+        if self.seconds is not None and not self.seconds > 0:
+            raise ConfigError(f"seconds must be > 0, got {self.seconds}", hint="Or None.")
+        if not (self.read_timeout_s > 0 and self.status_interval_s > 0):
+            raise ConfigError(
+                "read_timeout_s and status_interval_s must be > 0", hint="Use the defaults."
+            )
+
+    @property
+    def audio_frames(self) -> int:
+        return context_frames(self.context)
+
+    @property
+    def wait_ns(self) -> int:
+        if self.audio_wait_ns is not None:
+            return self.audio_wait_ns
+        return 60 * _MS if self.context == "causal" else 170 * _MS
+
+    def sync_config(self) -> SyncConfig:
+        """The synchroniser's config for live use: no depth waited for; the bundle waits for
+        the audio up to the frame's own time only (it carries the audio clock model; the
+        worker waits for the rest of the window on the tapped blocks)."""
+        return SyncConfig(
+            audio_past_ns=20 * _MS,
+            audio_future_ns=0,
+            timeout_ns=max(self.wait_ns, 20 * _MS),
+            expect_depth=False,
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Stats
+
+
+def _pct_ms(values: Sequence[int], q: float) -> float | None:
+    if len(values) == 0:
+        return None
+    return float(np.percentile(np.asarray(values, dtype=np.float64), q) / 1e6)
+
+
+@dataclass(frozen=True)
+class LiveStats:
+    """What a run did, frame by frame.
+
+    Attributes:
+        n_bundles: RGB frames the synchroniser delivered.
+        n_outputs: frames whose outputs were sent (equal to ``n_bundles`` unless the run failed).
+        n_video_missing: frames sent with the video input zeroed (face not tracked).
+        n_audio_missing: frames sent with the audio input zeroed (no microphone, or its
+            audio not in time).
+        n_detections, n_inline_detections: face detector runs, and those on the worker's
+            own thread (no face to track).
+        rgb_seq_missing: RGB frames lost before the synchroniser (sequence gaps: the
+            device or its link dropped them) and ``rgb_buffer_full``: dropped by the
+            router's queue (avrig fell behind).
+        seq: device sequence number of each frame sent.
+        added_ns, end_to_end_ns, camera_ns, microphone_ns: per frame (see the module
+            docstring); empty under virtual time. ``microphone_ns`` only where the frame's
+            audio came from a block (so it may be shorter).
+        cpu_ns: worker thread CPU time per frame (crop, features, network, smoothing, sends).
+        infer_ns: wall time of the network call per frame.
+        wall_s: the run's length.
+        router: the router's result (per-stream accounting, clock models).
+        context: the model's context.
+    """
+
+    n_bundles: int
+    n_outputs: int
+    n_video_missing: int
+    n_audio_missing: int
+    n_detections: int
+    n_inline_detections: int
+    rgb_seq_missing: int
+    rgb_buffer_full: int
+    seq: npt.NDArray[np.int64]
+    added_ns: npt.NDArray[np.int64]
+    end_to_end_ns: npt.NDArray[np.int64]
+    camera_ns: npt.NDArray[np.int64]
+    microphone_ns: npt.NDArray[np.int64]
+    cpu_ns: npt.NDArray[np.int64]
+    infer_ns: npt.NDArray[np.int64]
+    wall_s: float
+    router: RouterResult | None
+    context: str
+
+    @property
+    def dropped_frames(self) -> int:
+        """Frames avrig itself lost: refused by a full queue, or delivered without an output."""
+        return self.rgb_buffer_full + (self.n_bundles - self.n_outputs)
+
+    def latency_ms(self) -> dict[str, dict[str, float | None]]:
+        """p50 and p99 in ms of each latency and of the CPU time per frame."""
+        out: dict[str, dict[str, float | None]] = {}
+        for name in ("added", "end_to_end", "camera", "microphone", "cpu", "infer"):
+            v = getattr(self, f"{name}_ns")
+            out[name] = {"p50": _pct_ms(v, 50), "p99": _pct_ms(v, 99), "max": _pct_ms(v, 100)}
+        return out
+
+    def summary_lines(self) -> list[str]:
+        """A few lines for a terminal."""
+        fps = self.n_outputs / self.wall_s if self.wall_s > 0 else 0.0
+        lines = [
+            f"{self.n_outputs}/{self.n_bundles} frames sent in {self.wall_s:.1f} s ({fps:.1f} fps), "
+            f"{self.context} model; face lost in {self.n_video_missing}, "
+            f"audio missing in {self.n_audio_missing}; dropped by avrig {self.dropped_frames}, "
+            f"lost before avrig (sequence gaps) {self.rgb_seq_missing}",
+        ]
+        lat = self.latency_ms()
+
+        def fmt(name: str) -> str:
+            d = lat[name]
+            if d["p50"] is None:
+                return "n/a"
+            return f"p50 {d['p50']:.2f} ms, p99 {d['p99']:.2f} ms, max {d['max']:.2f} ms"
+
+        if len(self.added_ns):
+            lines.append(f"latency avrig adds (last input's arrival -> sent): {fmt('added')}")
+            lines.append(f"end to end (mid-exposure -> sent): {fmt('end_to_end')}")
+            lines.append(
+                f"devices' own: camera (mid-exposure -> arrival) {fmt('camera')}; "
+                f"microphone (last sample -> arrival) {fmt('microphone')}"
+            )
+        else:
+            lines.append("latency: not measured (virtual time)")
+        lines.append(f"worker CPU per frame: {fmt('cpu')}; network call: {fmt('infer')}")
+        return lines
+
+
+# ---------------------------------------------------------------------------------------------
+# Face tracking with the periodic detection off the worker's thread
+
+
+class BackgroundDetectTracker(FaceTracker):
+    """:class:`FaceTracker` whose periodic re-detection runs on a thread of its own.
+
+    While the face is tracked, the re-detection every ``redetect_every_frames`` frames only
+    nudges the tracked box (drift correction), so it need not hold up its frame: the
+    detector gets a copy of the frame on a worker thread and the frame is tracked as if the
+    detection agreed. When the result is ready (a few frames later), the next frame applies
+    it, moved by the motion the tracker followed since the detected frame. Without a face to
+    track (the first frame, after a loss) the detector runs in line as before: there is no
+    box to send without it.
+    """
+
+    def __init__(self, config: FaceTrackConfig | None = None) -> None:
+        super().__init__(config)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="avrig-detect")
+        self._pending: Future[npt.NDArray[np.float64] | None] | None = None
+        self._pending_raw: npt.NDArray[np.float64] | None = None
+        self._ready: tuple[npt.NDArray[np.float64] | None, npt.NDArray[np.float64]] | None = None
+        self._flowed: npt.NDArray[np.float64] | None = None
+        self.n_inline_detections = 0
+        self.n_background_detections = 0
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        super().close()
+
+    def reset(self) -> None:
+        super().reset()
+        self._ready = None
+        self._flowed = None
+
+    def update(self, bgr: npt.NDArray[np.uint8], t_host_ns: int) -> Track:
+        pending = self._pending
+        if pending is not None and pending.done():
+            assert self._pending_raw is not None
+            self._ready = (pending.result(), self._pending_raw)
+            self._pending = None
+            # Make this frame's update ask for a detection: it gets the finished one.
+            self._since_detect = self.config.redetect_every_frames
+        self._flowed = None
+        return super().update(bgr, t_host_ns)
+
+    def _flow(self, work: npt.NDArray[np.uint8], scale: float) -> npt.NDArray[np.float64] | None:
+        self._flowed = super()._flow(work, scale)
+        return self._flowed
+
+    def _detect(
+        self, bgr: npt.NDArray[np.uint8], work: npt.NDArray[np.uint8], scale: float, t_ms: int
+    ) -> npt.NDArray[np.float64] | None:
+        tracked = self._flowed
+        if self._ready is not None and tracked is not None and self._lost_for == 0:
+            found, raw_then = self._ready
+            self._ready = None
+            if found is None:
+                return None
+            # The face moved between the detected frame and this one: carry the detection
+            # along by the tracked motion (shift, and scale of the side).
+            moved = found.copy()
+            moved[:2] += tracked[:2] - raw_then[:2]
+            moved[2] *= tracked[2] / raw_then[2]
+            return moved
+        self._ready = None
+        if tracked is None or self._lost_for > 0 or self._raw is None:
+            if self._pending is not None:  # one detector at a time (the cascade is shared)
+                self._pending.result()
+                self._pending = None
+            self.n_inline_detections += 1
+            return super()._detect(bgr, work, scale, t_ms)
+        if self._pending is None:
+            self.n_background_detections += 1
+            self._pending_raw = tracked.copy()
+            self._pending = self._pool.submit(
+                super()._detect, np.array(bgr, copy=True), np.array(work, copy=True), scale, t_ms
+            )
+        return tracked.copy()  # agrees with the track: no change now, features re-seeded
+
+
+# ---------------------------------------------------------------------------------------------
+# The microphone tap and the streaming log-mel
+
+
+class AudioTap:
+    """A :class:`~capture.protocols.Microphone` that also hands each block it reads to a queue.
+
+    ``read`` runs on the router's reader thread: it enqueues a reference and returns, nothing
+    more. ``None`` in the queue marks the end of the microphone (ended or failed).
+    """
+
+    def __init__(self, microphone: Microphone) -> None:
+        self.microphone = microphone
+        self.blocks: queue.SimpleQueue[AudioBlock | None] = queue.SimpleQueue()
+
+    def open(self) -> None:
+        self.microphone.open()
+
+    def close(self) -> None:
+        self.microphone.close()
+
+    def __enter__(self) -> Self:
+        self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    @property
+    def mode(self) -> AudioMode:
+        return self.microphone.mode
+
+    @property
+    def info(self) -> DeviceInfo:
+        return self.microphone.info
+
+    @property
+    def overflows(self) -> int:
+        return self.microphone.overflows
+
+    def read(self, timeout_s: float) -> AudioBlock:
+        try:
+            block = self.microphone.read(timeout_s)
+        except BaseException:
+            self.blocks.put(None)
+            raise
+        self.blocks.put(block)
+        return block
+
+
+class AudioFeatures:
+    """Log-mel frames of the tapped audio, indexed on the audio timeline, and block arrivals.
+
+    Frame ``k`` covers samples ``[160 k, 160 k + 400)`` of the microphone's timeline, as
+    :func:`inference.features.log_mel` numbers a take's frames; samples lost in a gap are
+    zeros (the synchroniser does the same). A timeline that steps back (the stream was
+    reopened) or jumps ahead by more than the ring restarts the features.
+    """
+
+    def __init__(self, blocks: queue.SimpleQueue[AudioBlock | None] | None) -> None:
+        self._blocks = blocks
+        self.ended = blocks is None
+        self._stream: StreamingLogMel | None = None
+        self._base_frame = 0  # timeline index of the stream's frame 0
+        self._next_sample = 0  # timeline index of the next sample the stream expects
+        self._ring = np.zeros((_RING_FRAMES, N_MELS), np.float32)
+        self.n_frames = 0  # timeline index of the next frame to come
+        self._oldest = 0  # oldest timeline frame in the ring
+        self._ends: deque[tuple[int, int]] = deque()  # (end sample, arrival ns) per block
+        self.latest_arrival_ns = 0
+        self.last_samples = np.zeros(0, np.int16)  # the newest block, for the level meter
+
+    def _restart(self, first_sample: int) -> None:
+        base = (first_sample // HOP_SAMPLES) * HOP_SAMPLES
+        self._stream = StreamingLogMel()
+        self._base_frame = base // HOP_SAMPLES
+        self._next_sample = base
+        self.n_frames = self._oldest = self._base_frame
+        self._ends.clear()
+
+    def _add(self, block: AudioBlock) -> None:
+        lo, samples = block.first_sample, block.samples
+        if (
+            self._stream is None
+            or lo < self._next_sample - HOP_SAMPLES * _RING_FRAMES
+            or lo > self._next_sample + HOP_SAMPLES * _RING_FRAMES
+        ):
+            self._restart(lo)
+        assert self._stream is not None
+        if lo > self._next_sample:  # a gap: zeros, as the synchroniser fills it
+            samples = np.concatenate([np.zeros(lo - self._next_sample, np.int16), samples])
+        elif lo < self._next_sample:  # overlap with what we have: keep the first copy
+            samples = samples[self._next_sample - lo :]
+        hi = block.first_sample + block.samples.size
+        if samples.size:
+            frames = self._stream.push(samples)
+            self._next_sample += samples.size
+            for row in frames:
+                self._ring[self.n_frames % _RING_FRAMES] = row
+                self.n_frames += 1
+            self._oldest = max(self._oldest, self.n_frames - _RING_FRAMES)
+        self._ends.append((hi, block.stamp.t_arrival_ns))
+        self.latest_arrival_ns = block.stamp.t_arrival_ns
+        self.last_samples = block.samples
+
+    def poll(self) -> None:
+        """Take every block queued so far."""
+        if self._blocks is None:
+            return
+        while True:
+            try:
+                b = self._blocks.get_nowait()
+            except queue.Empty:
+                return
+            if b is None:
+                self.ended = True
+                return
+            self._add(b)
+
+    def wait_for(self, stop_frame: int, deadline: Callable[[], bool]) -> bool:
+        """Take blocks until frames before ``stop_frame`` exist; False if ``deadline()`` says
+        stop waiting first or the microphone ended."""
+        self.poll()
+        assert self._blocks is not None or self.ended
+        while self.n_frames < stop_frame or self._stream is None:
+            if self.ended or deadline():
+                return False
+            try:
+                b = self._blocks.get(timeout=0.002) if self._blocks is not None else None
+            except queue.Empty:
+                continue
+            if b is None:
+                self.ended = True
+                return False
+            self._add(b)
+        return True
+
+    def window(self, first: int, stop: int) -> npt.NDArray[np.float32] | None:
+        """Frames ``[first, stop)`` of the timeline, or None if not all are held."""
+        if self._stream is None or first < self._oldest or stop > self.n_frames:
+            return None
+        idx = np.arange(first, stop) % _RING_FRAMES
+        return self._ring[idx]
+
+    def arrival_of(self, end_sample: int) -> int | None:
+        """Arrival of the block holding sample ``end_sample - 1`` (older entries forgotten:
+        frames ask in time order)."""
+        ends = self._ends
+        while ends and ends[0][0] < end_sample:
+            ends.popleft()
+        return ends[0][1] if ends else None
+
+
+def _level_db(samples: npt.NDArray[np.int16]) -> float | None:
+    if samples.size == 0:
+        return None
+    rms = math.sqrt(float(np.mean(np.square(samples.astype(np.float64))))) / 32768.0
+    return 20.0 * math.log10(max(rms, 1e-6))
+
+
+# ---------------------------------------------------------------------------------------------
+# The worker
+
+
+def load_model(cfg: LiveConfig) -> OnnxModel:
+    """The ONNX model of ``cfg``, checked against the requested context.
+
+    Raises:
+        ModelError: a missing, corrupt or foreign file, or a model of the other context.
+    """
+    model = OnnxModel(cfg.model_path, threads=cfg.threads)
+    ctx = model.net_config.get("context")
+    if ctx != cfg.context:
+        flag = "--noncausal" if ctx == "noncausal" else "no --noncausal"
+        raise ModelError(
+            f"{cfg.model_path} is a {ctx} model, but a {cfg.context} run was asked for.",
+            hint=f"Run it with {flag}, or give a {cfg.context} model.",
+        )
+    if model.net_config.get("video_only"):
+        log.info("%s is a video-only model: the audio is not used", cfg.model_path)
+    return model
+
+
+class _Worker:
+    """Runs stages 2-6 on the bundles, one at a time, in RGB order."""
+
+    def __init__(
+        self,
+        cfg: LiveConfig,
+        model: OnnxModel,
+        tracker: FaceTracker,
+        features: AudioFeatures,
+        outputs: Sequence[LiveOutput],
+        preview: Preview | None,
+        on_frame: Callable[[LiveFrame], None] | None,
+        now_ns: Callable[[], int] | None,
+    ) -> None:
+        self.cfg = cfg
+        self.model = model
+        self.tracker = tracker
+        self.features = features
+        self.outputs = list(outputs)
+        self.preview = preview
+        self.on_frame = on_frame
+        self.now_ns = now_ns
+        self.smoother = OutputSmoother(cfg.smoothing)
+        self.bundles: queue.SimpleQueue[Bundle | None] = queue.SimpleQueue()
+        self.error: BaseException | None = None
+        self.audio_stalled = False
+        self._zero_crop = np.zeros((CROP_PX, CROP_PX), np.uint8)
+        self._zero_mel = np.zeros((cfg.audio_frames, N_MELS), np.float32)
+        self.n_bundles_seen = 0
+        self.n_outputs = 0
+        self.n_video_missing = 0
+        self.n_audio_missing = 0
+        self.seq: list[int] = []
+        self.added: list[int] = []
+        self.e2e: list[int] = []
+        self.camera: list[int] = []
+        self.mic: list[int] = []
+        self.cpu: list[int] = []
+        self.infer: list[int] = []
+        self.router_stats: Callable[[], Mapping[str, Any]] = dict
+        self.thread = threading.Thread(target=self._loop, name="avrig-live", daemon=True)
+
+    def _loop(self) -> None:
+        try:
+            while (b := self.bundles.get()) is not None:
+                self.process(b)
+        except BaseException as e:  # the model, an output: stop the run with it
+            self.error = e
+
+    def _deadline(self, b: Bundle) -> Callable[[], bool]:
+        """When to give up waiting for a frame's audio."""
+        limit = b.rgb.stamp.t_arrival_ns + self.cfg.wait_ns
+        if self.now_ns is not None:
+            clock = self.now_ns
+            return lambda: clock() >= limit
+        # Virtual time: audio arriving later than the limit (in the devices' own stamps) says
+        # the block we wait for was lost; a stalled reader is caught by the wall guard.
+        guard = time.monotonic() + 5.0
+        feats = self.features
+        return lambda: feats.latest_arrival_ns >= limit or time.monotonic() > guard
+
+    def _audio(self, b: Bundle) -> tuple[npt.NDArray[np.float32], bool, int | None, int | None]:
+        """(log-mel window, audio ok, arrival of the completing block, host time of its last
+        sample)."""
+        feats = self.features
+        w = b.audio
+        if (feats.ended and feats.n_frames == 0) or w is None or w.rate_host_hz <= 0:
+            feats.poll()
+            return self._zero_mel, False, None, None
+        s = w.first_sample + (b.t_host_ns - w.t0_host_ns) * w.rate_host_hz / 1e9
+        first, stop = window_bounds(s, self.cfg.context)
+        end_sample = (stop - 1) * HOP_SAMPLES + WIN_SAMPLES
+        if self.audio_stalled:
+            before = feats.latest_arrival_ns
+            feats.poll()
+            self.audio_stalled = feats.latest_arrival_ns == before
+            ok = feats.n_frames >= stop
+        else:
+            ok = feats.wait_for(stop, self._deadline(b))
+            self.audio_stalled = not ok
+        mel = feats.window(first, stop) if ok else None
+        if mel is None:
+            return self._zero_mel, False, None, None
+        arrival = feats.arrival_of(end_sample)
+        t_last = w.t0_host_ns + round((end_sample - 1 - w.first_sample) * 1e9 / w.rate_host_hz)
+        return mel, True, arrival, t_last
+
+    def process(self, b: Bundle) -> None:
+        cpu0 = time.thread_time_ns()
+        self.n_bundles_seen += 1
+        rgb = b.rgb
+        track = self.tracker.update(rgb.image, b.t_host_ns)
+        video_ok = bool(track.found and track.crop is not None)
+        crop = track.crop if video_ok and track.crop is not None else self._zero_crop
+        mel, audio_ok, audio_arrival, t_last_sample = self._audio(b)
+        t_inf = time.perf_counter_ns()
+        out = self.model.predict(crop, mel, audio_present=audio_ok, video_present=video_ok)
+        infer_ns = time.perf_counter_ns() - t_inf
+        weights, pose = self.smoother.update(
+            out["blendshapes"], out["head_pose"], b.t_host_ns, video_ok
+        )
+        last_input = rgb.stamp.t_arrival_ns
+        if audio_arrival is not None:
+            last_input = max(last_input, audio_arrival)
+        now = self.now_ns() if self.now_ns is not None else None
+        frame = LiveFrame(
+            t_host_ns=b.t_host_ns,
+            seq=rgb.stamp.seq,
+            blendshapes=weights,
+            head_pose=pose,
+            video_ok=video_ok,
+            audio_ok=audio_ok,
+            face_box=track.box if video_ok else None,
+            added_latency_ns=None if now is None else now - last_input,
+            end_to_end_latency_ns=None if now is None else now - b.t_host_ns,
+        )
+        for o in self.outputs:
+            o.send(frame)
+        if self.preview is not None:
+            self.preview.publish(
+                frame,
+                rgb.image,
+                _level_db(self.features.last_samples),
+                stats=self.router_stats(),
+            )
+        if self.on_frame is not None:
+            self.on_frame(frame)
+        if self.now_ns is not None:
+            sent = self.now_ns()
+            self.added.append(sent - last_input)
+            self.e2e.append(sent - b.t_host_ns)
+            self.camera.append(rgb.stamp.t_arrival_ns - b.t_host_ns)
+            if audio_arrival is not None and t_last_sample is not None:
+                self.mic.append(audio_arrival - t_last_sample)
+        self.seq.append(rgb.stamp.seq)
+        self.n_outputs += 1
+        self.n_video_missing += not video_ok
+        self.n_audio_missing += not audio_ok
+        self.infer.append(infer_ns)
+        self.cpu.append(time.thread_time_ns() - cpu0)
+
+
+def _is_end(err: BaseException | None) -> bool:
+    return isinstance(err, EndOfStream | ReplayEnd)
+
+
+def run_live(
+    cfg: LiveConfig,
+    camera: RGBDCamera,
+    microphone: Microphone | None,
+    outputs: Sequence[LiveOutput] = (),
+    *,
+    preview: Preview | None = None,
+    on_frame: Callable[[LiveFrame], None] | None = None,
+    status: Callable[[str], None] | None = None,
+    stop: threading.Event | None = None,
+) -> LiveStats:
+    """Run live inference until the devices end, ``cfg.seconds`` pass, ``stop`` is set or
+    Ctrl-C; returns the stats.
+
+    Opens and closes ``camera`` and ``microphone`` (None: video only, the audio input
+    zeroed). The outputs and the preview belong to the caller (opened before, closed
+    after); each gets every frame, in order, on the worker thread.
+
+    Raises:
+        ModelError: the model file is missing, corrupt, foreign or of the other context.
+        DeviceNotFound, DeviceBusy, DevicePermissionDenied, MissingBackend, ModeMismatch:
+            opening a device failed.
+        DeviceDisconnected, DeviceTimeout: a device failed during the run (frames before it
+            were sent).
+        OutputError: an output failed.
+    """
+    model = load_model(cfg)
+    tracker: FaceTracker = (
+        BackgroundDetectTracker(cfg.face) if cfg.background_detection else FaceTracker(cfg.face)
+    )
+    tap = AudioTap(microphone) if microphone is not None else None
+    features = AudioFeatures(tap.blocks if tap is not None else None)
+    now_ns = None if cfg.virtual_time else time.monotonic_ns
+    worker = _Worker(cfg, model, tracker, features, outputs, preview, on_frame, now_ns)
+    stop = stop if stop is not None else threading.Event()
+    router_cfg = RouterConfig(sync=cfg.sync_config(), read_timeout_s=cfg.read_timeout_s)
+    router = Router(router_cfg, camera=camera, microphone=tap, on_bundle=worker.bundles.put,
+                    now_ns=now_ns)  # fmt: skip
+
+    def health() -> dict[str, Any]:
+        r = router.result
+        rgb = r.loss.as_dict().get("rgb", {})
+        return {
+            "bundles": r.n_bundles,
+            "incomplete": r.n_incomplete,
+            "rgb_received": rgb.get("received", 0),
+            "rgb_seq_missing": rgb.get("seq_missing", 0),
+            "face_lost": worker.n_video_missing,
+            "audio_missing": worker.n_audio_missing,
+            "queued": r.n_bundles - worker.n_bundles_seen,
+        }
+
+    worker.router_stats = health
+    t0 = time.monotonic()
+    result: RouterResult | None = None
+    error: BaseException | None = None
+    try:
+        with tracker:
+            worker.thread.start()
+            try:
+                with camera:
+                    if tap is not None:
+                        tap.open()
+                    try:
+                        router.start()
+                        _watch(router, worker, cfg, stop, status, t0)
+                        try:
+                            result = router.stop(timeout_s=cfg.read_timeout_s * 4 + 30)
+                        except (DeviceDisconnected, DeviceTimeout, EndOfStream) as e:
+                            result = router.result
+                            if not _is_end(e):
+                                error = e
+                    finally:
+                        if router.running:
+                            router.stop(timeout_s=cfg.read_timeout_s * 4 + 30)
+                        if tap is not None:
+                            tap.close()
+            finally:
+                worker.bundles.put(None)
+                worker.thread.join()
+    except KeyboardInterrupt:
+        if router.running:
+            router.stop(timeout_s=cfg.read_timeout_s * 4 + 30)
+        raise
+    if worker.error is not None:
+        raise worker.error
+    if error is not None:
+        raise error
+    return _stats(worker, tracker, result, time.monotonic() - t0, cfg)
+
+
+def _watch(
+    router: Router,
+    worker: _Worker,
+    cfg: LiveConfig,
+    stop: threading.Event,
+    status: Callable[[str], None] | None,
+    t0: float,
+) -> None:
+    """Wait for the end of the run (devices ended, seconds, stop, a worker error), calling
+    ``status`` every interval."""
+    next_status = t0 + cfg.status_interval_s
+    while router.running and not stop.is_set() and worker.error is None:
+        now = time.monotonic()
+        if cfg.seconds is not None and now - t0 >= cfg.seconds:
+            return
+        if status is not None and now >= next_status:
+            next_status += cfg.status_interval_s
+            status(_status_line(worker, now - t0))
+        time.sleep(0.05)
+
+
+def _status_line(worker: _Worker, elapsed_s: float) -> str:
+    recent = worker.added[-120:]
+    lat = (
+        f"added p50 {_pct_ms(recent, 50):.1f} ms p99 {_pct_ms(recent, 99):.1f} ms"
+        if recent
+        else "latency n/a"
+    )
+    return (
+        f"{elapsed_s:6.1f} s  {worker.n_outputs} frames  face lost {worker.n_video_missing}  "
+        f"audio missing {worker.n_audio_missing}  {lat}"
+    )
+
+
+def _stats(
+    worker: _Worker,
+    tracker: FaceTracker,
+    result: RouterResult | None,
+    wall_s: float,
+    cfg: LiveConfig,
+) -> LiveStats:
+    rgb: dict[str, Any] = {}
+    if result is not None:
+        rgb = result.loss_dict().get("rgb", {})
+    dropped = rgb.get("dropped", {}) or {}
+
+    def arr(v: list[int]) -> npt.NDArray[np.int64]:
+        return np.asarray(v, dtype=np.int64)
+
+    return LiveStats(
+        n_bundles=result.n_bundles if result is not None else worker.n_bundles_seen,
+        n_outputs=worker.n_outputs,
+        n_video_missing=worker.n_video_missing,
+        n_audio_missing=worker.n_audio_missing,
+        n_detections=tracker.n_detections,
+        n_inline_detections=getattr(tracker, "n_inline_detections", tracker.n_detections),
+        rgb_seq_missing=int(rgb.get("seq_missing", 0)),
+        rgb_buffer_full=int(dropped.get("buffer_full", 0)),
+        seq=arr(worker.seq),
+        added_ns=arr(worker.added),
+        end_to_end_ns=arr(worker.e2e),
+        camera_ns=arr(worker.camera),
+        microphone_ns=arr(worker.mic),
+        cpu_ns=arr(worker.cpu),
+        infer_ns=arr(worker.infer),
+        wall_s=wall_s,
+        router=result,
+        context=cfg.context,
+    )
+
+
+__all__ = [
+    "AudioFeatures",
+    "AudioTap",
+    "BackgroundDetectTracker",
+    "LiveConfig",
+    "LiveOutput",
+    "LiveStats",
+    "Preview",
+    "load_model",
+    "run_live",
+]
