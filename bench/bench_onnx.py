@@ -76,8 +76,12 @@ def main() -> None:
             with torch.no_grad():
                 net(tc, tm)
 
-        rows_out = [
-            ("torch eager", timed(eager, a.runs)),
+        rows_out = [(f"torch eager ({a.threads} thr)", timed(eager, a.runs))]
+        # OpenMP's spinning threads suffer most when the cores are shared: one thread too.
+        torch.set_num_threads(1)
+        rows_out.append(("torch eager (1 thr)", timed(eager, a.runs)))
+        torch.set_num_threads(a.threads)
+        rows_out += [
             ("onnxruntime fp32", timed(lambda: fp32.run_feeds(feeds), a.runs)),
             ("onnxruntime int8", timed(lambda: int8.run_feeds(feeds), a.runs)),
         ]

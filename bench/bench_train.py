@@ -66,25 +66,37 @@ def main() -> None:
             except Exception as e:  # inductor needs a working C++ toolchain
                 print(f"torch.compile failed: {type(e).__name__}: {str(e).splitlines()[0][:200]}")
         times: dict[str, list[float]] = {k: [] for k in variants}
+        cpu: dict[str, list[float]] = {k: [] for k in variants}
         for tr in variants.values():
             tr.train_step()  # warm-up
         for _ in range(a.steps):
             for name, tr in variants.items():
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 tr.train_step()
                 times[name].append(time.perf_counter() - t0)
+                cpu[name].append(time.process_time() - c0)
         torch.set_float32_matmul_precision("medium")
         tr = variants["channels_last + fused (default)"]
-        times["default + matmul precision medium"] = []
+        name = "default + matmul precision medium"
+        times[name], cpu[name] = [], []
         for _ in range(a.steps):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             tr.train_step()
-            times["default + matmul precision medium"].append(time.perf_counter() - t0)
+            times[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.process_time() - c0)
         torch.set_float32_matmul_precision("highest")
-        print(f"\n{'variant':<36}{'s/step':>8}{'clips/s':>10}{'frames/s':>10}")
+        # CPU time (all threads of this process) is less sensitive to other processes sharing
+        # the cores than wall time; clips per CPU-second x threads is what dedicated cores
+        # would give with perfect scaling (OpenMP spin-waits count as CPU time: conservative).
+        print(
+            f"\n{'variant':<36}{'s/step':>8}{'clips/s':>9}{'frames/s':>10}{'clips/s, dedicated':>20}"
+        )
         for name, ts in times.items():
-            step_s = float(np.median(ts))
-            print(f"{name:<36}{step_s:>8.3f}{a.batch / step_s:>10.1f}{2 * a.batch / step_s:>10.1f}")
+            step_s, cpu_s = float(np.median(ts)), float(np.median(cpu[name]))
+            dedicated = a.batch / cpu_s * a.threads
+            print(
+                f"{name:<36}{step_s:>8.3f}{a.batch / step_s:>9.1f}{2 * a.batch / step_s:>10.1f}{dedicated:>20.1f}"
+            )
         print(f"load average after: {os.getloadavg()[0]:.1f}")
 
         if a.profile:
