@@ -127,10 +127,11 @@ def write_grid(path: str, subject_seed: int) -> None:
         )
         depth[d == 0] = 0
         for im, row in ((img, top), (depth, bottom)):
-            crop = im[40:360, 160:480].copy()
+            crop = im[50:350, 195:445].copy()
             cv2.putText(crop, condition, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255))
             row.append(crop)
-    cv2.imwrite(path, np.vstack([np.hstack(top), np.hstack(bottom)]))
+    grid = np.vstack([np.hstack(top), np.hstack(bottom)])
+    cv2.imwrite(path, grid, [cv2.IMWRITE_PNG_COMPRESSION, 9])
     print(f"wrote {path}")
 
 

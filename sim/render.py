@@ -824,6 +824,33 @@ class Renderer:
         offset = np.array([-40.0 + 8.0 * a, 35.0 + 5.0 * math.sin(0.6 * t_s), -120.0], np.float32)
         return self._hand_vertices @ r.T + (head_t_mm.astype(np.float32) + offset)
 
+    def _hull_pixels(
+        self, meshes: list[npt.NDArray[np.float32]], box: tuple[int, int, int, int]
+    ) -> npt.NDArray[np.intp]:
+        """Flat indices (into the box) of pixels inside the projected convex hull of each
+        mesh, with a 1.5 px margin: a mesh's silhouette lies inside the hull of its
+        projected vertices, so no ray outside can hit it."""
+        import cv2
+
+        cal = self.calibration
+        x0, y0, x1, y1 = box
+        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        for v in meshes:
+            p = v[v[:, 2] > 1.0]
+            if p.shape[0] < 3:
+                continue
+            uv = np.stack(
+                [
+                    p[:, 0] / p[:, 2] * cal.fx + cal.cx - x0,
+                    p[:, 1] / p[:, 2] * cal.fy + cal.cy - y0,
+                ],
+                axis=1,
+            ).astype(np.float32)
+            hull = np.round(cv2.convexHull(uv) * 16.0).astype(np.int32)  # 4 fractional bits
+            cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+            cv2.polylines(mask, [hull], True, 1, thickness=3, lineType=cv2.LINE_8, shift=4)
+        return np.flatnonzero(mask.reshape(-1))
+
     def _project_box(
         self, points: npt.NDArray[np.float32], pad: int = 2
     ) -> tuple[int, int, int, int]:
@@ -904,6 +931,7 @@ class Renderer:
             o3d.core.Tensor(verts), o3d.core.Tensor(np.ascontiguousarray(self._faces[scene_faces]))
         )
         box_points = verts
+        hand = None
         if self._hand_vertices is not None:
             hand = self._occluder(t, t_s)
             scene.add_triangles(o3d.core.Tensor(hand), o3d.core.Tensor(self._hand_faces))
@@ -916,23 +944,28 @@ class Renderer:
         cos_img = self._bg_cos.copy() if with_depth else None
         coverage = np.zeros((cal.height, cal.width), np.uint8)
         if bh > 0 and bw > 0:
-            rays = np.ascontiguousarray(self._rays[y0:y1, x0:x1]).reshape(-1, 6)
+            # Only rays inside the convex hulls of the projected meshes can hit anything.
+            cand = self._hull_pixels([verts] if hand is None else [verts, hand], (x0, y0, x1, y1))
+            rays = self._rays[y0:y1, x0:x1].reshape(-1, 6)[cand]
             hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.config.cast_threads)
             t_hit = hit["t_hit"].numpy()
-            sel = np.flatnonzero(np.isfinite(t_hit))
+            local = np.flatnonzero(np.isfinite(t_hit))
+            sel = cand[local]  # indices into the box
             clock.lap("cast")
             if sel.size:
-                rgb, cos_v = self._shade(sel, hit, rays, face_normals, scene_faces, w52, t_s, clock)
+                rgb, cos_v = self._shade(
+                    local, hit, rays, face_normals, scene_faces, w52, t_s, clock
+                )
                 box_lin = linear[y0:y1, x0:x1].reshape(-1, 3)
                 box_lin[sel] = rgb
                 linear[y0:y1, x0:x1] = box_lin.reshape(bh, bw, 3)
                 cov = np.zeros(bh * bw, np.uint8)
-                cov[sel] = hit["geometry_ids"].numpy()[sel].astype(np.uint8) + 1
+                cov[sel] = hit["geometry_ids"].numpy()[local].astype(np.uint8) + 1
                 coverage[y0:y1, x0:x1] = cov.reshape(bh, bw)
                 if z_img is not None and cos_img is not None:
                     zb = z_img[y0:y1, x0:x1].reshape(-1)
                     cb = cos_img[y0:y1, x0:x1].reshape(-1)
-                    zb[sel] = t_hit[sel]
+                    zb[sel] = t_hit[local]
                     cb[sel] = cos_v
                     z_img[y0:y1, x0:x1] = zb.reshape(bh, bw)
                     cos_img[y0:y1, x0:x1] = cb.reshape(bh, bw)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from capture.errors import ConfigError
-from fitting.geometry import project_points
+from fitting.geometry import pose_points, project_points
 from fitting.rig import Region, generic_rig
 from sim.render import (
     CONDITIONS,
@@ -358,3 +358,29 @@ def test_a_bake_of_another_mesh_is_refused(subject):
     plane = _Plane()
     with pytest.raises(ConfigError, match="bake"):
         Renderer(CAL, plane, PALETTE, RenderConfig(), bake=subject.bake)
+
+
+def test_casting_only_inside_the_hull_misses_no_head_pixel(renderer, subject):
+    import open3d as o3d
+
+    w = NEUTRAL.copy()
+    w[17] = 0.4
+    pose = np.array([0.1, 0.3, -0.1, 20.0, 10.0, 560.0])
+    res = render(renderer, w, pose, depth=False)
+    # every pixel's ray against the posed mesh's camera-facing triangles, no box, no hull
+    # (culling is checked on its own above; it differs only inside the open neck)
+    v = pose_points(subject.rig.shape(w), pose).astype(np.float32)
+    f = subject.rig.faces
+    facing = (
+        np.einsum(
+            "ij,ij->i", np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), v[f[:, 0]]
+        )
+        < 0
+    )
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f[facing].astype(np.uint32)))
+    u, vv = np.meshgrid(np.arange(CAL.width), np.arange(CAL.height))
+    d = np.stack([(u - CAL.cx) / CAL.fx, (vv - CAL.cy) / CAL.fy, np.ones_like(u, float)], -1)
+    rays = np.concatenate([np.zeros_like(d), d], -1).astype(np.float32)
+    hit = np.isfinite(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
+    assert np.array_equal(hit, res.coverage == 1)
