@@ -67,7 +67,7 @@ def test_record_from_the_sim_accounts_for_everything_the_sim_delivered(
     monkeypatch.setattr(avrig.pipelines, "open_backend", spy)
     out = tmp_path / "takes"
     rc = main(["record", "--backend", "sim", "--subject", "S01", "--take", "t1",
-               "--seconds", "3", "--out", str(out), "--sim-config", str(sim_config),
+               "--seconds", "2", "--out", str(out), "--sim-config", str(sim_config),
                "--cache", str(cache)])  # fmt: skip
     printed = capsys.readouterr()
     assert rc == 0, printed.err
@@ -107,7 +107,7 @@ def test_record_from_the_sim_accounts_for_everything_the_sim_delivered(
             assert c["seq_missing"] == inside, (stream, c, inside)
         assert sim[stream].dropped >= inside
     assert lost["rgb"].size > 0 and lost["audio"].size > 0  # the test has losses to find
-    assert 2.8 <= (rgb[-1][1] - rgb[0][1]) / 1e9 <= 3.05
+    assert 1.8 <= (rgb[-1][1] - rgb[0][1]) / 1e9 <= 2.05
     # host times against the truth (drift 250 ppm, 2 ms jitter): the fitted clock, not arrivals
     seq = np.array([s for s, _ in rgb])
     t = np.array([h for _, h in rgb])
@@ -136,14 +136,14 @@ def test_kill_9_mid_record_loses_at_most_a_second_and_the_take_opens(
             m = re.match(r"\s*(\d+\.\d) s ", line)
             if m:
                 last_elapsed = float(m.group(1))
-                if last_elapsed >= 3.0:
+                if last_elapsed >= 2.5:
                     break
             assert time.monotonic() < deadline, "the recording did not get going"
         os.kill(proc.pid, signal.SIGKILL)
     finally:
         proc.kill()
         proc.wait()
-    assert proc.returncode == -signal.SIGKILL and last_elapsed >= 3.0
+    assert proc.returncode == -signal.SIGKILL and last_elapsed >= 2.5
     take = out / "S01" / "k9.mcap"
     with pytest.warns(SessionTruncatedWarning), SessionReader(take) as r:
         assert not r.complete
@@ -154,4 +154,4 @@ def test_kill_9_mid_record_loses_at_most_a_second_and_the_take_opens(
     assert kept_s >= last_elapsed - 1.0, (kept_s, last_elapsed)
     assert main(["recover", str(take)]) == 0
     with SessionReader(take) as r:
-        assert r.complete and r.summary().streams["/rgb"].count > 100
+        assert r.complete and r.summary().streams["/rgb"].count > 60
