@@ -824,48 +824,42 @@ class Renderer:
         offset = np.array([-40.0 + 8.0 * a, 35.0 + 5.0 * math.sin(0.6 * t_s), -120.0], np.float32)
         return self._hand_vertices @ r.T + (head_t_mm.astype(np.float32) + offset)
 
-    def _hull_pixels(
-        self, meshes: list[npt.NDArray[np.float32]], box: tuple[int, int, int, int]
-    ) -> npt.NDArray[np.intp]:
-        """Flat indices (into the box) of pixels inside the projected convex hull of each
-        mesh, with a 1.5 px margin: a mesh's silhouette lies inside the hull of its
-        projected vertices, so no ray outside can hit it."""
+    def _cast_region(
+        self, meshes: list[npt.NDArray[np.float32]], pad: int = 2
+    ) -> tuple[tuple[int, int, int, int], npt.NDArray[np.intp]]:
+        """Where rays can hit: the box (x0, y0, x1, y1, half-open) around the projected
+        meshes, and the flat indices (into the box) of its pixels inside each mesh's
+        projected convex hull, with a 1.5 px margin. A mesh's silhouette lies inside the
+        hull of its projected vertices, so no ray outside can hit it (a test compares with
+        a full-frame cast)."""
         import cv2
 
         cal = self.calibration
-        x0, y0, x1, y1 = box
-        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        projected = []
         for v in meshes:
             p = v[v[:, 2] > 1.0]
-            if p.shape[0] < 3:
-                continue
-            uv = np.stack(
-                [
-                    p[:, 0] / p[:, 2] * cal.fx + cal.cx - x0,
-                    p[:, 1] / p[:, 2] * cal.fy + cal.cy - y0,
-                ],
-                axis=1,
-            ).astype(np.float32)
-            hull = np.round(cv2.convexHull(uv) * 16.0).astype(np.int32)  # 4 fractional bits
+            if p.shape[0] >= 3:
+                uv = np.empty((p.shape[0], 2), np.float32)
+                uv[:, 0] = p[:, 0] / p[:, 2] * cal.fx + cal.cx
+                uv[:, 1] = p[:, 1] / p[:, 2] * cal.fy + cal.cy
+                projected.append(uv)
+        if not projected:
+            return (0, 0, 0, 0), np.zeros(0, np.intp)
+        lo = np.min([uv.min(axis=0) for uv in projected], axis=0)
+        hi = np.max([uv.max(axis=0) for uv in projected], axis=0)
+        x0 = max(math.floor(float(lo[0])) - pad, 0)
+        y0 = max(math.floor(float(lo[1])) - pad, 0)
+        x1 = max(min(math.ceil(float(hi[0])) + pad + 1, cal.width), x0)
+        y1 = max(min(math.ceil(float(hi[1])) + pad + 1, cal.height), y0)
+        if x1 == x0 or y1 == y0:
+            return (x0, y0, x1, y1), np.zeros(0, np.intp)
+        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        origin = np.array([x0, y0], np.float32)
+        for uv in projected:
+            hull = np.round((cv2.convexHull(uv) - origin) * 16.0).astype(np.int32)  # 4 bits
             cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
             cv2.polylines(mask, [hull], True, 1, thickness=3, lineType=cv2.LINE_8, shift=4)
-        return np.flatnonzero(mask.reshape(-1))
-
-    def _project_box(
-        self, points: npt.NDArray[np.float32], pad: int = 2
-    ) -> tuple[int, int, int, int]:
-        cal = self.calibration
-        front = points[:, 2] > 1.0
-        if not front.any():
-            return (0, 0, 0, 0)
-        p = points[front]
-        x = p[:, 0] / p[:, 2] * cal.fx + cal.cx
-        y = p[:, 1] / p[:, 2] * cal.fy + cal.cy
-        x0 = max(math.floor(float(x.min())) - pad, 0)
-        y0 = max(math.floor(float(y.min())) - pad, 0)
-        x1 = min(math.ceil(float(x.max())) + pad + 1, cal.width)
-        y1 = min(math.ceil(float(y.max())) + pad + 1, cal.height)
-        return (x0, y0, max(x1, x0), max(y1, y0))
+        return (x0, y0, x1, y1), np.flatnonzero(mask.reshape(-1))
 
     def render(
         self,
@@ -930,22 +924,18 @@ class Renderer:
         scene.add_triangles(
             o3d.core.Tensor(verts), o3d.core.Tensor(np.ascontiguousarray(self._faces[scene_faces]))
         )
-        box_points = verts
         hand = None
         if self._hand_vertices is not None:
             hand = self._occluder(t, t_s)
             scene.add_triangles(o3d.core.Tensor(hand), o3d.core.Tensor(self._hand_faces))
-            box_points = np.concatenate([verts, hand])
-        x0, y0, x1, y1 = self._project_box(box_points)
+        (x0, y0, x1, y1), cand = self._cast_region([verts] if hand is None else [verts, hand])
         bh, bw = y1 - y0, x1 - x0
 
         linear = self._bg_linear.copy()
         z_img = self._bg_z.copy() if with_depth else None
         cos_img = self._bg_cos.copy() if with_depth else None
         coverage = np.zeros((cal.height, cal.width), np.uint8)
-        if bh > 0 and bw > 0:
-            # Only rays inside the convex hulls of the projected meshes can hit anything.
-            cand = self._hull_pixels([verts] if hand is None else [verts, hand], (x0, y0, x1, y1))
+        if cand.size:
             rays = self._rays[y0:y1, x0:x1].reshape(-1, 6)[cand]
             hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.config.cast_threads)
             t_hit = hit["t_hit"].numpy()
