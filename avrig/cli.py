@@ -28,6 +28,9 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("train", "train", "train the audiovisual network (modality dropout)"),
     ("eval", "eval", "evaluate a run on held-out subjects"),
     ("experiment", "experiment", "the paper's experiment on a simulated corpus"),
+    ("live", "live", "run the model live: preview page, VMC, Live Link Face, CSV"),
+    ("replay", "replay", "play a recorded take through the live path"),
+    ("demo", "demo", "the whole rig end to end on the simulator (no hardware needed)"),
 )
 
 

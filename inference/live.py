@@ -647,7 +647,8 @@ class _Worker:
         cpu0 = time.thread_time_ns()
         self.n_bundles_seen += 1
         rgb = b.rgb
-        track = self.tracker.update(rgb.image, b.t_host_ns)
+        bgr = rgb.bgr()  # a replayed frame is a JPEG: decoded here, on the worker
+        track = self.tracker.update(bgr, b.t_host_ns)
         video_ok = bool(track.found and track.crop is not None)
         crop = track.crop if video_ok and track.crop is not None else self._zero_crop
         mel, audio_ok, audio_arrival, t_last_sample = self._audio(b)
@@ -677,7 +678,7 @@ class _Worker:
         if self.preview is not None:
             self.preview.publish(
                 frame,
-                rgb.image,
+                bgr,
                 _level_db(self.features.last_samples),
                 stats=self.router_stats(),
             )

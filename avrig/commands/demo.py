@@ -1,0 +1,43 @@
+"""The whole rig end to end on the simulator, no hardware and no network needed.
+
+Records takes of simulated subjects, labels them (from the sim's ground truth, for now),
+builds the training set, trains a small causal model with modality dropout (reused on the
+next run), then replays a held-out subject's take through the live path: the preview page
+(its URL is printed) and a Live Link Face CSV. Says what it does at each step and ends with
+where to look. ``--quick`` is a small smoke version. See docs/live.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--out", type=Path, default=None, help="working folder (default ~/.cache/avrig/demo)"
+    )
+    parser.add_argument("--preview", type=int, default=8080, metavar="PORT",
+                        help="preview page port (0: any free port)")  # fmt: skip
+    parser.add_argument("--no-preview", action="store_true", help="no preview page")
+    parser.add_argument("--steps", type=int, default=None, help="training steps")
+    parser.add_argument("--quick", action="store_true", help="tiny takes and model (smoke test)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+QUICK = dict(train_seconds=4.0, held_out_seconds=3.0, n_train_subjects=1, steps=30,
+             batch_size=8, width=320, height=200)  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    from avrig.demo import DemoConfig, run_demo
+
+    kw: dict[str, object] = dict(QUICK) if args.quick else {}
+    if args.out is not None:
+        kw["out_dir"] = args.out
+    if args.steps is not None:
+        kw["steps"] = args.steps
+    kw["preview_port"] = None if args.no_preview else args.preview
+    kw["progress"] = not args.no_progress
+    run_demo(DemoConfig(**kw))  # type: ignore[arg-type]
+    return 0

@@ -1,0 +1,245 @@
+"""Run the model live on a camera and a microphone: preview page, VMC, Live Link Face, CSV.
+
+Each RGB frame goes through the synchroniser, the face tracker (128x128 grey crop) and the
+streaming log-mel into the ONNX model (causal by default; ``--noncausal`` for a model with
+the 100 ms look-ahead), is smoothed, and goes out to every output given. Without a
+microphone (``--no-mic``, or none found) the run is video only; when the face is lost the
+mouth follows the audio and the rest eases to neutral. A status line shows frames, lost
+faces and avrig's latency; the summary at the end gives p50/p99 latencies. See docs/live.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Any
+
+
+def host_port(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (or just ``PORT`` for 127.0.0.1) for argparse.
+
+    Raises:
+        argparse.ArgumentTypeError: not of that form.
+    """
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = "127.0.0.1", text
+    try:
+        n = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not HOST:PORT") from None
+    if not 1 <= n <= 65535:
+        raise argparse.ArgumentTypeError(f"port {n} is outside 1..65535")
+    return host or "127.0.0.1", n
+
+
+def add_output_arguments(parser: argparse.ArgumentParser) -> None:
+    """The model and output options shared by ``live``, ``replay`` and ``demo``."""
+    parser.add_argument("--model", type=Path, required=True, help="exported ONNX model")
+    parser.add_argument(
+        "--noncausal",
+        action="store_true",
+        help="the model uses 100 ms of audio look-ahead (adds about 100 ms of latency)",
+    )
+    add_sink_arguments(parser)
+
+
+def add_sink_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--preview",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="serve the preview page on http://127.0.0.1:PORT/ (0: any free port)",
+    )
+    parser.add_argument(
+        "--preview-host", default="127.0.0.1", help="interface for the preview page"
+    )
+    parser.add_argument(
+        "--vmc", type=host_port, default=None, metavar="HOST:PORT", help="send VMC (OSC/UDP)"
+    )
+    parser.add_argument(
+        "--livelink",
+        type=host_port,
+        default=None,
+        metavar="HOST:PORT",
+        help="send Live Link Face packets (UDP) to Unreal",
+    )
+    parser.add_argument("--csv", type=Path, default=None, help="write a Live Link Face CSV")
+    parser.add_argument("--threads", type=int, default=1, help="ONNX Runtime threads (default 1)")
+    parser.add_argument("--no-smoothing", action="store_true", help="send the raw predictions")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--backend", choices=("oak", "sim"), required=True, help="the devices")
+    add_output_arguments(parser)
+    parser.add_argument(
+        "--seconds", type=float, default=None, help="stop after N seconds (default: Ctrl-C)"
+    )
+    parser.add_argument("--no-mic", action="store_true", help="video only: no microphone")
+    parser.add_argument("--sim-config", type=Path, default=None, help="sim config TOML (sim only)")
+    parser.add_argument("--cache", type=Path, default=None, help="speech cache folder (sim only)")
+    parser.add_argument("--mic", default=None, help="audio input: index or part of its name")
+    parser.add_argument("--device", default=None, help="OAK device id or name (default: first)")
+
+
+class Outputs:
+    """The outputs a run sends to, opened from the arguments; closes them all on exit.
+
+    Raises (from ``open``): OutputError: a port in use, a host that does not resolve, a CSV
+    that cannot be created.
+    """
+
+    def __init__(self, args: argparse.Namespace, *, fps: int = 60) -> None:
+        self.args = args
+        self.fps = fps
+        self.senders: list[Any] = []
+        self.preview: Any = None
+        self.csv_path: Path | None = None
+        self._stack = ExitStack()
+
+    def __enter__(self) -> Outputs:
+        from inference.outputs import (
+            CsvConfig,
+            CsvWriter,
+            LiveLinkConfig,
+            LiveLinkSender,
+            VmcConfig,
+            VmcSender,
+        )
+
+        a = self.args
+        try:
+            if a.preview is not None:
+                from inference.preview import PreviewServer
+
+                self.preview = self._stack.enter_context(
+                    PreviewServer(a.preview_host, a.preview, mesh=preview_mesh())
+                )
+            if a.vmc is not None:
+                host, port = a.vmc
+                self.senders.append(
+                    self._stack.enter_context(VmcSender(VmcConfig(host=host, port=port)))
+                )
+            if a.livelink is not None:
+                host, port = a.livelink
+                self.senders.append(
+                    self._stack.enter_context(
+                        LiveLinkSender(LiveLinkConfig(host=host, port=port, fps=self.fps))
+                    )
+                )
+            if a.csv is not None:
+                self.csv_path = a.csv
+                self.senders.append(
+                    self._stack.enter_context(CsvWriter(CsvConfig(a.csv, fps=self.fps)))
+                )
+        except BaseException:
+            self._stack.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stack.close()
+
+    def describe(self) -> list[str]:
+        a = self.args
+        out = []
+        if self.preview is not None:
+            out.append(f"preview page: {self.preview.url}")
+        if a.vmc is not None:
+            out.append(f"VMC (OSC/UDP) to {a.vmc[0]}:{a.vmc[1]}")
+        if a.livelink is not None:
+            out.append(f"Live Link Face (UDP) to {a.livelink[0]}:{a.livelink[1]}")
+        if a.csv is not None:
+            out.append(f"CSV: {a.csv}")
+        return out
+
+
+def preview_mesh() -> Any:
+    """The preview page's avatar: the generic ARKit rig."""
+    from fitting.rig import generic_rig
+    from inference.preview import PreviewMesh
+
+    return PreviewMesh.from_rig(generic_rig())
+
+
+def live_config(args: argparse.Namespace, **kw: Any) -> Any:
+    """A LiveConfig from the shared options (``kw`` adds or overrides fields).
+
+    Raises:
+        ConfigError: a value out of range.
+    """
+    from inference.live import LiveConfig
+    from inference.smoothing import SmoothingConfig
+
+    return LiveConfig(
+        model_path=args.model,
+        context="noncausal" if args.noncausal else "causal",
+        threads=args.threads,
+        smoothing=SmoothingConfig(enabled=not args.no_smoothing),
+        **kw,
+    )
+
+
+def run_with_outputs(
+    args: argparse.Namespace, cfg: Any, camera: Any, microphone: Any, *, what: str
+) -> Any:
+    """Open the outputs, run live, print the summary; returns the LiveStats.
+
+    Raises:
+        ModelError, OutputError, device errors: see ``inference.live.run_live``.
+    """
+    from inference.live import load_model, run_live
+
+    load_model(cfg)  # a bad model fails before any device or port is opened
+    with Outputs(args) as outputs:
+        lines = outputs.describe() or ["no outputs given (see --preview, --vmc, --livelink, --csv)"]
+        print(f"{what}; model {cfg.model_path} ({cfg.context}); Ctrl-C stops", file=sys.stderr)
+        for line in lines:
+            print(f"  {line}", file=sys.stderr)
+        stats = run_live(
+            cfg,
+            camera,
+            microphone,
+            outputs.senders,
+            preview=outputs.preview,
+            status=lambda line: print(line, file=sys.stderr),
+        )
+    for line in stats.summary_lines():
+        print(line)
+    return stats
+
+
+def run(args: argparse.Namespace) -> int:
+    from avrig.pipelines import open_backend
+
+    mic: int | str | None = args.mic
+    if isinstance(mic, str) and mic.isdigit():
+        mic = int(mic)
+    backend = open_backend(
+        args.backend,
+        args.sim_config,
+        seconds=args.seconds,
+        mic_device=mic,
+        oak_device=args.device,
+        cache_dir=args.cache,
+        progress=lambda m: print(f"  {m}", file=sys.stderr),
+    )
+    cfg = live_config(
+        args,
+        seconds=args.seconds,
+        virtual_time=backend.virtual_time,
+        read_timeout_s=backend.read_timeout_s,
+    )
+    if backend.world is not None:
+        backend.world.prepare()  # speech and renderer before the clock starts
+    run_with_outputs(
+        args,
+        cfg,
+        backend.camera,
+        None if args.no_mic else backend.microphone,
+        what=f"live from {backend.name}",
+    )
+    return 0
