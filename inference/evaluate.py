@@ -1,7 +1,9 @@
 """Evaluation of a trained run on held-out subjects: errors, lip closures, the jaw's energy.
 
-Every labelled (``valid & 1``) frame of the evaluated subjects is run through the exported
-model (``RUN/model.onnx``, :class:`inference.runtime.OnnxModel`, the live runtime), three ways
+Every labelled (``valid & 1``) frame of the evaluated subjects is run through the run's newest
+checkpoint (torch, :class:`TorchModel`; the exported ONNX model gives the same outputs within
+1e-5, tested, but the ONNX export of a video-only model drops its unused ``logmel`` input,
+which ``OnnxModel`` then refuses), three ways
 for an audiovisual model: with both inputs ("av"), audio only ("audio": the crop zeroed) and
 video only ("video": the normalised log-mel zeroed), the zero inputs modality dropout trains
 with. A video-only model is run once ("av" = its normal input).
@@ -158,10 +160,51 @@ def load_eval_data(data_dir: Path | str, subjects: Sequence[str]) -> EvalData:
     )
 
 
+class TorchModel:
+    """A checkpoint as a model with :class:`~inference.runtime.OnnxModel`'s ``predict``.
+
+    Inputs as in training: crop / 255, log-mel normalised by the stored statistics; a
+    missing input is the zero tensor (a black crop, the training-mean log-mel).
+
+    Raises:
+        inference.runtime.ModelError: an unreadable checkpoint.
+    """
+
+    def __init__(self, checkpoint: Path | str, threads: int = 2) -> None:
+        import torch
+
+        from inference.train import load_model
+
+        torch.set_num_threads(threads)
+        self.net, self.norm, meta = load_model(checkpoint)
+        self.net_config: dict[str, Any] = meta["net_config"]
+        self.audio_frames = self.net.cfg.audio_frames
+
+    def predict(
+        self,
+        crop: npt.NDArray[np.uint8],
+        logmel: npt.NDArray[np.floating],
+        *,
+        audio_present: bool = True,
+        video_present: bool = True,
+    ) -> dict[str, npt.NDArray[np.float32]]:
+        import torch
+
+        c = torch.from_numpy(np.asarray(crop, np.float32) / 255.0)[:, None]
+        m = torch.from_numpy(self.norm.apply(logmel))[:, None]
+        if not video_present:
+            c = torch.zeros_like(c)
+        if not audio_present:
+            m = torch.zeros_like(m)
+        with torch.no_grad():
+            out = self.net(c, m)
+        return {k: v.numpy() for k, v in out.items()}
+
+
 def predict(
     model: Any, data: EvalData, *, audio: bool = True, video: bool = True, batch: int = 256
 ) -> npt.NDArray[np.float32]:
-    """Blendshapes (N, 52) from an :class:`~inference.runtime.OnnxModel`, an input zeroed
+    """Blendshapes (N, 52) from a :class:`TorchModel` (or an ``OnnxModel``), an input zeroed
     where ``audio``/``video`` is False."""
     t = model.audio_frames
     out = []
@@ -262,7 +305,7 @@ def evaluate_run(
     threads: int = 2,
     data: EvalData | None = None,
 ) -> dict[str, Any]:
-    """Evaluate ``RUN/model.onnx`` on held-out subjects; writes ``RUN/eval.json``, returns it.
+    """Evaluate a run's newest checkpoint on held-out subjects; writes ``RUN/eval.json``.
 
     ``subjects`` default to the run's held-out subjects. ``data`` (from
     :func:`load_eval_data`) saves reloading when many runs share a dataset.
@@ -271,9 +314,12 @@ def evaluate_run(
         ConfigError: no held-out subjects, a run without checkpoint, a bad data directory.
         inference.runtime.ModelError: an unreadable model.
     """
-    from inference.runtime import OnnxModel
+    from inference.train import latest_checkpoint
 
     run_dir = Path(run_dir)
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is None:
+        raise ConfigError(f"No checkpoint in {run_dir}.", hint="Train it first (`avrig train`).")
     if subjects is None:
         subjects = run_held_out(run_dir)
     if not subjects:
@@ -283,11 +329,12 @@ def evaluate_run(
         )
     if data is None:
         data = load_eval_data(data_dir, subjects)
-    model = OnnxModel(model_path(run_dir), threads=threads)
+    model = TorchModel(ckpt, threads=threads)
     video_only = bool(model.net_config.get("video_only", False))
     modes = ("av",) if video_only else MODES
     result: dict[str, Any] = {
         "run": str(run_dir),
+        "checkpoint": str(ckpt),
         "data": str(data_dir),
         "subjects": list(subjects),
         "net_config": model.net_config,
