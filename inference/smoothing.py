@@ -143,7 +143,7 @@ class OutputSmoother:
         self._tr = OneEuroFilter(self.config.translation)
         self._trust = 0.0  # weight of the network's video-only outputs, eased 0..1
         self._last_t_ns: int | None = None
-        self._last_translation: npt.NDArray[np.float64] | None = None
+        self._held_translation: npt.NDArray[np.float64] | None = None
 
     def update(
         self,
@@ -162,12 +162,20 @@ class OutputSmoother:
             k = 1.0 - math.exp(-(t_ns - self._last_t_ns) / _NS_PER_S / cfg.neutral_ease_s)
             self._trust += ((1.0 if video_ok else 0.0) - self._trust) * k
         self._last_t_ns = t_ns
-        if video_ok or self._last_translation is None:
-            self._last_translation = pose[3:].copy()
+        if self._held_translation is None:
+            self._held_translation = pose[3:].copy()
+        elif video_ok and self._trust > 0.999:
+            self._held_translation = pose[3:].copy()
         trust = self._trust
+        assert self._held_translation is not None
         w = np.where(_VIDEO_ONLY, w * trust, w)
         rot = pose[:3] * trust
-        tr = pose[3:] * trust + self._last_translation * (1.0 - trust)
+        # A zero crop's translation is noise: while lost, hold the last tracked one; when the
+        # face returns, blend from it to the network's as the trust rises.
+        if video_ok:
+            tr = pose[3:] * trust + self._held_translation * (1.0 - trust)
+        else:
+            tr = self._held_translation
         if cfg.enabled:
             w = self._bs(w, t_ns)
             rot = self._rot(rot, t_ns)

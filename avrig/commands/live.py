@@ -184,9 +184,17 @@ def live_config(args: argparse.Namespace, **kw: Any) -> Any:
 
 
 def run_with_outputs(
-    args: argparse.Namespace, cfg: Any, camera: Any, microphone: Any, *, what: str
+    args: argparse.Namespace,
+    cfg: Any,
+    camera: Any,
+    microphone: Any,
+    *,
+    what: str,
+    before: Any = None,
 ) -> Any:
-    """Open the outputs, run live, print the summary; returns the LiveStats.
+    """Check the model, open the outputs, call ``before()`` (slow preparation: the sim's
+    speech), run live, print the summary; returns the LiveStats. A bad model or a port in
+    use fails before anything slow.
 
     Raises:
         ModelError, OutputError, device errors: see ``inference.live.run_live``.
@@ -195,6 +203,8 @@ def run_with_outputs(
 
     load_model(cfg)  # a bad model fails before any device or port is opened
     with Outputs(args) as outputs:
+        if before is not None:
+            before()
         lines = outputs.describe() or ["no outputs given (see --preview, --vmc, --livelink, --csv)"]
         print(f"{what}; model {cfg.model_path} ({cfg.context}); Ctrl-C stops", file=sys.stderr)
         for line in lines:
@@ -233,13 +243,14 @@ def run(args: argparse.Namespace) -> int:
         virtual_time=backend.virtual_time,
         read_timeout_s=backend.read_timeout_s,
     )
-    if backend.world is not None:
-        backend.world.prepare()  # speech and renderer before the clock starts
+    world = backend.world
     run_with_outputs(
         args,
         cfg,
         backend.camera,
         None if args.no_mic else backend.microphone,
         what=f"live from {backend.name}",
+        # the sim's speech and renderer, before its clock starts
+        before=world.prepare if world is not None else None,
     )
     return 0

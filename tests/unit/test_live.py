@@ -1,0 +1,218 @@
+"""Live runtime pieces: streaming features on the audio timeline, smoothing and easing, model
+checks, and the CLI's errors for a bad model, a busy port and a missing camera."""
+
+from __future__ import annotations
+
+import os
+import queue
+import shutil
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from avrig.cli import main
+from capture.errors import ConfigError
+from capture.messages import AudioBlock, Stamp
+from fitting.arkit import INDEX, OTHER_INDICES, SPEECH_INDICES
+from inference.features import HOP_SAMPLES, log_mel, window_bounds
+from inference.live import AudioFeatures, LiveConfig, load_model
+from inference.runtime import ModelError
+from inference.smoothing import OneEuroConfig, OneEuroFilter, OutputSmoother, SmoothingConfig
+
+REPO = Path(__file__).resolve().parents[2]
+FRAME_NS = 16_666_667
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Untrained causal and non-causal networks exported as the runtime reads them."""
+    import torch
+
+    from inference.export import export_onnx
+    from inference.features import NormStats
+    from inference.model import AVNet, NetConfig
+
+    d = tmp_path_factory.mktemp("models")
+    torch.manual_seed(0)
+    return {
+        ctx: export_onnx(AVNet(NetConfig(context=ctx)), NormStats.identity(), d / f"{ctx}.onnx")
+        for ctx in ("causal", "noncausal")
+    }
+
+
+def block(first: int, samples: np.ndarray, arrival_ns: int) -> AudioBlock:
+    stamp = Stamp(t_device_ns=first, seq=first // 160, clock_id="t", t_arrival_ns=arrival_ns)
+    return AudioBlock(stamp, samples.astype(np.int16), 16_000, first)
+
+
+# -- streaming features ------------------------------------------------------------------------
+
+
+def test_streaming_features_equal_the_offline_log_mel_on_the_take_timeline() -> None:
+    rng = np.random.default_rng(1)
+    audio = (rng.normal(0, 3000, 16_000)).astype(np.int16)
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    # A stream that starts mid-take (sample 1000, not on the hop grid), in odd block sizes.
+    first = 1000
+    pos = first
+    for n in (160, 77, 512, 1, 2000, 160, 3000):
+        q.put(block(pos, audio[pos : pos + n], arrival_ns=pos))
+        pos += n
+    feats = AudioFeatures(q)
+    feats.poll()
+    offline = log_mel(audio[:pos])
+    lo, hi = -(-first // HOP_SAMPLES) + 3, feats.n_frames  # frames entirely after the start
+    w = feats.window(lo, hi)
+    assert w is not None and w.shape == (hi - lo, 40)
+    np.testing.assert_allclose(w, offline[lo:hi], rtol=0, atol=1e-5)
+    assert feats.window(lo, hi + 1) is None  # a frame not yet computed is never invented
+    # The block holding a window's last sample is the one whose arrival counts.
+    assert feats.arrival_of(3800) == 3750  # block [3750, 3910) holds sample 3799
+    assert feats.arrival_of(4000) == 3910  # block [3910, 6910) holds sample 3999
+    assert feats.arrival_of(6910) == 3910
+    assert feats.arrival_of(6911) is None  # not arrived yet
+
+
+def test_a_gap_in_the_audio_is_zeros_and_the_frame_grid_stays_put() -> None:
+    rng = np.random.default_rng(2)
+    audio = (rng.normal(0, 3000, 8000)).astype(np.int16)
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    q.put(block(0, audio[:3200], 0))
+    q.put(block(4800, audio[4800:8000], 1))  # 1600 samples lost (an overflow)
+    feats = AudioFeatures(q)
+    feats.poll()
+    with_gap = audio.copy()
+    with_gap[3200:4800] = 0
+    offline = log_mel(with_gap)
+    np.testing.assert_allclose(feats.window(0, feats.n_frames), offline, atol=1e-5)
+
+
+def test_causal_window_ends_within_17_5_ms_after_the_frame() -> None:
+    for s in np.linspace(3000, 3160, 17):
+        _, stop = window_bounds(s, "causal")
+        end = (stop - 1) * HOP_SAMPLES + 400
+        assert 0 < end - s <= 280  # 17.5 ms at 16 kHz: what a causal frame waits for
+        _, stop_nc = window_bounds(s, "noncausal")
+        assert (stop_nc - stop) * HOP_SAMPLES == 1600  # 100 ms more for the look-ahead
+
+
+# -- smoothing -----------------------------------------------------------------------------------
+
+
+def test_one_euro_removes_jitter_when_still_and_follows_a_fast_step() -> None:
+    rng = np.random.default_rng(3)
+    f = OneEuroFilter(OneEuroConfig(min_cutoff_hz=2.0, beta=4.0))
+    still = 0.3 + rng.normal(0, 0.02, 300)
+    out = np.array([f(np.array([v]), i * FRAME_NS)[0] for i, v in enumerate(still)])
+    assert np.std(np.diff(out[60:])) < np.std(np.diff(still[60:])) / 4
+    # A jaw opening by 0.6 in one frame is at 90 % within 4 frames (67 ms).
+    t0 = 300 * FRAME_NS
+    steps = [f(np.array([0.9]), t0 + i * FRAME_NS)[0] for i in range(1, 10)]
+    assert steps[3] > 0.3 + 0.9 * 0.6
+
+
+def test_face_lost_eases_video_controls_to_neutral_and_speech_follows_the_network() -> None:
+    sm = OutputSmoother(SmoothingConfig(enabled=False, neutral_ease_s=0.25))
+    w = np.full(52, 0.6)
+    pose = np.array([0.2, -0.1, 0.05, 10.0, -5.0, 620.0])
+    sm.update(w, pose, 0, video_ok=True)
+    garbage = np.full(52, 0.9)  # what the network says from a zero crop
+    garbage[INDEX["jawOpen"]] = 0.4
+    out_w = out_p = None
+    for i in range(1, 61):  # one second of face lost
+        out_w, out_p = sm.update(garbage, np.zeros(6), i * FRAME_NS, video_ok=False)
+    assert out_w is not None and out_p is not None
+    assert np.all(out_w[list(OTHER_INDICES)] < 0.9 * np.exp(-1.0 / 0.25) + 1e-3)
+    np.testing.assert_allclose(out_w[list(SPEECH_INDICES)], garbage[list(SPEECH_INDICES)])
+    assert np.abs(out_p[:3]).max() < 0.01  # facing the camera
+    np.testing.assert_allclose(out_p[3:], pose[3:], atol=0.5)  # held where it was last seen
+    # Face back: the network's video outputs return smoothly, not in one jump.
+    back, _ = sm.update(w, pose, 61 * FRAME_NS, video_ok=True)
+    assert back[INDEX["eyeBlinkLeft"]] < 0.1
+
+
+# -- config and model checks ---------------------------------------------------------------------
+
+
+def test_live_config_refuses_nonsense() -> None:
+    with pytest.raises(ConfigError):
+        LiveConfig(model_path=Path("m.onnx"), context="lookahead")
+    with pytest.raises(ConfigError):
+        LiveConfig(model_path=Path("m.onnx"), seconds=0)
+    cfg = LiveConfig(model_path=Path("m.onnx"))
+    assert cfg.sync_config().expect_depth is False  # live inference does not wait for depth
+    assert cfg.wait_ns < LiveConfig(model_path=Path("m"), context="noncausal").wait_ns
+
+
+def test_model_of_the_other_context_is_refused_with_the_flag_to_use(models) -> None:
+    with pytest.raises(ModelError) as e:
+        load_model(LiveConfig(model_path=models["noncausal"]))
+    assert "--noncausal" in (e.value.hint or "")
+    m = load_model(LiveConfig(model_path=models["noncausal"], context="noncausal"))
+    assert m.audio_frames == 21
+
+
+def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    rc = main(argv)
+    return rc, capsys.readouterr().err
+
+
+def test_cli_missing_corrupt_and_mismatched_models_are_clear_errors(
+    models, tmp_path: Path, capsys
+) -> None:
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a model")
+    for model, says in (
+        (tmp_path / "none.onnx", "No model file"),
+        (bad, "not a readable ONNX model"),
+        (models["noncausal"], "is a noncausal model"),
+    ):
+        rc, err = _cli(
+            ["live", "--backend", "sim", "--model", str(model), "--seconds", "1"], capsys
+        )
+        assert rc == 2 and says in err, err
+        # the same checks before a replay opens anything
+        rc, err = _cli(["replay", str(tmp_path / "no.mcap"), "--model", str(model)], capsys)
+        assert rc == 2
+
+
+def test_cli_preview_port_in_use_is_a_clear_error(models, capsys) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        rc, err = _cli(["live", "--backend", "sim", "--model", str(models["causal"]),
+                        "--preview", str(port), "--seconds", "1"], capsys)  # fmt: skip
+    assert rc == 2
+    assert f"preview port {port}" in err and "in use" in err
+
+
+def test_cli_missing_oak_camera_is_a_clear_error(models) -> None:
+    """No OAK attached: depthai's discovery runs in a private network namespace."""
+    if shutil.which("unshare") is None:
+        pytest.skip("unshare is not installed")
+    argv = None
+    for a in (["unshare", "-n"], ["unshare", "-rn"]):
+        if subprocess.run([*a, "true"], capture_output=True).returncode == 0:
+            argv = a
+            break
+    if argv is None:
+        pytest.skip("unshare -n is not permitted here")
+    code = textwrap.dedent(
+        f"""
+        import sys
+        from avrig.cli import main
+        sys.exit(main(["live", "--backend", "oak", "--model", {str(models["causal"])!r},
+                       "--no-mic", "--seconds", "1"]))
+        """
+    )
+    env = dict(os.environ, DEPTHAI_TELEMETRY="0")
+    r = subprocess.run([*argv, sys.executable, "-c", code], capture_output=True, text=True,
+                       env=env, timeout=90, cwd=REPO)  # fmt: skip
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "avrig live: No OAK" in r.stderr
