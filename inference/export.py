@@ -117,7 +117,7 @@ def _calibration_reader(feeds: Iterable[dict[str, npt.NDArray[np.float32]]]) -> 
     """onnxruntime's CalibrationDataReader over ready session inputs."""
     from onnxruntime.quantization import CalibrationDataReader
 
-    class Reader(CalibrationDataReader):  # type: ignore[misc]
+    class Reader(CalibrationDataReader):
         def __init__(self) -> None:
             self._it: Iterator[dict[str, npt.NDArray[np.float32]]] = iter(feeds)
 

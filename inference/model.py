@@ -121,6 +121,10 @@ class AVNet(nn.Module):
     order, ``head_pose`` (B, 6), ``landmarks`` (B, 68, 2).
     """
 
+    arkit_order: torch.Tensor
+    pose_mean: torch.Tensor
+    pose_std: torch.Tensor
+
     def __init__(self, cfg: NetConfig | None = None) -> None:
         super().__init__()
         self.cfg = cfg or NetConfig()

@@ -332,7 +332,7 @@ class Trainer:
         self.dataset = ClipDataset(
             shards, subjects=train_subjects, clip_len=cfg.clip_len, context=cfg.context
         )
-        self.sampler = DistributedSampler(
+        self.sampler: DistributedSampler[int] = DistributedSampler(
             range(len(self.dataset)),  # type: ignore[arg-type]
             num_replicas=world_size,
             rank=rank,
@@ -348,7 +348,7 @@ class Trainer:
             )
         self.net = AVNet(cfg.net_config)
         if cfg.channels_last:
-            self.net = self.net.to(memory_format=torch.channels_last)
+            self.net = self.net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         # fused: one kernel per parameter instead of ~10 elementwise passes (about 20 % of an
         # eager CPU step went to Adam's sqrt/addcmul/lerp before).
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, fused=cfg.fused_adam)
@@ -547,7 +547,7 @@ def evaluate(
     audio: bool = True,
     video: bool = True,
     max_samples: int = 512,
-) -> dict[str, float]:
+) -> dict[str, Any]:
     """Mean absolute error per output on up to ``max_samples`` clips (first frame of each).
 
     ``audio``/``video`` False feed the zero input, as modality dropout does.
@@ -562,7 +562,7 @@ def evaluate(
     bs_err = (out["blendshapes"].numpy() - batch.blendshapes[:, 0]).__abs__()
     return {
         "blendshapes_mae": float(bs_err.mean()),
-        "per_blendshape_mae": bs_err.mean(axis=0).tolist(),  # type: ignore[dict-item]
+        "per_blendshape_mae": bs_err.mean(axis=0).tolist(),
         "head_pose_mae": float(np.abs(out["head_pose"].numpy() - batch.head_pose[:, 0]).mean()),
         "landmarks_mae": float(np.abs(out["landmarks"].numpy() - batch.landmarks[:, 0]).mean()),
     }
