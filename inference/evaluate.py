@@ -17,7 +17,8 @@ Measures, per way:
   target lips are closed; a hit is a frame where the predicted lips are closed too. Lips
   closed means ``jawOpen - mouthClose <= LIPS_CLOSED_GAP`` (0.02): the same definition as the
   simulator's ground truth (``sim/visemes.py``, ``lips_closed``), restated here because
-  production code does not import ``sim/``. Also the mean predicted gap
+  production code does not import ``sim/``. Also the false-closure rate (predicted closed
+  where the true lips are open, on speech frames) and the mean predicted gap
   ``max(jawOpen - mouthClose, 0)`` on those frames (a continuous view of the same thing).
   Split by video condition ("clean" and "challenging" = any other sim condition).
 * **jawOpen correlation and energy ratio** against the target (the paper's Figure 2): each
@@ -84,19 +85,31 @@ def jaw_stats(pred: npt.ArrayLike, truth: npt.ArrayLike, groups: npt.ArrayLike) 
 
 
 def closure_stats(
-    pred: npt.ArrayLike, truth: npt.ArrayLike, bilabial: npt.ArrayLike
+    pred: npt.ArrayLike,
+    truth: npt.ArrayLike,
+    bilabial: npt.ArrayLike,
+    speech: npt.ArrayLike | None = None,
 ) -> dict[str, float]:
-    """Lip-closure frames (bilabial and truly closed), hits, hit rate, mean predicted gap."""
+    """Lip-closure frames (bilabial and truly closed), hits, hit rate, mean predicted gap;
+    and, on ``speech`` frames whose true lips are open, the false-closure rate (a model that
+    always closes the lips would otherwise score every hit)."""
     p, y = np.asarray(pred), np.asarray(truth)
     at = np.asarray(bilabial, bool) & lips_closed(y)
     n = int(at.sum())
     hits = int((at & lips_closed(p)).sum())
     gap = np.maximum(p[..., _JAW] - p[..., _CLOSE], 0.0)[at]
+    sp = np.ones(at.shape, bool) if speech is None else np.asarray(speech, bool)
+    open_ = sp & ~lips_closed(y)
+    n_open = int(open_.sum())
     return {
         "frames": n,
         "hits": hits,
         "hit_rate": hits / n if n else float("nan"),
         "mean_gap": float(gap.mean()) if n else float("nan"),
+        "open_frames": n_open,
+        "false_closure_rate": float((open_ & lips_closed(p)).sum() / n_open)
+        if n_open
+        else float("nan"),
     }
 
 
@@ -247,10 +260,11 @@ def measure(pred: npt.NDArray[np.float32], data: EvalData) -> dict[str, Any]:
     y = data.blendshapes
     mae = np.abs(pred - y).mean(axis=0)
     groups = np.array([condition_group(c) for c in data.condition])
-    closure = {"all": closure_stats(pred, y, data.bilabial)}
+    speech = data.utterance >= 0
+    closure = {"all": closure_stats(pred, y, data.bilabial, speech)}
     for g in sorted(set(groups.tolist())):
         m = groups == g
-        closure[g] = closure_stats(pred[m], y[m], data.bilabial[m])
+        closure[g] = closure_stats(pred[m], y[m], data.bilabial[m], speech[m])
     return {
         "frames": int(y.shape[0]),
         "per_blendshape_mae": dict(zip(BLENDSHAPE_NAMES, mae.round(6).tolist(), strict=True)),

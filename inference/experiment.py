@@ -107,6 +107,8 @@ class ExperimentConfig:
         n_train, n_held_out: subjects.
         take_seconds: length of each take (two per subject: clean, challenging).
         steps: optimiser steps per system; batch_size clips per step.
+        lr: Adam's learning rate: 5e-4, not the paper's 1e-4, because a run here is a few
+            hundred steps, not the paper's days (the same for every system).
         rgb_fps, depth_fps: the simulated camera (30 fps halves the rendering cost).
         systems: which systems to train (names from :data:`SYSTEMS`).
         subject_seeds: sim identities, in order (train subjects first).
@@ -126,6 +128,7 @@ class ExperimentConfig:
     take_seconds: float = 20.0
     steps: int = 300
     batch_size: int = 32
+    lr: float = 5e-4
     rgb_fps: float = 30.0
     depth_fps: float = 15.0
     systems: tuple[str, ...] = tuple(s.name for s in SYSTEMS)
@@ -237,6 +240,7 @@ def train_system(
         video_only=system.video_only,
         steps=cfg.steps,
         batch_size=cfg.batch_size,
+        lr=cfg.lr,
         seed=cfg.seed,
         num_threads=cfg.threads,
         checkpoint_every=max(cfg.steps // 4, 1),
@@ -273,6 +277,9 @@ def summarise(
             "other_mae": av["other_mae"],
             "closure_hit_rate": {g: av["lip_closure"][g]["hit_rate"] for g in av["lip_closure"]},
             "closure_mean_gap": {g: av["lip_closure"][g]["mean_gap"] for g in av["lip_closure"]},
+            "false_closure_rate": {
+                g: av["lip_closure"][g]["false_closure_rate"] for g in av["lip_closure"]
+            },
             "jaw_av": av["jaw"],
         }
         if "audio" in ev["modes"]:
@@ -323,7 +330,8 @@ def format_report(rep: dict[str, Any], command: str) -> str:
         f"{c['n_train']} training + {c['n_held_out']} held-out simulated subjects, a clean and a "
         f"challenging take each ({c['take_seconds']} s, {c['rgb_fps']} fps), targets = the "
         f"simulator's ground truth (labels source `sim-truth`, not the labeller); "
-        f"{c['steps']} steps of {c['batch_size']} clips per system, seed {c['seed']}. "
+        f"{c['steps']} steps of {c['batch_size']} clips per system, Adam lr {c['lr']}, "
+        f"seed {c['seed']}. "
         f"Held-out subjects only. Timings: "
         + ", ".join(f"{k} {v:.0f} s" for k, v in rep["timings_s"].items())
         + ".",
@@ -359,9 +367,10 @@ def format_report(rep: dict[str, Any], command: str) -> str:
         "paper's Figure 2: audio-only output of a model trained without dropout is flat).",
         "",
         "| system | speech MAE | other MAE | closure hit clean | closure hit challenging "
+        "| false closures challenging "
         "| jaw r (av) | jaw r (audio only) | jaw energy ratio (audio only) "
         "| jaw energy ratio (video only) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rep["systems"].items():
         hr = r["closure_hit_rate"]
@@ -370,6 +379,7 @@ def format_report(rep: dict[str, Any], command: str) -> str:
         lines.append(
             f"| {name} | {_fmt(r['speech_mae'], 4)} | {_fmt(r['other_mae'], 4)} | "
             f"{_fmt(hr.get('clean'))} | {_fmt(hr.get('challenging'))} | "
+            f"{_fmt(r['false_closure_rate'].get('challenging'))} | "
             f"{_fmt(r['jaw_av']['corr'])} | {_fmt(ja.get('corr'))} | "
             f"{_fmt(ja.get('energy_ratio'))} | {_fmt(jv.get('energy_ratio'))} |"
         )
@@ -524,6 +534,6 @@ def run_experiment(
 # A few-minute smoke version (tests/sim/test_experiment_smoke.py, `--quick`): it runs the
 # whole pipeline; its figures mean nothing (a few steps of training).
 QUICK: dict[str, Any] = dict(
-    n_train=2, n_held_out=1, take_seconds=5.0, steps=6, batch_size=8,
+    n_train=1, n_held_out=1, take_seconds=4.0, steps=4, batch_size=8,
     systems=("video-only", "av", "av-drop0.4"),
 )  # fmt: skip

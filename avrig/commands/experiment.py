@@ -27,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--steps", type=int, default=None, help="training steps per system")
     p.add_argument("--batch", type=int, default=None, help="clips per step")
+    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 5e-4)")
+    p.add_argument("--take-seconds", type=float, default=None, help="length of each take")
     p.add_argument("--train-subjects", type=int, default=None)
     p.add_argument("--held-out-subjects", type=int, default=None)
     p.add_argument("--systems", default=None, help="comma-separated subset of the systems")
@@ -68,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
     for key, value in (
         ("steps", args.steps),
         ("batch_size", args.batch),
+        ("lr", args.lr),
+        ("take_seconds", args.take_seconds),
         ("n_train", args.train_subjects),
         ("n_held_out", args.held_out_subjects),
     ):

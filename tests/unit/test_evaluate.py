@@ -72,6 +72,8 @@ def test_closure_hits_count_only_true_closures_at_bilabials() -> None:
     assert s["frames"] == 3 and s["hits"] == 1
     assert s["hit_rate"] == pytest.approx(1 / 3)
     assert s["mean_gap"] == pytest.approx((0.01 + 0.3 + 0.3) / 3, abs=1e-6)
+    # Frame 2 is the one open frame; the prediction closes it: a false closure.
+    assert s["open_frames"] == 1 and s["false_closure_rate"] == 1.0
 
 
 def _utt(err: list[float], cond: list[str]) -> list[dict]:
