@@ -51,6 +51,7 @@ _RAW_MAX = 4095.0  # 12-bit raw scale of the sensor model
 _N_REGION_SLOTS = 32  # albedo table size: room for rig regions beyond those named today
 _GEOM_HEAD = 0
 _GEOM_OCCLUDER = 1
+_COVERAGE_TORSO = 3
 
 
 def oak_d_calibration(width: int = 640, height: int = 400) -> CameraCalibration:
@@ -240,15 +241,27 @@ class DepthNoise:
 
 @dataclass(frozen=True, slots=True)
 class Background:
-    """A plastered wall behind the subject: a plane ``distance_mm`` away on the optical axis,
-    turned by ``yaw_deg`` so its depth varies across the frame, with a mottled texture of
-    relative amplitude ``texture`` (seeded by ``seed``) so stereo and RGB see structure."""
+    """What is behind and below the head, rendered once per renderer.
+
+    A plastered wall: a plane ``distance_mm`` away on the optical axis, turned by
+    ``yaw_deg`` so its depth varies across the frame, with a mottled texture of relative
+    amplitude ``texture`` (seeded by ``seed``) so stereo and RGB see structure.
+
+    With ``torso``, shoulders in a ``shirt_bgr`` shirt: an ellipsoid (semi-axes 190 x 150 x
+    110 mm) under the neck of a head at ``head_at_mm`` (the take's nominal head position,
+    camera frame), so the neck goes into a collar instead of ending in the air. The torso
+    stays put while the head moves (it is part of the static background, composited by
+    depth: the head is drawn only where it is in front of it).
+    """
 
     distance_mm: float = 1700.0
     yaw_deg: float = 12.0
     albedo_bgr: tuple[int, int, int] = (170, 178, 184)
     texture: float = 0.10
     seed: int = 7
+    torso: bool = True
+    shirt_bgr: tuple[int, int, int] = (92, 74, 62)
+    head_at_mm: tuple[float, float, float] = (0.0, 0.0, 600.0)
 
     def __post_init__(self) -> None:
         if not 300.0 <= self.distance_mm <= 9000.0:
@@ -362,7 +375,7 @@ class RenderResult:
             face.
         cast_box: (x0, y0, x1, y1) int pixels, half-open: where rays were cast this frame.
         coverage: H x W uint8, what each pixel sees: 0 the wall, 1 the head, 2 the
-            occluder (ground truth for segmentation, and for the tests).
+            occluder, 3 the torso (ground truth for segmentation, and for the tests).
     """
 
     bgr: npt.NDArray[np.uint8]
@@ -712,7 +725,7 @@ class Renderer:
         self._rays[..., 4] = v[:, None]
         self._rays[..., 5] = 1.0
         self._gamma = _gamma_lut()
-        self._bg_linear, self._bg_z, self._bg_cos = self._background()
+        self._bg_linear, self._bg_z, self._bg_cos, self._bg_coverage = self._background()
         self._hand_vertices, self._hand_faces = (
             _hand_mesh() if cfg.condition == "occluded" else (None, None)
         )
@@ -734,8 +747,14 @@ class Renderer:
 
     def _background(
         self,
-    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """The wall: linear radiance (H, W, 3), depth z (H, W) and |cos| to the view ray."""
+    ) -> tuple[
+        npt.NDArray[np.float32],
+        npt.NDArray[np.float32],
+        npt.NDArray[np.float32],
+        npt.NDArray[np.uint8],
+    ]:
+        """The wall and the torso: linear radiance (H, W, 3), depth z (H, W), |cos| to the
+        view ray and the coverage label (0 wall, 3 torso)."""
         import cv2
 
         cfg, bgc = self.config, self.config.background
@@ -766,7 +785,54 @@ class Renderer:
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         falloff = np.exp(-(((xx - 0.45 * w) / (0.9 * w)) ** 2 + ((yy - 0.35 * h) / (0.9 * h)) ** 2))
         shade = lit.ambient + 0.75 * lit.key_intensity * max(float(normal @ key), 0.0) * falloff
-        return (albedo * shade[..., None]).astype(np.float32), z, cos_view
+        linear = (albedo * shade[..., None]).astype(np.float32)
+        coverage = np.zeros((h, w), np.uint8)
+        if bgc.torso:
+            self._add_torso(linear, z, cos_view, coverage, tex, key)
+        return linear, z, cos_view, coverage
+
+    def _add_torso(
+        self,
+        linear: npt.NDArray[np.float32],
+        z: npt.NDArray[np.float32],
+        cos_view: npt.NDArray[np.float32],
+        coverage: npt.NDArray[np.uint8],
+        tex: npt.NDArray[np.float32],
+        key: npt.NDArray[np.float32],
+    ) -> None:
+        """Cast the torso once over the whole frame and paint it into the background."""
+        import open3d as o3d
+
+        bgc, lit = self.config.background, self.config.lighting
+        m = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=40)
+        # under the neck: the top of the ellipsoid at 150 mm below the head centre, its
+        # centre 50 mm behind it (the neck is behind the face)
+        v = np.asarray(m.vertices) * np.array([190.0, 150.0, 110.0]) + np.array([0.0, 300.0, 50.0])
+        v = (v + np.asarray(bgc.head_at_mm)).astype(np.float32)
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(np.asarray(m.triangles, np.uint32)))
+        hit = scene.cast_rays(o3d.core.Tensor(self._rays))
+        t_hit = hit["t_hit"].numpy()
+        on = np.isfinite(t_hit) & (t_hit < z)
+        if not on.any():
+            return
+        n = hit["primitive_normals"].numpy()[on]
+        d = self._rays[..., 3:6][on]
+        view = -_normalise_rows(d)
+        nv = np.abs(np.einsum("ij,ij->i", n, view))
+        fill = np.asarray(lit.fill_direction, np.float32)
+        fill /= np.linalg.norm(fill)
+        diffuse = (
+            lit.ambient * (0.55 + 0.45 * nv)
+            + lit.key_intensity * np.clip(n @ key, 0.0, None)
+            + lit.fill_intensity * np.clip(n @ fill, 0.0, None)
+        )
+        weave = 1.0 + 0.3 * (tex[on] - 1.0)  # a faint fabric texture
+        shirt = _srgb_to_linear(bgc.shirt_bgr)
+        linear[on] = shirt[None, :] * (diffuse * weave)[:, None]
+        z[on] = t_hit[on]
+        cos_view[on] = nv
+        coverage[on] = _COVERAGE_TORSO
 
     def _metered_exposure(self) -> float:
         """The exposure: face-metered (see :class:`SensorNoise`) or the configured one."""
@@ -934,12 +1000,14 @@ class Renderer:
         linear = self._bg_linear.copy()
         z_img = self._bg_z.copy() if with_depth else None
         cos_img = self._bg_cos.copy() if with_depth else None
-        coverage = np.zeros((cal.height, cal.width), np.uint8)
+        coverage = self._bg_coverage.copy()
         if cand.size:
             rays = self._rays[y0:y1, x0:x1].reshape(-1, 6)[cand]
             hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.config.cast_threads)
             t_hit = hit["t_hit"].numpy()
-            local = np.flatnonzero(np.isfinite(t_hit))
+            # hits in front of the background (the torso is in it, the wall far behind)
+            bg_z = self._bg_z[y0:y1, x0:x1].reshape(-1)[cand]
+            local = np.flatnonzero(np.isfinite(t_hit) & (t_hit < bg_z))
             sel = cand[local]  # indices into the box
             clock.lap("cast")
             if sel.size:
@@ -949,7 +1017,7 @@ class Renderer:
                 box_lin = linear[y0:y1, x0:x1].reshape(-1, 3)
                 box_lin[sel] = rgb
                 linear[y0:y1, x0:x1] = box_lin.reshape(bh, bw, 3)
-                cov = np.zeros(bh * bw, np.uint8)
+                cov = coverage[y0:y1, x0:x1].reshape(-1)
                 cov[sel] = hit["geometry_ids"].numpy()[local].astype(np.uint8) + 1
                 coverage[y0:y1, x0:x1] = cov.reshape(bh, bw)
                 if z_img is not None and cos_img is not None:

@@ -360,9 +360,10 @@ def test_a_bake_of_another_mesh_is_refused(subject):
         Renderer(CAL, plane, PALETTE, RenderConfig(), bake=subject.bake)
 
 
-def test_casting_only_inside_the_hull_misses_no_head_pixel(renderer, subject):
+def test_casting_only_inside_the_hull_misses_no_head_pixel(subject):
     import open3d as o3d
 
+    renderer = make_renderer(subject, background=Background(torso=False))
     w = NEUTRAL.copy()
     w[17] = 0.4
     pose = np.array([0.1, 0.3, -0.1, 20.0, 10.0, 560.0])
