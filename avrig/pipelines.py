@@ -92,10 +92,6 @@ def open_backend(
             overrides["duration_s"] = float(seconds)
         cfg = load_sim_config(sim_config_path, **overrides)
         world = SimWorld(cfg, cache_dir=cache_dir, progress=progress)
-        if cfg.pacing == "realtime":
-            # The sim's timeline starts when a device opens; synthesising speech then would
-            # put every message seconds late. Prepare first (speech, subject, renderer).
-            world.prepare()
         return Backend(
             name="sim",
             camera=world.camera,

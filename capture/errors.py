@@ -59,5 +59,9 @@ class ConfigError(AvrigError):
     """A configuration value is out of range or inconsistent."""
 
 
-class EndOfStream(AvrigError):
-    """A finite source (a simulated performance, a replayed take) has no more samples."""
+class EndOfStream(DeviceDisconnected):
+    """A finite source (a simulated performance, a replayed take) has no more samples.
+
+    A subclass of :class:`DeviceDisconnected`, so code that stops when a device goes away
+    also stops at the end of a take; code that tells the two apart catches this first.
+    """

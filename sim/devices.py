@@ -134,6 +134,7 @@ class SimWorld:
         self._subject: Subject | None = None
         self._performance: Performance | None = None
         self._t0_ns: int | None = None
+        self._prepared = False
         self.conductor = _Conductor() if cfg.pacing == "virtual" else None
         self._camera: SimCamera | None = None
         self._microphone: SimMicrophone | None = None
@@ -170,8 +171,13 @@ class SimWorld:
 
     def prepare(self) -> None:
         """Make the subject, the performance and a renderer now rather than on first read."""
+        with self._lock:
+            if self._prepared:
+                return
         _ = self.subject, self.performance
         self.make_renderer()
+        with self._lock:
+            self._prepared = True
 
     @property
     def calibration(self) -> CameraCalibration:
@@ -331,6 +337,9 @@ class _SimDevice:
     def open(self) -> None:
         if self._open:
             return
+        # make the subject, the performance and a renderer before the timeline starts:
+        # speech synthesis takes seconds, which in real time would make every message late
+        self.world.prepare()
         self.world.start()
         self._on_open()
         self._open = True
@@ -420,7 +429,6 @@ class SimCamera(_SimDevice):
         )
 
     def _on_open(self) -> None:
-        self.world.prepare()
         self._clock = self.world.camera_clock
         self._n = (self.world.n_rgb_frames, self.world.n_depth_frames)
         self._every = self.world.cfg.camera.depth_every

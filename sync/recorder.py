@@ -51,7 +51,6 @@ from capture.errors import (
 from capture.messages import NS_PER_S, AudioBlock, DepthFrame, VideoFrame
 from capture.protocols import Microphone, RGBDCamera
 from sync.accounting import LossReport
-from sync.replay import EndOfStream as ReplayEnd
 from sync.router import Router, RouterConfig, RouterResult
 from sync.session_schema import SessionWriteError
 from sync.session_writer import SessionWriter, WriterConfig, take_path
@@ -306,7 +305,7 @@ def _sigint_deferred() -> Iterator[list[int]]:
 
 def _is_end(err: BaseException) -> bool:
     """A finite source ran out (a simulated performance, a replayed take): a clean end."""
-    return isinstance(err, EndOfStream | ReplayEnd)
+    return isinstance(err, EndOfStream)
 
 
 class Recorder:

@@ -33,7 +33,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Self
 
-from capture.errors import DeviceDisconnected, DeviceTimeout
+from capture.errors import DeviceDisconnected, DeviceTimeout, EndOfStream
 from capture.messages import (
     NS_PER_S,
     AudioBlock,
@@ -48,10 +48,6 @@ from capture.messages import (
 )
 from sync.session_reader import Recorded, SessionReader
 from sync.session_schema import TOPIC_AUDIO, TOPIC_DEPTH, TOPIC_RGB, SessionFormatError
-
-
-class EndOfStream(DeviceDisconnected):
-    """A replayed take has no more messages on this stream."""
 
 
 class PlaybackClock:

@@ -35,11 +35,10 @@ from dataclasses import dataclass, field, replace
 from types import TracebackType
 from typing import Any, Protocol, Self
 
-from capture.errors import ConfigError
+from capture.errors import ConfigError, EndOfStream
 from capture.messages import AudioBlock, DepthFrame, VideoFrame
 from capture.protocols import Microphone, RGBDCamera
 from sync.accounting import LossReport
-from sync.replay import EndOfStream
 from sync.synchroniser import (
     Bundle,
     Forwarded,
@@ -295,7 +294,11 @@ class Router:
                         except queue.Full:
                             continue
                     else:
-                        self._count_drop(r, msg)  # stopping with a full queue
+                        # stopping with this message in hand: keep it if there is room now
+                        try:
+                            r.queue.put_nowait(msg)
+                        except queue.Full:
+                            self._count_drop(r, msg)
                     self._wake.set()
                     continue
                 try:
