@@ -17,7 +17,9 @@ cable), and the end of the script raises EndOfStream.
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
@@ -375,9 +377,22 @@ def test_a_stop_event_ends_the_take_cleanly(tmp_path: Path) -> None:
         assert r.complete and r.info.loss["audio"]["written"] == result.counts["audio"]["written"]
 
 
+@contextlib.contextmanager
+def ctrl_c_after(delay_s: float) -> Iterator[None]:
+    """Press Ctrl-C in the main thread after ``delay_s``, unless the block is over first (a
+    stray interrupt would end the whole test session)."""
+    timer = threading.Timer(delay_s, _thread.interrupt_main)
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+        timer.join()
+
+
 def test_ctrl_c_ends_the_take_cleanly_with_the_metadata(tmp_path: Path) -> None:
-    threading.Timer(1.0, _thread.interrupt_main).start()
-    result, _, _ = record(tmp_path, script(10.0))
+    with ctrl_c_after(1.0):
+        result, _, _ = record(tmp_path, script(10.0))
     assert result.ok and result.stopped == "interrupted"
     assert_balanced(result)
     with SessionReader(result.path) as r:
@@ -531,8 +546,9 @@ def test_record_command_exit_130_on_ctrl_c_after_a_clean_close(
     tmp_path: Path, standin_backend: dict[str, object], capsys: pytest.CaptureFixture[str]
 ) -> None:
     standin_backend.update(seconds=10.0)
-    threading.Timer(1.0, _thread.interrupt_main).start()
-    assert _record_cli(tmp_path) == 130
+    with ctrl_c_after(1.0):
+        code = _record_cli(tmp_path)
+    assert code == 130
     assert "interrupted" in capsys.readouterr().out
     with SessionReader(tmp_path / "S01" / "t1.mcap") as r:
         assert r.complete and r.info.clocks and r.info.loss["rgb"]["written"] > 30
