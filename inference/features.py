@@ -201,13 +201,21 @@ class StreamingLogMel:
 
     Frames are numbered from the first sample pushed (sample 0 of the stream), exactly as
     :func:`log_mel` numbers them for the same samples, and the values are identical. Keeps at
-    most ``WIN_SAMPLES - 1`` samples between calls.
+    most ``WIN_SAMPLES - 1`` samples between calls, and the last ``keep_frames`` frames for
+    :meth:`window` (live use: a video frame's window once its future frames are in).
+
+    Raises:
+        ValueError: for ``keep_frames`` smaller than a non-causal window.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, keep_frames: int = 64) -> None:
+        if keep_frames < CONTEXT_FRAMES["noncausal"]:
+            raise ValueError(f"keep_frames must be >= {CONTEXT_FRAMES['noncausal']}")
         self._buf = np.zeros(0, dtype=np.float64)
         self._buf_start = 0  # stream sample index of _buf[0]
         self.frames_emitted = 0
+        self._keep = keep_frames
+        self._recent = np.zeros((0, N_MELS), dtype=np.float32)  # frames [emitted - len, emitted)
 
     @property
     def next_frame_index(self) -> int:
@@ -230,7 +238,30 @@ class StreamingLogMel:
         self._buf = self._buf[consumed:].copy()
         self._buf_start += consumed
         self.frames_emitted += n
+        self._recent = np.concatenate([self._recent, out])[-self._keep :]
         return out
+
+    def window(
+        self, sample_index: float, context: str = "noncausal"
+    ) -> npt.NDArray[np.float32] | None:
+        """The window :func:`extract_window` would give for ``sample_index``, from the stream.
+
+        Returns None while the window's last frame has not been computed yet (the non-causal
+        window waits for 10 future frames: 100 ms plus the 25 ms window).
+
+        Raises:
+            ValueError: if the window starts before the stream or has left ``keep_frames``.
+        """
+        first, stop = window_bounds(sample_index, context)
+        if stop > self.frames_emitted:
+            return None
+        oldest = self.frames_emitted - self._recent.shape[0]
+        if first < oldest:
+            raise ValueError(
+                f"audio window [{first}, {stop}) is before the stream or older than the "
+                f"{self._keep} frames kept (oldest kept: {oldest})"
+            )
+        return self._recent[first - oldest : stop - oldest].copy()
 
 
 @dataclass(frozen=True)

@@ -87,6 +87,28 @@ def test_window_is_centred_on_the_video_frame_and_causal_is_its_past():
     assert F.frame_centre_sample(F.frame_at_sample(8000)) == pytest.approx(8000, abs=80)
 
 
+@pytest.mark.parametrize("context", ["noncausal", "causal"])
+def test_live_windows_equal_offline_windows_once_their_frames_are_in(context):
+    rng = np.random.default_rng(4)
+    x = rng.normal(0, 3000, 16_000).astype(np.int16)
+    offline = F.log_mel(x)
+    stream = F.StreamingLogMel(keep_frames=40)
+    video_samples = [2000.0 + 533.3 * i for i in range(22)]  # 30 fps, all inside the take
+    got, pending = {}, list(video_samples)
+    for i in range(0, x.size, 256):
+        stream.push(x[i : i + 256])
+        while pending:
+            w = stream.window(pending[0], context)
+            if w is None:
+                break  # its future frames are not in yet
+            got[pending.pop(0)] = w
+    assert len(got) == len(video_samples)
+    for s, w in got.items():
+        assert np.array_equal(w, F.extract_window(offline, s, context))
+    with pytest.raises(ValueError, match="older"):
+        stream.window(2000.0, context)  # long gone from the 40 frames kept
+
+
 def test_window_outside_the_take_raises():
     lm = np.zeros((50, 40), np.float32)
     with pytest.raises(ValueError, match="outside"):
