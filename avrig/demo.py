@@ -56,10 +56,10 @@ class DemoConfig:
     """
 
     out_dir: Path = field(default_factory=lambda: Path.home() / ".cache" / "avrig" / "demo")
-    train_seconds: float = 20.0
-    held_out_seconds: float = 12.0
+    train_seconds: float = 12.0
+    held_out_seconds: float = 10.0
     n_train_subjects: int = 2
-    steps: int = 600
+    steps: int = 400
     batch_size: int = 32
     width: int = 640
     height: int = 400
