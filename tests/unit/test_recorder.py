@@ -40,6 +40,7 @@ from capture.messages import (
     Stamp,
     VideoFrame,
 )
+from tests.fakes import FullDisk
 
 W, H = 96, 64
 CLICK_NS = 5_000_000
@@ -414,43 +415,12 @@ def test_an_unplugged_camera_ends_the_take_and_keeps_what_was_written(tmp_path: 
         assert r.complete and r.info.loss["rgb"]["written"] == cam.delivered["rgb"]
 
 
-class _FullDisk(io.RawIOBase):
-    """A file on a disk with ``budget`` bytes free: a short write, then ENOSPC."""
-
-    def __init__(self, path: Path, budget: int) -> None:
-        self._f = open(path, "xb", buffering=0)
-        self._left = budget
-
-    def writable(self) -> bool:
-        return True
-
-    def write(self, b) -> int:  # type: ignore[no-untyped-def]
-        if self._left <= 0:
-            raise OSError(errno.ENOSPC, "No space left on device")
-        data = bytes(b)[: self._left]
-        self._left -= len(data)
-        return self._f.write(data) or 0
-
-    def seekable(self) -> bool:
-        return True
-
-    def seek(self, offset: int, whence: int = 0) -> int:
-        return self._f.seek(offset, whence)
-
-    def fileno(self) -> int:
-        return self._f.fileno()
-
-    def close(self) -> None:
-        self._f.close()
-        super().close()
-
-
 def test_a_full_disk_ends_the_take_and_the_file_stays_readable(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     budget = 60_000
     monkeypatch.setattr(
-        SessionWriter, "_open_file", lambda self, p: io.BufferedWriter(_FullDisk(p, budget))
+        SessionWriter, "_open_file", lambda self, p: io.BufferedWriter(FullDisk(p, budget))
     )
     t = time.monotonic()
     result, _, _ = record(tmp_path, script(20.0))

@@ -37,6 +37,7 @@ from sync.session import (
     recover,
     take_path,
 )
+from tests.fakes import FullDisk
 
 REPO = Path(__file__).resolve().parents[2]
 T0_NS = 5_000 * NS_PER_S  # host time of the first frame
@@ -277,43 +278,12 @@ def test_take_path_and_config_validation(tmp_path: Path) -> None:
         WriterConfig(jpeg_quality=0)
 
 
-class _FullDisk(io.RawIOBase):
-    """A file on a disk with ``budget`` bytes free: a short write, then ENOSPC."""
-
-    def __init__(self, path: Path, budget: int) -> None:
-        self._f = open(path, "xb", buffering=0)
-        self._left = budget
-
-    def writable(self) -> bool:
-        return True
-
-    def write(self, b) -> int:  # type: ignore[no-untyped-def]
-        if self._left <= 0:
-            raise OSError(errno.ENOSPC, "No space left on device")
-        data = bytes(b)[: self._left]
-        self._left -= len(data)
-        return self._f.write(data) or 0
-
-    def seekable(self) -> bool:
-        return True
-
-    def seek(self, offset: int, whence: int = 0) -> int:
-        return self._f.seek(offset, whence)
-
-    def fileno(self) -> int:
-        return self._f.fileno()
-
-    def close(self) -> None:
-        self._f.close()
-        super().close()
-
-
 def test_disk_full_raises_our_error_and_keeps_the_written_chunks(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     path = tmp_path / "full.mcap"
     monkeypatch.setattr(
-        SessionWriter, "_open_file", lambda self, p: io.BufferedWriter(_FullDisk(p, 120_000))
+        SessionWriter, "_open_file", lambda self, p: io.BufferedWriter(FullDisk(p, 120_000))
     )
     with pytest.raises(SessionWriteError, match="disk full") as e:
         write_take(path, 10.0)
