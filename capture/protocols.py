@@ -24,16 +24,8 @@ from capture.messages import (
 
 
 @runtime_checkable
-class RGBDCamera(Protocol):
-    """A colour camera with registered depth (OAK-D, simulator, replay).
-
-    ``read`` returns the next :class:`~capture.messages.VideoFrame` or
-    :class:`~capture.messages.DepthFrame` in arrival order.
-
-    Raises (from ``open``/``__enter__``): DeviceNotFound, DeviceBusy, DevicePermissionDenied,
-    MissingBackend, ModeMismatch, UsbLinkTooSlow. From ``read``: DeviceTimeout,
-    DeviceDisconnected.
-    """
+class Device(Protocol):
+    """What every backend shares: ``open``/``close``, and a context manager doing both."""
 
     def open(self) -> None: ...
 
@@ -47,6 +39,19 @@ class RGBDCamera(Protocol):
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None: ...
+
+
+@runtime_checkable
+class RGBDCamera(Device, Protocol):
+    """A colour camera with registered depth (OAK-D, simulator, replay).
+
+    ``read`` returns the next :class:`~capture.messages.VideoFrame` or
+    :class:`~capture.messages.DepthFrame` in arrival order.
+
+    Raises (from ``open``/``__enter__``): DeviceNotFound, DeviceBusy, DevicePermissionDenied,
+    MissingBackend, ModeMismatch, UsbLinkTooSlow. From ``read``: DeviceTimeout,
+    DeviceDisconnected.
+    """
 
     @property
     def mode(self) -> CameraMode: ...
@@ -61,7 +66,7 @@ class RGBDCamera(Protocol):
 
 
 @runtime_checkable
-class Microphone(Protocol):
+class Microphone(Device, Protocol):
     """A mono audio input (USB microphone through PortAudio, simulator, replay).
 
     ``read`` returns the next :class:`~capture.messages.AudioBlock`; ``overflows`` counts the
@@ -70,19 +75,6 @@ class Microphone(Protocol):
     Raises (from ``open``/``__enter__``): DeviceNotFound, DeviceBusy, DevicePermissionDenied,
     MissingBackend, ModeMismatch. From ``read``: DeviceTimeout, DeviceDisconnected.
     """
-
-    def open(self) -> None: ...
-
-    def close(self) -> None: ...
-
-    def __enter__(self) -> Self: ...
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None: ...
 
     @property
     def mode(self) -> AudioMode: ...
