@@ -158,3 +158,25 @@ def test_video_only_run_is_evaluated_once_and_needs_held_out(data: Path, tmp_pat
     train(TrainConfig(data, tmp_path / "all", steps=1, batch_size=4, progress=False))
     with pytest.raises(ConfigError, match="without held-out"):
         evaluate_run(tmp_path / "all", data)
+
+
+def test_train_and_eval_commands(data: Path, tmp_path: Path, capsys) -> None:
+    from avrig.cli import main
+
+    run = tmp_path / "run"
+
+    def train(steps: int, audio_drop: float = 0.25) -> int:
+        return main(["train", "--data", str(data), "--out", str(run), "--steps", str(steps),
+                     "--batch", "4", "--audio-drop", str(audio_drop), "--video-drop", "0.5",
+                     "--no-progress"])  # fmt: skip
+
+    assert train(2) == 0
+    assert (run / "model.onnx").is_file()
+    assert "held out: synth-01, synth-02" in capsys.readouterr().out  # dataset.json's split
+    assert train(3) == 0
+    assert "resumed from step 2" in capsys.readouterr().out
+    assert train(4, audio_drop=0.3) == 2  # other settings: refused, not silently mixed
+    capsys.readouterr()
+    assert main(["eval", "--run", str(run), "--data", str(data), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["subjects"] == ["synth-01", "synth-02"] and res["checkpoint"].endswith("3.pt")
