@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import tomllib
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -567,9 +568,23 @@ def build_dataset(cfg: DatasetConfig) -> DatasetSummary:
     """
     from tqdm import tqdm
 
+    from fitting.labels import labels_path
+
     out = cfg.out_dir
     if (out / "index.json").exists():
         raise ConfigError(f"{out} already holds a dataset.", hint="Choose an empty --out folder.")
+    # The cheap checks first, so a missing file does not surface after an hour of tracking.
+    for p in cfg.takes:
+        if not p.is_file():
+            raise DatasetError(f"No take at {p}.", hint="Pass DIR/SUBJECT/TAKE.mcap files.")
+        if cfg.targets == "labels" and not labels_path(p).is_file():
+            raise DatasetError(
+                f"{p} has no labels ({labels_path(p).name} is missing).",
+                hint="Label it first (`avrig label TAKE`), or for a sim take use --targets truth.",
+            )
+        if cfg.targets == "truth":
+            load_truth(truth_path(p))  # raises the explanatory error when it is missing
+    created = not out.exists()
     extra: dict[str, list[npt.NDArray[Any]]] = {
         k: [] for k in ("t_host_ns", "audio_sample", "audio_s", "bilabial")
     }
@@ -580,6 +595,13 @@ def build_dataset(cfg: DatasetConfig) -> DatasetSummary:
             for p in cfg.takes:
                 bar.set_postfix_str(p.name)
                 stats.append(_build_take(p, cfg, writer, extra, bar.update))
+    except BaseException:
+        # Leave nothing that looks like a dataset (the writer indexes what it had on exit).
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        else:
+            (out / "index.json").unlink(missing_ok=True)
+        raise
     finally:
         bar.close()
     subjects = sorted({s.subject for s in stats})

@@ -253,6 +253,13 @@ def test_unusable_takes_raise_with_a_hint(tmp_path: Path, face) -> None:
     write_labels(blank, lms)
     with pytest.raises(DatasetError, match="No face found"):
         build_dataset(DatasetConfig(takes=(blank,), out_dir=tmp_path / "d", progress=False))
+    assert not (tmp_path / "d").exists()  # a failed build leaves no half dataset behind
+    # A good take before the bad one: the missing labels are found before any work.
+    with pytest.raises(DatasetError, match="no labels"):
+        build_dataset(
+            DatasetConfig(takes=(blank, unlabelled), out_dir=tmp_path / "e", progress=False)
+        )
+    assert not (tmp_path / "e").exists()
 
 
 def test_split_by_subject(tmp_path: Path, take: Path) -> None:
