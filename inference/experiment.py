@@ -332,7 +332,7 @@ def format_report(rep: dict[str, Any], command: str) -> str:
         f"simulator's ground truth (labels source `sim-truth`, not the labeller); "
         f"{c['steps']} steps of {c['batch_size']} clips per system, Adam lr {c['lr']}, "
         f"seed {c['seed']}. "
-        f"Held-out subjects only. Timings: "
+        f"Held-out subjects only. Time spent (all invocations): "
         + ", ".join(f"{k} {v:.0f} s" for k, v in rep["timings_s"].items())
         + ".",
         "",
@@ -523,6 +523,11 @@ def run_experiment(
         for name, run in runs.items()
     }
     timings["eval"] = time.perf_counter() - t0
+    # Time spent on each stage over every invocation (a resumed run adds its share).
+    tfile = out / "timings.json"
+    before = json.loads(tfile.read_text()) if tfile.is_file() else {}
+    timings = {k: v + float(before.get(k, 0.0)) for k, v in timings.items()}
+    tfile.write_text(json.dumps(timings))
     rep = summarise(cfg, evals, timings)
     rep["load_average_1min"] = os.getloadavg()[0]
     (out / "report.json").write_text(json.dumps(rep, indent=1))
