@@ -37,7 +37,7 @@ from capture.messages import CameraCalibration
 from fitting.arkit import INDEX, N_BLENDSHAPES
 from fitting.geometry import axis_angle_to_matrix, matrix_to_axis_angle, project
 from fitting.rig import FaceRig, Region
-from fitting.solve import SolveConfig, gauss_seidel_box_l1
+from fitting.solve import SolveConfig, box_qp
 
 F64 = npt.NDArray[np.float64]
 N_POSE = 6
@@ -65,10 +65,11 @@ class FitConfig:
 
     solve: SolveConfig = field(
         default_factory=lambda: SolveConfig(
-            w_depth=1.0, w_landmark=0.02, w_l1=0.02, w_prior=0.002, sweeps=40, tol=1e-5
+            w_depth=1.0, w_landmark=0.02, w_l1=1.0, w_prior=0.002, sweeps=40, tol=1e-5
         )
     )
     iterations: int = 4
+    recast_every: int = 1
     depth_stride: int = 2
     robust_mm: float = 3.0
     max_residual_mm: float = 15.0
@@ -217,6 +218,21 @@ class FrameFitter:
             "v": v[ok],
         }, box
 
+    def _reintersect(self, hits: dict[str, Any], cam: F64) -> dict[str, Any]:
+        """The same pixels on the same triangles after a small change of pose and weights:
+        each ray meets its triangle's new plane (a cast costs a BVH build; this is cheap)."""
+        if hits["n"] == 0:
+            return hits
+        f = self.faces[hits["tri"]]
+        a, b, c = cam[f[:, 0]], cam[f[:, 1]], cam[f[:, 2]]
+        nrm = np.cross(b - a, c - a)
+        den = np.einsum("ij,ij->i", nrm, hits["dirs"])
+        z = np.einsum("ij,ij->i", nrm, a) / np.where(np.abs(den) > 1e-12, den, 1e-12)
+        out = dict(hits)
+        out["z_rig"] = z
+        out["normal"] = nrm
+        return out
+
     # -- rows of the linearised problem ---------------------------------------------------
 
     def _depth_rows(
@@ -288,12 +304,15 @@ class FrameFitter:
         prior: F64 | None = None,
         bgr: npt.NDArray[np.uint8] | None = None,
         prior_weight: float | None = None,
+        locked: npt.NDArray[np.bool_] | None = None,
     ) -> FitResult:
         """Fit one frame, warm-started at ``(weights0, pose0)``.
 
         ``prior`` (default: ``weights0``) is what the weights are pulled towards with
         ``prior_weight`` (default ``cfg.solve.w_prior``); a frame without depth is fitted
         from its landmarks with a strong prior (the interpolation of its depth neighbours).
+        ``locked`` (52 bools) holds those weights at ``weights0`` (enrollment: the prompted
+        expression is known, the pose is fitted).
 
         Raises:
             ValueError: neither depth nor landmarks were given.
@@ -314,6 +333,9 @@ class FrameFitter:
             # gaze is the colour image's to say (below); the depth would only fit noise to it
             gi = N_POSE + np.asarray(GAZE_SHAPES)
             lo[gi] = hi[gi] = w[list(GAZE_SHAPES)]
+        if locked is not None:
+            li = N_POSE + np.nonzero(locked)[0]
+            lo[li] = hi[li] = w[li - N_POSE]
         stats = (float("nan"), float("nan"), 0)
         iters = cfg.iterations if depth_mm is not None else 3
         for it in range(iters):
@@ -322,7 +344,11 @@ class FrameFitter:
             h = np.eye(n) * sc.ridge
             g = np.zeros(n)
             if depth_mm is not None:
-                hits, _box = self._cast(self.posed(w, pose), depth_mm)
+                cam = self.posed(w, pose)
+                if it % cfg.recast_every == 0:
+                    hits, _box = self._cast(cam, depth_mm)
+                else:
+                    hits = self._reintersect(hits, cam)
                 if hits["n"] < 10:
                     stats = (0.0, float("nan"), 0)
                     break
@@ -350,9 +376,7 @@ class FrameFitter:
                 # landmarks alone: keep the weights near the prior, the pose free
                 pass
             x0 = np.concatenate([np.zeros(N_POSE), w])
-            x = gauss_seidel_box_l1(
-                h, g, lam, x0, lo=lo, hi=hi, sweeps=sc.sweeps, tol=sc.tol, free=N_POSE
-            )
+            x = box_qp(h, g, lam, x0, lo=lo, hi=hi, polish_sweeps=2, free=N_POSE)
             dp = x[:N_POSE]
             w = x[N_POSE:]
             new_rot = axis_angle_to_matrix(dp[:3]) @ rot
@@ -429,6 +453,8 @@ class FrameFitter:
         with too small an opening (a blink) keeps the weights it had. Returns the new 52
         weights, or ``None`` when neither eye was seen.
         """
+        import open3d as o3d
+
         from fitting.rig_mesh import (
             EYE_X_MM,
             EYE_Y_MM,
@@ -436,8 +462,6 @@ class FrameFitter:
             GAZE_Y_MM,
             IRIS_RADIUS_MM,
         )
-
-        import open3d as o3d
 
         rig = self.rig
         cam = self.posed(weights, pose)
@@ -458,6 +482,14 @@ class FrameFitter:
                 near &= q[:, 2] < -60.0
                 self._eye_cache[side] = np.nonzero(near)[0]
             ids = self._eye_cache[side]
+            if "tris" not in self._eye_cache:
+                q = rig.canonical(self.neutral)
+                near = (np.abs(np.abs(q[:, 0]) - EYE_X_MM) < 20.0) & (
+                    np.abs(q[:, 1] - EYE_Y_MM) < 16.0
+                )
+                near &= q[:, 2] < -50.0
+                tri_near = near[self.faces[self.tris]].all(axis=1)
+                self._eye_cache["tris"] = self.tris[tri_near]
             if ids.size < 10:
                 continue
             uv = project(cam[ids], cal)
@@ -471,7 +503,7 @@ class FrameFitter:
                 scene = o3d.t.geometry.RaycastingScene()
                 scene.add_triangles(
                     o3d.core.Tensor(cam.astype(np.float32)),
-                    o3d.core.Tensor(self.faces[self.tris].astype(np.uint32)),
+                    o3d.core.Tensor(self.faces[self._eye_cache["tris"]].astype(np.uint32)),
                 )
             vv, uu = np.mgrid[y0:y1, x0:x1]
             uu = uu.ravel().astype(np.float64)
@@ -484,7 +516,7 @@ class FrameFitter:
             ok = np.isfinite(hit["t_hit"].numpy())
             if ok.sum() < 20:
                 continue
-            tri = self.tris[hit["primitive_ids"].numpy()[ok]]
+            tri = self._eye_cache["tris"][hit["primitive_ids"].numpy()[ok]]
             bc = hit["primitive_uvs"].numpy()[ok].astype(np.float64)
             bary = np.stack([1.0 - bc[:, 0] - bc[:, 1], bc[:, 0], bc[:, 1]], axis=1)
             p_neutral = np.einsum("nk,nkc->nc", bary, self.neutral[self.faces[tri]])

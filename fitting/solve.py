@@ -224,3 +224,72 @@ def objective(
     if landmarks is not None:
         total += cfg.w_landmark * float(np.sum((landmarks[0] @ w - landmarks[1]) ** 2))
     return total
+
+
+def box_qp(
+    h: F64,
+    g: F64,
+    l1: float | F64,
+    x0: F64,
+    *,
+    lo: float | F64 = 0.0,
+    hi: float | F64 = 1.0,
+    iterations: int = 30,
+    polish_sweeps: int = 2,
+    free: int = 0,
+) -> F64:
+    """The same problem as :func:`gauss_seidel_box_l1`, solved by a projected Newton
+    (active set) method, then polished by a few Gauss-Seidel sweeps.
+
+    Gauss-Seidel alone needs hundreds of sweeps when shapes are nearly collinear (mouthLeft
+    and jawLeft seen by depth move almost the same points); here each iteration fixes the
+    coordinates at a bound whose gradient pushes outwards and solves the rest exactly
+    (``H_FF d = -grad_F``), then projects a step of the best length back into the box. The
+    objective never rises; it ends when the free set stops changing.
+    """
+    n = np.asarray(x0).shape[0]
+    lo_v = np.broadcast_to(np.asarray(lo, dtype=np.float64), (n,))
+    hi_v = np.broadcast_to(np.asarray(hi, dtype=np.float64), (n,))
+    lam = np.broadcast_to(np.asarray(l1, dtype=np.float64), (n,))
+    c = g - lam
+
+    def f(x: F64) -> float:
+        return float(0.5 * x @ h @ x - c @ x)
+
+    x = np.clip(np.asarray(x0, dtype=np.float64).copy(), lo_v, hi_v)
+    fx = f(x)
+    eps = 1e-12
+    for _ in range(iterations):
+        grad = h @ x - c
+        at_lo = (x <= lo_v + eps) & (grad > 0)
+        at_hi = (x >= hi_v - eps) & (grad < 0)
+        fr = ~(at_lo | at_hi)
+        if not fr.any():
+            break
+        hf = h[np.ix_(fr, fr)]
+        try:
+            d_f = -np.linalg.solve(hf + np.eye(hf.shape[0]) * 1e-12, grad[fr])
+        except np.linalg.LinAlgError:
+            break
+        d = np.zeros(n)
+        d[fr] = d_f
+        step = 1.0
+        improved = False
+        for _ls in range(12):
+            xn = np.clip(x + step * d, lo_v, hi_v)
+            fn = f(xn)
+            if fn < fx - 1e-15:
+                improved = True
+                break
+            step *= 0.5
+        if not improved:
+            break
+        moved = float(np.abs(xn - x).max())
+        x, fx = xn, fn
+        if moved < 1e-9:
+            break
+    if polish_sweeps:
+        x = gauss_seidel_box_l1(
+            h, g, l1, x, lo=lo_v, hi=hi_v, sweeps=polish_sweeps, tol=0.0, free=free
+        )
+    return x

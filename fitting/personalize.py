@@ -1,0 +1,442 @@
+"""Personalization (paper §3): the subject's own rig from an enrollment take.
+
+Three steps, each a linear least-squares problem on ray correspondences (see
+:mod:`fitting.frame_fit`), alternating with per-frame rigid fits:
+
+1. **Identity.** The subject's neutral is the generic one moved by a smooth warp,
+   ``n' = n + sum_k phi_k(n) c_k``: gaussian RBFs (``identity_spacing_mm`` apart,
+   ``identity_sigma_mm`` wide) over the face, with 3-D coefficients ``c_k``. Neutral frames seen
+   at several head poses (the enrollment turns the head) give point-to-plane rows linear in
+   ``c``; a ridge keeps the warp small where the depth sees little. Each frame's pose is
+   refitted with the new neutral, three rounds. The warp is the rig's own ``warp_*`` field, so
+   paint (eyes, lips) follows it.
+2. **Deformation transfer.** Each generic delta is carried into the local frame of the new
+   neutral: ``d' = J(n) d`` with ``J = I + dW/dn`` the warp's Jacobian (a wider cheek stretches
+   a smile with it). mouthClose is rebuilt from the subject's jawOpen (the rig's rule: lips meet
+   at jawOpen = mouthClose).
+3. **Expression refinement** (after example-based facial rigging, Li et al. 2010). In each
+   prompted expression's hold the weights of the prompted shapes are known; shapes not prompted
+   (blinks happen) are fitted. Each shape's transferred delta ``T_s`` is corrected by a smooth
+   gain field and a small turn, ``D_s = T_s (1 + a_s + b_s tanh(x/20) + sum_j e_sj psi_j) +
+   omega_s x T_s``: a per-shape scale, left/right asymmetry, a coarse RBF field and a rotation,
+   13 numbers a shape, regularised towards the transferred delta (``expression_ridge``).
+
+Raises :class:`PersonalizeError` (with what to do) when the take has too few usable frames.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from capture.errors import AvrigError
+from capture.messages import CameraCalibration
+from fitting.arkit import INDEX, N_BLENDSHAPES
+from fitting.frame_fit import GAZE_SHAPES, FitConfig, FrameFitter
+from fitting.geometry import axis_angle_to_matrix
+from fitting.rig import FaceRig, close_lips_delta
+from fitting.solve import SolveConfig
+
+F64 = npt.NDArray[np.float64]
+
+
+class PersonalizeError(AvrigError):
+    """The enrollment take cannot make a rig (no face, no neutral, too few frames)."""
+
+
+@dataclass(frozen=True)
+class EnrollFrame:
+    """One depth frame of an enrollment take with what was prompted then.
+
+    ``weights`` are the prompted expression's weights (52) and ``locked`` says which of them
+    are known (the prompted shapes, and zeros for every other shape except blinks and gaze,
+    which the subject does on their own).
+    """
+
+    segment: str
+    depth_mm: npt.NDArray[np.uint16]
+    bgr: npt.NDArray[np.uint8] | None
+    weights: F64
+    locked: npt.NDArray[np.bool_]
+    t_host_ns: int = 0
+
+
+@dataclass(frozen=True)
+class PersonalizeConfig:
+    identity_spacing_mm: float = 22.0
+    identity_sigma_mm: float = 24.0
+    identity_ridge: float = 3.0
+    identity_rounds: int = 3
+    expression_ridge: float = 0.05
+    expression_rounds: int = 1
+    expression_field_sigma_mm: float = 35.0
+    expression_field: bool = True
+    expression_max_mm: float = 15.0
+    fit: FitConfig = field(
+        default_factory=lambda: FitConfig(
+            iterations=3, gaze=False, solve=SolveConfig(w_l1=1.0, w_prior=0.0, w_landmark=0.0)
+        )
+    )
+
+    def __post_init__(self) -> None:
+        if min(self.identity_spacing_mm, self.identity_sigma_mm) <= 0:
+            raise ValueError("identity spacing and sigma must be > 0")
+        if min(self.identity_ridge, self.expression_ridge) < 0:
+            raise ValueError("ridges must be >= 0")
+
+
+@dataclass(frozen=True)
+class PersonalizeReport:
+    """Fit residuals (point-to-plane RMS, mm) before and after each step."""
+
+    neutral_frames: int
+    expression_frames: int
+    neutral_rms_generic_mm: float
+    neutral_rms_mm: float
+    expression_rms_transferred_mm: float
+    expression_rms_mm: float
+    seconds: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def _grid_centres(points: F64, spacing: float) -> F64:
+    """One centre per occupied voxel of ``spacing`` mm: the mean of its points."""
+    keys = np.floor(points / spacing).astype(np.int64)
+    _, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    sums = np.zeros((inv.max() + 1, 3))
+    np.add.at(sums, inv, points)
+    counts = np.bincount(inv).astype(np.float64)
+    return sums[counts >= 5] / counts[counts >= 5, None]
+
+
+def _gauss(points: F64, centres: F64, sigma: float) -> F64:
+    d2 = ((points[:, None, :] - centres[None]) ** 2).sum(-1)
+    return np.exp(-0.5 * d2 / sigma**2)
+
+
+def _pairs(
+    fitter: FrameFitter, frame: EnrollFrame, w: F64, pose: F64, max_mm: float = 6.0
+) -> tuple[dict, F64, F64] | None:
+    """Ray pairs of a frame at the fitted ``(w, pose)``: hits, R, and their residuals."""
+    cam = fitter.posed(w, pose)
+    hits, _ = fitter._cast(cam, frame.depth_mm)
+    if hits["n"] < 200:
+        return None
+    rot = axis_angle_to_matrix(pose[:3])
+    m = hits["normal"] / np.linalg.norm(hits["normal"], axis=1, keepdims=True)
+    r0 = (hits["z_rig"] - hits["z_obs"]) * np.einsum("ij,ij->i", m, hits["dirs"])
+    keep = np.abs(r0) < max_mm
+    for k in ("dirs", "z_obs", "z_rig", "tri", "bary", "normal", "u", "v"):
+        hits[k] = hits[k][keep]
+    hits["n"] = int(keep.sum())
+    hits["m_head"] = m[keep] @ rot
+    return hits, rot, r0[keep]
+
+
+def _rig_with(
+    base: FaceRig,
+    neutral: F64,
+    deltas: F64,
+    centres: F64,
+    sigmas: F64,
+    vectors: F64,
+    name: str,
+    provenance: dict,
+) -> FaceRig:
+    return FaceRig(
+        neutral_mm=neutral,
+        faces=base.faces,
+        deltas_mm=deltas.astype(np.float32),
+        landmark_vertices=base.landmark_vertices,
+        name=name,
+        provenance=json.dumps(provenance),
+        seam_mm=base.seam_mm,
+        nostril_mm=base.nostril_mm,
+        warp_centres_mm=centres,
+        warp_sigmas_mm=sigmas,
+        warp_vectors_mm=vectors,
+    )
+
+
+def _fit_poses(
+    fitter: FrameFitter, frames: Sequence[EnrollFrame], poses: list[F64], ws: list[F64]
+) -> None:
+    for i, fr in enumerate(frames):
+        res = fitter.fit(ws[i], poses[i], depth_mm=fr.depth_mm, locked=fr.locked)
+        poses[i] = res.pose
+        ws[i] = res.weights
+
+
+def personalize(
+    generic: FaceRig,
+    frames: Sequence[EnrollFrame],
+    calibration: CameraCalibration,
+    cfg: PersonalizeConfig | None = None,
+    *,
+    name: str = "subject",
+    provenance: dict | None = None,
+    pose0: F64 | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> tuple[FaceRig, PersonalizeReport]:
+    """Build a subject's rig from enrollment frames (see the module docstring).
+
+    Args:
+        generic: the rig to start from (``generic_rig()``).
+        frames: depth frames of the enrollment's holds; those of the ``neutral`` segment
+            shape the identity, the others refine the expressions.
+        pose0: a rough head pose for the first frame (default: 600 mm in front, facing the
+            camera); the first frame starts with a coarse rigid ICP.
+        provenance: recorded in the rig with the fit residuals.
+
+    Raises:
+        PersonalizeError: fewer than 3 neutral frames, or no face in the depth.
+    """
+    cfg = cfg or PersonalizeConfig()
+    say = progress or (lambda _m: None)
+    t_start = time.perf_counter()
+    neutral_frames = [f for f in frames if f.segment == "neutral"]
+    expr_frames = [f for f in frames if f.segment != "neutral"]
+    if len(neutral_frames) < 3:
+        raise PersonalizeError(
+            f"the enrollment has {len(neutral_frames)} neutral depth frames (need >= 3)",
+            hint="Record the whole enrollment (avrig enroll) and keep the face in view.",
+        )
+    n_g = np.asarray(generic.neutral_mm, dtype=np.float64)
+    d_g = np.asarray(generic.deltas_mm, dtype=np.float64)
+    p0 = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 600.0]) if pose0 is None else np.asarray(pose0)
+
+    # ---- 1. identity ---------------------------------------------------------------------
+    fitter = FrameFitter(generic, calibration, cfg.fit)
+    face_v = np.unique(fitter.faces[fitter.tris])
+    front = face_v[n_g[face_v, 2] < -30.0]
+    centres = _grid_centres(n_g[front], cfg.identity_spacing_mm)
+    sig = cfg.identity_sigma_mm
+    phi = _gauss(n_g, centres, sig)  # (V, K)
+    k = centres.shape[0]
+    start = fitter.coarse_pose(neutral_frames[0].depth_mm, p0, np.zeros(N_BLENDSHAPES))
+    poses = [start.copy() for _ in neutral_frames]
+    ws = [f.weights.copy() for f in neutral_frames]
+    coef = np.zeros((k, 3))
+    rms_generic = float("nan")
+    rig = generic
+    for rnd in range(cfg.identity_rounds):
+        # poses in order, each warm-started from the previous frame's
+        for i, fr in enumerate(neutral_frames):
+            w0 = ws[i - 1] if i else ws[0]
+            p_start = poses[i - 1] if i else poses[0]
+            res = fitter.fit(w0, p_start, depth_mm=fr.depth_mm, locked=fr.locked)
+            poses[i], ws[i] = res.pose, res.weights
+        h = np.eye(3 * k) * cfg.identity_ridge
+        g = np.zeros(3 * k)
+        sq, cnt = 0.0, 0
+        for i, fr in enumerate(neutral_frames):
+            got = _pairs(fitter, fr, ws[i], poses[i])
+            if got is None:
+                continue
+            hits, _rot, r0 = got
+            vids = fitter.faces[hits["tri"]]
+            # d r / d c_k = sum_v bary_v phi_k(v) (R' m)
+            basis = np.einsum("nv,nvk->nk", hits["bary"], phi[vids])  # (N, K)
+            a = (basis[:, :, None] * hits["m_head"][:, None, :]).reshape(len(r0), 3 * k)
+            scale = 1000.0 / len(r0)
+            h += scale * a.T @ a
+            g += scale * a.T @ (-r0)
+            sq += float(np.sum(r0**2))
+            cnt += len(r0)
+        if cnt == 0:
+            raise PersonalizeError(
+                "no face found in the neutral frames' depth",
+                hint="Check that the subject sits 0.4-1.2 m in front of the camera.",
+            )
+        if rnd == 0:
+            rms_generic = float(np.sqrt(sq / cnt))
+        g -= cfg.identity_ridge * coef.reshape(-1)  # the ridge is on the warp, not the step
+        coef = coef + np.linalg.solve(h, g).reshape(k, 3)
+        neutral = n_g + phi @ coef
+        # identity shapes change the deltas too (step 2), done at the end; here the neutral
+        rig = _rig_with(generic, neutral, d_g, centres, np.full(k, sig), coef, name, {})
+        fitter = FrameFitter(rig, calibration, cfg.fit)
+        say(f"identity round {rnd + 1}: RMS {np.sqrt(sq / cnt):.2f} mm")
+
+    # ---- 2. deformation transfer -------------------------------------------------------------
+    # J = I + sum_k c_k grad(phi_k)^T, grad(phi_k) = -phi_k (n - c_k) / sigma^2
+    diff = n_g[:, None, :] - centres[None]  # (V, K, 3)
+    grad = -(phi[:, :, None] * diff) / sig**2  # (V, K, 3)
+    jac = np.eye(3)[None] + np.einsum("kc,vkd->vcd", coef, grad)  # (V, 3, 3)
+    d_t = np.einsum("vcd,svd->svc", jac, d_g)
+    d_t[INDEX["mouthClose"]] = close_lips_delta(d_t[INDEX["jawOpen"]])
+    rig = _rig_with(generic, neutral, d_t, centres, np.full(k, sig), coef, name, {})
+    rms_neutral = _neutral_rms(rig, calibration, cfg, neutral_frames, poses, ws)
+
+    # ---- 3. expression refinement ---------------------------------------------------------
+    rms_transferred = float("nan")
+    rms_refined = float("nan")
+    if expr_frames:
+        rig, rms_transferred, rms_refined = _refine_expressions(
+            rig, generic, expr_frames, calibration, cfg, poses[-1], say
+        )
+    report = PersonalizeReport(
+        neutral_frames=len(neutral_frames),
+        expression_frames=len(expr_frames),
+        neutral_rms_generic_mm=rms_generic,
+        neutral_rms_mm=rms_neutral,
+        expression_rms_transferred_mm=rms_transferred,
+        expression_rms_mm=rms_refined,
+        seconds=time.perf_counter() - t_start,
+    )
+    prov = {
+        "generator": "fitting.personalize.personalize",
+        "base": generic.name,
+        "config": {k_: getattr(cfg, k_) for k_ in cfg.__dataclass_fields__ if k_ != "fit"},
+        "residuals": report.as_dict(),
+        **(provenance or {}),
+    }
+    final = _rig_with(generic, rig.neutral_mm, rig.deltas_mm, centres, np.full(k, sig), coef,
+                      name, prov)  # fmt: skip
+    return final, report
+
+
+def _neutral_rms(
+    rig: FaceRig,
+    calibration: CameraCalibration,
+    cfg: PersonalizeConfig,
+    frames: Sequence[EnrollFrame],
+    poses: list[F64],
+    ws: list[F64],
+) -> float:
+    fitter = FrameFitter(rig, calibration, cfg.fit)
+    sq, cnt = 0.0, 0
+    for i, fr in enumerate(frames):
+        res = fitter.fit(ws[i], poses[i], depth_mm=fr.depth_mm, locked=fr.locked)
+        poses[i], ws[i] = res.pose, res.weights
+        got = _pairs(fitter, fr, ws[i], poses[i])
+        if got is not None:
+            sq += float(np.sum(got[2] ** 2))
+            cnt += len(got[2])
+    return float(np.sqrt(sq / max(cnt, 1)))
+
+
+def _refine_expressions(
+    rig: FaceRig,
+    generic: FaceRig,
+    frames: Sequence[EnrollFrame],
+    calibration: CameraCalibration,
+    cfg: PersonalizeConfig,
+    pose_start: F64,
+    say: Callable[[str], None],
+) -> tuple[FaceRig, float, float]:
+    """Step 3: per-shape gain fields and turns from the prompted holds."""
+    neutral = np.asarray(rig.neutral_mm, dtype=np.float64)
+    d_t = np.asarray(rig.deltas_mm, dtype=np.float64)
+    transferred = rig
+    # per-vertex scalar basis of the gain field: 1, tanh(x/20), coarse gaussians
+    face = neutral[:, 2] < -20.0
+    cj = _grid_centres(neutral[face], cfg.expression_field_sigma_mm * 1.2)
+    psi = _gauss(neutral, cj, cfg.expression_field_sigma_mm)
+    parts = [np.ones((len(neutral), 1)), np.tanh(neutral[:, :1] / 20.0)]
+    if cfg.expression_field:
+        parts.append(psi)
+    basis = np.concatenate(parts, axis=1)  # (V, B)
+    nb = basis.shape[1]
+    per = nb + 3  # + rotation
+    shapes = [s for s in range(N_BLENDSHAPES) if s not in GAZE_SHAPES and s != INDEX["mouthClose"]]
+    col = {s: i for i, s in enumerate(shapes)}
+    n_unk = per * len(shapes)
+    theta = np.zeros(n_unk)
+    poses = [pose_start.copy() for _ in frames]
+    ws = [f.weights.copy() for f in frames]
+    rms_first = float("nan")
+    rms_last = float("nan")
+    for rnd in range(cfg.expression_rounds + 1):
+        fitter = FrameFitter(rig, calibration, cfg.fit)
+        prev_pose = pose_start
+        for i, fr in enumerate(frames):
+            res = fitter.fit(ws[i], prev_pose, depth_mm=fr.depth_mm, locked=fr.locked)
+            poses[i], ws[i] = res.pose, res.weights
+            prev_pose = res.pose
+        h = np.zeros((n_unk, n_unk))
+        g = np.zeros(n_unk)
+        sq, cnt = 0.0, 0
+        for i, fr in enumerate(frames):
+            got = _pairs(fitter, fr, ws[i], poses[i], max_mm=cfg.expression_max_mm)
+            if got is None:
+                continue
+            hits, _rot, r0 = got
+            sq += float(np.sum(r0**2))
+            cnt += len(r0)
+            if rnd == cfg.expression_rounds:
+                continue
+            vids = fitter.faces[hits["tri"]]
+            bary = hits["bary"]
+            mh = hits["m_head"]
+            active = [s for s in shapes if ws[i][s] > 0.05 and fr.locked[s]]
+            if not active:
+                continue
+            blocks = []
+            for s in active:
+                dv = np.asarray(rig.deltas_mm[s], dtype=np.float64)[vids]  # current (N, 3, 3)
+                # gain rows: w_s sum_v b_v beta(v) (m . T_s(v)); T_s = the transferred delta
+                tv = d_t[s][vids]
+                proj = np.einsum("nvc,nc->nv", tv, mh)  # (N, 3)
+                gain = ws[i][s] * np.einsum("nv,nv,nvb->nb", bary, proj, basis[vids])
+                turn = ws[i][s] * np.einsum("nv,nvc->nc", bary, np.cross(tv, mh[:, None, :]))
+                blocks.append((col[s], np.concatenate([gain, turn], axis=1)))
+                del dv
+            a = np.zeros((len(r0), n_unk))
+            for c, blk in blocks:
+                a[:, c * per : (c + 1) * per] = blk
+            scale = 1000.0 / len(r0)
+            # r(theta) = r0 + A (theta - theta_now): solve for theta directly
+            h += scale * a.T @ a
+            g += scale * a.T @ (a @ theta - r0)
+        rms = float(np.sqrt(sq / max(cnt, 1)))
+        if rnd == 0:
+            rms_first = rms
+        rms_last = rms
+        say(f"expression round {rnd}: RMS {rms:.2f} mm")
+        if rnd == cfg.expression_rounds:
+            break
+        # the ridge is relative to the data's own scale (per shape block), so it regularises
+        # the same whatever the number of frames and pairs
+        dh = np.diag(h).reshape(len(shapes), per)
+        reg = cfg.expression_ridge * np.repeat(dh.mean(axis=1) + 1e-6, per)
+        theta = np.linalg.solve(h + np.diag(reg), g)
+        deltas = d_t.copy()
+        for s in shapes:
+            th = theta[col[s] * per : (col[s] + 1) * per]
+            gain = basis @ th[:nb]
+            deltas[s] = d_t[s] * (1.0 + gain)[:, None] + np.cross(th[nb:], d_t[s])
+        deltas[INDEX["mouthClose"]] = close_lips_delta(deltas[INDEX["jawOpen"]])
+        rig = FaceRig(
+            neutral_mm=neutral, faces=rig.faces, deltas_mm=deltas.astype(np.float32),
+            landmark_vertices=rig.landmark_vertices, name=rig.name, provenance=rig.provenance,
+            seam_mm=rig.seam_mm, nostril_mm=rig.nostril_mm, warp_centres_mm=rig.warp_centres_mm,
+            warp_sigmas_mm=rig.warp_sigmas_mm, warp_vectors_mm=rig.warp_vectors_mm,
+        )  # fmt: skip
+    if not rms_last < 0.98 * rms_first:
+        # the corrections did not explain the holds better: keep the transferred deltas
+        say("expression refinement did not lower the residual: kept the transferred deltas")
+        return transferred, rms_first, rms_first
+    return rig, rms_first, rms_last
+
+
+def locked_for(weights: dict[str, float]) -> tuple[F64, npt.NDArray[np.bool_]]:
+    """The 52 weights of a prompted expression and which of them are known: every shape but
+    the blinks and the gaze (which the subject does on their own) is the prompt's (0 if not
+    named)."""
+    w = np.zeros(N_BLENDSHAPES)
+    for k, v in weights.items():
+        w[INDEX[k]] = v
+    locked = np.ones(N_BLENDSHAPES, dtype=bool)
+    for s in (*GAZE_SHAPES, INDEX["eyeBlinkLeft"], INDEX["eyeBlinkRight"]):
+        if w[s] == 0.0:
+            locked[s] = False
+    return w, locked
