@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         **kw,
     )
-    command = "avrig " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv else ""
+    command = "avrig " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     if not command.strip() or "experiment" not in command:
         command = f"avrig experiment paper --out {args.out}"
     rep = run_experiment(cfg, record_sim_take, command=command)
