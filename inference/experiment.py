@@ -126,7 +126,7 @@ class ExperimentConfig:
     n_train: int = 4
     n_held_out: int = 2
     take_seconds: float = 20.0
-    steps: int = 300
+    steps: int = 200
     batch_size: int = 32
     lr: float = 5e-4
     rgb_fps: float = 30.0
