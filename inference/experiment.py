@@ -108,7 +108,7 @@ class ExperimentConfig:
         take_seconds: length of each take (two per subject: clean, challenging).
         steps: optimiser steps per system; batch_size clips per step.
         lr: Adam's learning rate: 5e-4, not the paper's 1e-4, because a run here is a few
-            hundred steps, not the paper's days (the same for every system).
+            hundred steps, not a full-length training (the same for every system).
         rgb_fps, depth_fps: the simulated camera (30 fps halves the rendering cost).
         systems: which systems to train (names from :data:`SYSTEMS`).
         subject_seeds: sim identities, in order (train subjects first).
