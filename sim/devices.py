@@ -18,10 +18,15 @@ Pacing:
 
 from __future__ import annotations
 
+import dataclasses
+import multiprocessing as mp
+import os
+import pickle
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -30,7 +35,7 @@ from typing import TYPE_CHECKING, Any, Self
 import numpy as np
 import numpy.typing as npt
 
-from capture.errors import DeviceTimeout, EndOfStream
+from capture.errors import ConfigError, DeviceTimeout, EndOfStream
 from capture.messages import (
     AudioBlock,
     AudioMode,
@@ -47,8 +52,10 @@ from sim.clocks import CameraClock, MicClock
 from sim.config import SimConfig
 
 if TYPE_CHECKING:
+    from multiprocessing.pool import AsyncResult, Pool
+
     from sim.performance import Performance
-    from sim.render import Renderer
+    from sim.render import Renderer, RigBake
     from sim.subject import Subject
 
 NS = 1_000_000_000
@@ -57,7 +64,166 @@ WARMUP_NS = 200_000_000
 # First camera exposure and first audio sample, relative to performance time zero.
 CAMERA_START_NS = 5_000_000
 MIC_START_NS = 3_100_000
-PREFETCH_FRAMES = 6
+PREFETCH_FRAMES = 6  # virtual pacing: frames queued ahead on the render threads
+# Realtime pacing: how far the worker processes render ahead of the frame being handed over,
+# and how much of it is rendered before the timeline starts (absorbs scheduling jitter).
+LOOKAHEAD_S = 0.5
+# As sync.session_writer's default, so a recorded sim take keeps the camera's JPEGs as they are.
+JPEG_QUALITY = 90
+# BLAS and OpenMP pools of one thread in render workers: on 2 shared cores a second BLAS thread
+# spins more than it helps (rig.shape costs 8 ms of CPU with two, 0.2 ms with one).
+_WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@dataclass(frozen=True, slots=True)
+class RenderedFrame:
+    """One camera instant as the device hands it over: the colour frame MJPEG-encoded (as
+    an OAK's on-device encoder gives it) and, on depth instants, the registered depth."""
+
+    jpeg: bytes
+    depth_mm: npt.NDArray[np.uint16] | None
+
+
+class FrameMaker:
+    """Renders camera frame ``k`` of a take from ``k`` alone, so any thread or worker process
+    makes the same frame: the performance gives the weights and pose at the frame's true time
+    (relative to performance time zero, which does not depend on when the take starts), the
+    rng is seeded by (seed, k), and the colour frame is encoded at ``jpeg_quality``.
+
+    It pickles (the renderer, about 24 MB, and the performance, about 0.2 MB): a worker
+    process gets one copy when it starts and then only frame numbers.
+    """
+
+    def __init__(
+        self,
+        renderer: Renderer,
+        performance: Performance,
+        cfg: SimConfig,
+        jpeg_quality: int = JPEG_QUALITY,
+    ) -> None:
+        self.renderer = renderer
+        self.performance = performance
+        self.seed = cfg.seed
+        self.every = cfg.camera.depth_every
+        self.jpeg_quality = jpeg_quality
+        # the camera clock with performance time zero at host time 0: true_time(k) is then
+        # exactly SimWorld.perf_time_s(camera_clock.true_time(k)) in ns
+        self._clock = CameraClock(cfg.camera, CAMERA_START_NS, cfg.seed)
+
+    def t_s(self, k: int) -> float:
+        """Performance time (s) of frame ``k``'s mid-exposure."""
+        return float(np.float64(self._clock.true_time(k)) / NS)
+
+    def __call__(self, k: int) -> RenderedFrame:
+        import cv2
+
+        t_s = self.t_s(k)
+        ts = np.array([t_s])
+        weights = self.performance.blendshapes(ts)[0]
+        pose = self.performance.head_pose(ts)[0]
+        rng = np.random.default_rng([self.seed, 7, k])
+        res = self.renderer.render(weights, pose, t_s, rng, with_depth=(k % self.every == 0))
+        ok, buf = cv2.imencode(".jpg", res.bgr, [int(cv2.IMWRITE_JPEG_QUALITY), self.jpeg_quality])
+        if not ok:  # pragma: no cover - OpenCV encodes any uint8 BGR image
+            raise RuntimeError(f"frame {k}: OpenCV could not encode a JPEG")
+        return RenderedFrame(buf.tobytes(), res.depth_mm)
+
+
+_WORKER: dict[str, FrameMaker] = {}  # the frame maker of a render worker process
+
+
+def _worker_init(maker_pickle: bytes) -> None:
+    maker = pickle.loads(maker_pickle)
+    # one process per core: open3d's cast on one thread
+    maker.renderer.config = dataclasses.replace(maker.renderer.config, cast_threads=1)
+    maker.renderer._noise_bank()
+    _WORKER["maker"] = maker
+
+
+def _worker_render(k: int) -> RenderedFrame:
+    return _WORKER["maker"](k)
+
+
+@contextmanager
+def _worker_environment() -> Iterator[None]:
+    """What the render workers are spawned with.
+
+    The thread-pool variables of ``_WORKER_ENV`` (a spawned process copies the environment;
+    any the user set are left alone, ours are removed afterwards). And no ``__main__`` to
+    re-run: ``spawn`` imports the parent's main script in every child, which starts the
+    take again in a script without an ``if __name__ == "__main__"`` guard; the workers need
+    only ``sim.devices``, so the main module is hidden while they are spawned.
+    """
+    import sys
+    import types
+
+    added = {k: v for k, v in _WORKER_ENV.items() if k not in os.environ}
+    os.environ.update(added)
+    main = sys.modules.get("__main__")
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        yield
+    finally:
+        if main is not None:
+            sys.modules["__main__"] = main
+        for k in added:
+            os.environ.pop(k, None)
+
+
+class ProcessRenderAhead:
+    """Frames of one take rendered ahead, in order, by worker processes (no GIL between them).
+
+    ``request(k_end)`` queues every frame below ``k_end`` not yet queued; ``get(k)`` waits for
+    frame ``k``. Frames are handed out once and forgotten.
+    """
+
+    def __init__(self, maker: FrameMaker, n_frames: int, processes: int) -> None:
+        ctx = mp.get_context("spawn")  # fork would copy the parent's threads' locks
+        blob = pickle.dumps(maker, protocol=pickle.HIGHEST_PROTOCOL)
+        with _worker_environment():
+            self._pool: Pool = ctx.Pool(processes, initializer=_worker_init, initargs=(blob,))
+        self._n = n_frames
+        self._queued = 0
+        self._pending: dict[int, AsyncResult[RenderedFrame]] = {}
+
+    def request(self, k_end: int) -> None:
+        for k in range(self._queued, min(k_end, self._n)):
+            self._pending[k] = self._pool.apply_async(_worker_render, (k,))
+        self._queued = max(self._queued, min(k_end, self._n))
+
+    def wait(self, k_end: int, timeout_s: float) -> bool:
+        """Wait until every frame below ``k_end`` is rendered; False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        for k in sorted(self._pending):
+            if k >= k_end:
+                break
+            self._pending[k].wait(max(deadline - time.monotonic(), 0.0))
+            if not self._pending[k].ready():
+                return False
+        return True
+
+    def get(self, k: int, timeout_s: float) -> RenderedFrame:
+        """Frame ``k`` (queued earlier), waiting at most ``timeout_s`` for it.
+
+        Raises:
+            DeviceTimeout: the workers have not rendered it in time.
+        """
+        self.request(k + 1)
+        for old in [i for i in self._pending if i < k]:
+            del self._pending[old]  # frames skipped (a device reopened mid-take)
+        try:
+            return self._pending.pop(k).get(max(timeout_s, 0.0))
+        except mp.TimeoutError:
+            raise DeviceTimeout(
+                f"SimCamera: frame {k} was not rendered within {timeout_s:.1f} s.",
+                hint='The machine is too busy to render in real time: use pacing = "virtual", '
+                "pre-render the take (SimWorld(..., prerender=True)) or a longer read timeout.",
+            ) from None
+
+    def close(self) -> None:
+        self._pool.terminate()
+        self._pool.join()
+        self._pending.clear()
 
 
 class _Conductor:
@@ -112,10 +278,21 @@ class SimWorld:
         cfg: the sim config.
         cache_dir: where synthesised speech is cached (default: ``~/.cache/avrig``).
         progress: called with a line of text while slow preparation (speech synthesis) runs.
-        render_workers: threads rendering ahead of the consumer.
+        render_workers: threads rendering ahead of the consumer under virtual pacing.
+        render_processes: worker processes rendering ahead under realtime pacing (0: threads,
+            as under virtual pacing). Started by ``prepare()``, before the timeline, with
+            the first ``LOOKAHEAD_S`` of frames rendered.
+        prerender: render the whole take before its timeline starts (``prepare()`` prints
+            a progress line), so realtime playback only hands frames over: for the demo and
+            live preview on a machine too slow or too busy to render 60 fps. Holds the take
+            in memory: about 45 kB a colour frame and 0.5 MB a depth frame at 640x400
+            (about 17 MB a second).
 
     The subject, the performance and the renderer are made on first use (``prepare()``),
     since speech synthesis takes about half a second a sentence.
+
+    Raises:
+        ConfigError: ``render_processes`` is negative.
     """
 
     def __init__(
@@ -125,14 +302,27 @@ class SimWorld:
         cache_dir: str | Path | None = None,
         progress: Callable[[str], None] | None = None,
         render_workers: int = 2,
+        render_processes: int = 2,
+        prerender: bool = False,
     ) -> None:
+        if render_processes < 0:
+            raise ConfigError(
+                f"render_processes {render_processes} is negative",
+                hint="Use 0 (render in threads) or the number of cores to render on.",
+            )
         self.cfg = cfg
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self._progress = progress or (lambda _msg: None)
         self._render_workers = max(1, render_workers)
+        self._render_processes = render_processes
+        self._prerender = prerender
         self._lock = threading.Lock()
         self._subject: Subject | None = None
         self._performance: Performance | None = None
+        self._bake: RigBake | None = None
+        self._frame_maker: FrameMaker | None = None
+        self._ahead: ProcessRenderAhead | None = None
+        self._prerendered: list[RenderedFrame] | None = None
         self._t0_ns: int | None = None
         self._prepared = False
         self.conductor = _Conductor() if cfg.pacing == "virtual" else None
@@ -170,23 +360,81 @@ class SimWorld:
             return self._performance
 
     def prepare(self) -> None:
-        """Make the subject, the performance and a renderer now rather than on first read."""
+        """Make the subject, the performance and a renderer now rather than on first read;
+        under realtime pacing also start the render workers and render the first
+        ``LOOKAHEAD_S`` of frames, and with ``prerender`` render the whole take."""
         with self._lock:
             if self._prepared:
                 return
-        _ = self.subject, self.performance
-        self.make_renderer()
+        maker = self.frame_maker
+        if self._prerender:
+            self._prerendered = self._render_all(maker)
+        elif self.cfg.pacing == "realtime" and self._render_processes > 0:
+            self._start_render_ahead()
         with self._lock:
             self._prepared = True
 
     @property
-    def calibration(self) -> CameraCalibration:
-        from sim.render import oak_d_calibration
+    def frame_maker(self) -> FrameMaker:
+        """What renders camera frame ``k`` (one per world, shared by the render threads)."""
+        _ = self.subject, self.performance
+        with self._lock:
+            maker = self._frame_maker
+        if maker is None:
+            maker = FrameMaker(self.make_renderer(), self.performance, self.cfg)
+            with self._lock:
+                self._frame_maker = maker
+        return maker
 
-        return oak_d_calibration(self.cfg.camera.width, self.cfg.camera.height)
+    @property
+    def lookahead_frames(self) -> int:
+        return max(1, round(LOOKAHEAD_S * self.cfg.camera.rgb_fps))
+
+    def _start_render_ahead(self) -> ProcessRenderAhead:
+        if self._ahead is None:
+            self._progress(f"starting {self._render_processes} render workers")
+            ahead = ProcessRenderAhead(self.frame_maker, self.n_rgb_frames, self._render_processes)
+            ahead.request(self.lookahead_frames)
+            ahead.wait(self.lookahead_frames, timeout_s=120.0)
+            self._ahead = ahead
+        return self._ahead
+
+    def _stop_render_ahead(self) -> None:
+        if self._ahead is not None:
+            self._ahead.close()
+            self._ahead = None
+
+    def _render_all(self, maker: FrameMaker) -> list[RenderedFrame]:
+        """The whole take, in frame order, on the worker processes (threads with none)."""
+        n = self.n_rgb_frames
+        t0 = time.monotonic()
+        out: list[RenderedFrame] = []
+        step = max(1, n // 20)
+
+        def report(i: int) -> None:
+            if i % step == 0 or i == n:
+                rate = i / max(time.monotonic() - t0, 1e-9)
+                self._progress(f"pre-rendering frame {i}/{n} ({rate:.1f} fps)")
+
+        if self._render_processes > 0:
+            ahead = ProcessRenderAhead(maker, n, self._render_processes)
+            try:
+                ahead.request(n)
+                for k in range(n):
+                    out.append(ahead.get(k, timeout_s=600.0))
+                    report(k + 1)
+            finally:
+                ahead.close()
+        else:
+            with ThreadPoolExecutor(self._render_workers) as pool:
+                for k, frame in enumerate(pool.map(maker, range(n))):
+                    out.append(frame)
+                    report(k + 1)
+        return out
 
     def make_renderer(self) -> Renderer:
-        from sim.render import RenderConfig, Renderer
+        """A renderer of this world's subject; the rig is baked once per world and shared."""
+        from sim.render import RenderConfig, Renderer, bake_rig
 
         rcfg = RenderConfig(
             width=self.cfg.camera.width,
@@ -194,7 +442,19 @@ class SimWorld:
             condition=self.cfg.video.condition,
         )
         s = self.subject
-        return Renderer(self.calibration, s.rig, s.palette, rcfg)
+        with self._lock:
+            bake = self._bake
+        if bake is None:
+            bake = bake_rig(s.rig)
+            with self._lock:
+                self._bake = bake
+        return Renderer(self.calibration, s.rig, s.palette, rcfg, bake=bake)
+
+    @property
+    def calibration(self) -> CameraCalibration:
+        from sim.render import oak_d_calibration
+
+        return oak_d_calibration(self.cfg.camera.width, self.cfg.camera.height)
 
     # -- the timeline ---------------------------------------------------------------------
 
@@ -220,8 +480,9 @@ class SimWorld:
 
     @property
     def n_rgb_frames(self) -> int:
+        # the period does not depend on the start: a clock at 0 leaves the timeline unfixed
         end = self.cfg.duration_s * NS - CAMERA_START_NS
-        return int(end // self.camera_clock.period_host_ns) + 1
+        return int(end // CameraClock(self.cfg.camera, 0, self.cfg.seed).period_host_ns) + 1
 
     @property
     def n_depth_frames(self) -> int:
@@ -229,7 +490,7 @@ class SimWorld:
 
     @property
     def n_audio_blocks(self) -> int:
-        clk = self.mic_clock
+        clk = MicClock(self.cfg.mic, 0, self.cfg.seed)  # the rate does not depend on the start
         end = self.cfg.duration_s * NS - MIC_START_NS
         return int(end * clk.rate_true_hz / NS) // self.cfg.mic.block_frames
 
@@ -405,8 +666,9 @@ class SimCamera(_SimDevice):
             cam.width, cam.height, cam.rgb_fps, cam.width, cam.height, cam.depth_fps
         )
         self._pool: ThreadPoolExecutor | None = None
-        self._renders: dict[int, Future[Any]] = {}
-        self._local = threading.local()
+        self._ahead: ProcessRenderAhead | None = None
+        self._renders: dict[int, Future[RenderedFrame]] = {}
+        self._frames: dict[int, RenderedFrame] = {}
         self._next = [0, 0]  # next frame index of (rgb, depth)
         self._delivered = [0, 0]
 
@@ -432,7 +694,16 @@ class SimCamera(_SimDevice):
         self._clock = self.world.camera_clock
         self._n = (self.world.n_rgb_frames, self.world.n_depth_frames)
         self._every = self.world.cfg.camera.depth_every
-        self._pool = ThreadPoolExecutor(self.world._render_workers, thread_name_prefix="sim-render")
+        world = self.world
+        self._ahead = None
+        if world._prerendered is None:
+            patched = "_render" in vars(self)  # a replaced _render (a pre-rendered loop) stays
+            if world.cfg.pacing == "realtime" and world._render_processes > 0 and not patched:
+                self._ahead = world._start_render_ahead()
+            else:
+                self._pool = ThreadPoolExecutor(
+                    world._render_workers, thread_name_prefix="sim-render"
+                )
         self._skip_dropped(0)
         self._skip_dropped(1)
         if self.world.conductor is not None:
@@ -442,7 +713,11 @@ class SimCamera(_SimDevice):
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+        if self._ahead is not None:
+            self.world._stop_render_ahead()
+            self._ahead = None
         self._renders.clear()
+        self._frames.clear()
 
     def _skip_dropped(self, stream: int) -> None:
         while self._next[stream] < self._n[stream] and bool(
@@ -460,34 +735,48 @@ class SimCamera(_SimDevice):
     def _next_arrival(self) -> int:
         return min(self._arrival(0), self._arrival(1))
 
-    def _render(self, k: int) -> Any:
-        renderer = getattr(self._local, "renderer", None)
-        if renderer is None:
-            renderer = self._local.renderer = self.world.make_renderer()
-        t_true = int(self._clock.true_time(k))
-        t_s = float(self.world.perf_time_s(t_true))
-        perf = self.world.performance
-        weights = perf.blendshapes(np.array([t_s]))[0]
-        pose = perf.head_pose(np.array([t_s]))[0]
-        rng = np.random.default_rng([self.world.cfg.seed, 7, k])
-        return renderer.render(weights, pose, t_s, rng, with_depth=(k % self._every == 0))
+    def _render(self, k: int) -> RenderedFrame:
+        """Frame ``k`` rendered here (a render thread)."""
+        return self.world.frame_maker(k)
 
-    def _render_future(self, k: int) -> Future[Any]:
-        """The render of RGB frame ``k``, queued ahead with the next few frames."""
-        assert self._pool is not None
-        for ahead in range(k, min(k + PREFETCH_FRAMES, self._n[0])):
-            if ahead not in self._renders:
-                self._renders[ahead] = self._pool.submit(self._render, ahead)
-        for old in [i for i in self._renders if i < k - self._every]:
-            del self._renders[old]
-        return self._renders[k]
+    def _frame(self, k: int, wait_s: float) -> RenderedFrame:
+        """Frame ``k``: pre-rendered, from the worker processes (queued ``LOOKAHEAD_S``
+        ahead) or from the render threads (queued ``PREFETCH_FRAMES`` ahead). Depth frame
+        ``j`` is colour frame ``j * depth_every``'s render, so a frame is kept until both
+        streams are past it.
+
+        Raises:
+            DeviceTimeout: the worker processes did not render it within ``wait_s``.
+        """
+        pre = self.world._prerendered
+        if pre is not None:
+            return pre[k]
+        for old in [i for i in self._frames if i < k - self._every]:
+            del self._frames[old]
+        if k in self._frames:
+            return self._frames[k]
+        if self._ahead is not None:
+            self._ahead.request(k + self.world.lookahead_frames)
+            frame = self._ahead.get(k, wait_s)
+        else:
+            assert self._pool is not None
+            for ahead in range(k, min(k + PREFETCH_FRAMES, self._n[0])):
+                if ahead not in self._renders:
+                    self._renders[ahead] = self._pool.submit(self._render, ahead)
+            for old in [i for i in self._renders if i < k]:
+                del self._renders[old]
+            frame = self._renders.pop(k).result()
+        self._frames[k] = frame
+        return frame
 
     def read(self, timeout_s: float) -> CameraMessage:
-        """The next colour or depth frame, in arrival order.
+        """The next colour or depth frame, in arrival order. Colour frames come MJPEG-encoded
+        (``image`` is None; ``bgr()`` decodes), as from an OAK's on-device encoder.
 
         Raises:
             EndOfStream: the performance is over.
-            DeviceTimeout: no frame is due within ``timeout_s``.
+            DeviceTimeout: no frame is due within ``timeout_s``, or realtime rendering fell
+                that far behind.
         """
         if not self._open:
             self.open()
@@ -500,7 +789,8 @@ class SimCamera(_SimDevice):
             )
         k = j if stream == 0 else j * self._every
         t_arrival = int(self._clock.arrival(k, stream)[0])
-        result = self._render_future(k).result()
+        wait_s = max(t_arrival - time.monotonic_ns(), 0) / NS + timeout_s
+        frame = self._frame(k, wait_s)
         t_arrival = self._hand_over(t_arrival, timeout_s)
         cfg = self.world.cfg.camera
         stamp = Stamp(
@@ -513,10 +803,11 @@ class SimCamera(_SimDevice):
         msg: CameraMessage
         if stream == 0:
             msg = VideoFrame(
-                stamp, cfg.width, cfg.height, image=result.bgr, exposure_us=cfg.exposure_us
+                stamp, cfg.width, cfg.height, jpeg=frame.jpeg, exposure_us=cfg.exposure_us
             )
         else:
-            msg = DepthFrame(stamp, result.depth_mm, exposure_us=cfg.exposure_us)
+            assert frame.depth_mm is not None
+            msg = DepthFrame(stamp, frame.depth_mm, exposure_us=cfg.exposure_us)
         self._next[stream] += 1
         self._delivered[stream] += 1
         self._skip_dropped(stream)
