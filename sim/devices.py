@@ -19,6 +19,7 @@ Pacing:
 from __future__ import annotations
 
 import dataclasses
+import math
 import multiprocessing as mp
 import os
 import pickle
@@ -109,18 +110,54 @@ class FrameMaker:
         # the camera clock with performance time zero at host time 0: true_time(k) is then
         # exactly SimWorld.perf_time_s(camera_clock.true_time(k)) in ns
         self._clock = CameraClock(cfg.camera, CAMERA_START_NS, cfg.seed)
+        self._inputs: dict[int, tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]] = {}
+        self._inputs_lock = threading.Lock()
 
-    def t_s(self, k: int) -> float:
+    _BLOCK = 30  # frames whose weights and poses are evaluated together
+
+    def t_s(self, k: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Performance time (s) of frame ``k``'s mid-exposure."""
-        return float(np.float64(self._clock.true_time(k)) / NS)
+        return np.asarray(self._clock.true_time(k), dtype=np.float64) / NS
+
+    def inputs(self, k: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """The 52 weights and the head pose of frame ``k``.
+
+        Evaluated for an aligned block of frames at once (a frame costs about 4 ms on its
+        own, 2 ms in a block), so frame ``k``'s inputs do not depend on which thread or
+        process asks first.
+        """
+        b = k // self._BLOCK
+        with self._inputs_lock:
+            got = self._inputs.get(b)
+            if got is None:
+                ts = self.t_s(np.arange(b * self._BLOCK, (b + 1) * self._BLOCK))
+                got = (self.performance.blendshapes(ts), self.performance.head_pose(ts))
+                if len(self._inputs) > 4:
+                    self._inputs.pop(min(self._inputs))
+                self._inputs[b] = got
+        i = k - b * self._BLOCK
+        return got[0][i], got[1][i]
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_inputs"] = {}
+        del state["_inputs_lock"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._inputs_lock = threading.Lock()
 
     def __call__(self, k: int) -> RenderedFrame:
+        return self.render(k, *self.inputs(k))
+
+    def render(
+        self, k: int, weights: npt.NDArray[np.float64], pose: npt.NDArray[np.float64]
+    ) -> RenderedFrame:
+        """Frame ``k`` for its :meth:`inputs`."""
         import cv2
 
-        t_s = self.t_s(k)
-        ts = np.array([t_s])
-        weights = self.performance.blendshapes(ts)[0]
-        pose = self.performance.head_pose(ts)[0]
+        t_s = float(self.t_s(k))
         rng = np.random.default_rng([self.seed, 7, k])
         res = self.renderer.render(weights, pose, t_s, rng, with_depth=(k % self.every == 0))
         ok, buf = cv2.imencode(".jpg", res.bgr, [int(cv2.IMWRITE_JPEG_QUALITY), self.jpeg_quality])
@@ -140,8 +177,10 @@ def _worker_init(maker_pickle: bytes) -> None:
     _WORKER["maker"] = maker
 
 
-def _worker_render(k: int) -> RenderedFrame:
-    return _WORKER["maker"](k)
+def _worker_render(
+    k: int, weights: npt.NDArray[np.float64], pose: npt.NDArray[np.float64]
+) -> RenderedFrame:
+    return _WORKER["maker"].render(k, weights, pose)
 
 
 @contextmanager
@@ -179,6 +218,7 @@ class ProcessRenderAhead:
 
     def __init__(self, maker: FrameMaker, n_frames: int, processes: int) -> None:
         ctx = mp.get_context("spawn")  # fork would copy the parent's threads' locks
+        self._maker = maker  # evaluates the inputs here: once per block, not per worker
         blob = pickle.dumps(maker, protocol=pickle.HIGHEST_PROTOCOL)
         with _worker_environment():
             self._pool: Pool = ctx.Pool(processes, initializer=_worker_init, initargs=(blob,))
@@ -188,7 +228,8 @@ class ProcessRenderAhead:
 
     def request(self, k_end: int) -> None:
         for k in range(self._queued, min(k_end, self._n)):
-            self._pending[k] = self._pool.apply_async(_worker_render, (k,))
+            w, pose = self._maker.inputs(k)
+            self._pending[k] = self._pool.apply_async(_worker_render, (k, w, pose))
         self._queued = max(self._queued, min(k_end, self._n))
 
     def wait(self, k_end: int, timeout_s: float) -> bool:
@@ -323,6 +364,7 @@ class SimWorld:
         self._frame_maker: FrameMaker | None = None
         self._ahead: ProcessRenderAhead | None = None
         self._prerendered: list[RenderedFrame] | None = None
+        self._prime_frames = 0
         self._t0_ns: int | None = None
         self._prepared = False
         self.conductor = _Conductor() if cfg.pacing == "virtual" else None
@@ -391,11 +433,35 @@ class SimWorld:
         return max(1, round(LOOKAHEAD_S * self.cfg.camera.rgb_fps))
 
     def _start_render_ahead(self) -> ProcessRenderAhead:
+        """Start the worker processes and render ahead before the timeline starts.
+
+        First ``LOOKAHEAD_S`` of frames, timing the workers; when they render slower than
+        the camera's rate ``r_cam`` at a measured rate ``r``, frame ``k`` due at
+        ``k / r_cam`` is ready in time only if ``P >= n * (1 - r / r_cam)`` frames are
+        rendered before the start, so that many are (with ``r`` taken 20% lower, for a
+        shared machine's swings; the whole take at worst, as with ``prerender``).
+        """
         if self._ahead is None:
+            n, fps = self.n_rgb_frames, self.cfg.camera.rgb_fps
+            look = min(self.lookahead_frames, n)
             self._progress(f"starting {self._render_processes} render workers")
-            ahead = ProcessRenderAhead(self.frame_maker, self.n_rgb_frames, self._render_processes)
-            ahead.request(self.lookahead_frames)
-            ahead.wait(self.lookahead_frames, timeout_s=120.0)
+            ahead = ProcessRenderAhead(self.frame_maker, n, self._render_processes)
+            ahead.request(look)
+            timeout_s = 60.0 + 2.0 * n  # a render of a second or more per frame is broken
+            ahead.wait(1, timeout_s)
+            t1 = time.monotonic()
+            ahead.wait(look, timeout_s)
+            rate = (look - 1) / max(time.monotonic() - t1, 1e-6)
+            prime = look
+            if look > 1 and 0.8 * rate < fps:
+                prime = min(n, max(look, math.ceil(n * (1.0 - 0.8 * rate / fps))))
+                self._progress(
+                    f"rendering at {rate:.0f} fps (below {fps:.0f}): rendering {prime} of "
+                    f"{n} frames before the take starts"
+                )
+                ahead.request(prime)
+                ahead.wait(prime, timeout_s)
+            self._prime_frames = prime
             self._ahead = ahead
         return self._ahead
 
@@ -756,7 +822,7 @@ class SimCamera(_SimDevice):
         if k in self._frames:
             return self._frames[k]
         if self._ahead is not None:
-            self._ahead.request(k + self.world.lookahead_frames)
+            self._ahead.request(k + max(self.world.lookahead_frames, self.world._prime_frames))
             frame = self._ahead.get(k, wait_s)
         else:
             assert self._pool is not None

@@ -461,16 +461,18 @@ def _hand_mesh() -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint32]]:
 
 
 class _StageClock:
-    """Adds the seconds since the last lap to ``timings[name]`` (a no-op without a dict)."""
+    """Adds the CPU seconds of the calling thread since the last lap to ``timings[name]``
+    (a no-op without a dict). CPU, not wall: on a shared machine wall time measures the
+    load; open3d's cast threads beyond the caller are not counted (bench with 1)."""
 
     def __init__(self, timings: dict[str, float] | None) -> None:
         self._timings = timings
-        self._last = time.perf_counter() if timings is not None else 0.0
+        self._last = time.thread_time() if timings is not None else 0.0
 
     def lap(self, name: str) -> None:
         if self._timings is None:
             return
-        now = time.perf_counter()
+        now = time.thread_time()
         self._timings[name] = self._timings.get(name, 0.0) + now - self._last
         self._last = now
 
