@@ -46,7 +46,11 @@ condition = "occluded"
     cfg = load_sim_config(f)
     assert (cfg.seed, cfg.pacing, cfg.subject.seed) == (7, "realtime", 3)
     assert (cfg.speech.voice, cfg.speech.lead_ms, cfg.speech.snr_db) == ("slt", 60.0, 20.0)
-    assert (cfg.camera.drift_ppm, cfg.camera.jitter_ms, cfg.camera.latency_ms) == (-300.0, 2.0, 30.0)
+    assert (cfg.camera.drift_ppm, cfg.camera.jitter_ms, cfg.camera.latency_ms) == (
+        -300.0,
+        2.0,
+        30.0,
+    )
     assert cfg.camera.drop_rate == 0.005
     assert (cfg.mic.drift_ppm, cfg.mic.jitter_ms, cfg.mic.latency_ms) == (250.0, 2.0, 40.0)
     assert cfg.video.condition == "occluded"
