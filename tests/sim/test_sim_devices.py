@@ -139,3 +139,71 @@ def test_microphone_latency_delays_the_sound_not_the_stamps(cache: Path) -> None
     lags = np.arange(0, 1200)
     corr = [np.dot(a[: len(a) - 1200], b[lag : lag + len(a) - 1200]) for lag in lags]
     assert abs(int(lags[int(np.argmax(corr))]) - 640) <= 2  # 40 ms at 16 kHz
+
+
+def test_realtime_pacing_delivers_every_message_on_time_with_the_virtual_stamps(
+    cache: Path,
+) -> None:
+    """Realtime pacing renders in worker processes ahead of the timeline: every message of a
+    3 s take is handed over in order, on time on average, and it is the same take as
+    virtual pacing gives (device stamps, host-stamp offsets, JPEG bytes, depth, audio)."""
+    import time
+
+    cfg = SimConfig(duration_s=3.0, seed=4)
+    real = SimWorld(cfg.replace(pacing="realtime"), cache_dir=cache)
+    real.prepare()  # workers start and render ahead before the timeline starts
+    late_ms: list[float] = []
+    due = {"cam": real.camera, "mic": real.microphone}
+
+    def lateness(msg) -> float:
+        if isinstance(msg, VideoFrame):
+            t = real.camera_clock.arrival(msg.stamp.seq, 0)[0]
+        elif isinstance(msg, DepthFrame):
+            t = real.camera_clock.arrival(msg.stamp.seq * cfg.camera.depth_every, 1)[0]
+        else:
+            t = real.mic_clock.arrival(msg.stamp.seq)[0]
+        return (time.monotonic_ns() - int(t)) / 1e6
+
+    got: dict[str, list] = {"cam": [], "mic": []}
+
+    def pump(name: str) -> None:
+        with due[name] as dev:
+            while True:
+                try:
+                    msg = dev.read(timeout_s=5.0)
+                except EndOfStream:
+                    return
+                late_ms.append(lateness(msg))
+                got[name].append(msg)
+
+    threads = [threading.Thread(target=pump, args=(n,)) for n in due]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    virt = SimWorld(cfg, cache_dir=cache)
+    virt.prepare()  # the bake before the conductor's turns
+    v_cam, v_mic = _read_all(virt)
+    r_cam, r_mic = got["cam"], got["mic"]
+    # every message, in order
+    assert len(r_cam) == len(v_cam) == real.n_rgb_frames + real.n_depth_frames
+    assert len(r_mic) == len(v_mic) == real.n_audio_blocks
+    arrivals = [m.stamp.t_arrival_ns for m in r_cam]
+    assert arrivals == sorted(arrivals)
+    # on time: handed over at its arrival time, not after (a shared machine adds some)
+    assert np.mean(late_ms) < 100.0, f"mean lateness {np.mean(late_ms):.0f} ms"
+    assert np.median(late_ms) < 20.0
+    # the same take: stamps relative to each world's start, images and sound
+    for r, v in zip(r_cam + r_mic, v_cam + v_mic, strict=True):
+        assert type(r) is type(v) and r.stamp.seq == v.stamp.seq
+        # the camera's device clock starts with the take; the microphone's is its sample count
+        shift = (real.t0_ns, virt.t0_ns) if not isinstance(r, AudioBlock) else (0, 0)
+        assert r.stamp.t_device_ns - shift[0] == v.stamp.t_device_ns - shift[1]
+        assert r.stamp.t_host_ns - real.t0_ns == v.stamp.t_host_ns - virt.t0_ns
+    for r, v in zip(r_cam, v_cam, strict=True):
+        if isinstance(r, VideoFrame):
+            assert r.image is None and r.jpeg == v.jpeg  # MJPEG, as from an OAK
+        else:
+            assert np.array_equal(r.depth_mm, v.depth_mm)
+    for r, v in zip(r_mic, v_mic, strict=True):
+        assert np.array_equal(r.samples, v.samples)
