@@ -15,10 +15,16 @@ printed beside them so a loaded machine shows as CPU time below wall time.
 
 from __future__ import annotations
 
+import os
+
+# One BLAS thread, set before numpy loads: on 2 shared cores a second OpenBLAS thread spins
+# (rig.shape's product costs 8 ms of CPU with two threads, 0.2 ms with one).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
+
 import argparse
 import math
 import multiprocessing as mp
-import os
 import time
 from typing import TYPE_CHECKING
 
@@ -26,8 +32,6 @@ import numpy as np
 
 if TYPE_CHECKING:
     from sim.render import Renderer
-
-os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
 
 RGB_FPS = 60.0
 DEPTH_EVERY = 2  # 30 depth fps: a depth frame with every other RGB frame
