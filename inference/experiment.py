@@ -309,6 +309,15 @@ def summarise(
         acc["av_beats_video_only_on_challenging_closures"] = {
             n: bool(v is not None and v > ch_base) for n, v in best.items()
         }
+        # A model that closes the lips everywhere hits every closure: the balanced score
+        # (hit rate minus false-closure rate, Youden's J) is the one that cannot be gamed.
+        j = {n: r["closure_hit_rate"].get("challenging", float("nan"))
+             - r["false_closure_rate"].get("challenging", float("nan"))
+             for n, r in sys_.items()}  # fmt: skip
+        acc["challenging_closure_balanced"] = j
+        acc["av_beats_video_only_on_challenging_closures_balanced"] = {
+            n: bool(np.isfinite(v) and v > j[BASELINE]) for n, v in j.items() if n != BASELINE
+        }
     out["acceptance"] = acc
     return out
 
@@ -399,6 +408,18 @@ def format_report(rep: dict[str, Any], command: str) -> str:
             + ", ".join(
                 f"{k} {_fmt(v)} ({'beats' if acc['av_beats_video_only_on_challenging_closures'][k] else 'does not beat'})"
                 for k, v in acc["challenging_closure_hit_rate"].items()
+            )
+            + "."
+        )
+    if "challenging_closure_balanced" in acc:
+        jb = acc["challenging_closure_balanced"]
+        lines.append(
+            "- The same, balanced (hit rate minus false-closure rate, which a model closing the "
+            f"lips everywhere cannot game): video-only {_fmt(jb[BASELINE])}; "
+            + ", ".join(
+                f"{k} {_fmt(v)} ({'beats' if acc['av_beats_video_only_on_challenging_closures_balanced'][k] else 'does not beat'})"
+                for k, v in jb.items()
+                if k != BASELINE
             )
             + "."
         )
