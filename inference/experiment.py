@@ -433,7 +433,7 @@ def draw_report(rep: dict[str, Any], path: Path) -> Path:
     import cv2
 
     names = [n for n in rep["systems"] if n != BASELINE]
-    w, h = 1000, 420
+    w, h = 1080, 420
     img = np.full((h, w, 3), 255, np.uint8)
     font = cv2.FONT_HERSHEY_SIMPLEX
     black = (0, 0, 0)
