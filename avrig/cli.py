@@ -24,6 +24,8 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("inspect", "inspect", "show a take's streams, gaps, drops, clocks and coverage"),
     ("export", "export", "export a take as an MP4 with the audio aligned"),
     ("recover", "recover", "rewrite a take that lost its end as a proper file"),
+    ("enroll", "enroll", "enroll a subject: record the enrollment, build their rig"),
+    ("label", "label", "label takes with blendshapes, head pose and landmarks"),
     ("dataset", "dataset", "build training shards from takes and their labels"),
     ("train", "train", "train the audiovisual network (modality dropout)"),
     ("eval", "eval", "evaluate a run on held-out subjects"),

@@ -107,3 +107,32 @@ def open_backend(
             },
         )
     raise ConfigError(f"unknown backend {name!r}", hint=f"Use one of {', '.join(BACKENDS)}.")
+
+
+def sim_backend(
+    cfg: Any,
+    *,
+    cache_dir: Path | None = None,
+    progress: Callable[[str], None] | None = None,
+    config_label: str = "(defaults)",
+) -> Backend:
+    """The sim backend from a ready ``SimConfig`` (e.g. ``kind="enrollment"`` for
+    ``avrig enroll``), rather than from a config file."""
+    from sim.devices import SimWorld
+
+    world = SimWorld(cfg, cache_dir=cache_dir, progress=progress)
+    return Backend(
+        name="sim",
+        camera=world.camera,
+        microphone=world.microphone,
+        virtual_time=cfg.pacing == "virtual",
+        world=world,
+        read_timeout_s=15.0,
+        session_extra={
+            "sim_config": config_label,
+            "sim_seed": str(cfg.seed),
+            "sim_subject_seed": str(cfg.subject.seed),
+            "sim_pacing": cfg.pacing,
+            "sim_kind": cfg.kind,
+        },
+    )

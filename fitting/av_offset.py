@@ -64,7 +64,7 @@ def speech_envelope(
 ) -> tuple[F64, F64]:
     """RMS of 10 ms hops: (host ns of each hop's centre, RMS). ``first_sample_t_ns`` is the
     host time of every sample (from the clock model), so gaps and drift are honoured."""
-    hop = int(round(rate_hz / 100.0))
+    hop = max(1, round(rate_hz / 100.0))
     n = len(samples) // hop
     x = samples[: n * hop].astype(np.float64).reshape(n, hop)
     rms = np.sqrt((x * x).mean(axis=1))
@@ -87,7 +87,7 @@ def estimate_av_offset(
     env_t_ns: F64,
     envelope: F64,
     *,
-    expected_lead_ms: float = 80.0,
+    expected_lead_ms: float = 85.0,
     max_lag_ms: float = 400.0,
 ) -> AvOffset:
     """Cross-correlate the lip opening with the speech envelope (see the module docstring).

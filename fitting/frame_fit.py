@@ -77,6 +77,8 @@ class FitConfig:
     min_depth_mm: float = 200.0
     max_depth_mm: float = 3000.0
     gaze: bool = True
+    antagonist_l1_scale: float = 3.0
+    gaze_grey_weight: float = 1.0
     gate_min_fitness: float = 0.6
     gate_max_rmse_mm: float = 3.0
     gate_max_landmark_px: float = 8.0
@@ -144,7 +146,13 @@ class FrameFitter:
         self.lm_deltas = np.asarray(rig.deltas_mm, dtype=np.float64)[:, self.lm_idx]
         fv = np.unique(self.faces[self.tris])
         self._box_vertices = fv[self.neutral[fv, 2] < -40.0]  # the face's outline for the box
+        # Antagonists (jawLeft/jawRight, mouthLeft/mouthRight) and the dimples move nearly
+        # the same depth points as other shapes in opposite senses: both active at once
+        # cancel out and only fit noise, so they pay a stronger L1.
         self._l1_scale = np.ones(N_BLENDSHAPES)
+        for name in ("jawLeft", "jawRight", "mouthLeft", "mouthRight", "mouthDimpleLeft",
+                     "mouthDimpleRight"):  # fmt: skip
+            self._l1_scale[INDEX[name]] = self.cfg.antagonist_l1_scale
         self._eye_cache: dict[str, Any] = {}
 
     # -- model -------------------------------------------------------------------------
@@ -467,6 +475,7 @@ class FrameFitter:
         cam = self.posed(weights, pose)
         cal = self.calibration.scaled(bgr.shape[1], bgr.shape[0])
         img = bgr.astype(np.float32)
+        cfg_gaze_grey = self.cfg.gaze_grey_weight
         # one grid of conjugate iris shifts (both eyes move together), in canonical mm
         sx = np.linspace(-1.0, 1.0, 33) * GAZE_X_MM
         sy = np.linspace(-1.0, 1.0, 25) * GAZE_Y_MM
@@ -525,7 +534,11 @@ class FrameFitter:
             if opening.sum() < 25:
                 continue  # closed or too small to see: keep the solve's values
             q = rig.canonical(p_neutral[opening])
-            val = img[vv[ok][opening].astype(int), uu[ok][opening].astype(int)]  # (K, 3) BGR
+            bgr_op = img[vv[ok][opening].astype(int), uu[ok][opening].astype(int)]  # (K, 3)
+            grey_op = bgr_op.mean(axis=1, keepdims=True)
+            # colour features: the chroma (the iris is coloured, the sclera grey, and shading
+            # under the lid or a highlight change it little) and, weakly, the brightness
+            val = np.concatenate([bgr_op - grey_op, cfg_gaze_grey * grey_op], axis=1)
             # score of each shift: the split's between-class spread in colour (Otsu's
             # criterion with a soft-edged disc as the split), which needs no model of the
             # iris colour and survives a specular highlight on it

@@ -61,7 +61,7 @@ class LabelConfig:
     landmark_model: str | None = None
     chunk_frames: int = 300
     av_check: bool = True
-    expected_lead_ms: float = 80.0
+    expected_lead_ms: float = 85.0
     interp_prior_weight: float = 0.05
 
     def __post_init__(self) -> None:

@@ -20,6 +20,8 @@ Three steps, each a linear least-squares problem on ray correspondences (see
    gain field and a small turn, ``D_s = T_s (1 + a_s + b_s tanh(x/20) + sum_j e_sj psi_j) +
    omega_s x T_s``: a per-shape scale, left/right asymmetry, a coarse RBF field and a rotation,
    13 numbers a shape, regularised towards the transferred delta (``expression_ridge``).
+   Every other hold frame is held out; the refinement is kept only if it lowers their
+   residual by ``expression_min_gain`` (10%), else the transferred deltas stay.
 
 Raises :class:`PersonalizeError` (with what to do) when the take has too few usable frames.
 """
@@ -72,11 +74,13 @@ class PersonalizeConfig:
     identity_sigma_mm: float = 24.0
     identity_ridge: float = 3.0
     identity_rounds: int = 3
+    identity_rigid_weight: float = 0.0  # >0 holds the warp's rigid part at 0 (off: measured worse)
     expression_ridge: float = 0.05
     expression_rounds: int = 1
     expression_field_sigma_mm: float = 35.0
     expression_field: bool = True
     expression_max_mm: float = 15.0
+    expression_min_gain: float = 0.1  # held-out RMS must fall by this share, else no refinement
     fit: FitConfig = field(
         default_factory=lambda: FitConfig(
             iterations=3, gaze=False, solve=SolveConfig(w_l1=1.0, w_prior=0.0, w_landmark=0.0)
@@ -225,6 +229,17 @@ def personalize(
     poses = [start.copy() for _ in neutral_frames]
     ws = [f.weights.copy() for f in neutral_frames]
     coef = np.zeros((k, 3))
+    # rows (6, 3K): mean displacement and mean "torque" of the warp over the face
+    ctr = n_g[front].mean(axis=0)
+    phi_f = phi[front]  # (F, K)
+    rel = n_g[front] - ctr
+    rigid_t = np.kron(phi_f.mean(axis=0)[None], np.eye(3))  # (3, 3K)
+    skew = np.zeros((len(front), 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2] = -rel[:, 2], rel[:, 1]
+    skew[:, 1, 0], skew[:, 1, 2] = rel[:, 2], -rel[:, 0]
+    skew[:, 2, 0], skew[:, 2, 1] = -rel[:, 1], rel[:, 0]
+    rigid_r = np.einsum("fij,fk->ikj", skew, phi_f).reshape(3, 3 * k) / len(front) / 50.0
+    rigid = np.concatenate([rigid_t, rigid_r])
     rms_generic = float("nan")
     rig = generic
     for rnd in range(cfg.identity_rounds):
@@ -258,6 +273,10 @@ def personalize(
             )
         if rnd == 0:
             rms_generic = float(np.sqrt(sq / cnt))
+        # the warp must not move the face rigidly (a pose would absorb it and the head frame
+        # would drift): its mean displacement and mean rotation over the face are held at 0
+        h += cfg.identity_rigid_weight * (rigid.T @ rigid)
+        g -= cfg.identity_rigid_weight * (rigid.T @ (rigid @ coef.reshape(-1)))
         g -= cfg.identity_ridge * coef.reshape(-1)  # the ridge is on the warp, not the step
         coef = coef + np.linalg.solve(h, g).reshape(k, 3)
         neutral = n_g + phi @ coef
@@ -370,8 +389,12 @@ def _refine_expressions(
             if got is None:
                 continue
             hits, _rot, r0 = got
-            sq += float(np.sum(r0**2))
-            cnt += len(r0)
+            if i % 2 == 1:
+                # every other hold frame is held out: the refinement is judged on frames it
+                # was not fitted to
+                sq += float(np.sum(r0**2))
+                cnt += len(r0)
+                continue
             if rnd == cfg.expression_rounds:
                 continue
             vids = fitter.faces[hits["tri"]]
@@ -421,7 +444,7 @@ def _refine_expressions(
             seam_mm=rig.seam_mm, nostril_mm=rig.nostril_mm, warp_centres_mm=rig.warp_centres_mm,
             warp_sigmas_mm=rig.warp_sigmas_mm, warp_vectors_mm=rig.warp_vectors_mm,
         )  # fmt: skip
-    if not rms_last < 0.98 * rms_first:
+    if not rms_last < (1.0 - cfg.expression_min_gain) * rms_first:
         # the corrections did not explain the holds better: keep the transferred deltas
         say("expression refinement did not lower the residual: kept the transferred deltas")
         return transferred, rms_first, rms_first

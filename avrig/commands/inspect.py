@@ -108,8 +108,56 @@ def run(args: argparse.Namespace) -> int:
     from sync.export import inspect_take
 
     report = inspect_take(args.take)
+    labels = labels_summary(args.take)
+    if labels is not None:
+        report["labels"] = labels
     if args.json:
         print(json.dumps(_json_safe(report), indent=2, sort_keys=True))
     else:
         print(format_report(report))
+        if labels is not None:
+            print(format_labels(labels))
     return 0
+
+
+def labels_summary(take: Any) -> dict[str, Any] | None:
+    """The labels file beside the take (``avrig label``), summarised; ``None`` if absent."""
+    from pathlib import Path
+
+    from fitting.labels import labels_path, read_labels
+
+    p = labels_path(Path(take))
+    if not p.exists():
+        return None
+    lab = read_labels(p)
+    av = json.loads(lab.metadata["av_offset"]) if "av_offset" in lab.metadata else None
+    return {
+        "path": str(p),
+        "frames": len(lab),
+        "trusted": int(lab.trusted.sum()),
+        "landmark_source": lab.metadata.get("landmark_source", ""),
+        "rig": lab.metadata.get("rig", ""),
+        "av_offset": av,
+    }
+
+
+def format_labels(s: dict[str, Any]) -> str:
+    """The labels section of ``avrig inspect``: counts, and the A/V offset with a warning
+    beyond the production budget (audio 5 ms early .. 15 ms late, EBU R37)."""
+    lines = [
+        f"labels: {s['path']}",
+        f"  {s['frames']} frames, {s['trusted']} trusted; rig {s['rig']}, "
+        f"landmarks {s['landmark_source']}",
+    ]
+    av = s.get("av_offset")
+    if av:
+        from fitting.av_offset import AvOffset
+
+        off = AvOffset(**{k: v for k, v in av.items() if k in AvOffset.__dataclass_fields__})
+        lines.append(f"  A/V offset: audio {off.audio_late_ms:+.1f} ms late "
+                     f"(lag {off.raw_lag_ms:.1f} ms - lip lead {off.expected_lead_ms:.0f} ms, "
+                     f"r={off.correlation:.2f})")  # fmt: skip
+        warn = off.warning()
+        if warn:
+            lines.append(f"  WARNING: {warn}")
+    return "\n".join(lines)

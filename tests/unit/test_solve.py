@@ -82,3 +82,33 @@ def test_landmark_rows_measure_pixels_and_recover_the_weights() -> None:
         SolveConfig(w_l1=0.01, w_landmark=1.0, sweeps=300), np.zeros(52), landmarks=(a, b)
     )
     assert np.abs(w - w_true).max() < 0.02
+
+
+def test_active_set_qp_matches_gauss_seidel_on_collinear_shapes() -> None:
+    from fitting.solve import box_qp, gauss_seidel_box_l1
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(300, 52))
+    a[:, 1] = a[:, 0] + 0.02 * rng.normal(size=300)  # two nearly collinear shapes
+    w_true = np.clip(rng.normal(0.3, 0.4, 52), 0, 1)
+    b = a @ w_true
+    h, g = a.T @ a, a.T @ b
+    x_qp = box_qp(h, g, 1.0, np.zeros(52))
+    x_gs = gauss_seidel_box_l1(h, g, 1.0, np.zeros(52), sweeps=20_000, tol=1e-13)
+    f = lambda x: 0.5 * x @ h @ x - (g - 1.0) @ x  # noqa: E731
+    assert f(x_qp) <= f(x_gs) + 1e-7
+    assert np.abs(x_qp - x_gs).max() < 1e-4
+    assert x_qp.min() >= 0 and x_qp.max() <= 1
+
+
+def test_pose_block_is_solved_exactly_and_left_unbounded() -> None:
+    from fitting.solve import box_qp
+
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(200, 10))
+    x_true = np.concatenate([rng.normal(0, 5, 3), rng.uniform(0, 1, 7)])  # 3 free, 7 boxed
+    b = a @ x_true
+    lo = np.concatenate([np.full(3, -np.inf), np.zeros(7)])
+    hi = np.concatenate([np.full(3, np.inf), np.ones(7)])
+    x = box_qp(a.T @ a, a.T @ b, np.zeros(10), np.zeros(10), lo=lo, hi=hi, free=3)
+    assert np.abs(x - x_true).max() < 1e-6  # free values far outside [0, 1] are reached

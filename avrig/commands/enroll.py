@@ -1,0 +1,186 @@
+"""Enroll a subject: record the enrollment take and build the subject's rig DIR/S/rig.npz.
+
+The subject is guided through a neutral face and a set of prototypical expressions (open
+jaw, smile, pucker, ...) while turning the head; each prompt is announced with a countdown
+and shown while it is held. From the simulator the synthetic subject follows the script.
+Then the generic rig is fitted to the neutral holds (identity), its blendshapes are carried
+over (deformation transfer) and refined from the expression holds. See docs/labeller.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--backend", choices=("oak", "sim"), required=True)
+    parser.add_argument("--subject", required=True, help="subject name (a folder under --out)")
+    parser.add_argument("--out", type=Path, required=True, help="recordings folder")
+    parser.add_argument("--take", default="enroll", help="the enrollment take's name")
+    parser.add_argument("--sim-config", type=Path, default=None, help="sim config TOML (sim only)")
+    parser.add_argument("--mic", default=None, help="audio input (oak backend)")
+    parser.add_argument("--device", default=None, help="OAK device id or name")
+    parser.add_argument("--cache", type=Path, default=None, help="sim speech cache folder")
+    parser.add_argument(
+        "--frames-per-hold", type=int, default=3, help="depth frames used per expression hold"
+    )
+    parser.add_argument(
+        "--reuse-take", action="store_true", help="build the rig from an existing enrollment take"
+    )
+
+
+class Prompter:
+    """Prints each prompt on time: a 3-2-1 countdown before it, then the prompt while held.
+
+    Called with the recorder's status (``elapsed_s`` of recorded host time)."""
+
+    def __init__(self, segments: list[Any], stream: Any = None) -> None:
+        self.segments = segments
+        self.stream = stream or sys.stdout
+        self._said: set[tuple[int, str]] = set()
+
+    def __call__(self, status: Any) -> None:
+        t = float(status.elapsed_s)
+        for i, seg in enumerate(self.segments):
+            for k in (3, 2, 1):
+                if seg.start_s - k <= t < seg.start_s - k + 1 and (i, f"c{k}") not in self._said:
+                    self._said.add((i, f"c{k}"))
+                    self._say(f"  next: {seg.prompt}  in {k}...")
+            if seg.start_s <= t < seg.end_s and (i, "go") not in self._said:
+                self._said.add((i, "go"))
+                hold = seg.end_s - seg.start_s
+                self._say(f"[{i + 1}/{len(self.segments)}] {seg.prompt} (hold {hold:.0f} s)")
+            if t >= seg.end_s and (i, "end") not in self._said:
+                self._said.add((i, "end"))
+                self._say("  relax.")
+
+    def _say(self, line: str) -> None:
+        self.stream.write(line + "\n")
+        self.stream.flush()
+
+
+def hold_frames(
+    take: Path, segments: list[Any], t0_ns: int, per_hold: int, neutral_frames: int = 8
+) -> list[Any]:
+    """The enrollment frames: depth frames inside each hold (margin 0.2 s), evenly spread."""
+    import numpy as np
+
+    from capture.messages import DepthFrame
+    from fitting.personalize import EnrollFrame, locked_for
+    from sync.session_reader import SessionReader
+
+    wanted: list[tuple[float, float, Any]] = [
+        (seg.hold_start_s + 0.2, seg.hold_end_s - 0.2, seg) for seg in segments
+    ]
+    times: list[int] = []
+    with SessionReader(take) as reader:
+        for _s, _c, msg in reader.raw_messages(["/depth"]):
+            times.append(msg.log_time)
+        t_s = (np.array(times, dtype=np.int64) - t0_ns) / 1e9
+        chosen: dict[int, Any] = {}
+        for a, b, seg in wanted:
+            idx = np.nonzero((t_s >= a) & (t_s <= b))[0]
+            if idx.size == 0:
+                continue
+            k = neutral_frames if seg.name == "neutral" else per_hold
+            for j in idx[np.linspace(0, idx.size - 1, min(k, idx.size)).round().astype(int)]:
+                chosen[int(times[j])] = seg
+        frames = []
+        for rec in reader.messages(["/depth"]):
+            seg = chosen.get(rec.t_host_ns)
+            if seg is None or not isinstance(rec.message, DepthFrame):
+                continue
+            w, locked = locked_for(seg.weights)
+            frames.append(EnrollFrame(seg.name, rec.message.depth_mm, None, w, locked,
+                                      rec.t_host_ns))  # fmt: skip
+    return frames
+
+
+def run(args: argparse.Namespace) -> int:
+    from avrig import __version__
+    from capture.errors import ConfigError
+    from fitting.personalize import personalize
+    from fitting.rig import generic_rig
+    from sim.behaviour import enrollment_duration_s, enrollment_script
+    from sync.recorder import RecordConfig, Recorder
+    from sync.router import RouterConfig
+
+    take_path = args.out / args.subject / f"{args.take}.mcap"
+    script_file = take_path.with_name(f"{args.take}.enroll.json")
+    if args.backend == "sim":
+        from avrig.pipelines import sim_backend
+        from sim.config import load_sim_config
+
+        base = load_sim_config(args.sim_config)
+        segments = enrollment_script(base.seed)
+        cfg = base.replace(kind="enrollment", duration_s=enrollment_duration_s(segments))
+        backend = sim_backend(cfg, cache_dir=args.cache, config_label=str(args.sim_config or "(defaults)"),
+                              progress=lambda m: print(f"  {m}", file=sys.stderr))  # fmt: skip
+        seconds = cfg.duration_s
+    else:
+        from avrig.pipelines import open_backend
+
+        if args.sim_config is not None:
+            raise ConfigError("--sim-config is for the sim backend", hint="Drop it.")
+        segments = enrollment_script(0)
+        seconds = enrollment_duration_s(segments)
+        backend = open_backend("oak", None, mic_device=args.mic, oak_device=args.device)
+    t0_ns = 0
+    if not (args.reuse_take and take_path.exists()):
+        rc = RecordConfig(
+            out_dir=args.out, subject=args.subject, take=args.take, seconds=seconds,
+            backend=backend.name, status_interval_s=0.1, virtual_time=backend.virtual_time,
+            session_extra={**(backend.session_extra or {}), "enrollment": "1"},
+            router=RouterConfig(read_timeout_s=backend.read_timeout_s),
+        )  # fmt: skip
+        print(f"enrollment: {len(segments)} expressions, {seconds:.0f} s. Follow the prompts;"
+              " keep turning your head slowly left and right.")  # fmt: skip
+        t_wall0 = time.monotonic_ns()
+        result = Recorder(backend.camera, backend.microphone, rc, status=Prompter(segments)).run()
+        if result.error is not None:
+            raise result.error
+        if backend.world is not None:
+            backend.write_truth(take_path.with_name(f"{args.take}.truth.npz"))
+            t0_ns = int(backend.world.t0_ns)  # the script's time zero on the sim host clock
+        else:
+            t0_ns = t_wall0
+        script_file.write_text(json.dumps({"script_t0_host_ns": t0_ns}))
+    else:
+        try:
+            t0_ns = int(json.loads(script_file.read_text())["script_t0_host_ns"])
+        except (OSError, ValueError, KeyError):
+            raise ConfigError(
+                f"{script_file} is missing: the prompts' times of {take_path} are unknown",
+                hint="Record the enrollment again (without --reuse-take).",
+            ) from None
+    print("building the rig (identity, deformation transfer, expressions) ...")
+    frames = hold_frames(take_path, segments, t0_ns, args.frames_per_hold)
+    rig, report = personalize(
+        generic_rig(), frames, _calibration(take_path), name=args.subject,
+        provenance={"take": str(take_path), "software_version": __version__,
+                    "script_t0_host_ns": t0_ns},
+        progress=lambda m: print(f"  {m}"),
+    )  # fmt: skip
+    out = args.out / args.subject / "rig.npz"
+    rig.save(out)
+    print(f"neutral fit RMS {report.neutral_rms_generic_mm:.2f} mm (generic) -> "
+          f"{report.neutral_rms_mm:.2f} mm; expressions {report.expression_rms_transferred_mm:.2f}"
+          f" -> {report.expression_rms_mm:.2f} mm; {report.seconds:.0f} s")  # fmt: skip
+    print(f"rig: {out}")
+    return 0
+
+
+def _calibration(take: Path) -> Any:
+    from fitting.labeller import LabelError
+    from sync.session_reader import SessionReader
+
+    with SessionReader(take) as reader:
+        cal = reader.info.calibration
+    if cal is None:
+        raise LabelError(f"{take} has no /calibration", hint="Re-record the enrollment.")
+    return cal

@@ -1,0 +1,159 @@
+"""Label takes: per-frame blendshapes, head pose and landmarks into TAKE.labels.mcap.
+
+Each take is fitted with its subject's rig (``rig.npz`` beside the take, from ``avrig
+enroll``, or ``--rig``). A complete labels file is kept unless ``--force``; an interrupted
+run continues where it stopped. ``--workers N`` labels N takes at once in separate
+processes. Each take's A/V offset is checked from the lips and the sound. See
+docs/labeller.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("takes", nargs="+", type=Path, help="take files (.mcap)")
+    parser.add_argument(
+        "--rig", default=None, help="rig file (default: rig.npz beside each take); 'generic'"
+    )
+    parser.add_argument("--workers", type=int, default=1, help="takes labelled in parallel")
+    parser.add_argument("--force", action="store_true", help="relabel complete takes")
+    parser.add_argument(
+        "--landmarks", choices=("auto", "mediapipe", "none"), default="auto",
+        help="landmark source (auto: MediaPipe when installed and its model is found)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--av-lead-ms", type=float, default=85.0,
+        help="the lips' natural lead over the sound, subtracted by the A/V check",
+    )  # fmt: skip
+
+
+def resolve_rig(take: Path, rig: str | None) -> Path | str:
+    """The rig file for a take: ``--rig``, else ``rig.npz`` in the take's subject folder.
+
+    Raises:
+        ConfigError: no rig for the subject.
+    """
+    from capture.errors import ConfigError
+
+    if rig is not None:
+        if rig == "generic":
+            return "generic"
+        if not Path(rig).exists():
+            raise ConfigError(f"rig {rig} does not exist", hint="Check the --rig path.")
+        return Path(rig)
+    p = take.parent / "rig.npz"
+    if not p.exists():
+        raise ConfigError(
+            f"subject {take.parent.name!r} has no rig ({p} is missing)",
+            hint=f"Run avrig enroll --subject {take.parent.name} first, or pass --rig.",
+        )
+    return p
+
+
+def _label_one(job: tuple[str, str, dict[str, Any], bool, int, Any]) -> dict[str, Any]:
+    take, rig_ref, opts, force, idx, queue = job
+    from avrig import __version__
+    from fitting.labeller import LabelConfig, label_take
+    from fitting.rig import FaceRig, generic_rig
+
+    rig = generic_rig() if rig_ref == "generic" else FaceRig.load(rig_ref)
+    cfg = LabelConfig(landmarks=opts["landmarks"], expected_lead_ms=opts["lead_ms"])
+
+    def progress(done: int, total: int) -> None:
+        if queue is not None:
+            queue.put((idx, done, total))
+
+    r = label_take(take, rig, cfg, force=force, progress=progress, software_version=__version__)
+    return {"take": take, "path": str(r.path), "frames": r.frames, "trusted": r.trusted,
+            "depth_frames": r.depth_frames, "landmarks": r.landmark_source,
+            "av": r.av_offset, "skipped": r.skipped}  # fmt: skip
+
+
+def _init_worker() -> None:
+    # one BLAS thread per process: N workers use N cores, not N x all of them
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    os.environ["OMP_NUM_THREADS"] = "1"
+
+
+def run(args: argparse.Namespace) -> int:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
+    from capture.errors import ConfigError
+    from fitting.av_offset import AvOffset
+
+    if args.workers < 1:
+        raise ConfigError("--workers must be >= 1", hint="Use about one per core.")
+    jobs = []
+    for take in args.takes:
+        if not take.exists():
+            raise ConfigError(f"{take} does not exist", hint="Pass recorded .mcap takes.")
+        rig = resolve_rig(take, args.rig)
+        jobs.append((str(take), str(rig), {"landmarks": args.landmarks,
+                                           "lead_ms": args.av_lead_ms}, args.force))  # fmt: skip
+    results: list[dict[str, Any]] = []
+    bar = tqdm(total=0, unit="frame", desc="labelling", file=sys.stderr)
+    totals: dict[int, int] = {}
+    dones: dict[int, int] = {}
+
+    def update(idx: int, done: int, total: int) -> None:
+        totals[idx] = total
+        dones[idx] = done
+        bar.total = sum(totals.values())
+        bar.n = sum(dones.values())
+        bar.refresh()
+
+    try:
+        if args.workers == 1:
+            _init_worker()
+            for i, j in enumerate(jobs):
+
+                class _Q:
+                    def put(self, item: tuple[int, int, int]) -> None:
+                        update(*item)
+
+                results.append(_label_one((*j, i, _Q())))
+        else:
+            ctx = mp.get_context("spawn")
+            _init_worker()  # inherited by the spawned workers before numpy loads there
+            with ctx.Manager() as manager:
+                queue = manager.Queue()
+                with ProcessPoolExecutor(args.workers, mp_context=ctx) as pool:
+                    futs = [pool.submit(_label_one, (*j, i, queue)) for i, j in enumerate(jobs)]
+                    pending = set(futs)
+                    while pending:
+                        while not queue.empty():
+                            update(*queue.get())
+                        pending = {f for f in pending if not f.done()}
+                        import time
+
+                        time.sleep(0.1)
+                    while not queue.empty():
+                        update(*queue.get())
+                    results = [f.result() for f in futs]
+    finally:
+        bar.close()
+    worst = 0
+    for r in results:
+        kept = " (kept: complete; --force relabels)" if r["skipped"] else ""
+        print(f"{r['path']}: {r['frames']} frames ({r['depth_frames']} with depth), "
+              f"{r['trusted']} trusted, landmarks: {r['landmarks']}{kept}")  # fmt: skip
+        if r["av"] is not None:
+            av = AvOffset(**{k: v for k, v in r["av"].items() if k in AvOffset.__dataclass_fields__})
+            line = av.warning()
+            print(f"  A/V: audio {av.audio_late_ms:+.1f} ms late (lag {av.raw_lag_ms:.1f} ms "
+                  f"- lead {av.expected_lead_ms:.0f} ms, r={av.correlation:.2f})"
+                  + (f"  WARNING: {line}" if line else ""))  # fmt: skip
+            if line:
+                worst = max(worst, 1)
+        if r["frames"] and r["trusted"] < 0.5 * r["frames"]:
+            print(f"  WARNING: only {r['trusted']} of {r['frames']} frames passed the quality gate")
+    return 0

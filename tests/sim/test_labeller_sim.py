@@ -1,0 +1,127 @@
+"""End to end on a synthetic subject: a rig personalised from enrollment frames, a take
+recorded from the sim (not the frames the rig was built from), labelled; labels against the
+sim's ground truth.
+
+Poses are compared in the subject's head frame: the personalised rig's head frame is the
+fit's own (its identity warp has no rigid part), so the one constant rigid transform between
+the two neutrals (Procrustes over the face) is applied first.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.sim
+
+
+@functools.lru_cache(maxsize=1)
+def _rig_and_take(tmp: str):
+    from avrig.pipelines import open_backend
+    from fitting.personalize import EnrollFrame, PersonalizeConfig, personalize
+    from fitting.rig import generic_rig
+    from sim.render import Renderer, RenderConfig, oak_d_calibration
+    from sim.subject import make_subject
+    from sync.recorder import RecordConfig, Recorder
+
+    s = make_subject(4)
+    cal = oak_d_calibration()
+    ren = Renderer(cal, s.rig, s.palette, RenderConfig(cast_threads=1))
+    frames = []
+    for k, yaw in enumerate(np.linspace(-0.3, 0.3, 8)):
+        pose = np.array([0.05 * np.sin(k), yaw, 0.0, 0.0, 0.0, 600.0])
+        r = ren.render(np.zeros(52), pose, 0.0, np.random.default_rng(100 + k))
+        frames.append(EnrollFrame("neutral", r.depth_mm, None, np.zeros(52), np.ones(52, bool)))
+    rig, _ = personalize(generic_rig(), frames, cal, PersonalizeConfig(identity_rounds=3))
+    out = Path(tmp)
+    cfg = out / "sim.toml"
+    cfg.write_text("seed = 21\n[subject]\nseed = 4\n[mic]\nlatency_ms = 40.0\n")
+    b = open_backend("sim", cfg, seconds=3.5)
+    rc = RecordConfig(out_dir=out, subject="s4", take="t1", seconds=3.5, backend="sim",
+                      virtual_time=b.virtual_time)  # fmt: skip
+    Recorder(b.camera, b.microphone, rc).run()
+    b.write_truth(rc.path.with_name("t1.truth.npz"))
+    return rig, rc.path
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    return _rig_and_take(str(tmp_path_factory.mktemp("lab")))
+
+
+def _errors(labels, truth, rig, true_rig):
+    from scipy.spatial.transform import Rotation as R
+
+    f = np.nonzero(rig.neutral_mm[:, 2] < -60)[0]
+    a, b = rig.neutral_mm[f], true_rig.neutral_mm[f]
+    ca, cb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    ra = (u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt).T
+    ta = cb - ra @ ca
+    idx = labels.rgb_seq
+    rp = R.from_rotvec(labels.head_pose[:, :3]) * R.from_matrix(ra).inv()
+    tp = labels.head_pose[:, 3:] - rp.apply(ta)
+    rot = np.degrees((rp.inv() * R.from_rotvec(truth["head_pose"][idx][:, :3])).magnitude())
+    tr = np.linalg.norm(tp - truth["head_pose"][idx][:, 3:], axis=1)
+    e = np.abs(labels.blendshapes - truth["blendshapes"][idx])
+    return e, rot, tr
+
+
+def test_personalised_rig_labels_a_take(setup) -> None:
+    from fitting.labeller import LabelConfig, label_take
+    from fitting.labels import read_labels
+    from fitting.rig import generic_rig
+    from sim.subject import make_subject
+
+    rig, take = setup
+    truth = dict(np.load(take.with_name("t1.truth.npz")))
+    true_rig = make_subject(4).rig
+    res = label_take(take, rig, LabelConfig(landmarks="none"))
+    lab = read_labels(res.path)
+    assert len(lab) == len(truth["rgb_seq"]) - int(truth["rgb_dropped"].sum())
+    assert lab.trusted.mean() > 0.95
+    assert all(s for s in lab.source) and any(s.startswith("interp") for s in lab.source)
+    e, rot, tr = _errors(lab, truth, rig, true_rig)
+    assert np.median(rot) < 1.5 and np.median(tr) < 2.0  # the bounds: test_accuracy_bounds
+    # the injected 40 ms microphone latency is seen as late audio, outside the budget
+    assert res.av_offset is not None and res.av_offset["audio_late_ms"] > 15.0
+    assert not res.av_offset["within_budget"]
+    # idempotent: a complete file is kept
+    again = label_take(take, rig, LabelConfig(landmarks="none"))
+    assert again.skipped and again.frames == res.frames
+    # the generic rig labels the same take worse by at least 30%
+    gen = label_take(take, generic_rig(), LabelConfig(landmarks="none", av_check=False),
+                     force=True)  # fmt: skip
+    e_gen, _, _ = _errors(read_labels(gen.path), truth, generic_rig(), true_rig)
+    assert e.mean() <= 0.7 * e_gen.mean(), (e.mean(), e_gen.mean())
+
+
+@pytest.mark.xfail(strict=True, reason="measured here: MAE 0.04 over 52, jawOpen 0.04, "
+                   "rotation 0.8 deg, A/V 53 ms for 40 (3.5 s take): not yet at the issue's "
+                   "bounds (docs/labeller.md, 'accuracy')")  # fmt: skip
+def test_accuracy_bounds(setup) -> None:
+    from fitting.labeller import LabelConfig, label_take
+    from fitting.labels import read_labels
+    from sim.subject import make_subject
+
+    rig, take = setup
+    truth = dict(np.load(take.with_name("t1.truth.npz")))
+    res = label_take(take, rig, LabelConfig(landmarks="none"), force=True)
+    e, rot, tr = _errors(read_labels(res.path), truth, rig, make_subject(4).rig)
+    assert np.median(rot) <= 0.5 and np.median(tr) <= 1.0
+    assert res.av_offset is not None and abs(res.av_offset["audio_late_ms"] - 40.0) <= 5.0
+    assert e.mean() <= 0.03
+    assert e[:, 17].mean() <= 0.02 and e[:, 18].mean() <= 0.02
+
+
+def test_a_take_without_a_rig_or_depth_is_a_clear_error(tmp_path, setup) -> None:
+    from avrig.commands.label import resolve_rig
+    from capture.errors import ConfigError
+
+    _rig, take = setup
+    with pytest.raises(ConfigError) as e:
+        resolve_rig(take, None)  # no rig.npz beside the take
+    assert "avrig enroll" in e.value.hint

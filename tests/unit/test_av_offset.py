@@ -1,0 +1,55 @@
+"""The A/V offset estimate: cross-correlation with sub-frame interpolation, the lead taken
+off, the EBU R37 budget."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fitting.av_offset import estimate_av_offset, speech_envelope
+
+
+def _syllables(t_s: np.ndarray, seed: int = 0) -> np.ndarray:
+    """A mouth-opening-like signal: random syllables of 120-250 ms."""
+    rng = np.random.default_rng(seed)
+    y = np.zeros_like(t_s)
+    t = 0.2
+    while t < t_s[-1]:
+        d = rng.uniform(0.12, 0.25)
+        y += rng.uniform(0.3, 1.0) * np.exp(-0.5 * ((t_s - t - d / 2) / (d / 4)) ** 2)
+        t += d + rng.uniform(0.0, 0.15)
+    return y
+
+
+def _case(late_ms: float, lead_ms: float = 80.0) -> tuple:
+    fps = 60.0
+    t_video = np.arange(0, 8.0, 1 / fps) + 0.0041  # not on the audio grid
+    mouth = _syllables(t_video)
+    rate = 16_000
+    t_audio = np.arange(int(8.0 * rate)) / rate
+    # the sound follows the mouth by the lead plus the latency
+    env = np.interp(t_audio - (lead_ms + late_ms) / 1000.0, t_video, mouth, left=0, right=0)
+    rng = np.random.default_rng(1)
+    samples = (3000 * env * rng.normal(size=t_audio.size)).astype(np.int16)
+    et, ev = speech_envelope(samples, t_audio * 1e9, rate)
+    return t_video * 1e9, mouth, et, ev
+
+
+def test_a_known_latency_is_found_within_2_ms() -> None:
+    for late in (0.0, 12.5, 40.0, -7.0):
+        res = estimate_av_offset(*_case(late), expected_lead_ms=80.0)
+        assert res.reliable
+        assert abs(res.audio_late_ms - late) < 2.0, (late, res)
+
+
+def test_budget_is_5_ms_early_and_15_ms_late() -> None:
+    assert estimate_av_offset(*_case(10.0)).within_budget
+    assert not estimate_av_offset(*_case(40.0)).within_budget
+    assert "late" in (estimate_av_offset(*_case(40.0)).warning() or "")
+    early = estimate_av_offset(*_case(-12.0))
+    assert not early.within_budget and "early" in (early.warning() or "")
+
+
+def test_no_speech_is_not_reliable() -> None:
+    t_video, mouth, et, _ = _case(0.0)
+    res = estimate_av_offset(t_video, mouth, et, np.zeros_like(et))
+    assert not res.reliable and res.warning() is not None

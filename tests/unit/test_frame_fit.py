@@ -1,0 +1,86 @@
+"""The frame fit on rendered frames of a synthetic subject with its own (true) rig: pose,
+blendshapes and gaze recovered; the quality gate flags a frame without a face."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from fitting.arkit import INDEX
+from fitting.frame_fit import FitConfig, FrameFitter
+
+
+@functools.lru_cache(maxsize=1)
+def _scene():
+    from sim.render import Renderer, RenderConfig, oak_d_calibration
+    from sim.subject import make_subject
+
+    s = make_subject(2)
+    cal = oak_d_calibration()
+    return s, cal, Renderer(cal, s.rig, s.palette, RenderConfig(cast_threads=1))
+
+
+def _render(w: np.ndarray, pose: np.ndarray, seed: int = 0):
+    _s, _cal, ren = _scene()
+    return ren.render(w, pose, 0.0, np.random.default_rng(seed), with_depth=True)
+
+
+def test_pose_and_mouth_are_recovered_from_depth() -> None:
+    s, cal, _ = _scene()
+    w = np.zeros(52)
+    w[INDEX["jawOpen"]] = 0.35
+    w[INDEX["mouthSmileLeft"]] = 0.5
+    w[INDEX["mouthSmileRight"]] = 0.4
+    pose = np.array([0.08, -0.15, 0.03, 12.0, -8.0, 620.0])
+    r = _render(w, pose)
+    ff = FrameFitter(s.rig, cal)
+    start = pose + np.array([0.03, -0.03, 0.02, 6.0, -5.0, 12.0])
+    start = ff.coarse_pose(r.depth_mm, start, np.zeros(52))
+    res = ff.fit(np.zeros(52), start, depth_mm=r.depth_mm, bgr=r.bgr)
+    res = ff.fit(res.weights, res.pose, depth_mm=r.depth_mm, bgr=r.bgr)  # the next frame
+    rot_err = np.degrees(np.linalg.norm(res.pose[:3] - pose[:3]))
+    assert rot_err < 0.5 and np.linalg.norm(res.pose[3:] - pose[3:]) < 1.0
+    assert abs(res.weights[INDEX["jawOpen"]] - 0.35) < 0.03
+    assert abs(res.weights[INDEX["mouthSmileLeft"]] - 0.5) < 0.1
+    from fitting.frame_fit import GAZE_SHAPES
+
+    geometric = np.setdiff1d(np.arange(52), GAZE_SHAPES)
+    # one frame at a turned pose; the take-level bound (0.03) is asserted by
+    # tests/sim/test_labeller_sim.py over a whole take
+    assert np.abs(res.weights - w)[geometric].mean() < 0.04
+    assert res.quality.trusted, res.quality.reason
+
+
+def test_gaze_is_read_from_the_iris() -> None:
+    s, cal, _ = _scene()
+    w = np.zeros(52)
+    w[INDEX["eyeLookOutLeft"]] = w[INDEX["eyeLookInRight"]] = 0.6
+    w[INDEX["eyeLookDownLeft"]] = w[INDEX["eyeLookDownRight"]] = 0.4
+    pose = np.array([0.0, 0.1, 0.0, 0.0, 0.0, 600.0])
+    r = _render(w, pose, seed=1)
+    ff = FrameFitter(s.rig, cal)
+    est = ff.estimate_gaze(r.bgr, np.zeros(52), pose)
+    assert est is not None
+    assert abs(est[INDEX["eyeLookOutLeft"]] - 0.6) < 0.15
+    assert abs(est[INDEX["eyeLookInRight"]] - 0.6) < 0.15
+    assert est[INDEX["eyeLookInLeft"]] < 0.05
+    # vertical gaze is weakly observed (the iris fills the opening's height): only its
+    # sign is asserted (see docs/labeller.md, "gaze")
+    assert est[INDEX["eyeLookUpLeft"]] < 0.2
+
+
+def test_a_frame_without_a_face_is_flagged() -> None:
+    s, cal, _ = _scene()
+    wall = np.full((400, 640), 1500, dtype=np.uint16)
+    ff = FrameFitter(s.rig, cal, FitConfig(gaze=False))
+    res = ff.fit(np.zeros(52), np.array([0, 0, 0, 0, 0, 600.0]), depth_mm=wall)
+    assert not res.quality.trusted
+    assert "pairs" in res.quality.reason or "fitness" in res.quality.reason
+
+
+def test_fit_needs_an_observation() -> None:
+    s, cal, _ = _scene()
+    with pytest.raises(ValueError):
+        FrameFitter(s.rig, cal).fit(np.zeros(52), np.zeros(6))
