@@ -79,8 +79,10 @@ class PersonalizeConfig:
     expression_rounds: int = 1
     expression_field_sigma_mm: float = 35.0
     expression_field: bool = True
+    expression_asymmetry: bool = True
+    expression_turn: bool = True
     expression_max_mm: float = 15.0
-    expression_min_gain: float = 0.1  # held-out RMS must fall by this share, else no refinement
+    expression_min_gain: float = 0.02  # held-out RMS must fall by this share, else no refinement
     fit: FitConfig = field(
         default_factory=lambda: FitConfig(
             iterations=3, gaze=False, solve=SolveConfig(w_l1=1.0, w_prior=0.0, w_landmark=0.0)
@@ -360,12 +362,14 @@ def _refine_expressions(
     face = neutral[:, 2] < -20.0
     cj = _grid_centres(neutral[face], cfg.expression_field_sigma_mm * 1.2)
     psi = _gauss(neutral, cj, cfg.expression_field_sigma_mm)
-    parts = [np.ones((len(neutral), 1)), np.tanh(neutral[:, :1] / 20.0)]
+    parts = [np.ones((len(neutral), 1))]
+    if cfg.expression_asymmetry:
+        parts.append(np.tanh(neutral[:, :1] / 20.0))
     if cfg.expression_field:
         parts.append(psi)
     basis = np.concatenate(parts, axis=1)  # (V, B)
     nb = basis.shape[1]
-    per = nb + 3  # + rotation
+    per = nb + (3 if cfg.expression_turn else 0)  # + rotation
     shapes = [s for s in range(N_BLENDSHAPES) if s not in GAZE_SHAPES and s != INDEX["mouthClose"]]
     col = {s: i for i, s in enumerate(shapes)}
     n_unk = per * len(shapes)
@@ -378,7 +382,10 @@ def _refine_expressions(
         fitter = FrameFitter(rig, calibration, cfg.fit)
         prev_pose = pose_start
         for i, fr in enumerate(frames):
-            res = fitter.fit(ws[i], prev_pose, depth_mm=fr.depth_mm, locked=fr.locked)
+            # holds are seconds apart and the head turns meanwhile: a coarse rigid start
+            # for every frame (a warm start from the previous hold can converge elsewhere)
+            start = poses[i] if rnd else fitter.coarse_pose(fr.depth_mm, prev_pose, ws[i])
+            res = fitter.fit(ws[i], start, depth_mm=fr.depth_mm, locked=fr.locked)
             poses[i], ws[i] = res.pose, res.weights
             prev_pose = res.pose
         h = np.zeros((n_unk, n_unk))
@@ -410,8 +417,10 @@ def _refine_expressions(
                 tv = d_t[s][vids]
                 proj = np.einsum("nvc,nc->nv", tv, mh)  # (N, 3)
                 gain = ws[i][s] * np.einsum("nv,nv,nvb->nb", bary, proj, basis[vids])
-                turn = ws[i][s] * np.einsum("nv,nvc->nc", bary, np.cross(tv, mh[:, None, :]))
-                blocks.append((col[s], np.concatenate([gain, turn], axis=1)))
+                if cfg.expression_turn:
+                    turn = ws[i][s] * np.einsum("nv,nvc->nc", bary, np.cross(tv, mh[:, None, :]))
+                    gain = np.concatenate([gain, turn], axis=1)
+                blocks.append((col[s], gain))
                 del dv
             a = np.zeros((len(r0), n_unk))
             for c, blk in blocks:
@@ -436,7 +445,9 @@ def _refine_expressions(
         for s in shapes:
             th = theta[col[s] * per : (col[s] + 1) * per]
             gain = basis @ th[:nb]
-            deltas[s] = d_t[s] * (1.0 + gain)[:, None] + np.cross(th[nb:], d_t[s])
+            deltas[s] = d_t[s] * (1.0 + gain)[:, None]
+            if cfg.expression_turn:
+                deltas[s] = deltas[s] + np.cross(th[nb:], d_t[s])
         deltas[INDEX["mouthClose"]] = close_lips_delta(deltas[INDEX["jawOpen"]])
         rig = FaceRig(
             neutral_mm=neutral, faces=rig.faces, deltas_mm=deltas.astype(np.float32),

@@ -1,0 +1,138 @@
+"""Labeller benchmark: accuracy against the sim's truth, speed, and --workers scaling.
+
+    python bench/bench_label.py --out /tmp/avrig-bench-label [--seconds 8] [--enroll]
+
+Records (once) a sim enrollment for subject 3 and builds its rig with ``avrig enroll``
+(``--enroll``; otherwise a rig.npz already in OUT/s3 is used), records speech takes of the
+same subject with other seeds (one with ``mic.latency_ms = 40``), labels them with the
+personalised and the generic rig, and prints: blendshape MAE (all 52, jawOpen, mouthClose),
+head rotation/translation medians (in the subject's head frame: the rigs' neutrals aligned
+by one Procrustes transform), lips closed at /p b m/ closures, the A/V offset, CPU time per
+depth frame and depth frames per second, and the wall time of 2 takes with 1 and 2 workers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def record(out: Path, take: str, seconds: float, seed: int, latency_ms: float) -> Path:
+    cfg = out / f"{take}.toml"
+    cfg.write_text(f"seed = {seed}\n[subject]\nseed = 3\n[mic]\nlatency_ms = {latency_ms}\n")
+    path = out / "s3" / f"{take}.mcap"
+    if not path.exists():
+        subprocess.run([sys.executable, "-m", "avrig", "record", "--backend", "sim", "--subject",
+                        "s3", "--take", take, "--seconds", str(seconds), "--out", str(out),
+                        "--sim-config", str(cfg)], check=True, capture_output=True)  # fmt: skip
+    return path
+
+
+def evaluate(labels_file: Path, rig, truth) -> dict[str, float]:
+    from scipy.spatial.transform import Rotation as R
+
+    from fitting.arkit import INDEX
+    from fitting.labels import read_labels
+    from sim.subject import make_subject
+
+    lab = read_labels(labels_file)
+    true = make_subject(int(truth["subject_seed"])).rig
+    f = np.nonzero(rig.neutral_mm[:, 2] < -60)[0]
+    a, b = rig.neutral_mm[f], true.neutral_mm[f]
+    ca, cb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    ra = (u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt).T
+    ta = cb - ra @ ca
+    ok, idx = lab.trusted, lab.rgb_seq
+    rp = R.from_rotvec(lab.head_pose[:, :3]) * R.from_matrix(ra).inv()
+    tp = lab.head_pose[:, 3:] - rp.apply(ta)
+    rot = np.degrees((rp.inv() * R.from_rotvec(truth["head_pose"][idx][:, :3])).magnitude())
+    tr = np.linalg.norm(tp - truth["head_pose"][idx][:, 3:], axis=1)
+    e = np.abs(lab.blendshapes - truth["blendshapes"][idx])
+    # closures: frames inside a /p b m/ phone, shifted back by the lips' lead (80 ms), where
+    # the truth has the lips closed; labelled closed = jawOpen - mouthClose <= 0.02
+    t_rgb = (truth["rgb_t_true_ns"][idx] - truth["audio_t0_true_ns"]) / 1e9
+    tw = truth["blendshapes"][idx]
+    closed_true = tw[:, INDEX["jawOpen"]] - tw[:, INDEX["mouthClose"]] <= 0.02
+    in_bil = np.zeros(len(idx), bool)
+    for p in truth["phones"]:
+        if str(p["label"]) in ("p", "b", "m"):
+            in_bil |= (t_rgb >= p["start_s"] - 0.08) & (t_rgb < p["end_s"] - 0.08)
+    sel = in_bil & closed_true & ok
+    lw = lab.blendshapes
+    closed_lab = lw[:, INDEX["jawOpen"]] - lw[:, INDEX["mouthClose"]] <= 0.02
+    return {
+        "mae": float(e[ok].mean()), "jaw": float(e[ok, INDEX["jawOpen"]].mean()),
+        "close": float(e[ok, INDEX["mouthClose"]].mean()), "rot_deg": float(np.median(rot[ok])),
+        "tr_mm": float(np.median(tr[ok])), "closure_frames": int(sel.sum()),
+        "closed_share": float(closed_lab[sel].mean()) if sel.any() else float("nan"),
+        "trusted": float(ok.mean()),
+    }  # fmt: skip
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path, default=Path("/tmp/avrig-bench-label"))
+    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--enroll", action="store_true")
+    ap.add_argument("--landmarks", default="none")
+    args = ap.parse_args()
+    import os
+
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from fitting.labeller import LabelConfig, label_take
+    from fitting.rig import FaceRig, generic_rig
+
+    out = args.out
+    (out / "s3").mkdir(parents=True, exist_ok=True)
+    if args.enroll or not (out / "s3" / "rig.npz").exists():
+        (out / "enroll.toml").write_text("seed = 11\n[subject]\nseed = 3\n")
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "avrig", "enroll", "--backend", "sim", "--subject",
+                        "s3", "--out", str(out), "--sim-config", str(out / "enroll.toml")],
+                       check=True)  # fmt: skip
+        print(f"enroll: {time.perf_counter() - t0:.0f} s wall")
+    personal = FaceRig.load(out / "s3" / "rig.npz")
+    takes = [record(out, "t0", args.seconds, 7, 0.0), record(out, "t40", args.seconds, 8, 40.0)]
+    rows = {}
+    for name, rig in (("personal", personal), ("generic", generic_rig())):
+        for take in takes:
+            truth = dict(np.load(take.with_name(take.stem + ".truth.npz")))
+            c0, t0 = time.process_time(), time.perf_counter()
+            res = label_take(take, rig, LabelConfig(landmarks=args.landmarks), force=True)
+            cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+            ev = evaluate(res.path, rig, truth)
+            ev["cpu_ms_per_depth_frame"] = 1000 * cpu / res.depth_frames
+            ev["av_late_ms"] = (res.av_offset or {}).get("audio_late_ms", float("nan"))
+            rows[(name, take.stem)] = ev
+            print(
+                f"{name:8s} {take.stem:4s} "
+                + " ".join(
+                    f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in ev.items()
+                )
+            )
+            print(f"         wall {wall:.1f} s for {res.depth_frames} depth frames "
+                  f"({res.depth_frames / wall:.1f}/s wall, {1000 / ev['cpu_ms_per_depth_frame']:.1f}"
+                  " /s per core)")  # fmt: skip
+    gain = 1 - np.mean([rows[("personal", t.stem)]["mae"] for t in takes]) / np.mean(
+        [rows[("generic", t.stem)]["mae"] for t in takes]
+    )
+    print(f"personalised rig lowers the MAE by {100 * gain:.0f}% against the generic rig")
+    for w in (1, 2):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "avrig", "label", *map(str, takes), "--workers",
+                        str(w), "--force", "--landmarks", args.landmarks], check=True,
+                       capture_output=True)  # fmt: skip
+        wall = time.perf_counter() - t0
+        n = sum(rows[("personal", t.stem)] and 1 for t in takes)
+        print(f"avrig label, 2 takes, --workers {w}: {wall:.1f} s wall ({n} takes)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
