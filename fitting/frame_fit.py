@@ -70,6 +70,7 @@ class FitConfig:
     )
     iterations: int = 4
     recast_every: int = 1
+    fine_iterations: int = 1
     depth_stride: int = 2
     robust_mm: float = 3.0
     max_residual_mm: float = 15.0
@@ -168,7 +169,7 @@ class FrameFitter:
     # -- correspondences -----------------------------------------------------------------
 
     def _cast(
-        self, cam: F64, depth_mm: npt.NDArray[np.uint16]
+        self, cam: F64, depth_mm: npt.NDArray[np.uint16], stride: int | None = None
     ) -> tuple[dict[str, Any], tuple[int, int, int, int]]:
         """Cast the depth pixels of the face's box into the posed mesh ``cam`` (camera frame).
 
@@ -190,7 +191,7 @@ class FrameFitter:
         empty: dict[str, Any] = {"n": 0}
         if x1 - x0 < 4 or y1 - y0 < 4:
             return empty, box
-        s = cfg.depth_stride
+        s = cfg.depth_stride if stride is None else stride
         zs = depth_mm[y0:y1:s, x0:x1:s].astype(np.float64)
         vv, uu = np.nonzero((zs > cfg.min_depth_mm) & (zs < cfg.max_depth_mm))
         if vv.size == 0:
@@ -354,7 +355,10 @@ class FrameFitter:
             if depth_mm is not None:
                 cam = self.posed(w, pose)
                 if it % cfg.recast_every == 0:
-                    hits, _box = self._cast(cam, depth_mm)
+                    # coarse to fine: sparser rays while the pose still moves, full density
+                    # for the last iterations
+                    fine = it >= iters - cfg.fine_iterations
+                    hits, _box = self._cast(cam, depth_mm, None if fine else cfg.depth_stride + 1)
                 else:
                     hits = self._reintersect(hits, cam)
                 if hits["n"] < 10:

@@ -62,7 +62,7 @@ class LabelConfig:
     chunk_frames: int = 300
     av_check: bool = True
     expected_lead_ms: float = 85.0
-    interp_prior_weight: float = 0.05
+    interp_prior_weight: float = 1.0
 
     def __post_init__(self) -> None:
         if self.landmarks not in LANDMARK_SOURCES:

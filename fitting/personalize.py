@@ -21,7 +21,7 @@ Three steps, each a linear least-squares problem on ray correspondences (see
    omega_s x T_s``: a per-shape scale, left/right asymmetry, a coarse RBF field and a rotation,
    13 numbers a shape, regularised towards the transferred delta (``expression_ridge``).
    Every other hold frame is held out; the refinement is kept only if it lowers their
-   residual by ``expression_min_gain`` (10%), else the transferred deltas stay.
+   residual by ``expression_min_gain`` (2%), else the transferred deltas stay.
 
 Raises :class:`PersonalizeError` (with what to do) when the take has too few usable frames.
 """
@@ -81,6 +81,8 @@ class PersonalizeConfig:
     expression_field: bool = True
     expression_asymmetry: bool = True
     expression_turn: bool = True
+    expression_max_gain: float = 0.4
+    expression_max_turn_rad: float = 0.15
     expression_max_mm: float = 15.0
     expression_min_gain: float = 0.02  # held-out RMS must fall by this share, else no refinement
     fit: FitConfig = field(
@@ -370,7 +372,10 @@ def _refine_expressions(
     basis = np.concatenate(parts, axis=1)  # (V, B)
     nb = basis.shape[1]
     per = nb + (3 if cfg.expression_turn else 0)  # + rotation
-    shapes = [s for s in range(N_BLENDSHAPES) if s not in GAZE_SHAPES and s != INDEX["mouthClose"]]
+    # not refined: gaze (paint), mouthClose (rebuilt from jawOpen), tongueOut (inside the
+    # mouth, seen by few rays and confused with the lips: refining it made it fire on speech)
+    skip = {*GAZE_SHAPES, INDEX["mouthClose"], INDEX["tongueOut"]}
+    shapes = [s for s in range(N_BLENDSHAPES) if s not in skip]
     col = {s: i for i, s in enumerate(shapes)}
     n_unk = per * len(shapes)
     theta = np.zeros(n_unk)
@@ -444,10 +449,15 @@ def _refine_expressions(
         deltas = d_t.copy()
         for s in shapes:
             th = theta[col[s] * per : (col[s] + 1) * per]
-            gain = basis @ th[:nb]
+            # a subject's shape differs from the generic one by tens of percent, not more
+            gain = np.clip(basis @ th[:nb], -cfg.expression_max_gain, cfg.expression_max_gain)
             deltas[s] = d_t[s] * (1.0 + gain)[:, None]
             if cfg.expression_turn:
-                deltas[s] = deltas[s] + np.cross(th[nb:], d_t[s])
+                turn = th[nb:]
+                norm = float(np.linalg.norm(turn))
+                if norm > cfg.expression_max_turn_rad:
+                    turn = turn * (cfg.expression_max_turn_rad / norm)
+                deltas[s] = deltas[s] + np.cross(turn, d_t[s])
         deltas[INDEX["mouthClose"]] = close_lips_delta(deltas[INDEX["jawOpen"]])
         rig = FaceRig(
             neutral_mm=neutral, faces=rig.faces, deltas_mm=deltas.astype(np.float32),

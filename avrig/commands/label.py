@@ -147,7 +147,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{r['path']}: {r['frames']} frames ({r['depth_frames']} with depth), "
               f"{r['trusted']} trusted, landmarks: {r['landmarks']}{kept}")  # fmt: skip
         if r["av"] is not None:
-            av = AvOffset(**{k: v for k, v in r["av"].items() if k in AvOffset.__dataclass_fields__})
+            av = AvOffset(
+                **{k: v for k, v in r["av"].items() if k in AvOffset.__dataclass_fields__}
+            )
             line = av.warning()
             print(f"  A/V: audio {av.audio_late_ms:+.1f} ms late (lag {av.raw_lag_ms:.1f} ms "
                   f"- lead {av.expected_lead_ms:.0f} ms, r={av.correlation:.2f})"

@@ -23,7 +23,7 @@ def _rig_and_take(tmp: str):
     from avrig.pipelines import open_backend
     from fitting.personalize import EnrollFrame, PersonalizeConfig, personalize
     from fitting.rig import generic_rig
-    from sim.render import Renderer, RenderConfig, oak_d_calibration
+    from sim.render import RenderConfig, Renderer, oak_d_calibration
     from sim.subject import make_subject
     from sync.recorder import RecordConfig, Recorder
 

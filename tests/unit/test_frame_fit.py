@@ -14,7 +14,7 @@ from fitting.frame_fit import FitConfig, FrameFitter
 
 @functools.lru_cache(maxsize=1)
 def _scene():
-    from sim.render import Renderer, RenderConfig, oak_d_calibration
+    from sim.render import RenderConfig, Renderer, oak_d_calibration
     from sim.subject import make_subject
 
     s = make_subject(2)

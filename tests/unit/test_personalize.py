@@ -11,7 +11,7 @@ from fitting.rig import generic_rig
 
 
 def _neutral_frames(n: int):
-    from sim.render import Renderer, RenderConfig, oak_d_calibration
+    from sim.render import RenderConfig, Renderer, oak_d_calibration
     from sim.subject import make_subject
 
     s = make_subject(4)
