@@ -16,7 +16,8 @@ objective counterparts, on held-out synthetic subjects whose ground truth is kno
    depend on the labeller's accuracy; the held-out subjects are named explicitly.
 3. **Systems** (:data:`SYSTEMS`): video-only; audiovisual without dropout; audiovisual with
    audio dropout 0.25, 0.4, 0.5 (video dropout 0.5 wherever audio is dropped; with 0.5 + 0.5
-   every clip loses one input); causal audiovisual with 0.4 / 0.5. Same steps, batch and seed.
+   every clip loses one input); causal audiovisual with 0.4 / 0.5. Same steps, batch, lr and
+   seed.
 4. **Evaluation** (``inference.evaluate``) of each on the held-out subjects, and per held-out
    utterance the comparison of each audiovisual system against the video-only one on the lip
    error (wins, ties within ``tie_rel``, losses), clean and challenging video apart.
@@ -107,8 +108,8 @@ class ExperimentConfig:
         n_train, n_held_out: subjects.
         take_seconds: length of each take (two per subject: clean, challenging).
         steps: optimiser steps per system; batch_size clips per step.
-        lr: Adam's learning rate: 5e-4, not the paper's 1e-4, because a run here is a few
-            hundred steps, not a full-length training (the same for every system).
+        lr: Adam's learning rate, the paper's 1e-4 (5e-4 made every audiovisual model's
+            speech head saturate within 120 steps, see docs/experiments.md).
         rgb_fps, depth_fps: the simulated camera (30 fps halves the rendering cost).
         systems: which systems to train (names from :data:`SYSTEMS`).
         subject_seeds: sim identities, in order (train subjects first).
@@ -128,7 +129,7 @@ class ExperimentConfig:
     take_seconds: float = 20.0
     steps: int = 200
     batch_size: int = 32
-    lr: float = 5e-4
+    lr: float = 1e-4
     rgb_fps: float = 30.0
     depth_fps: float = 15.0
     systems: tuple[str, ...] = tuple(s.name for s in SYSTEMS)

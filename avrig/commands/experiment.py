@@ -27,7 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--steps", type=int, default=None, help="training steps per system")
     p.add_argument("--batch", type=int, default=None, help="clips per step")
-    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 5e-4)")
+    p.add_argument(
+        "--lr", type=float, default=None, help="Adam learning rate (default 1e-4, the paper's)"
+    )
     p.add_argument("--take-seconds", type=float, default=None, help="length of each take")
     p.add_argument("--train-subjects", type=int, default=None)
     p.add_argument("--held-out-subjects", type=int, default=None)
