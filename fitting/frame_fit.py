@@ -152,7 +152,7 @@ class FrameFitter:
         # cancel out and only fit noise, so they pay a stronger L1.
         self._l1_scale = np.ones(N_BLENDSHAPES)
         for name in ("jawLeft", "jawRight", "mouthLeft", "mouthRight", "mouthDimpleLeft",
-                     "mouthDimpleRight"):  # fmt: skip
+                     "mouthDimpleRight", "tongueOut"):  # fmt: skip
             self._l1_scale[INDEX[name]] = self.cfg.antagonist_l1_scale
         self._eye_cache: dict[str, Any] = {}
 
@@ -395,6 +395,14 @@ class FrameFitter:
             pose = np.concatenate([matrix_to_axis_angle(new_rot), t + dp[3:]])
             if np.abs(dp[:3]).max() < 1e-5 and np.abs(dp[3:]).max() < 0.01 and it >= 1:
                 break
+        # antagonists both active cancel out: keep only their difference (jaw and mouth
+        # sideways are one signed motion each)
+        for a_name, b_name in (("jawLeft", "jawRight"), ("mouthLeft", "mouthRight")):
+            ia, ib = INDEX[a_name], INDEX[b_name]
+            if locked is None or not (locked[ia] or locked[ib]):
+                common = min(w[ia], w[ib])
+                w[ia] -= common
+                w[ib] -= common
         source = "+".join(
             s for s, x in (("depth", depth_mm), ("landmarks", landmarks_px)) if x is not None
         )

@@ -125,3 +125,34 @@ def test_a_take_without_a_rig_or_depth_is_a_clear_error(tmp_path, setup) -> None
     with pytest.raises(ConfigError) as e:
         resolve_rig(take, None)  # no rig.npz beside the take
     assert "avrig enroll" in e.value.hint
+
+
+def test_an_interrupted_run_resumes(setup, tmp_path) -> None:
+    import shutil
+
+    from fitting.labeller import LabelConfig, label_take, progress_path
+    from fitting.labels import labels_path, read_labels
+
+    rig, take0 = setup
+    take = tmp_path / "s4" / "t1.mcap"
+    take.parent.mkdir()
+    shutil.copy(take0, take)
+    cfg = LabelConfig(landmarks="none", chunk_frames=40, av_check=False)
+    seen: list[int] = []
+
+    def stop_midway(done: int, total: int) -> None:
+        seen.append(done)
+        if done >= 90:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        label_take(take, rig, cfg, progress=stop_midway)
+    assert progress_path(take).exists() and not labels_path(take).exists()
+    resumed: list[int] = []
+    res = label_take(take, rig, cfg, progress=lambda d, t: resumed.append(d))
+    # it went on from the saved chunks: fewer depth frames fitted than the take has
+    assert resumed[0] >= 40 and len(resumed) < 0.8 * res.depth_frames
+    assert not progress_path(take).exists()
+    lab = read_labels(res.path)
+    assert len(lab) == res.frames and np.all(np.diff(lab.rgb_seq) > 0)
+    assert lab.trusted.mean() > 0.95
