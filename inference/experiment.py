@@ -126,8 +126,8 @@ class ExperimentConfig:
     out_dir: Path
     n_train: int = 4
     n_held_out: int = 2
-    take_seconds: float = 20.0
-    steps: int = 200
+    take_seconds: float = 15.0
+    steps: int = 150
     batch_size: int = 32
     lr: float = 1e-4
     rgb_fps: float = 30.0
