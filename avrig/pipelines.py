@@ -6,6 +6,8 @@ so production code (``capture/``, ``sync/``, ...) never depends on it.
 
 from __future__ import annotations
 
+import argparse
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -135,4 +137,32 @@ def sim_backend(
             "sim_pacing": cfg.pacing,
             "sim_kind": cfg.kind,
         },
+    )
+
+
+def add_device_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options that pick a backend's devices (``--sim-config``, ``--cache``, ``--mic``,
+    ``--device``), shared by the commands that read devices."""
+    parser.add_argument("--sim-config", type=Path, default=None, help="sim config TOML (sim only)")
+    parser.add_argument("--cache", type=Path, default=None, help="speech cache folder (sim only)")
+    parser.add_argument(
+        "--mic", default=None, help="audio input: index or part of its name (oak backend)"
+    )
+    parser.add_argument("--device", default=None, help="OAK device id or name (default: first)")
+
+
+def backend_from_args(args: argparse.Namespace) -> Backend:
+    """:func:`open_backend` from the options of :func:`add_device_arguments` plus
+    ``--backend`` and ``--seconds``, with progress on stderr."""
+    mic: int | str | None = args.mic
+    if isinstance(mic, str) and mic.isdigit():
+        mic = int(mic)
+    return open_backend(
+        args.backend,
+        args.sim_config,
+        seconds=args.seconds,
+        mic_device=mic,
+        oak_device=args.device,
+        cache_dir=args.cache,
+        progress=lambda m: print(f"  {m}", file=sys.stderr),
     )

@@ -16,6 +16,8 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
+from avrig.pipelines import add_device_arguments
+
 
 def host_port(text: str) -> tuple[str, int]:
     """``HOST:PORT`` (or just ``PORT`` for 127.0.0.1) for argparse.
@@ -79,10 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seconds", type=float, default=None, help="stop after N seconds (default: Ctrl-C)"
     )
     parser.add_argument("--no-mic", action="store_true", help="video only: no microphone")
-    parser.add_argument("--sim-config", type=Path, default=None, help="sim config TOML (sim only)")
-    parser.add_argument("--cache", type=Path, default=None, help="speech cache folder (sim only)")
-    parser.add_argument("--mic", default=None, help="audio input: index or part of its name")
-    parser.add_argument("--device", default=None, help="OAK device id or name (default: first)")
+    add_device_arguments(parser)
 
 
 class Outputs:
@@ -223,20 +222,9 @@ def run_with_outputs(
 
 
 def run(args: argparse.Namespace) -> int:
-    from avrig.pipelines import open_backend
+    from avrig.pipelines import backend_from_args
 
-    mic: int | str | None = args.mic
-    if isinstance(mic, str) and mic.isdigit():
-        mic = int(mic)
-    backend = open_backend(
-        args.backend,
-        args.sim_config,
-        seconds=args.seconds,
-        mic_device=mic,
-        oak_device=args.device,
-        cache_dir=args.cache,
-        progress=lambda m: print(f"  {m}", file=sys.stderr),
-    )
+    backend = backend_from_args(args)
     cfg = live_config(
         args,
         seconds=args.seconds,

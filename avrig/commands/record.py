@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from avrig.pipelines import add_device_arguments
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
@@ -24,12 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seconds", type=float, default=None, help="stop after N seconds (default: until Ctrl-C)"
     )
     parser.add_argument("--out", type=Path, required=True, help="recordings folder")
-    parser.add_argument("--sim-config", type=Path, default=None, help="sim config TOML (sim only)")
-    parser.add_argument("--cache", type=Path, default=None, help="speech cache folder (sim only)")
-    parser.add_argument(
-        "--mic", default=None, help="audio input: index or part of its name (oak backend)"
-    )
-    parser.add_argument("--device", default=None, help="OAK device id or name (default: first)")
+    add_device_arguments(parser)
     parser.add_argument(
         "--status-interval", type=float, default=1.0, help="seconds between status updates"
     )
@@ -61,22 +58,11 @@ class StatusPrinter:
 
 
 def run(args: argparse.Namespace) -> int:
-    from avrig.pipelines import open_backend
+    from avrig.pipelines import backend_from_args
     from sync.recorder import RecordConfig, Recorder
     from sync.router import RouterConfig
 
-    mic: int | str | None = args.mic
-    if isinstance(mic, str) and mic.isdigit():
-        mic = int(mic)
-    backend = open_backend(
-        args.backend,
-        args.sim_config,
-        seconds=args.seconds,
-        mic_device=mic,
-        oak_device=args.device,
-        cache_dir=args.cache,
-        progress=lambda m: print(f"  {m}", file=sys.stderr),
-    )
+    backend = backend_from_args(args)
     cfg = RecordConfig(
         out_dir=args.out,
         subject=args.subject,
