@@ -9,6 +9,8 @@ simulator the ground truth goes beside the take as TAKE.truth.npz. See docs/reco
 from __future__ import annotations
 
 import argparse
+import shutil
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_device_arguments(parser)
     parser.add_argument(
         "--status-interval", type=float, default=1.0, help="seconds between status updates"
+    )
+    parser.add_argument(
+        "--label",
+        action="store_true",
+        help="label the take in the background when it ends (one take at a time), "
+        "so the next take can be recorded meanwhile",
+    )
+    parser.add_argument(
+        "--rig", default=None, help="rig for --label (default: the subject's rig.npz, else generic)"
     )
 
 
@@ -101,6 +112,41 @@ def run(args: argparse.Namespace) -> int:
     print(f"take: {result.path}")
     if truth is not None:
         print(f"truth: {truth}")
+    if args.label and result.path.exists():
+        queue_labelling(result.path, args.rig)
     if result.error is not None:
         raise result.error
     return 130 if result.stopped == "interrupted" else 0
+
+
+def queue_labelling(take: Path, rig: str | None) -> subprocess.Popen[bytes]:
+    """Start ``avrig label TAKE`` in the background, in its own session (a Ctrl-C of the next
+    take does not stop it), queued behind other background labellers of the same folder by
+    an flock on ``<out>/.avrig-label.lock``. Its output goes to ``<take>.label.log``."""
+    if rig is None:
+        rig_file = take.parent / "rig.npz"
+        if not rig_file.exists():
+            print(
+                f"no rig for subject {take.parent.name} (run `avrig enroll` first): "
+                "labelling with the generic rig"
+            )
+            rig = "generic"
+    log = take.with_name(take.name.removesuffix(".mcap") + ".label.log")
+    cmd = [sys.executable, "-m", "avrig", "label", str(take)]
+    if rig is not None:
+        cmd += ["--rig", str(rig)]
+    lock = take.parent.parent / ".avrig-label.lock"
+    if shutil.which("flock"):
+        cmd = ["flock", str(lock), *cmd]
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(
+            cmd,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+    from fitting.labels import labels_path
+
+    print(f"labelling in the background (log: {log}); labels: {labels_path(take)}")
+    return proc
