@@ -428,6 +428,28 @@ def _normalise_rows(v: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
     return v / n[:, None]
 
 
+def _face_normals(
+    verts: npt.NDArray[np.float32], faces_t: npt.NDArray[np.intp]
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+    """Area-weighted face normals (F, 3) of ``verts`` (camera frame) and whether each face
+    is turned towards the camera at the origin.
+
+    Structure of arrays: one gather of the (3, V) coordinates by the (3, F) corner indices
+    gives contiguous rows, so the cross product is nine 1-D products instead of
+    ``np.cross``'s strided passes (about half the time)."""
+    g = np.ascontiguousarray(verts.T)[:, faces_t]  # (xyz, corner, F)
+    a = g[:, 1] - g[:, 0]
+    b = g[:, 2] - g[:, 0]
+    n = np.empty((faces_t.shape[1], 3), np.float32)
+    n[:, 0] = a[1] * b[2] - a[2] * b[1]
+    n[:, 1] = a[2] * b[0] - a[0] * b[2]
+    n[:, 2] = a[0] * b[1] - a[1] * b[0]
+    facing_dot = n[:, 0] * g[0, 0]
+    facing_dot += n[:, 1] * g[1, 0]
+    facing_dot += n[:, 2] * g[2, 0]
+    return n, facing_dot < 0.0
+
+
 def _hand_mesh() -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint32]]:
     """A flat right hand (palm and four fingers, thumb out) in its own frame, mm.
 
@@ -663,6 +685,7 @@ class Renderer:
             )
         self._faces = np.ascontiguousarray(faces, dtype=np.uint32)
         self._faces_i = self._faces.astype(np.intp)
+        self._faces_t = np.ascontiguousarray(self._faces_i.T)
         self._neutral = np.ascontiguousarray(neutral, dtype=np.float32)
         n_vertices = neutral.shape[0]
 
@@ -976,16 +999,14 @@ class Renderer:
         lm_cam = np.asarray(self.rig.landmarks(verts_head), dtype=np.float64) @ r.T + t
         clock.lap("pose")
 
-        f = self._faces_i
-        face_normals = np.cross(verts[f[:, 1]] - verts[f[:, 0]], verts[f[:, 2]] - verts[f[:, 0]])
+        face_normals, facing = _face_normals(verts, self._faces_t)
         if self.config.cull_back_faces:
             # A ray from the camera enters a closed, outward-wound surface through a face
             # turned towards it, so faces turned away can never be a first hit; dropping them
             # halves the BVH the scene builds every frame.
-            facing = np.einsum("ij,ij->i", face_normals, verts[f[:, 0]]) < 0.0
             scene_faces = np.flatnonzero(facing)
         else:
-            scene_faces = np.arange(f.shape[0])
+            scene_faces = np.arange(self._faces.shape[0])
 
         # 2. cast, inside the projected box of the head (and the hand)
         scene = o3d.t.geometry.RaycastingScene()
@@ -1210,7 +1231,7 @@ class Renderer:
         sigma *= self._noise(raw.shape, rng)
         raw += sigma
         np.clip(raw, 0.0, _RAW_MAX, out=raw)
-        return self._gamma[raw.astype(np.uint16)]
+        return np.take(self._gamma, raw.astype(np.uint16))
 
     def _blur(self, linear: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         import cv2
