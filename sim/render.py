@@ -749,6 +749,10 @@ class Renderer:
         self._rays[..., 3] = u[None, :]
         self._rays[..., 4] = v[:, None]
         self._rays[..., 5] = 1.0
+        # unit vectors from each pixel's surface point back to the camera, for the shading
+        self._view = (
+            -self._rays[..., 3:6] / np.linalg.norm(self._rays[..., 3:6], axis=-1)[..., None]
+        )
         self._gamma = _gamma_lut()
         self._bg_linear, self._bg_z, self._bg_cos, self._bg_coverage = self._background()
         self._hand_vertices, self._hand_faces = (
@@ -1018,38 +1022,33 @@ class Renderer:
             hand = self._occluder(t, t_s)
             scene.add_triangles(o3d.core.Tensor(hand), o3d.core.Tensor(self._hand_faces))
         (x0, y0, x1, y1), cand = self._cast_region([verts] if hand is None else [verts, hand])
-        bh, bw = y1 - y0, x1 - x0
+        bw = x1 - x0
 
         linear = self._bg_linear.copy()
         z_img = self._bg_z.copy() if with_depth else None
         cos_img = self._bg_cos.copy() if with_depth else None
         coverage = self._bg_coverage.copy()
         if cand.size:
-            rays = self._rays[y0:y1, x0:x1].reshape(-1, 6)[cand]
+            # flat frame indices of the candidate pixels: gathers and scatters go straight
+            # to the frame arrays, with no box-sized copies in and out
+            pix = (cand // bw + y0) * cal.width + (cand % bw + x0)
+            rays = self._rays.reshape(-1, 6)[pix]
             hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.config.cast_threads)
             t_hit = hit["t_hit"].numpy()
             # hits in front of the background (the torso is in it, the wall far behind)
-            bg_z = self._bg_z[y0:y1, x0:x1].reshape(-1)[cand]
-            local = np.flatnonzero(np.isfinite(t_hit) & (t_hit < bg_z))
-            sel = cand[local]  # indices into the box
+            local = np.flatnonzero(t_hit < self._bg_z.reshape(-1)[pix])  # inf (a miss) fails
+            sel = pix[local]  # indices into the frame
             clock.lap("cast")
             if sel.size:
                 rgb, cos_v = self._shade(
-                    local, hit, rays, face_normals, scene_faces, w52, t_s, clock
+                    local, sel, hit, face_normals, scene_faces, w52, t_s, clock
                 )
-                box_lin = linear[y0:y1, x0:x1].reshape(-1, 3)
-                box_lin[sel] = rgb
-                linear[y0:y1, x0:x1] = box_lin.reshape(bh, bw, 3)
-                cov = coverage[y0:y1, x0:x1].reshape(-1)
-                cov[sel] = hit["geometry_ids"].numpy()[local].astype(np.uint8) + 1
-                coverage[y0:y1, x0:x1] = cov.reshape(bh, bw)
+                linear.reshape(-1, 3)[sel] = rgb
+                geom = hit["geometry_ids"].numpy()[local]
+                coverage.reshape(-1)[sel] = geom.astype(np.uint8) + 1
                 if z_img is not None and cos_img is not None:
-                    zb = z_img[y0:y1, x0:x1].reshape(-1)
-                    cb = cos_img[y0:y1, x0:x1].reshape(-1)
-                    zb[sel] = t_hit[local]
-                    cb[sel] = cos_v
-                    z_img[y0:y1, x0:x1] = zb.reshape(bh, bw)
-                    cos_img[y0:y1, x0:x1] = cb.reshape(bh, bw)
+                    z_img.reshape(-1)[sel] = t_hit[local]
+                    cos_img.reshape(-1)[sel] = cos_v
                 clock.lap("shade")
 
         # 5. sensor
@@ -1082,21 +1081,22 @@ class Renderer:
     def _shade(
         self,
         sel: npt.NDArray[np.intp],
+        pix: npt.NDArray[np.intp],
         hit: Mapping[str, Any],
-        rays: npt.NDArray[np.float32],
         face_normals: npt.NDArray[np.float32],
         scene_faces: npt.NDArray[np.intp],
         w52: npt.NDArray[np.float64],
         t_s: float,
         clock: _StageClock,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """Linear BGR and |cos(view, normal)| of the hit rays ``sel`` (indices into the box)."""
+        """Linear BGR and |cos(view, normal)| of the hit rays ``sel`` (indices into the cast),
+        at the frame pixels ``pix`` (flat)."""
         lit = self.config.lighting
         geom = hit["geometry_ids"].numpy()[sel]
         prim = hit["primitive_ids"].numpy()[sel]
         on_head = geom == _GEOM_HEAD
         n_hits = sel.size
-        view = -_normalise_rows(rays[sel, 3:6])
+        view = self._view.reshape(-1, 3)[pix]
         normal = np.empty((n_hits, 3), np.float32)
         albedo = np.empty((n_hits, 3), np.float32)
         spec_w = np.ones(n_hits, np.float32)
