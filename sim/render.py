@@ -1097,22 +1097,24 @@ class Renderer:
         on_head = geom == _GEOM_HEAD
         n_hits = sel.size
         view = self._view.reshape(-1, 3)[pix]
-        normal = np.empty((n_hits, 3), np.float32)
-        albedo = np.empty((n_hits, 3), np.float32)
-        spec_w = np.ones(n_hits, np.float32)
-        occlusion = np.ones(n_hits, np.float32)
-
         hs = np.flatnonzero(on_head)
+        all_head = hs.size == n_hits  # no occluder in view: no scatter into the hit arrays
+        if not all_head:
+            normal = np.empty((n_hits, 3), np.float32)
+            albedo = np.empty((n_hits, 3), np.float32)
+            spec_w = np.ones(n_hits, np.float32)
+            occlusion = np.ones(n_hits, np.float32)
+
         if hs.size:
-            face_ids = scene_faces[prim[hs]]
-            tri = self._faces_i[face_ids]
-            uv = hit["primitive_uvs"].numpy()[sel[hs]]
+            face_ids = scene_faces[prim if all_head else prim[hs]]
+            tri = np.take(self._faces_i, face_ids, axis=0)
+            uv = hit["primitive_uvs"].numpy()[sel if all_head else sel[hs]]
             bary = np.empty((hs.size, 3), np.float32)
             bary[:, 1:] = uv
             bary[:, 0] = 1.0 - uv[:, 0] - uv[:, 1]
 
             def interpolate(attr: npt.NDArray[np.float32], rows: Any = slice(None)) -> Any:
-                return np.einsum("nk,nkc->nc", bary[rows], attr[tri[rows]])
+                return np.einsum("nk,nkc->nc", bary[rows], np.take(attr, tri[rows], axis=0))
 
             # paint: neutral coordinates of the hits, only where anything but skin can be
             if self._feature_faces is None:
@@ -1131,12 +1133,19 @@ class Renderer:
             per_vertex[:, :3] = self._incidence @ face_normals
             per_vertex[:, 3] = self._ao
             smooth = interpolate(per_vertex)
-            normal[hs] = _normalise_rows(smooth[:, :3])
-            occlusion[hs] = smooth[:, 3]
-            albedo[hs] = self._albedo[labels]
-            spec_w[hs] = self._spec_weight[labels]
-        os_ = np.flatnonzero(~on_head)
-        if os_.size:
+            head_albedo = np.take(self._albedo, labels, axis=0)
+            head_spec_w = np.take(self._spec_weight, labels)
+            if all_head:
+                normal = _normalise_rows(smooth[:, :3])
+                occlusion = np.ascontiguousarray(smooth[:, 3])
+                albedo, spec_w = head_albedo, head_spec_w
+            else:
+                normal[hs] = _normalise_rows(smooth[:, :3])
+                occlusion[hs] = smooth[:, 3]
+                albedo[hs] = head_albedo
+                spec_w[hs] = head_spec_w
+        if not all_head:
+            os_ = np.flatnonzero(~on_head)
             normal[os_] = hit["primitive_normals"].numpy()[sel[os_]]
             albedo[os_] = self._hand_albedo
             spec_w[os_] = 0.6
