@@ -940,8 +940,11 @@ class Renderer:
                 projected.append(uv)
         if not projected:
             return (0, 0, 0, 0), np.zeros(0, np.intp)
-        lo = np.min([uv.min(axis=0) for uv in projected], axis=0)
-        hi = np.max([uv.max(axis=0) for uv in projected], axis=0)
+        # the hull's bounds are the points' bounds, and reducing a few dozen hull points is
+        # cheaper than axis-0 reductions over every projected vertex
+        hulls = [cv2.convexHull(uv).reshape(-1, 2) for uv in projected]
+        lo = np.min([h.min(axis=0) for h in hulls], axis=0)
+        hi = np.max([h.max(axis=0) for h in hulls], axis=0)
         x0 = max(math.floor(float(lo[0])) - pad, 0)
         y0 = max(math.floor(float(lo[1])) - pad, 0)
         x1 = max(min(math.ceil(float(hi[0])) + pad + 1, cal.width), x0)
@@ -950,8 +953,8 @@ class Renderer:
             return (x0, y0, x1, y1), np.zeros(0, np.intp)
         mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
         origin = np.array([x0, y0], np.float32)
-        for uv in projected:
-            hull = np.round((cv2.convexHull(uv) - origin) * 16.0).astype(np.int32)  # 4 bits
+        for h in hulls:
+            hull = np.round((h - origin) * 16.0).astype(np.int32)[:, None, :]  # 4 bits
             cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
             cv2.polylines(mask, [hull], True, 1, thickness=3, lineType=cv2.LINE_8, shift=4)
         return (x0, y0, x1, y1), np.flatnonzero(mask.reshape(-1))
