@@ -1018,7 +1018,7 @@ class Renderer:
         # 2. cast, inside the projected box of the head (and the hand)
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(
-            o3d.core.Tensor(verts), o3d.core.Tensor(np.ascontiguousarray(self._faces[scene_faces]))
+            o3d.core.Tensor(verts), o3d.core.Tensor(np.take(self._faces, scene_faces, axis=0))
         )
         hand = None
         if self._hand_vertices is not None:
@@ -1035,7 +1035,7 @@ class Renderer:
             # flat frame indices of the candidate pixels: gathers and scatters go straight
             # to the frame arrays, with no box-sized copies in and out
             pix = (cand // bw + y0) * cal.width + (cand % bw + x0)
-            rays = self._rays.reshape(-1, 6)[pix]
+            rays = np.take(self._rays.reshape(-1, 6), pix, axis=0)  # take: 4x fancy indexing
             hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.config.cast_threads)
             t_hit = hit["t_hit"].numpy()
             # hits in front of the background (the torso is in it, the wall far behind)
@@ -1099,7 +1099,7 @@ class Renderer:
         prim = hit["primitive_ids"].numpy()[sel]
         on_head = geom == _GEOM_HEAD
         n_hits = sel.size
-        view = self._view.reshape(-1, 3)[pix]
+        view = np.take(self._view.reshape(-1, 3), pix, axis=0)
         hs = np.flatnonzero(on_head)
         all_head = hs.size == n_hits  # no occluder in view: no scatter into the hit arrays
         if not all_head:
