@@ -1039,7 +1039,7 @@ class Renderer:
             hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.config.cast_threads)
             t_hit = hit["t_hit"].numpy()
             # hits in front of the background (the torso is in it, the wall far behind)
-            local = np.flatnonzero(t_hit < self._bg_z.reshape(-1)[pix])  # inf (a miss) fails
+            local = np.flatnonzero(t_hit < np.take(self._bg_z, pix))  # inf (a miss) fails
             sel = pix[local]  # indices into the frame
             clock.lap("cast")
             if sel.size:
@@ -1047,7 +1047,7 @@ class Renderer:
                     local, sel, hit, face_normals, scene_faces, w52, t_s, clock
                 )
                 linear.reshape(-1, 3)[sel] = rgb
-                geom = hit["geometry_ids"].numpy()[local]
+                geom = np.take(hit["geometry_ids"].numpy(), local)
                 coverage.reshape(-1)[sel] = geom.astype(np.uint8) + 1
                 if z_img is not None and cos_img is not None:
                     z_img.reshape(-1)[sel] = t_hit[local]
@@ -1095,8 +1095,8 @@ class Renderer:
         """Linear BGR and |cos(view, normal)| of the hit rays ``sel`` (indices into the cast),
         at the frame pixels ``pix`` (flat)."""
         lit = self.config.lighting
-        geom = hit["geometry_ids"].numpy()[sel]
-        prim = hit["primitive_ids"].numpy()[sel]
+        geom = np.take(hit["geometry_ids"].numpy(), sel)
+        prim = np.take(hit["primitive_ids"].numpy(), sel)
         on_head = geom == _GEOM_HEAD
         n_hits = sel.size
         view = np.take(self._view.reshape(-1, 3), pix, axis=0)
@@ -1111,7 +1111,7 @@ class Renderer:
         if hs.size:
             face_ids = scene_faces[prim if all_head else prim[hs]]
             tri = np.take(self._faces_i, face_ids, axis=0)
-            uv = hit["primitive_uvs"].numpy()[sel if all_head else sel[hs]]
+            uv = np.take(hit["primitive_uvs"].numpy(), sel if all_head else sel[hs], axis=0)
             bary = np.empty((hs.size, 3), np.float32)
             bary[:, 1:] = uv
             bary[:, 0] = 1.0 - uv[:, 0] - uv[:, 1]
