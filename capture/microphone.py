@@ -31,8 +31,8 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from types import ModuleType, TracebackType
-from typing import Any, Self
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -48,6 +48,7 @@ from capture.errors import (
     ModeMismatch,
 )
 from capture.messages import NS_PER_S, AudioBlock, AudioMode, DeviceInfo, Stamp
+from capture.protocols import OpenCloseContext
 
 log = logging.getLogger(__name__)
 
@@ -328,7 +329,7 @@ def list_input_devices() -> list[DeviceInfo]:
 _Item = tuple[npt.NDArray[np.int16], float, float, int, int, bool]
 
 
-class SoundDeviceMicrophone:
+class SoundDeviceMicrophone(OpenCloseContext):
     """A mono audio input through PortAudio (``sounddevice``), delivering 16 kHz int16 blocks.
 
     ``with SoundDeviceMicrophone(cfg) as mic: block = mic.read(1.0)``. The granted sample
@@ -368,18 +369,6 @@ class SoundDeviceMicrophone:
         self._timestamp_fallback_logged = False
 
     # ----------------------------------------------------------------- lifetime
-
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def open(self) -> None:
         """Open and start the stream; read back the granted rate.

@@ -39,8 +39,7 @@ import os
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from types import TracebackType
-from typing import TYPE_CHECKING, Self
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -65,6 +64,7 @@ from capture.messages import (
     Stamp,
     VideoFrame,
 )
+from capture.protocols import OpenCloseContext
 
 if TYPE_CHECKING:
     import depthai as dai
@@ -875,7 +875,7 @@ class OakStreams:
 # 5. The device
 
 
-class OakCamera:
+class OakCamera(OpenCloseContext):
     """An OAK-D as an :class:`~capture.protocols.RGBDCamera`.
 
     ``open`` finds the device, checks its USB link, builds the depthai v3 graph (Camera nodes
@@ -899,18 +899,6 @@ class OakCamera:
         self._info: DeviceInfo | None = None
 
     # -- lifetime -----------------------------------------------------------------------
-
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def open(self) -> None:
         """Open the device and start streaming (see the class docstring for what is checked).

@@ -86,3 +86,26 @@ class Microphone(Device, Protocol):
     def overflows(self) -> int: ...
 
     def read(self, timeout_s: float) -> AudioBlock: ...
+
+
+class OpenCloseContext:
+    """A concrete base for backends: ``with device:`` calls ``open()``, and ``close()`` on
+    leaving (also on an exception). Subclasses implement ``open`` and ``close``."""
+
+    def open(self) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def close(self) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()

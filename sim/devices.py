@@ -30,8 +30,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
-from typing import TYPE_CHECKING, Any, Self
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -48,6 +47,7 @@ from capture.messages import (
     Stamp,
     VideoFrame,
 )
+from capture.protocols import OpenCloseContext
 from fitting.geometry import project_points
 from sim.clocks import CameraClock, MicClock
 from sim.config import SimConfig
@@ -654,7 +654,7 @@ class SimWorld:
         return out
 
 
-class _SimDevice:
+class _SimDevice(OpenCloseContext):
     """Shared lifetime handling of the two simulated devices."""
 
     def __init__(self, world: SimWorld) -> None:
@@ -678,18 +678,6 @@ class _SimDevice:
         if self.world.conductor is not None:
             self.world.conductor.leave(id(self))
         self._on_close()
-
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def _on_open(self) -> None: ...
 

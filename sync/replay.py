@@ -46,6 +46,7 @@ from capture.messages import (
     Stamp,
     VideoFrame,
 )
+from capture.protocols import OpenCloseContext
 from sync.session_reader import Recorded, SessionReader
 from sync.session_schema import TOPIC_AUDIO, TOPIC_DEPTH, TOPIC_RGB, SessionFormatError
 
@@ -150,27 +151,7 @@ def _restamp(stamp: Stamp, due_ns: int, arrival_ns: int) -> Stamp:
     return dataclasses.replace(stamp, t_host_ns=due_ns, t_arrival_ns=arrival_ns)
 
 
-class _Lifetime:
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
-    def open(self) -> None:  # pragma: no cover - overridden
-        raise NotImplementedError
-
-    def close(self) -> None:  # pragma: no cover - overridden
-        raise NotImplementedError
-
-
-class ReplayCamera(_Lifetime):
+class ReplayCamera(OpenCloseContext):
     """The RGB-D camera of a recorded take (an :class:`~capture.protocols.RGBDCamera`)."""
 
     def __init__(self, replay: SessionReplay) -> None:
@@ -234,7 +215,7 @@ class ReplayCamera(_Lifetime):
         return dataclasses.replace(msg, stamp=_restamp(msg.stamp, due, arrival))
 
 
-class ReplayMicrophone(_Lifetime):
+class ReplayMicrophone(OpenCloseContext):
     """The microphone of a recorded take (a :class:`~capture.protocols.Microphone`)."""
 
     def __init__(self, replay: SessionReplay) -> None:
