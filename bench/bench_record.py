@@ -28,8 +28,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 import cv2
 import numpy as np
@@ -47,6 +46,7 @@ from capture.messages import (
     Stamp,
     VideoFrame,
 )
+from capture.protocols import OpenCloseContext
 from sync.recorder import RecordConfig, Recorder, RecordStatus
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -103,7 +103,7 @@ def clip_from_take(path: Path) -> tuple[list[bytes], list[np.ndarray], np.ndarra
 # -- the bench-only device pair ------------------------------------------------------------------
 
 
-class _Paced:
+class _Paced(OpenCloseContext):
     def __init__(self, t0_ns: int, seed: int) -> None:
         self.t0_ns = t0_ns
         self.rng = np.random.default_rng(seed)
@@ -113,18 +113,6 @@ class _Paced:
 
     def close(self) -> None:
         pass
-
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     @staticmethod
     def wait_until(t_ns: int, timeout_s: float) -> int:

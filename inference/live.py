@@ -57,15 +57,14 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
-from typing import Any, Protocol, Self
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from capture.errors import ConfigError, DeviceDisconnected, DeviceTimeout, EndOfStream
 from capture.messages import AudioBlock, AudioMode, DeviceInfo
-from capture.protocols import Microphone, RGBDCamera
+from capture.protocols import Microphone, OpenCloseContext, RGBDCamera
 from inference.face_track import FaceTrackConfig, FaceTracker, Track
 from inference.features import (
     HOP_SAMPLES,
@@ -372,7 +371,7 @@ class BackgroundDetectTracker(FaceTracker):
 # The microphone tap and the streaming log-mel
 
 
-class AudioTap:
+class AudioTap(OpenCloseContext):
     """A :class:`~capture.protocols.Microphone` that also hands each block it reads to a queue.
 
     ``read`` runs on the router's reader thread: it enqueues a reference and returns, nothing
@@ -388,18 +387,6 @@ class AudioTap:
 
     def close(self) -> None:
         self.microphone.close()
-
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     @property
     def mode(self) -> AudioMode:

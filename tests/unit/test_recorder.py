@@ -21,8 +21,6 @@ import contextlib
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
-from types import TracebackType
-from typing import Self
 
 import cv2
 import numpy as np
@@ -40,6 +38,7 @@ from capture.messages import (
     Stamp,
     VideoFrame,
 )
+from capture.protocols import OpenCloseContext
 from tests.fakes import FullDisk
 
 W, H = 96, 64
@@ -79,7 +78,7 @@ def _sleep_until(t_ns: int, timeout_s: float, what: str) -> int:
     return max(t_ns, time.monotonic_ns())
 
 
-class _Lifetime:
+class _Lifetime(OpenCloseContext):
     def __init__(self) -> None:
         self.opened = False
         self.closed = False
@@ -89,18 +88,6 @@ class _Lifetime:
 
     def close(self) -> None:
         self.closed = True
-
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 class StandInCamera(_Lifetime):
