@@ -93,13 +93,17 @@ class OnnxModel:
             raise bad("its blendshape order is not fitting.arkit.BLENDSHAPE_NAMES")
         inputs = {i.name: i.shape for i in self.session.get_inputs()}
         outputs = [o.name for o in self.session.get_outputs()]
-        if set(inputs) != set(INPUT_NAMES) or tuple(outputs) != OUTPUT_NAMES:
+        # The video-only baseline has no audio branch, so the exporter drops its unused
+        # ``logmel`` input: such a graph takes the crop alone (and ``feeds`` leaves it out).
+        self.video_only = bool(self.net_config.get("video_only", False))
+        expected = ("crop",) if self.video_only else INPUT_NAMES
+        if set(inputs) != set(expected) or tuple(outputs) != OUTPUT_NAMES:
             raise bad(
-                f"inputs {sorted(inputs)} / outputs {outputs}, expected {INPUT_NAMES} / {OUTPUT_NAMES}"
+                f"inputs {sorted(inputs)} / outputs {outputs}, expected {expected} / {OUTPUT_NAMES}"
             )
         if list(inputs["crop"][1:]) != [1, CROP_PX, CROP_PX]:
             raise bad(f"crop input shape {inputs['crop']}")
-        if list(inputs["logmel"][1:]) != [1, self.audio_frames, N_MELS]:
+        if not self.video_only and list(inputs["logmel"][1:]) != [1, self.audio_frames, N_MELS]:
             raise bad(
                 f"logmel input shape {inputs['logmel']} does not fit context {self.net_config['context']}"
             )
@@ -138,6 +142,8 @@ class OnnxModel:
             c = np.zeros_like(c)
         if not audio_present:
             m = np.zeros_like(m)
+        if self.video_only:
+            return {"crop": np.ascontiguousarray(c[:, None])}
         return {
             "crop": np.ascontiguousarray(c[:, None]),
             "logmel": np.ascontiguousarray(m[:, None]),

@@ -127,3 +127,23 @@ def test_static_int8_stays_close_to_fp32(exported, tmp_path):
     a, b = fp32.predict(crop, mel), int8.predict(crop, mel)
     assert np.abs(a["blendshapes"] - b["blendshapes"]).max() < 0.05
     assert np.abs(a["landmarks"] - b["landmarks"]).max() < 0.05
+
+
+def test_video_only_baseline_exports_and_runs_without_audio(tmp_path):
+    """The baseline has no audio branch, so its graph has no logmel input: it must still load."""
+    torch.manual_seed(2)
+    net = AVNet(NetConfig("noncausal", video_only=True)).eval()
+    path = export_onnx(net, norm_stats(), tmp_path / "video_only.onnx")
+    graph_inputs = [i.name for i in onnx.load(str(path)).graph.input]
+    assert graph_inputs == ["crop"]
+    model = OnnxModel(path)
+    crop, mel = inputs(3, net.cfg.audio_frames, seed=3)
+    ref = torch_outputs(net, norm_stats(), crop, mel)
+    out = model.predict(crop, mel)
+    for k in ref:
+        assert np.abs(out[k] - ref[k]).max() < 1e-4 * max(1.0, np.abs(ref[k]).max()), k
+    # The audio cannot matter to it; the zero crop still does (modality dropout's input).
+    silent = model.predict(crop, mel, audio_present=False)
+    assert np.array_equal(silent["blendshapes"], out["blendshapes"])
+    blind = model.predict(crop, mel, video_present=False)
+    assert not np.allclose(blind["blendshapes"], out["blendshapes"])
