@@ -22,6 +22,19 @@ layer; no batch normalisation (the tables list none, and batch statistics would 
 inputs of modality dropout with real ones); blendshapes through a sigmoid so they are in
 (0, 1) with a gradient everywhere (a clamp would stop gradients at the bounds); pose and
 landmark heads linear, the pose head scaled by the training set's pose mean and std (buffers).
+
+Two more choices, both about starting well rather than about the architecture:
+
+* The crop is standardised inside the network, ``(crop - crop_mean) / crop_std`` with the
+  training set's grey level statistics (buffers, so the ONNX graph has them and callers keep
+  feeding [0, 1]). A raw [0, 1] crop has a mean near 0.4: every first-layer filter then sees
+  a large common offset, which slows the video branch down at the paper's learning rate.
+  The black crop of modality dropout maps to ``-crop_mean / crop_std``, the same in training
+  and at run time.
+* :meth:`AVNet.init_output_biases` starts the blendshape heads at the logit of the training
+  set's mean weights and the landmark head at the mean landmarks, so the first steps learn
+  the variation instead of spending hundreds of Adam steps (each moves a bias by about the
+  learning rate) walking the sigmoid from 0.5 to the mostly small weights of speech.
 """
 
 from __future__ import annotations
@@ -146,6 +159,38 @@ class AVNet(nn.Module):
         # training set's statistics are stored in the state dict (and so in the ONNX graph).
         self.register_buffer("pose_mean", torch.zeros(POSE_DIMS))
         self.register_buffer("pose_std", torch.ones(POSE_DIMS))
+        self.register_buffer("crop_mean", torch.zeros(()))
+        self.register_buffer("crop_std", torch.ones(()))
+
+    def set_crop_stats(self, mean: float, std: float) -> None:
+        """Set the crop standardisation from the training crops' grey level (in [0, 1]).
+
+        Raises:
+            ValueError: for a mean outside [0, 1] or a std that is not positive.
+        """
+        if not (0.0 <= mean <= 1.0 and std > 0.0):
+            raise ValueError(f"crop stats need a mean in [0, 1] and a std > 0, got {mean}, {std}")
+        self.crop_mean.fill_(float(mean))
+        self.crop_std.fill_(float(std))
+
+    def init_output_biases(self, blendshape_mean: Any, landmark_mean: Any) -> None:
+        """Start the heads at the training targets' means (52 weights in ARKit order, 68x2).
+
+        The weights are clipped to [0.005, 0.995] before the logit, so a shape that never
+        fires starts near 0 with a gradient left.
+
+        Raises:
+            ValueError: for wrong shapes.
+        """
+        bs = torch.as_tensor(blendshape_mean, dtype=torch.float32).reshape(-1)
+        lm = torch.as_tensor(landmark_mean, dtype=torch.float32).reshape(-1)
+        if bs.numel() != N_BLENDSHAPES or lm.numel() != N_LANDMARKS * 2:
+            raise ValueError(f"need {N_BLENDSHAPES} blendshape and {N_LANDMARKS}x2 landmark means")
+        logit = torch.logit(bs.clamp(0.005, 0.995))
+        with torch.no_grad():
+            self.speech_head.bias.copy_(logit[list(SPEECH_INDICES)])
+            self.other_head.bias.copy_(logit[list(OTHER_INDICES)])
+            self.landmark_head.bias.copy_(lm)
 
     def set_pose_stats(self, mean: Any, std: Any) -> None:
         """Set the head-pose output scaling from the training targets (6 means, 6 stds > 0).
@@ -161,7 +206,7 @@ class AVNet(nn.Module):
         self.pose_std.copy_(s)
 
     def forward(self, crop: torch.Tensor, logmel: torch.Tensor) -> dict[str, torch.Tensor]:
-        v = self.video(crop)
+        v = self.video((crop - self.crop_mean) / self.crop_std)
         if self.audio is None:
             speech_in = v
         else:
@@ -172,6 +217,26 @@ class AVNet(nn.Module):
             "head_pose": self.pose_head(v) * self.pose_std + self.pose_mean,
             "landmarks": self.landmark_head(v).view(-1, N_LANDMARKS, 2),
         }
+
+
+# Buffers added after the first checkpoints were written; their defaults are the identity.
+_LATER_BUFFERS = frozenset({"crop_mean", "crop_std"})
+
+
+def load_weights(net: AVNet, state: dict[str, Any]) -> None:
+    """``net.load_state_dict(state)``, accepting a state from before the crop statistics.
+
+    Raises:
+        RuntimeError: for any other missing or unexpected key, or a shape that does not fit.
+    """
+    missing = set(net.state_dict()) - set(state)
+    if missing and missing <= _LATER_BUFFERS:
+        net.load_state_dict(state, strict=False)
+        unexpected = set(state) - set(net.state_dict())
+        if unexpected:
+            raise RuntimeError(f"unexpected keys in state dict: {sorted(unexpected)}")
+        return
+    net.load_state_dict(state)
 
 
 @dataclass(frozen=True)

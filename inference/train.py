@@ -45,7 +45,7 @@ import torch
 from capture.errors import ConfigError
 from inference.features import NormStats
 from inference.losses import LOSS_WEIGHTS, VALID_HEAD_POSE, loss_terms, total_loss
-from inference.model import AVNet, NetConfig
+from inference.model import AVNet, NetConfig, load_weights
 from inference.runtime import ModelError
 from inference.shards import ClipBatch, ClipDataset, ShardSet
 
@@ -64,7 +64,11 @@ _RESUME_KEYS = (
     "video_only",
     "clip_len",
     "held_out_subjects",
+    "jitter_shift",
+    "jitter_scale",
 )
+# A checkpoint written before a key existed was trained with this value of it.
+_RESUME_DEFAULTS: dict[str, Any] = {"jitter_shift": 0.0, "jitter_scale": 0.0}
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,10 @@ class TrainConfig:
         log_every, checkpoint_every: in steps.
         clip_len: consecutive frames per sample (2 for the temporal loss).
         held_out_subjects: subjects kept out of training (see ``shards.split_subjects``).
+        jitter_shift, jitter_scale: framing augmentation per clip (``jitter_crops``): the
+            crop's centre moves by up to ``jitter_shift`` of its side, its side by a factor in
+            ``[1 - jitter_scale, 1 + jitter_scale]``, as ``face_track.jitter_box`` draws a
+            box; 0 and 0 train on the tracker's framing as stored.
         channels_last: run the convolutions in NHWC memory layout (faster with oneDNN).
         fused_adam: Adam's fused CPU kernel.
         progress: show a tqdm bar (rank 0).
@@ -108,6 +116,8 @@ class TrainConfig:
     checkpoint_every: int = 500
     clip_len: int = 2
     held_out_subjects: tuple[str, ...] = ()
+    jitter_shift: float = 0.05
+    jitter_scale: float = 0.05
     channels_last: bool = True
     fused_adam: bool = True
     progress: bool = True
@@ -136,6 +146,12 @@ class TrainConfig:
             raise ConfigError("clip_len must be >= 2 (the temporal loss needs pairs)")
         if not self.lr > 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if not (0.0 <= self.jitter_shift <= 0.25 and 0.0 <= self.jitter_scale <= 0.25):
+            raise ConfigError(
+                f"jitter_shift and jitter_scale must be in [0, 0.25], got "
+                f"{self.jitter_shift}, {self.jitter_scale}",
+                hint="Use the defaults (0.05, 0.05: the tracker's framing error) or 0 to disable.",
+            )
 
     @property
     def net_config(self) -> NetConfig:
@@ -173,6 +189,82 @@ def draw_dropout(
     drop_audio = u < audio_drop
     drop_video = (u >= audio_drop) & (u < audio_drop + video_drop)
     return ~drop_audio, ~drop_video
+
+
+def draw_jitter(
+    seed: int, step: int, sample_ids: npt.NDArray[np.int64], shift: float, scale: float
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """(centre shifts (B, 2) as fractions of the side, side factors (B,)) per clip.
+
+    A pure function of (seed, step, sample id), like the dropout draw, so resumed and DDP runs
+    see the same augmentation.
+    """
+    draws = np.array(
+        [np.random.default_rng([seed, step, int(i), 0x6A74]).random(3) for i in sample_ids],
+        dtype=np.float64,
+    ).reshape(-1, 3)
+    shifts = (2.0 * draws[:, :2] - 1.0) * shift
+    factors = 1.0 + (2.0 * draws[:, 2] - 1.0) * scale
+    return shifts, factors
+
+
+def jitter_crops(
+    crop: torch.Tensor,
+    landmarks: torch.Tensor,
+    shifts: npt.NDArray[np.float64],
+    factors: npt.NDArray[np.float64],
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Re-frame each clip as if the tracker's box had been shifted and scaled.
+
+    ``crop`` (B, T, H, W) float, ``landmarks`` (B, T, 68, 2) in crop-normalised coordinates
+    (``[0, 1]`` across the box). The new box has its centre at ``c + shift * side`` and side
+    ``factor * side``; pixels outside the stored crop repeat its border (the stored crop is
+    all there is of the frame). All frames of a clip share one box, so the temporal losses see
+    the same framing on both frames. Landmarks move with the box: ``l' = (l - 0.5 - shift) /
+    factor + 0.5``.
+    """
+    import torch.nn.functional as F
+
+    b, t, h, w = crop.shape
+    theta = torch.zeros(b, 2, 3, dtype=crop.dtype)
+    f = torch.as_tensor(factors, dtype=crop.dtype)
+    sh = torch.as_tensor(shifts, dtype=crop.dtype)
+    theta[:, 0, 0] = f
+    theta[:, 1, 1] = f
+    theta[:, :, 2] = 2.0 * sh  # grid coordinates span 2 per side
+    grid = F.affine_grid(theta, [b, 1, h, w], align_corners=False)
+    grid = grid.repeat_interleave(t, dim=0)
+    out = F.grid_sample(
+        crop.reshape(b * t, 1, h, w),
+        grid,
+        mode="bilinear",
+        padding_mode="border",
+        align_corners=False,
+    ).reshape(b, t, h, w)
+    lm = (landmarks - 0.5 - sh.view(b, 1, 1, 2)) / f.view(b, 1, 1, 1) + 0.5
+    return out, lm
+
+
+def target_means(
+    dataset: ClipDataset,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Mean blendshapes (52) and landmarks (68, 2) of the valid rows of ``dataset``; 0 and the
+    crop centre where there are none."""
+    from inference.losses import VALID_BLENDSHAPES, VALID_LANDMARKS
+
+    valid = dataset.field_sample("valid")
+    bs = dataset.field_sample("blendshapes").astype(np.float64)
+    lm = dataset.field_sample("landmarks").astype(np.float64)
+    vb, vl = (valid & VALID_BLENDSHAPES) > 0, (valid & VALID_LANDMARKS) > 0
+    bs_mean = bs[vb].mean(axis=0) if vb.any() else np.zeros(bs.shape[-1])
+    lm_mean = lm[vl].mean(axis=0) if vl.any() else np.full(lm.shape[-2:], 0.5)
+    return bs_mean, lm_mean
+
+
+def crop_stats(dataset: ClipDataset, max_rows: int = 512) -> tuple[float, float]:
+    """Mean and std (floored at 0.05) of the grey level, in [0, 1], of up to ``max_rows`` crops."""
+    crops = dataset.field_sample("crop", max_rows=max_rows).astype(np.float64) / 255.0
+    return float(crops.mean()), max(float(crops.std()), 0.05)
 
 
 def pose_stats(dataset: ClipDataset) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
@@ -244,7 +336,7 @@ def load_model(path: Path | str) -> tuple[AVNet, NormStats, dict[str, Any]]:
     tensors, meta = read_checkpoint(path)
     net = AVNet(NetConfig(**meta["net_config"]))
     try:
-        net.load_state_dict(tensors["model"])
+        load_weights(net, tensors["model"])
     except (RuntimeError, KeyError) as e:
         raise ModelError(
             f"Weights in {path} do not fit the network its sidecar describes ({e}).",
@@ -361,6 +453,8 @@ class Trainer:
         else:
             self.norm = NormStats.from_frames(self.dataset.field_sample("logmel"))
             self.net.set_pose_stats(*pose_stats(self.dataset))
+            self.net.set_crop_stats(*crop_stats(self.dataset))
+            self.net.init_output_biases(*target_means(self.dataset))
         self.model: torch.nn.Module = self.net
         if world_size > 1:
             from torch.nn.parallel import DistributedDataParallel
@@ -375,13 +469,17 @@ class Trainer:
         tensors, meta = read_checkpoint(ckpt)
         saved = meta["train_config"]
         now = self.cfg.to_json_dict()
-        diff = {k: (saved.get(k), now[k]) for k in _RESUME_KEYS if saved.get(k) != now[k]}
+        diff = {
+            k: (saved.get(k, _RESUME_DEFAULTS.get(k)), now[k])
+            for k in _RESUME_KEYS
+            if saved.get(k, _RESUME_DEFAULTS.get(k)) != now[k]
+        }
         if diff:
             raise ConfigError(
                 f"{ckpt} was trained with another config: {diff} (saved, now).",
                 hint="Use the same settings to resume, or a new out_dir for a new run.",
             )
-        self.net.load_state_dict(tensors["model"])
+        load_weights(self.net, tensors["model"])
         self.optimizer.load_state_dict(tensors["optimizer"])
         self.step = self.resumed_from = int(meta["step"])
         self.history = list(meta["history"])
@@ -401,9 +499,18 @@ class Trainer:
         batch: ClipBatch,
         audio_present: npt.NDArray[np.bool_],
         video_present: npt.NDArray[np.bool_],
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        landmarks: torch.Tensor,
+        ids: npt.NDArray[np.int64],
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(crop, normalised log-mel, landmark targets) with dropout and framing jitter."""
+        cfg = self.cfg
         b, t = batch.crop.shape[:2]
         crop = torch.from_numpy(batch.crop).to(torch.float32).mul_(1.0 / 255.0)
+        if cfg.jitter_shift > 0 or cfg.jitter_scale > 0:
+            shifts, factors = draw_jitter(
+                cfg.seed, self.step, ids, cfg.jitter_shift, cfg.jitter_scale
+            )
+            crop, landmarks = jitter_crops(crop, landmarks, shifts, factors)
         crop = crop * torch.from_numpy(video_present.astype(np.float32)).view(b, 1, 1, 1)
         logmel = (torch.from_numpy(batch.logmel) - self._norm_mean) / self._norm_std
         logmel = logmel * torch.from_numpy(audio_present.astype(np.float32)).view(b, 1, 1, 1)
@@ -412,7 +519,7 @@ class Trainer:
         if self.cfg.channels_last:
             crop = crop.contiguous(memory_format=torch.channels_last)
             logmel = logmel.contiguous(memory_format=torch.channels_last)
-        return crop, logmel
+        return crop, logmel, landmarks
 
     def train_step(self) -> dict[str, float]:
         """One optimiser step; returns the total loss and the terms (unweighted) as floats."""
@@ -422,7 +529,9 @@ class Trainer:
         audio_present, video_present = draw_dropout(
             cfg.seed, self.step, ids, cfg.audio_drop, cfg.video_drop
         )
-        crop, logmel = self._inputs(batch, audio_present, video_present)
+        crop, logmel, landmarks = self._inputs(
+            batch, audio_present, video_present, torch.from_numpy(batch.landmarks), ids
+        )
         self.model.train()
         out = self.model(crop, logmel)
         b, t = batch.crop.shape[:2]
@@ -430,7 +539,7 @@ class Trainer:
         target = {
             "blendshapes": torch.from_numpy(batch.blendshapes),
             "head_pose": torch.from_numpy(batch.head_pose),
-            "landmarks": torch.from_numpy(batch.landmarks),
+            "landmarks": landmarks,
         }
         terms = loss_terms(
             pred, target, torch.from_numpy(batch.valid), torch.from_numpy(video_present)

@@ -24,7 +24,9 @@ from inference.train import (
     TrainConfig,
     Trainer,
     draw_dropout,
+    draw_jitter,
     evaluate,
+    jitter_crops,
     latest_checkpoint,
     load_model,
     read_checkpoint,
@@ -149,7 +151,10 @@ def test_dropout_never_drops_both_and_hits_its_rates():
 def test_dropped_inputs_are_zero_for_every_frame_of_the_clip(data, tmp_path):
     tr = Trainer(small(data, tmp_path))
     batch = tr.dataset.batch(np.arange(3))
-    crop, mel = tr._inputs(batch, np.array([False, True, True]), np.array([True, False, True]))
+    lm = torch.from_numpy(batch.landmarks)
+    crop, mel, _ = tr._inputs(
+        batch, np.array([False, True, True]), np.array([True, False, True]), lm, np.arange(3)
+    )
     crop, mel = crop.view(3, 2, 128, 128), mel.view(3, 2, 21, 40)
     assert torch.all(mel[0] == 0) and torch.all(crop[1] == 0)
     assert torch.all(crop[0] > 0) and torch.any(mel[1] != 0) and torch.any(crop[2] != 0)
@@ -210,12 +215,68 @@ def test_training_learns_jaw_open_from_audio_alone_on_a_held_out_subject(tmp_pat
         log_every=10, checkpoint_every=1000, progress=False, held_out_subjects=("synth-02",),
     )  # fmt: skip
     r = train(cfg)
-    first = r.history[0]["loss"]
-    last = float(np.mean([h["loss"] for h in r.history[-5:]]))  # batch 2 is noisy step to step
-    assert last < 0.2 * first
+    # The heads start at the target means (init_output_biases), so the training loss starts
+    # low and is noisy at batch 2: what has to improve is the held-out jaw from audio alone.
+    assert all(np.isfinite(h["loss"]) for h in r.history)
     net, norm, _ = load_model(r.checkpoint)
     test = ClipDataset(ShardSet(data), subjects=["synth-02"])
     jaw = test.batch(np.arange(len(test))).blendshapes[:, 0, INDEX["jawOpen"]]
     baseline = float(np.abs(jaw - jaw.mean()).mean())  # predicting the mean
     audio_only = evaluate(net, norm, test, video=False)["per_blendshape_mae"][INDEX["jawOpen"]]
     assert audio_only < 0.75 * baseline
+
+
+# ---- framing jitter and the starting point ---------------------------------------------------
+
+
+def test_jitter_moves_the_landmarks_with_the_pixels():
+    """A bright dot drawn at each landmark must still sit under its landmark after the jitter."""
+    rng = np.random.default_rng(4)
+    b, t = 6, 2
+    lm = rng.uniform(0.25, 0.75, (b, t, 68, 2)).astype(np.float32)
+    crop = torch.zeros(b, t, 128, 128)
+    for i in range(b):
+        for j in range(t):
+            x, y = (lm[i, j, 0] * 128).astype(int)
+            crop[i, j, y - 2 : y + 3, x - 2 : x + 3] = 1.0  # dot around landmark 0
+    shifts, factors = draw_jitter(0, 1, np.arange(b), 0.1, 0.1)
+    assert np.abs(shifts).max() <= 0.1 and np.abs(factors - 1).max() <= 0.1
+    assert np.abs(shifts).max() > 0.03  # it does move
+    out, lm2 = jitter_crops(crop, torch.from_numpy(lm), shifts, factors)
+    for i in range(b):
+        for j in range(t):
+            img = out[i, j].numpy()
+            yy, xx = np.mgrid[:128, :128]
+            centre = np.array([(img * xx).sum(), (img * yy).sum()]) / img.sum()
+            expect = lm2[i, j, 0].numpy() * 128 - 0.5  # pixel centres are at k + 0.5
+            assert np.abs(centre - expect).max() < 1.0, (i, j, centre, expect)
+    # No jitter is the identity.
+    same, lm3 = jitter_crops(crop, torch.from_numpy(lm), np.zeros((b, 2)), np.ones(b))
+    assert torch.allclose(same, crop, atol=1e-5) and torch.allclose(lm3, torch.from_numpy(lm))
+
+
+def test_training_starts_at_the_target_means(data, tmp_path):
+    """Before any step, the heads output the training set's mean weights and landmarks."""
+    tr = Trainer(small(data, tmp_path, jitter_shift=0.0, jitter_scale=0.0))
+    batch = tr.dataset.batch(np.arange(min(64, len(tr.dataset))))
+    ids = np.arange(batch.crop.shape[0])
+    present = np.ones(ids.size, bool)
+    crop, mel, _ = tr._inputs(batch, present, present, torch.from_numpy(batch.landmarks), ids)
+    torch.nn.init.zeros_(tr.net.speech_head.weight)
+    torch.nn.init.zeros_(tr.net.other_head.weight)
+    torch.nn.init.zeros_(tr.net.landmark_head.weight)
+    with torch.no_grad():
+        out = tr.net(crop, mel)
+    from inference.train import target_means
+
+    bs_mean, lm_mean = target_means(tr.dataset)
+    assert np.allclose(out["blendshapes"][0].numpy(), np.clip(bs_mean, 0.005, 0.995), atol=1e-4)
+    assert np.allclose(out["landmarks"][0].numpy(), lm_mean, atol=1e-5)
+    # The crop is standardised inside the network with the training statistics.
+    assert 0.0 < float(tr.net.crop_mean) < 1.0 and float(tr.net.crop_std) >= 0.05
+
+
+def test_a_checkpoint_trained_without_jitter_resumes_only_without_it(data, tmp_path):
+    train(small(data, tmp_path, steps=2, jitter_shift=0.0, jitter_scale=0.0))
+    with pytest.raises(ConfigError, match="jitter"):
+        Trainer(small(data, tmp_path, steps=4))
