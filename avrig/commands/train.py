@@ -28,6 +28,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--holdout", default=None, help="held-out subjects, comma-separated (default: the split)"
     )
+    parser.add_argument(
+        "--jitter-shift",
+        type=float,
+        default=0.05,
+        help="framing augmentation: the crop box moves by up to this fraction of its side",
+    )
+    parser.add_argument(
+        "--jitter-scale",
+        type=float,
+        default=0.05,
+        help="framing augmentation: the crop box side scales by up to this fraction",
+    )
     parser.add_argument("--checkpoint-every", type=int, default=500, help="steps")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -60,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
         video_only=args.video_only,
         num_threads=args.threads,
         checkpoint_every=args.checkpoint_every,
+        jitter_shift=args.jitter_shift,
+        jitter_scale=args.jitter_scale,
         held_out_subjects=held_out_of(args.data, args.holdout),
         progress=not args.no_progress,
     )
