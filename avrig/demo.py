@@ -1,24 +1,33 @@
-"""``avrig demo``'s wiring: record -> label -> dataset -> train -> replay live, on the simulator.
+"""``avrig demo``'s wiring: enroll -> record -> label -> dataset -> train -> replay live, on the simulator.
 
 Everything the rig does, end to end, with no hardware and no network:
 
-1. record takes of simulated subjects (the same Recorder as ``avrig record --backend sim``,
-   virtual pacing: as fast as the renderer goes), the sim's ground truth beside each;
-2. label them (see :data:`LABEL_NOTE`: the sim's ground truth stands in for the labeller);
-3. build the training shards (``avrig dataset build``'s entry function);
-4. train a small causal model with modality dropout and export it to ONNX (``avrig train``'s
-   entry functions); reused when the same settings trained it before;
-5. replay the held-out subject's take through the live path (``avrig replay``'s path: the
+1. enroll each training subject (``avrig enroll --backend sim``'s own ``run``: the scripted
+   enrollment take, then the personalised rig ``rig.npz``), two subjects at once in separate
+   processes; the enrollment take is rendered at a low frame rate (``enroll_fps``) and one
+   depth frame per expression hold is used, which is what makes it fit the time budget;
+2. record speech takes of the same subjects and of a held-out one (the same Recorder as
+   ``avrig record --backend sim``, virtual pacing: as fast as the renderer goes), the sim's
+   ground truth beside each;
+3. label the training takes with the offline labeller (``avrig label``'s own ``run``, the
+   ICP + blendshape fit with each subject's rig, ``--workers`` processes) and score the labels
+   against the sim's ground truth (MAE over the 52 blendshapes and on jawOpen), so the
+   operator sees how good the targets the network learns from are;
+4. build the training shards from those labels (``avrig dataset build --targets labels``);
+5. train a small causal model with modality dropout and export it to ONNX (``avrig train``'s
+   entry functions); reused when the same settings and labels trained it before;
+6. replay the held-out subject's take through the live path (``avrig replay``'s path: the
    synchroniser, face tracker, streaming log-mel, ONNX Runtime, smoothing) at real time,
    to the preview page and a Live Link Face CSV.
 
 Everything is kept under ``out_dir`` (``~/.cache/avrig/demo`` by default): a second run reuses
-the takes, the dataset and the model, and only replays.
+the rigs, the takes, the labels, the dataset and the model, and only replays.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import sys
 import time
@@ -26,13 +35,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from capture.errors import ConfigError
+from capture.errors import AvrigError, ConfigError
 
-LABEL_NOTE = (
-    "note: the demo labels the takes from the simulator's ground truth (the blendshapes it "
-    "rendered), not with the ICP + blendshape labeller (`avrig label`), which is not wired "
-    "into the demo yet"
-)
+
+class DemoError(AvrigError):
+    """A step of the demo failed in a worker process (its log says more)."""
 
 
 @dataclass(frozen=True)
@@ -40,12 +47,21 @@ class DemoConfig:
     """How big the demo is.
 
     Attributes:
-        out_dir: takes, dataset, run, model, CSV.
+        out_dir: rigs, takes, labels, dataset, run, model, CSV.
         train_seconds: length of each training take (two per training subject).
         held_out_seconds: length of the held-out take replayed at the end.
         n_train_subjects: simulated training subjects (one held out besides).
         steps, batch_size: training.
-        width, height, rgb_fps: the simulated camera (30 fps halves the rendering cost).
+        width, height, rgb_fps: the simulated camera (30 fps halves the rendering cost; depth
+            at half of it).
+        enroll_fps: colour and depth rate of the enrollment take (the rig uses a few depth
+            frames per 2-3 s hold, so a low rate loses nothing and renders several times
+            faster).
+        frames_per_hold: depth frames per expression hold the rig is refined from (``avrig
+            enroll --frames-per-hold``; the neutral hold always gives 8).
+        landmarks: the labeller's landmark source (``avrig label --landmarks``); "none"
+            labels from depth alone and needs no MediaPipe model.
+        workers: processes for the enrollments and the labelling (one per core).
         preview_port: the preview page's port (0: any free one); None: no preview.
         replay_speed: 1.0 replays in real time.
         threads: torch / ONNX Runtime threads.
@@ -64,6 +80,10 @@ class DemoConfig:
     width: int = 640
     height: int = 400
     rgb_fps: float = 30.0
+    enroll_fps: float = 5.0
+    frames_per_hold: int = 1
+    landmarks: str = "none"
+    workers: int = 2
     preview_port: int | None = 8080
     replay_speed: float = 1.0
     threads: int = 2
@@ -75,17 +95,31 @@ class DemoConfig:
             raise ConfigError("take lengths must be within 2..600 s", hint="Use the defaults.")
         if not 1 <= self.n_train_subjects <= 6:
             raise ConfigError("n_train_subjects must be 1..6", hint="Use 2.")
-        if self.steps < 1 or self.batch_size < 1 or self.threads < 1:
-            raise ConfigError("steps, batch_size and threads must be >= 1", hint="Use 600/32/2.")
+        if self.steps < 1 or self.batch_size < 1 or self.threads < 1 or self.workers < 1:
+            raise ConfigError(
+                "steps, batch_size, threads and workers must be >= 1", hint="Use 400/32/2/2."
+            )
         if not self.replay_speed > 0:
             raise ConfigError("replay_speed must be > 0", hint="Use 1.0 (real time).")
+        if not 2.0 <= self.enroll_fps <= self.rgb_fps or self.frames_per_hold < 1:
+            raise ConfigError(
+                "enroll_fps must be within 2..rgb_fps and frames_per_hold >= 1",
+                hint="Use enroll_fps 5 and frames_per_hold 1.",
+            )
+        if self.landmarks not in ("auto", "mediapipe", "none"):
+            raise ConfigError("landmarks must be auto, mediapipe or none", hint="Use none.")
 
     def model_key(self) -> dict[str, Any]:
         """What the trained model depends on (a change retrains)."""
         d = asdict(self)
-        for k in ("out_dir", "preview_port", "replay_speed", "progress", "threads"):
+        for k in ("out_dir", "preview_port", "replay_speed", "progress", "threads", "workers"):
             d.pop(k)
         return d
+
+    def enroll_key(self) -> dict[str, Any]:
+        """What a subject's rig depends on (a change enrolls again)."""
+        return {"width": self.width, "height": self.height, "enroll_fps": self.enroll_fps,
+                "frames_per_hold": self.frames_per_hold}  # fmt: skip
 
 
 # Identities the Haar detector finds (docs: a known bias of that detector).
@@ -97,18 +131,146 @@ def _say(step: str, msg: str) -> None:
     print(f"[demo {step}] {msg}", flush=True)
 
 
-def _sim_toml(seed: int, subject_seed: int, seconds: float, voice: str, cfg: DemoConfig) -> str:
-    depth_fps = cfg.rgb_fps / 2
+def _camera_toml(width: int, height: int, rgb_fps: float, depth_fps: float) -> str:
     return (
-        f'seed = {seed}\npacing = "virtual"\nduration_s = {seconds}\nkind = "speech"\n\n'
-        f'[subject]\nseed = {subject_seed}\n\n[speech]\nvoice = "{voice}"\n\n'
-        f"[camera]\nwidth = {cfg.width}\nheight = {cfg.height}\nrgb_fps = {cfg.rgb_fps}\n"
+        f"[camera]\nwidth = {width}\nheight = {height}\nrgb_fps = {rgb_fps}\n"
         f"depth_fps = {depth_fps}\n"
     )
 
 
-def _record(cfg: DemoConfig) -> tuple[list[Path], Path]:
-    """Record what is missing; returns (training takes, the held-out take)."""
+def _sim_toml(seed: int, subject_seed: int, seconds: float, voice: str, cfg: DemoConfig) -> str:
+    return (
+        f'seed = {seed}\npacing = "virtual"\nduration_s = {seconds}\nkind = "speech"\n\n'
+        f'[subject]\nseed = {subject_seed}\n\n[speech]\nvoice = "{voice}"\n\n'
+        + _camera_toml(cfg.width, cfg.height, cfg.rgb_fps, cfg.rgb_fps / 2)
+    )
+
+
+def _subject(i: int) -> str:
+    return f"sim{i:02d}"
+
+
+# ---- 1. enroll ---------------------------------------------------------------------------
+
+
+def _enroll_worker(argv: list[str], log_path: str) -> tuple[bool, str]:
+    """``avrig enroll ARGV`` in this (spawned) process, its output to ``log_path``.
+
+    Returns (ok, message): the error's text and hint travel back as a string, since
+    AvrigError subclasses with keyword-only hints do not survive pickling."""
+    import argparse
+    import contextlib
+
+    from avrig.commands import enroll
+
+    parser = argparse.ArgumentParser(prog="avrig enroll")
+    enroll.add_arguments(parser)
+    args = parser.parse_args(argv)
+    with (
+        open(log_path, "w", buffering=1) as log,
+        contextlib.redirect_stdout(log),
+        contextlib.redirect_stderr(log),
+    ):
+        try:
+            enroll.run(args)
+        except AvrigError as e:
+            hint = f" ({e.hint})" if getattr(e, "hint", None) else ""
+            print(f"error: {e}{hint}")
+            return False, f"{e}{hint}"
+    return True, ""
+
+
+def _enroll(cfg: DemoConfig) -> set[str]:
+    """Enroll the training subjects that have no rig (or one from other settings).
+
+    Returns the subjects enrolled now (their takes' labels are stale).
+
+    Raises:
+        DemoError: an enrollment failed (its log is named).
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from sim.behaviour import enrollment_script
+
+    takes_dir = cfg.out_dir / "takes"
+    conf_dir = cfg.out_dir / "sim_configs"
+    conf_dir.mkdir(parents=True, exist_ok=True)
+    key = json.dumps(cfg.enroll_key(), sort_keys=True)
+    jobs: dict[str, tuple[list[str], Path]] = {}
+    for i in range(cfg.n_train_subjects):
+        s = _subject(i)
+        sdir = takes_dir / s
+        key_file = sdir / "rig.demo.json"
+        if (sdir / "rig.npz").is_file() and key_file.is_file() and key_file.read_text() == key:
+            _say("1/6 enroll", f"{s}: enrolled before, rig {sdir / 'rig.npz'} kept")
+            continue
+        for stale in ("rig.npz", "enroll.mcap", "enroll.truth.npz", "enroll.enroll.json"):
+            (sdir / stale).unlink(missing_ok=True)
+        sdir.mkdir(parents=True, exist_ok=True)
+        conf = conf_dir / f"{s}_enroll.toml"
+        conf.write_text(f'seed = {1100 + i}\npacing = "virtual"\n\n[subject]\nseed = '
+                        f"{_SUBJECT_SEEDS[i]}\n\n"
+                        + _camera_toml(cfg.width, cfg.height, cfg.enroll_fps, cfg.enroll_fps))  # fmt: skip
+        argv = ["--backend", "sim", "--subject", s, "--out", str(takes_dir), "--sim-config",
+                str(conf), "--cache", str(cfg.out_dir / "cache"), "--frames-per-hold",
+                str(cfg.frames_per_hold)]  # fmt: skip
+        jobs[s] = (argv, sdir / "enroll.log")
+    if not jobs:
+        return set()
+    n_prompts = len(enrollment_script(0))
+    workers = min(cfg.workers, len(jobs))
+    _say("1/6 enroll", f"{', '.join(jobs)}: the scripted enrollment ({n_prompts} held expressions "
+         f"while the head turns, rendered at {cfg.enroll_fps:g} fps), then the personalised rig "
+         f"(identity, deformation transfer, expressions); {workers} at a time, each one's "
+         "output in its enroll.log")  # fmt: skip
+    t0 = time.perf_counter()
+    # one BLAS thread per process (as `avrig label --workers` does); inherited by the workers
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    os.environ["OMP_NUM_THREADS"] = "1"
+    from tqdm import tqdm
+
+    # progress: each prompt of the script, then "rig:" when the rig is written
+    total = len(jobs) * (n_prompts + 1)
+    bar = tqdm(total=total, desc="enroll", unit="step", file=sys.stderr, disable=not cfg.progress)
+    results: dict[str, tuple[bool, str]] = {}
+    try:
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futs = {
+                s: pool.submit(_enroll_worker, argv, str(log)) for s, (argv, log) in jobs.items()
+            }
+            while True:
+                done = 0
+                for _s, (_argv, log) in jobs.items():
+                    text = log.read_text() if log.is_file() else ""
+                    lines = text.splitlines()
+                    done += sum(1 for ln in lines if ln.startswith("[") and "/" in ln[:8])
+                    done += sum(1 for ln in lines if ln.startswith("rig: "))
+                bar.n = min(done, total)
+                bar.refresh()
+                if all(f.done() for f in futs.values()):
+                    break
+                time.sleep(0.5)
+            results = {s: f.result() for s, f in futs.items()}
+    finally:
+        bar.close()
+    for s, (ok, msg) in results.items():
+        log = jobs[s][1]
+        if not ok:
+            raise DemoError(f"enrolling {s} failed: {msg}", hint=f"See {log}.")
+        for line in log.read_text().splitlines():
+            if line.startswith("neutral fit RMS"):
+                _say("1/6 enroll", f"{s}: {line}")
+        (takes_dir / s / "rig.demo.json").write_text(key)
+    _say("1/6 enroll", f"  {len(jobs)} rig(s) in {time.perf_counter() - t0:.0f} s")
+    return set(jobs)
+
+
+# ---- 2. record ---------------------------------------------------------------------------
+
+
+def _record(cfg: DemoConfig) -> tuple[list[Path], Path, set[Path]]:
+    """Record what is missing; returns (training takes, the held-out take, takes made now)."""
     from avrig.commands.experiment import record_sim_take
 
     takes_dir = cfg.out_dir / "takes"
@@ -118,28 +280,30 @@ def _record(cfg: DemoConfig) -> tuple[list[Path], Path]:
     plan: list[tuple[str, str, int, int, float, str]] = []
     for i in range(cfg.n_train_subjects):
         for j in range(2):
-            plan.append((f"sim{i:02d}", f"take{j}", 100 + 10 * i + j, _SUBJECT_SEEDS[i],
+            plan.append((_subject(i), f"take{j}", 100 + 10 * i + j, _SUBJECT_SEEDS[i],
                          cfg.train_seconds, _VOICES[i % 2]))  # fmt: skip
-    held = f"sim{cfg.n_train_subjects:02d}"
+    held = _subject(cfg.n_train_subjects)
     plan.append((held, "take0", 999, _SUBJECT_SEEDS[cfg.n_train_subjects], cfg.held_out_seconds,
                  _VOICES[cfg.n_train_subjects % 2]))  # fmt: skip
     paths = []
+    fresh: set[Path] = set()
     for n, (subject, take, seed, subject_seed, seconds, voice) in enumerate(plan, 1):
         path = takes_dir / subject / f"{take}.mcap"
         truth = path.with_name(f"{take}.truth.npz")
         if path.is_file() and truth.is_file():
-            _say("1/5 record", f"take {n}/{len(plan)} {subject}/{take}: recorded before, kept")
+            _say("2/6 record", f"take {n}/{len(plan)} {subject}/{take}: recorded before, kept")
         else:
             conf = conf_dir / f"{subject}_{take}.toml"
             conf.write_text(_sim_toml(seed, subject_seed, seconds, voice, cfg))
-            _say("1/5 record", f"take {n}/{len(plan)} {subject}/{take}: {seconds:.0f} s of a "
+            _say("2/6 record", f"take {n}/{len(plan)} {subject}/{take}: {seconds:.0f} s of a "
                  f"simulated subject talking ({voice} voice), rendering...")  # fmt: skip
             t0 = time.perf_counter()
             spec = _Spec(subject, take, seconds)
             path = record_sim_take(spec, conf, takes_dir, cache)
-            _say("1/5 record", f"  -> {path} in {time.perf_counter() - t0:.0f} s")
+            fresh.add(path)
+            _say("2/6 record", f"  -> {path} in {time.perf_counter() - t0:.0f} s")
         paths.append(path)
-    return paths[:-1], paths[-1]
+    return paths[:-1], paths[-1], fresh
 
 
 @dataclass(frozen=True)
@@ -151,48 +315,161 @@ class _Spec:
     seconds: float
 
 
-def _dataset(cfg: DemoConfig, takes: list[Path], held_out: Path) -> Path:
+# ---- 3. label ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LabelAccuracy:
+    """The labels of a take (or of all the training takes) against the sim's ground truth.
+
+    Attributes:
+        frames: labelled RGB frames; trusted: those that passed the labeller's quality gate
+            (the only ones the network trains on, and the only ones scored here).
+        mae: mean absolute error over the 52 blendshapes (weights in [0, 1]).
+        jaw_mae: the same on jawOpen alone.
+    """
+
+    frames: int
+    trusted: int
+    mae: float
+    jaw_mae: float
+
+
+def label_accuracy(takes: list[Path]) -> LabelAccuracy:
+    """Score ``<take>.labels.mcap`` against ``<take>.truth.npz``, pooled over ``takes``.
+
+    Labels and truth are matched by RGB sequence number.
+
+    Raises:
+        DatasetError: a truth sidecar is missing.
+    """
+    import numpy as np
+
+    from fitting.arkit import INDEX
+    from fitting.labels import labels_path, read_labels
+    from inference.dataset import load_truth, truth_path
+
+    errs, frames, trusted = [], 0, 0
+    for take in takes:
+        lab = read_labels(labels_path(take))
+        truth = load_truth(truth_path(take))
+        row = {int(s): i for i, s in enumerate(truth["rgb_seq"].tolist())}
+        frames += len(lab.rgb_seq)
+        keep = [i for i, s in enumerate(lab.rgb_seq.tolist()) if lab.trusted[i] and s in row]
+        trusted += len(keep)
+        if keep:
+            t_rows = [row[int(lab.rgb_seq[i])] for i in keep]
+            errs.append(np.abs(lab.blendshapes[keep] - truth["blendshapes"][t_rows]))
+    if not errs:
+        return LabelAccuracy(frames, 0, float("nan"), float("nan"))
+    e = np.concatenate(errs)
+    return LabelAccuracy(frames, trusted, float(e.mean()), float(e[:, INDEX["jawOpen"]].mean()))
+
+
+def _label(cfg: DemoConfig, takes: list[Path], stale: set[Path]) -> tuple[LabelAccuracy, bool]:
+    """Label the training takes that have no labels (or stale ones); score all of them.
+
+    Returns (the pooled accuracy, whether any take was labelled now).
+
+    Raises:
+        LabelError, ConfigError: from ``avrig label``.
+    """
+    import argparse
+
+    from avrig.commands import label
+    from fitting.labeller import progress_path
+    from fitting.labels import labels_path
+
+    todo = []
+    for take in takes:
+        lp = labels_path(take)
+        if take in stale:
+            lp.unlink(missing_ok=True)
+            progress_path(take).unlink(missing_ok=True)
+        if lp.is_file():
+            _say("3/6 label", f"{take.parent.name}/{take.stem}: labelled before, kept")
+        else:
+            todo.append(take)
+    if todo:
+        workers = min(cfg.workers, len(todo))
+        _say("3/6 label", f"the offline labeller (`avrig label`: ICP + blendshape fit with each "
+             f"subject's rig, landmarks: {cfg.landmarks}) on {len(todo)} take(s), "
+             f"{workers} at a time...")  # fmt: skip
+        t0 = time.perf_counter()
+        parser = argparse.ArgumentParser(prog="avrig label")
+        label.add_arguments(parser)
+        label.run(parser.parse_args([*map(str, todo), "--workers", str(workers),
+                                     "--landmarks", cfg.landmarks]))  # fmt: skip
+        _say("3/6 label", f"  labelled in {time.perf_counter() - t0:.0f} s")
+    for take in takes:
+        a = label_accuracy([take])
+        _say("3/6 label", f"{take.parent.name}/{take.stem}: {a.trusted}/{a.frames} frames "
+             f"trusted; against the sim's truth: MAE {a.mae:.3f} over the 52, jawOpen "
+             f"{a.jaw_mae:.3f}")  # fmt: skip
+    acc = label_accuracy(takes)
+    _say("3/6 label", f"labels vs the simulator's ground truth, {acc.trusted} trusted frames of "
+         f"{len(takes)} takes: MAE {acc.mae:.3f} over the 52 blendshapes, jawOpen "
+         f"{acc.jaw_mae:.3f} (the network learns from these labels, not from the truth)")  # fmt: skip
+    return acc, bool(todo)
+
+
+# ---- 4. dataset --------------------------------------------------------------------------
+
+
+def _labels_key(takes: list[Path]) -> dict[str, int]:
+    from fitting.labels import labels_path
+
+    return {str(labels_path(t)): labels_path(t).stat().st_mtime_ns for t in takes}
+
+
+def _dataset(cfg: DemoConfig, takes: list[Path]) -> Path:
+    """Build the shards from the training takes' labels (kept when built from the same)."""
     from inference.dataset import DatasetConfig, build_dataset
 
     data = cfg.out_dir / "dataset"
+    key = {"config": cfg.model_key(), "labels": _labels_key(takes)}
     if (data / "index.json").is_file() and (data / "demo.json").is_file():
-        if json.loads((data / "demo.json").read_text()) == cfg.model_key():
-            _say("3/5 dataset", f"{data}: built before, kept")
+        if json.loads((data / "demo.json").read_text()) == key:
+            _say("4/6 dataset", f"{data}: built before from these labels, kept")
             return data
     if data.exists():
         shutil.rmtree(data)
-    _say("3/5 dataset", "face crops (the live tracker), log-mel windows and targets per frame")
+    _say("4/6 dataset", "face crops (the live tracker), log-mel windows and the labeller's "
+         "targets per frame (untrusted frames masked)")  # fmt: skip
     s = build_dataset(
         DatasetConfig(
-            takes=(*takes, held_out),
+            takes=tuple(takes),
             out_dir=data,
             context="causal",
-            targets="truth",
-            holdout=(held_out.parent.name,),
+            targets="labels",
+            holdout=(),
+            holdout_fraction=0.0,
             progress=cfg.progress,
         )
     )
     for t in s.takes:
-        _say("3/5 dataset", f"  {t.take}: {t.kept}/{t.rgb_frames} frames, face found "
+        _say("4/6 dataset", f"  {t.take}: {t.kept}/{t.rgb_frames} frames, face found "
              f"{100 * t.face_found_frac:.0f}%")  # fmt: skip
-    (data / "demo.json").write_text(json.dumps(cfg.model_key()))
+    (data / "demo.json").write_text(json.dumps(key))
     return data
 
 
-def _train(cfg: DemoConfig, data: Path, held_subject: str) -> Path:
+def _train(cfg: DemoConfig, data: Path) -> Path:
+    """Train and export (kept when trained before on the same dataset and settings)."""
     from inference.export import export_checkpoint
     from inference.train import TrainConfig, train
 
     run = cfg.out_dir / "run"
     model = cfg.out_dir / "model.onnx"
     key_file = cfg.out_dir / "model.json"
+    key = json.loads((data / "demo.json").read_text())
     if model.is_file() and key_file.is_file():
-        if json.loads(key_file.read_text()) == cfg.model_key():
-            _say("4/5 train", f"{model}: trained before with these settings, reused")
+        if json.loads(key_file.read_text()) == key:
+            _say("5/6 train", f"{model}: trained before with these settings, reused")
             return model
     if run.exists():
         shutil.rmtree(run)
-    _say("4/5 train", f"causal audiovisual network, modality dropout (audio 0.25, video 0.25), "
+    _say("5/6 train", f"causal audiovisual network, modality dropout (audio 0.25, video 0.25), "
          f"{cfg.steps} steps of {cfg.batch_size} clips")  # fmt: skip
     result = train(
         TrainConfig(
@@ -205,26 +482,26 @@ def _train(cfg: DemoConfig, data: Path, held_subject: str) -> Path:
             batch_size=cfg.batch_size,
             num_threads=cfg.threads,
             checkpoint_every=cfg.steps,
-            held_out_subjects=(held_subject,),
             progress=cfg.progress,
         )
     )
     assert result.checkpoint is not None
     export_checkpoint(result.checkpoint, model)
-    key_file.write_text(json.dumps(cfg.model_key()))
-    _say("4/5 train", f"  loss {result.final_loss:.4g}; exported {model}")
+    key_file.write_text(json.dumps(key))
+    _say("5/6 train", f"  loss {result.final_loss:.4g}; exported {model}")
     return model
 
 
 @dataclass(frozen=True)
 class DemoResult:
-    """Where the demo left its results."""
+    """Where the demo left its results, and how good its labels were."""
 
     out_dir: Path
     model: Path
     held_out_take: Path
     csv: Path
     preview_url: str | None
+    labels: LabelAccuracy
     stats: Any
 
 
@@ -232,7 +509,8 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     """Run the whole demo; see the module docstring.
 
     Raises:
-        ConfigError, ModelError, OutputError (preview port in use), DatasetError.
+        ConfigError, ModelError, OutputError (preview port in use), DatasetError,
+        LabelError, DemoError (an enrollment failed).
     """
     from inference.live import LiveConfig, run_live
     from inference.outputs import CsvConfig, CsvWriter
@@ -240,16 +518,18 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
 
     t0 = time.perf_counter()
     _say("start", f"everything goes to {cfg.out_dir} (a second run reuses it)")
-    takes, held_out = _record(cfg)
-    _say("2/5 label", LABEL_NOTE)
-    data = _dataset(cfg, takes, held_out)
-    model = _train(cfg, data, held_out.parent.name)
+    enrolled = _enroll(cfg)
+    takes, held_out, recorded = _record(cfg)
+    stale = recorded | {t for t in takes if t.parent.name in enrolled}
+    accuracy, _ = _label(cfg, takes, stale)
+    data = _dataset(cfg, takes)
+    model = _train(cfg, data)
 
     csv = cfg.out_dir / "demo_live.csv"
     cfg_live = LiveConfig(model_path=model, threads=1, read_timeout_s=5.0)
     fps = round(cfg.rgb_fps)
     preview_url = None
-    _say("5/5 live", f"replaying the held-out subject's take {held_out} through the live path "
+    _say("6/6 live", f"replaying the held-out subject's take {held_out} through the live path "
          f"at {cfg.replay_speed}x")  # fmt: skip
     with CsvWriter(CsvConfig(csv, fps=fps)) as writer:
         preview_cm: Any = None
@@ -259,7 +539,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
 
             preview_cm = PreviewServer("127.0.0.1", cfg.preview_port, mesh=preview_mesh())
             preview_url = preview_cm.url
-            _say("5/5 live", f"open the preview page: {preview_url}")
+            _say("6/6 live", f"open the preview page: {preview_url}")
         try:
             with SessionReplay(held_out, speed=cfg.replay_speed) as replay:
                 stats = run_live(
@@ -268,15 +548,18 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
                     replay.microphone,
                     [writer],
                     preview=preview_cm,
-                    status=lambda line: _say("5/5 live", line),
+                    status=lambda line: _say("6/6 live", line),
                 )
         finally:
             if preview_cm is not None:
                 preview_cm.close()
     for line in stats.summary_lines():
-        _say("5/5 live", line)
+        _say("6/6 live", line)
     _say("done", f"in {time.perf_counter() - t0:.0f} s. Where to look:")
+    print(f"  rigs:           {cfg.out_dir / 'takes'}/SUBJECT/rig.npz (enroll.log: the fit)")
     print(f"  takes:          {cfg.out_dir / 'takes'} (open a .mcap in Foxglove)")
+    print(f"  labels:         TAKE.labels.mcap beside each training take: MAE {accuracy.mae:.3f}"
+          f" over the 52, jawOpen {accuracy.jaw_mae:.3f} against the sim's truth")  # fmt: skip
     print(f"  dataset:        {data}")
     print(f"  training run:   {cfg.out_dir / 'run'} (losses.png)")
     print(f"  model:          {model}")
@@ -285,4 +568,4 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         print(f"  preview page:   {preview_url} (served while the replay ran; run "
               f"`avrig replay {held_out} --model {model} --preview 8080` to see it again)")  # fmt: skip
     sys.stdout.flush()
-    return DemoResult(cfg.out_dir, model, held_out, csv, preview_url, stats)
+    return DemoResult(cfg.out_dir, model, held_out, csv, preview_url, accuracy, stats)

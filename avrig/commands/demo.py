@@ -1,10 +1,11 @@
 """The whole rig end to end on the simulator, no hardware and no network needed.
 
-Records takes of simulated subjects, labels them (from the sim's ground truth, for now),
-builds the training set, trains a small causal model with modality dropout (reused on the
-next run), then replays a held-out subject's take through the live path: the preview page
-(its URL is printed) and a Live Link Face CSV. Says what it does at each step and ends with
-where to look. ``--quick`` is a small smoke version. See docs/live.md.
+Enrolls simulated subjects (their personalised rigs), records takes of them, labels the takes
+with the offline labeller and says how close the labels are to the sim's ground truth,
+builds the training set from the labels, trains a small causal model with modality dropout
+(reused on the next run), then replays a held-out subject's take through the live path: the
+preview page (its URL is printed) and a Live Link Face CSV. Says what it does at each step
+and ends with where to look. ``--quick`` is a small smoke version. See docs/live.md.
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=None, help="training steps")
     parser.add_argument("--quick", action="store_true", help="tiny takes and model (smoke test)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="processes for enrolling and labelling (one per core)")  # fmt: skip
 
 
 QUICK = dict(train_seconds=4.0, held_out_seconds=3.0, n_train_subjects=1, steps=30,
@@ -39,5 +42,6 @@ def run(args: argparse.Namespace) -> int:
         kw["steps"] = args.steps
     kw["preview_port"] = None if args.no_preview else args.preview
     kw["progress"] = not args.no_progress
+    kw["workers"] = args.workers
     run_demo(DemoConfig(**kw))  # type: ignore[arg-type]
     return 0
