@@ -61,11 +61,18 @@ class FitConfig:
 
     The quality gate flags a frame whose ICP fitness or inlier RMSE, or whose landmark
     residual (pixels, median), is worse than its bound.
+
+    ``w_l1 = 4``: with 1 the shapes a take does not use fired at 0.05-0.16 to soak up the
+    rig's small shape errors (MAE 0.044 against 0.024 on sim frames, true rig 0.026 against
+    0.018). ``gaze_grey_weight`` (brightness against chroma in the iris split) 0.2: at 1
+    the dark lid line passed for iris and biased vertical gaze up by 0.12-0.15.
+    ``scene_rebuild_mm``/``scene_rebuild_rad``: how far the mesh may move (mm, any vertex)
+    or the head turn (rad) before the cached ray-casting scene is rebuilt (0: every cast).
     """
 
     solve: SolveConfig = field(
         default_factory=lambda: SolveConfig(
-            w_depth=1.0, w_landmark=0.02, w_l1=1.0, w_prior=0.002, sweeps=40, tol=1e-5
+            w_depth=1.0, w_landmark=0.02, w_l1=4.0, w_prior=0.002, sweeps=40, tol=1e-5
         )
     )
     iterations: int = 4
@@ -79,11 +86,13 @@ class FitConfig:
     max_depth_mm: float = 3000.0
     gaze: bool = True
     antagonist_l1_scale: float = 3.0
-    gaze_grey_weight: float = 1.0
+    gaze_grey_weight: float = 0.2
     gate_min_fitness: float = 0.6
     gate_max_rmse_mm: float = 3.0
     gate_max_landmark_px: float = 8.0
     gate_min_pairs: int = 300
+    scene_rebuild_mm: float = 1.0
+    scene_rebuild_rad: float = 0.05
 
     def __post_init__(self) -> None:
         if self.iterations < 1 or self.depth_stride < 1:
@@ -92,6 +101,8 @@ class FitConfig:
             raise ValueError("need 0 < min_depth_mm < max_depth_mm")
         if self.robust_mm <= 0 or self.max_residual_mm <= 0:
             raise ValueError("robust_mm and max_residual_mm must be > 0")
+        if self.scene_rebuild_mm < 0 or self.scene_rebuild_rad < 0:
+            raise ValueError("scene_rebuild_mm and scene_rebuild_rad must be >= 0 (0: always)")
 
 
 @dataclass(frozen=True)
@@ -155,6 +166,11 @@ class FrameFitter:
                      "mouthDimpleRight", "tongueOut"):  # fmt: skip
             self._l1_scale[INDEX[name]] = self.cfg.antagonist_l1_scale
         self._eye_cache: dict[str, Any] = {}
+        # the largest vertex motion of each shape at weight 1 (mm): bounds how far the mesh
+        # moved since the cached scene was built
+        self._delta_max_mm = np.linalg.norm(d, axis=2).max(axis=1).astype(np.float64)
+        self._scene_cache: dict[str, Any] | None = None
+        self.scene_builds = 0
 
     # -- model -------------------------------------------------------------------------
 
@@ -168,13 +184,76 @@ class FrameFitter:
 
     # -- correspondences -----------------------------------------------------------------
 
+    def _scene(self, weights: F64, pose: F64) -> dict[str, Any]:
+        """The ray-casting scene of the rig at ``weights``, in the head frame.
+
+        Building the BVH is most of a cast's cost (about 85% at 10k triangles), so one scene
+        serves every iteration of a frame, and the next frames too, while the geometry
+        stays within ``cfg.scene_rebuild_mm`` of it (no vertex moved further) and the head has turned less than
+        ``cfg.scene_rebuild_rad`` (the back-face culling is the build pose's). The rays are
+        turned into the head frame instead of the mesh into the camera's; each hit is then
+        re-intersected with its triangle at the current weights (:meth:`_reintersect`).
+        """
+        import open3d as o3d
+
+        sc = self._scene_cache
+        if sc is not None:
+            dw = weights - sc["weights"]
+            moved = 0.0
+            if float(np.abs(dw) @ self._delta_max_mm) > self.cfg.scene_rebuild_mm:
+                # the bound says it may have moved too far: measure it
+                act = np.nonzero(np.abs(dw) > 1e-6)[0]
+                disp = (dw[act].astype(np.float32) @ self._deltas_flat[act]).reshape(-1, 3)
+                moved = float(np.sqrt((disp * disp).sum(axis=1).max()))
+            turn = axis_angle_to_matrix(pose[:3]) @ sc["rot"].T
+            angle = float(np.arccos(np.clip((np.trace(turn) - 1.0) / 2.0, -1.0, 1.0)))
+            if moved <= self.cfg.scene_rebuild_mm and angle <= self.cfg.scene_rebuild_rad:
+                return sc
+        head = self.vertices(weights)
+        rot = axis_angle_to_matrix(pose[:3])
+        cam = head @ rot.T + pose[3:]
+        f = self.faces[self.tris]
+        a, b, c = cam[f[:, 0]], cam[f[:, 1]], cam[f[:, 2]]
+        facing = np.einsum("ij,ij->i", np.cross(b - a, c - a), a) < 0.0
+        tri_ids = self.tris[facing]
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(
+            o3d.core.Tensor(np.ascontiguousarray(head, dtype=np.float32)),
+            o3d.core.Tensor(np.ascontiguousarray(self.faces[tri_ids]).astype(np.uint32)),
+        )
+        self._scene_cache = {"scene": scene, "tri_ids": tri_ids, "weights": weights.copy(),
+                             "rot": rot}  # fmt: skip
+        self.scene_builds += 1
+        return self._scene_cache
+
+    def _cast_cached(
+        self,
+        weights: F64,
+        pose: F64,
+        depth_mm: npt.NDArray[np.uint16],
+        stride: int | None = None,
+    ) -> dict[str, Any]:
+        """:meth:`_cast` through the cached head-frame scene (:meth:`_scene`), the hits
+        re-intersected with the rig at ``(weights, pose)``."""
+        sc = self._scene(weights, pose)
+        rot = axis_angle_to_matrix(pose[:3])
+        cam = self.vertices(weights) @ rot.T + pose[3:]
+        hits, _box = self._cast(cam, depth_mm, stride, scene=(sc, rot, pose[3:]))
+        return self._reintersect(hits, cam)
+
     def _cast(
-        self, cam: F64, depth_mm: npt.NDArray[np.uint16], stride: int | None = None
+        self,
+        cam: F64,
+        depth_mm: npt.NDArray[np.uint16],
+        stride: int | None = None,
+        scene: tuple[dict[str, Any], F64, F64] | None = None,
     ) -> tuple[dict[str, Any], tuple[int, int, int, int]]:
         """Cast the depth pixels of the face's box into the posed mesh ``cam`` (camera frame).
 
         Returns per pixel with a measurement and a hit: the pixel's ray (z = 1), the
-        measured and the rig's depth, the hit triangle and its barycentrics.
+        measured and the rig's depth, the hit triangle and its barycentrics. With ``scene``
+        (a :meth:`_scene` and the pose's rotation and translation) the rays are cast into
+        that head-frame scene instead of a scene built from ``cam``.
         """
         import open3d as o3d
 
@@ -200,17 +279,26 @@ class FrameFitter:
         u = (x0 + uu * s).astype(np.float64)
         v = (y0 + vv * s).astype(np.float64)
         dirs = np.stack([(u - cal.cx) / cal.fx, (v - cal.cy) / cal.fy, np.ones_like(u)], axis=1)
-        f = self.faces[self.tris]
-        a, b, c = cam[f[:, 0]], cam[f[:, 1]], cam[f[:, 2]]
-        facing = np.einsum("ij,ij->i", np.cross(b - a, c - a), a) < 0.0
-        tri_ids = self.tris[facing]
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(
-            o3d.core.Tensor(cam.astype(np.float32)),
-            o3d.core.Tensor(np.ascontiguousarray(self.faces[tri_ids]).astype(np.uint32)),
-        )
-        rays = np.concatenate([np.zeros_like(dirs), dirs], axis=1).astype(np.float32)
-        hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=1)
+        if scene is None:
+            f = self.faces[self.tris]
+            a, b, c = cam[f[:, 0]], cam[f[:, 1]], cam[f[:, 2]]
+            facing = np.einsum("ij,ij->i", np.cross(b - a, c - a), a) < 0.0
+            tri_ids = self.tris[facing]
+            rc = o3d.t.geometry.RaycastingScene()
+            rc.add_triangles(
+                o3d.core.Tensor(cam.astype(np.float32)),
+                o3d.core.Tensor(np.ascontiguousarray(self.faces[tri_ids]).astype(np.uint32)),
+            )
+            rays = np.concatenate([np.zeros_like(dirs), dirs], axis=1).astype(np.float32)
+            rot = np.eye(3)
+        else:
+            sc, rot, t = scene
+            rc, tri_ids = sc["scene"], sc["tri_ids"]
+            # the camera's rays in the head frame: origin R^T (0 - t), direction R^T d
+            # (the same ray parameter, so t_hit is still the depth along z)
+            origin = np.broadcast_to(-(rot.T @ t), dirs.shape)
+            rays = np.concatenate([origin, dirs @ rot], axis=1).astype(np.float32)
+        hit = rc.cast_rays(o3d.core.Tensor(rays), nthreads=1)
         t_hit = hit["t_hit"].numpy()
         ok = np.isfinite(t_hit)
         prim = hit["primitive_ids"].numpy()[ok]
@@ -222,7 +310,7 @@ class FrameFitter:
             "z_rig": t_hit[ok].astype(np.float64),
             "tri": tri_ids[prim],
             "bary": np.stack([1.0 - bary[:, 0] - bary[:, 1], bary[:, 0], bary[:, 1]], axis=1),
-            "normal": hit["primitive_normals"].numpy()[ok].astype(np.float64),
+            "normal": hit["primitive_normals"].numpy()[ok].astype(np.float64) @ rot.T,
             "u": u[ok],
             "v": v[ok],
         }, box
@@ -358,7 +446,11 @@ class FrameFitter:
                     # coarse to fine: sparser rays while the pose still moves, full density
                     # for the last iterations
                     fine = it >= iters - cfg.fine_iterations
-                    hits, _box = self._cast(cam, depth_mm, None if fine else cfg.depth_stride + 1)
+                    stride = None if fine else cfg.depth_stride + 1
+                    if cfg.scene_rebuild_mm > 0:
+                        hits = self._cast_cached(w, pose, depth_mm, stride)
+                    else:
+                        hits, _box = self._cast(cam, depth_mm, stride)
                 else:
                     hits = self._reintersect(hits, cam)
                 if hits["n"] < 10:
