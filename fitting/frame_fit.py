@@ -92,6 +92,8 @@ class FitConfig:
     gate_max_landmark_px: float = 8.0
     gate_min_pairs: int = 300
     scene_rebuild_mm: float = 1.0
+    seal_max_open: float = 0.08
+    seal_tolerance: float = 0.4
     scene_rebuild_rad: float = 0.05
 
     def __post_init__(self) -> None:
@@ -171,6 +173,7 @@ class FrameFitter:
         self._delta_max_mm = np.linalg.norm(d, axis=2).max(axis=1).astype(np.float64)
         self._scene_cache: dict[str, Any] | None = None
         self.scene_builds = 0
+        self.last_seal: tuple[float, float] = (float("nan"), float("nan"))
 
     # -- model -------------------------------------------------------------------------
 
@@ -481,6 +484,8 @@ class FrameFitter:
                 pass
             x0 = np.concatenate([np.zeros(N_POSE), w])
             x = box_qp(h, g, lam, x0, lo=lo, hi=hi, polish_sweeps=2, free=N_POSE)
+            if depth_mm is not None and cfg.seal_max_open > 0 and locked is None:
+                x = self._maybe_sealed(h, g, lam, x, lo, hi)
             dp = x[:N_POSE]
             w = x[N_POSE:]
             new_rot = axis_angle_to_matrix(dp[:3]) @ rot
@@ -505,6 +510,40 @@ class FrameFitter:
                 source += "+gaze"
         quality = self.quality(w, pose, stats, landmarks_px, depth_mm is not None)
         return FitResult(weights=w, pose=pose, quality=quality, source=source)
+
+    def _maybe_sealed(self, h: F64, g: F64, lam: F64, x: F64, lo: F64, hi: F64) -> F64:
+        """The lips sealed (``mouthClose = jawOpen``) instead of the free solution ``x``
+        when that explains the frame as well.
+
+        Lips that touch are a contact, not a pair of numbers that happen to be equal: the
+        free solve spreads the rig's small shape errors over jawOpen and mouthClose and
+        leaves a closed mouth open by a few hundredths (or closed past contact). So when
+        the free solution's opening ``jawOpen - mouthClose`` is within
+        ``cfg.seal_max_open``, the model with one unknown fewer (both from one column, the
+        sum of the two) is solved too and taken when its objective is higher by at most
+        ``cfg.seal_tolerance`` (the objective's units: per-1000-pairs mm^2 / 2).
+        """
+        j, c = N_POSE + INDEX["jawOpen"], N_POSE + INDEX["mouthClose"]
+        if abs(x[j] - x[c]) > self.cfg.seal_max_open or lo[c] == hi[c] or lo[j] == hi[j]:
+            return x
+        keep = np.array([i for i in range(len(x)) if i != c])
+        tm = np.zeros((len(x), len(keep)))
+        tm[keep, np.arange(len(keep))] = 1.0
+        tm[c, int(np.nonzero(keep == j)[0][0])] = 1.0
+        cvec = g - lam
+
+        def f(v: F64) -> float:
+            return float(0.5 * v @ h @ v - cvec @ v)
+
+        hs = tm.T @ h @ tm
+        gs = tm.T @ g
+        ls = tm.T @ lam
+        y0 = x[keep].copy()
+        y0[keep == j] = 0.5 * (x[j] + x[c])
+        y = box_qp(hs, gs, ls, y0, lo=lo[keep], hi=hi[keep], polish_sweeps=2, free=N_POSE)
+        xs = tm @ y
+        self.last_seal = (f(xs) - f(x), float(x[j] - x[c]))
+        return xs if f(xs) - f(x) <= self.cfg.seal_tolerance else x
 
     # -- rigid start -----------------------------------------------------------------------
 
