@@ -94,6 +94,8 @@ class FitConfig:
     scene_rebuild_mm: float = 1.0
     seal_max_open: float = 0.08
     seal_tolerance: float = 0.4
+    lips_min_pixels: int = 8
+    lips_seal_sigma: float = 2.5
     scene_rebuild_rad: float = 0.05
 
     def __post_init__(self) -> None:
@@ -717,6 +719,85 @@ class FrameFitter:
             out[INDEX["eyeLookDown" + side]] = max(vert, 0.0)
             out[INDEX["eyeLookUp" + side]] = max(-vert, 0.0)
         return out
+
+    # -- lips --------------------------------------------------------------------------
+
+    def lips_sealed_in_image(
+        self, bgr: npt.NDArray[np.uint8], w_open: F64, w_sealed: F64, pose: F64
+    ) -> bool | None:
+        """Whether the colour image shows the lips sealed (``w_sealed``) rather than parted
+        (``w_open``), for a colour frame without depth (its weights are interpolated, and
+        between a sealed and a parted depth frame the interpolation parts the lips halfway).
+
+        The rig paints the mouth: with the lips parted some pixels see the pocket (teeth,
+        tongue, the dark cavity) that the sealed lips cover. Those pixels are cast into the
+        posed rig under both hypotheses; where they differ, the image is lip-coloured (near
+        the mean of the pixels that are lip under both, within ``cfg.lips_seal_sigma`` of
+        their spread) if the lips are sealed. When fewer than ``cfg.lips_min_pixels`` pixels
+        tell the two apart, the parting is below what the camera resolves: sealed (the
+        caller asks only next to a sealed depth frame). ``None``: the lips are not in view.
+        """
+        import open3d as o3d
+
+        if "mouth_tris" not in self._eye_cache:
+            q = self.rig.canonical(self.neutral)
+            near = (np.abs(q[:, 0]) < 34.0) & (q[:, 1] > 22.0) & (q[:, 1] < 82.0)
+            tri_near = near[self.faces[self.tris]].all(axis=1)
+            self._eye_cache["mouth_tris"] = self.tris[tri_near]
+            self._eye_cache["mouth_v"] = np.nonzero(near & (q[:, 2] < -40.0))[0]
+        tris = self._eye_cache["mouth_tris"]
+        cal = self.calibration.scaled(bgr.shape[1], bgr.shape[0])
+        labels = []
+        box = None
+        cams = [self.posed(w, pose) for w in (w_open, w_sealed)]
+        for cam in cams:
+            uv = project(cam[self._eye_cache["mouth_v"]], cal)
+            b = np.concatenate([np.floor(uv.min(axis=0)), np.ceil(uv.max(axis=0)) + 1])
+            box = b if box is None else np.concatenate([np.minimum(box[:2], b[:2]),
+                                                        np.maximum(box[2:], b[2:])])  # fmt: skip
+        assert box is not None
+        x0, y0 = max(int(box[0]), 0), max(int(box[1]), 0)
+        x1, y1 = min(int(box[2]), bgr.shape[1]), min(int(box[3]), bgr.shape[0])
+        if x1 - x0 < 6 or y1 - y0 < 4:
+            return None
+        vv, uu = np.mgrid[y0:y1, x0:x1]
+        uu, vv = uu.ravel(), vv.ravel()
+        dirs = np.stack([(uu - cal.cx) / cal.fx, (vv - cal.cy) / cal.fy, np.ones(uu.size)], axis=1)
+        rays = o3d.core.Tensor(
+            np.concatenate([np.zeros_like(dirs), dirs], axis=1).astype(np.float32)
+        )
+        for cam, w in zip(cams, (w_open, w_sealed), strict=True):
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(
+                o3d.core.Tensor(cam.astype(np.float32)),
+                o3d.core.Tensor(self.faces[tris].astype(np.uint32)),
+            )
+            hit = scene.cast_rays(rays, nthreads=1)
+            ok = np.isfinite(hit["t_hit"].numpy())
+            lab = np.full(uu.size, 255, dtype=np.uint8)
+            if ok.any():
+                tri = tris[hit["primitive_ids"].numpy()[ok]]
+                bc = hit["primitive_uvs"].numpy()[ok].astype(np.float64)
+                bary = np.stack([1.0 - bc[:, 0] - bc[:, 1], bc[:, 0], bc[:, 1]], axis=1)
+                p_neutral = np.einsum("nk,nkc->nc", bary, self.neutral[self.faces[tri]])
+                lab[ok] = self.rig.paint(p_neutral, w)
+            labels.append(lab)
+        pocket = (Region.MOUTH_INTERIOR, Region.TEETH, Region.TONGUE)
+        differ = np.isin(labels[0], pocket) & (labels[1] == Region.LIPS)
+        lips = (labels[0] == Region.LIPS) & (labels[1] == Region.LIPS)
+        if lips.sum() < 20:
+            return None
+        if differ.sum() < self.cfg.lips_min_pixels:
+            # parted as interpolated, the lips would show no pocket the camera can resolve:
+            # nothing in the image says they parted, so they stay in contact
+            return True
+        img = bgr[vv, uu].astype(np.float64)
+        ref = img[lips]
+        mu = ref.mean(axis=0)
+        cov = np.cov(ref.T) + np.eye(3) * 4.0
+        d = img[differ] - mu
+        m2 = np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov), d)
+        return bool(np.mean(m2 < self.cfg.lips_seal_sigma**2) > 0.5)
 
     # -- quality -------------------------------------------------------------------------
 

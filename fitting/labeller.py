@@ -426,6 +426,7 @@ def _label_between(
             w = (1 - f) * W[a].astype(np.float64) + f * W[b].astype(np.float64)
             pose = _interp_pose(P[a], P[b], f)
             src = f"interp(d{depth_of_rgb[a]},d{depth_of_rgb[b]})"
+            w = _seal_between(fitter, bgr, w, pose, W[a], W[b])
         else:
             a = ends[0]
             w, pose = W[a].astype(np.float64), P[a].copy()
@@ -447,6 +448,22 @@ def _label_between(
                 w if wg is None else wg, pose, q, src + ("+gaze" if wg is not None else "")
             )
         _store(i, res, fitter, W, P, LM, Q, trusted, done, sources, reasons, lm)
+
+
+def _seal_between(
+    fitter: FrameFitter, bgr: npt.NDArray[np.uint8] | None, w: F64, pose: F64, wa, wb
+) -> F64:
+    """Between a depth frame with the lips sealed and one with them parted, the linear
+    interpolation parts them halfway; the colour image says which it is
+    (:meth:`FrameFitter.lips_sealed_in_image`), and sealed lips get ``mouthClose =
+    jawOpen``."""
+    j, c = INDEX["jawOpen"], INDEX["mouthClose"]
+    open_a, open_b = float(wa[j] - wa[c]), float(wb[j] - wb[c])
+    if bgr is None or w[j] - w[c] <= 0.02 or min(open_a, open_b) > 0.02:
+        return w
+    sealed = w.copy()
+    sealed[c] = sealed[j]
+    return sealed if fitter.lips_sealed_in_image(bgr, w, sealed, pose) else w
 
 
 def _landmark_bias(obs_lm: F64, LM: F64, trusted, depth_of_rgb) -> F64:
