@@ -1,19 +1,25 @@
-"""Peer comparison on a held-out sim take: MediaPipe Face Landmarker blendshapes vs avrig's model.
+"""Peer comparison on held-out sim takes: MediaPipe Face Landmarker blendshapes vs avrig's model.
 
-    python bench/bench_peer.py [--demo-dir ~/.cache/avrig/demo] [--take T.mcap --model M.onnx]
+    python bench/bench_peer.py [--demo-dir ~/.cache/avrig/demo] [--take T.mcap ...] [--model M.onnx]
 
-Both see the same recorded frames; MediaPipe video only (its own blendshape head), avrig
-through the live path (``run_live`` on a replay as fast as possible: synchroniser, tracker,
-streaming log-mel, ONNX, smoothing). Against the sim's ground truth (``<take>.truth.npz``):
+Without ``--take``: the demo's held-out take (the last subject's ``take0.mcap`` under
+``DEMO_DIR/takes``) and any other ``take*.mcap`` of that subject. Both systems see the same
+recorded frames; MediaPipe video only (its own blendshape head), avrig through the live path
+(``run_live`` on a replay as fast as possible: synchroniser, tracker, streaming log-mel,
+ONNX, smoothing). Against the sim's ground truth (``<take>.truth.npz``, matched by RGB
+sequence number), pooled over all frames of all takes:
 
 * mouth-control error: mean absolute error over the 31 speech controls (jaw, mouth, cheeks,
-  tongue), per frame, then averaged;
+  tongue), and on jawOpen alone with its correlation;
 * lip-closure hit rate: of the frames where the truth has the lips closed
   (``jawOpen - mouthClose <= 0.02``, sim/visemes.py's rule), the share predicted closed by
-  the same rule;
-* CPU time per frame (process CPU, this thread for MediaPipe; the live worker's for avrig).
+  the same rule; and the false-closure rate: of the frames where the truth has them open,
+  the share predicted closed (a system that always says "closed" hits 100 %);
+* CPU time per frame, p50 (the live worker's thread for avrig: tracking, log-mel, network,
+  smoothing; the calling thread of MediaPipe's ``detect_for_video``).
 
-Needs MediaPipe's model (``../shared/models/face_landmarker.task``).
+A row "all zeros (neutral face)" is the error of predicting no mouth motion at all, for scale.
+Needs MediaPipe's model (``../shared/models/face_landmarker.task``, or --mediapipe-model).
 """
 
 from __future__ import annotations
@@ -30,41 +36,32 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 CLOSED = 0.02
 
 
-def closure_hits(pred: np.ndarray, truth: np.ndarray) -> tuple[float, int]:
+def closures(pred: np.ndarray, truth: np.ndarray) -> tuple[float, int, float]:
+    """(hit rate on truly closed frames, their count, false-closure rate on open ones)."""
     from fitting.arkit import INDEX
 
     j, c = INDEX["jawOpen"], INDEX["mouthClose"]
     closed = truth[:, j] - truth[:, c] <= CLOSED
-    if not closed.any():
-        return float("nan"), 0
-    hit = pred[closed, j] - pred[closed, c] <= CLOSED
-    return float(hit.mean()), int(closed.sum())
+    said = pred[:, j] - pred[:, c] <= CLOSED
+    hit = float(said[closed].mean()) if closed.any() else float("nan")
+    false = float(said[~closed].mean()) if (~closed).any() else float("nan")
+    return hit, int(closed.sum()), false
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--demo-dir", type=Path, default=Path.home() / ".cache" / "avrig" / "demo")
-    p.add_argument("--take", type=Path, default=None)
-    p.add_argument("--model", type=Path, default=None)
-    p.add_argument("--mediapipe-model", type=Path, default=None)
-    args = p.parse_args(argv)
+def held_out_takes(demo_dir: Path) -> list[Path]:
+    """The demo's held-out subject's speech takes (not labels, not enrollment)."""
+    subjects = sorted(p for p in (demo_dir / "takes").iterdir() if p.is_dir())
+    if not subjects:
+        raise SystemExit(f"no takes under {demo_dir / 'takes'}: run `avrig demo` first")
+    return sorted(p for p in subjects[-1].glob("take*.mcap") if p.name.count(".") == 1)
 
-    from fitting.arkit import SPEECH_INDICES
-    from fitting.landmarks import MediaPipeLandmarks
+
+def run_avrig(take: Path, model: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(seq, (N, 52) predictions, per-frame worker CPU ns) through the live path."""
     from inference.live import LiveConfig, run_live
     from sync.replay import SessionReplay
 
-    model = args.model or args.demo_dir / "model.onnx"
-    take = args.take
-    if take is None:
-        held = sorted((args.demo_dir / "takes").glob("*/*.mcap"))
-        take = held[-1]  # the demo's held-out subject is the last one
-    truth = np.load(take.with_name(take.stem + ".truth.npz"))
-    t_bs = truth["blendshapes"]
-    speech = list(SPEECH_INDICES)
-
-    # avrig through the live path
-    frames = []
+    frames: list = []
     with SessionReplay(take, speed=None) as replay:
         stats = run_live(
             LiveConfig(model_path=model, virtual_time=True, read_timeout_s=5.0),
@@ -73,17 +70,16 @@ def main(argv: list[str] | None = None) -> int:
             on_frame=frames.append,
         )
     seq = np.array([f.seq for f in frames])
-    pred_av = np.stack([f.blendshapes for f in frames])
-    cpu_av = float(np.median(stats.cpu_ns)) / 1e6
+    return seq, np.stack([f.blendshapes for f in frames]), np.asarray(stats.cpu_ns)
 
-    # MediaPipe on the same frames
-    mp_default = Path(__file__).resolve().parents[2] / "shared" / "models" / "face_landmarker.task"
-    mp = MediaPipeLandmarks(args.mediapipe_model or mp_default, video=True)
-    mp_seq, mp_bs, mp_cpu = [], [], []
+
+def run_mediapipe(take: Path, mp) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(seq, (N, 52) blendshape scores, per-frame CPU ns) of MediaPipe in video mode."""
+    from capture.messages import VideoFrame
+    from sync.replay import EndOfStream, SessionReplay
+
+    seqs, bs, cpu = [], [], []
     with SessionReplay(take, speed=None) as replay, replay.camera as cam:
-        from capture.messages import VideoFrame
-        from sync.replay import EndOfStream
-
         t_ms = 0
         while True:
             try:
@@ -93,39 +89,84 @@ def main(argv: list[str] | None = None) -> int:
             if not isinstance(msg, VideoFrame):
                 continue
             bgr = msg.bgr()
+            # video mode needs increasing timestamps; a new take continues after the last
             t_ms = (
                 max(t_ms + 1, msg.stamp.t_host_ns // 1_000_000)
                 if msg.stamp.t_host_ns
-                else t_ms + 17
+                else t_ms + 33
             )
             c0 = time.thread_time_ns()
             lm = mp.detect(bgr, t_ms)
-            mp_cpu.append(time.thread_time_ns() - c0)
+            cpu.append(time.thread_time_ns() - c0)
+            seqs.append(msg.stamp.seq)
             if lm is not None and getattr(lm, "blendshapes", None) is not None:
-                mp_seq.append(msg.stamp.seq)
-                mp_bs.append(np.asarray(lm.blendshapes, np.float64))
-    mp.close()
-    rows = []
-    for name, s, pred, cpu in (
-        ("avrig (causal, live path)", seq, pred_av, cpu_av),
-        (
-            "MediaPipe Face Landmarker (video)",
-            np.array(mp_seq),
-            np.stack(mp_bs),
-            float(np.median(mp_cpu)) / 1e6,
-        ),
-    ):
-        ok = s < len(t_bs)
-        tr = t_bs[s[ok]]
-        pr = pred[ok]
+                bs.append(np.asarray(lm.blendshapes, np.float64))
+            else:  # no face found: no mouth motion reported
+                bs.append(np.zeros(52))
+    return np.array(seqs), np.stack(bs), np.array(cpu)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--demo-dir", type=Path, default=Path.home() / ".cache" / "avrig" / "demo")
+    p.add_argument("--take", type=Path, action="append", default=None)
+    p.add_argument("--model", type=Path, default=None)
+    p.add_argument("--mediapipe-model", type=Path, default=None)
+    args = p.parse_args(argv)
+
+    from fitting.arkit import INDEX, SPEECH_INDICES
+    from fitting.landmarks import MediaPipeLandmarks
+
+    model = args.model or args.demo_dir / "model.onnx"
+    takes = args.take or held_out_takes(args.demo_dir)
+    speech = list(SPEECH_INDICES)
+    mp_default = Path(__file__).resolve().parents[2] / "shared" / "models" / "face_landmarker.task"
+    mp = MediaPipeLandmarks(args.mediapipe_model or mp_default, video=True)
+    pooled: dict[str, list] = {"avrig": [], "mediapipe": [], "zeros": []}
+    cpus: dict[str, list] = {"avrig": [], "mediapipe": []}
+    truths: dict[str, list] = {"avrig": [], "mediapipe": [], "zeros": []}
+    found = 0
+    try:
+        for take in takes:
+            with np.load(take.with_name(take.stem + ".truth.npz")) as z:
+                row = {int(s): i for i, s in enumerate(z["rgb_seq"])}
+                t_bs = z["blendshapes"].astype(np.float64)
+            for name, (seq, pred, cpu) in (
+                ("avrig", run_avrig(take, model)),
+                ("mediapipe", run_mediapipe(take, mp)),
+            ):
+                ok = np.array([int(s) in row for s in seq])
+                pooled[name].append(pred[ok])
+                truths[name].append(t_bs[[row[int(s)] for s in seq[ok]]])
+                cpus[name].append(cpu)
+            found += int(np.sum([np.any(b) for b in pooled["mediapipe"][-1]]))
+            pooled["zeros"].append(np.zeros_like(truths["avrig"][-1]))
+            truths["zeros"].append(truths["avrig"][-1])
+    finally:
+        mp.close()
+    labels = {
+        "avrig": "avrig (causal, live path, audio + video)",
+        "mediapipe": "MediaPipe Face Landmarker (video only)",
+        "zeros": "all zeros (neutral face)",
+    }
+    j = INDEX["jawOpen"]
+    n_total = sum(len(t) for t in truths["avrig"])
+    print(f"takes: {', '.join(map(str, takes))}")
+    print(f"model {model}; {n_total} frames; MediaPipe found a face in {found} of "
+          f"{sum(len(t) for t in truths['mediapipe'])}")  # fmt: skip
+    print("| system | frames | mouth MAE (31) | jawOpen MAE | jawOpen r | lip-closure hits "
+          "| false closures | CPU ms/frame (p50) |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
+    for name in ("avrig", "mediapipe", "zeros"):
+        pr, tr = np.concatenate(pooled[name]), np.concatenate(truths[name])
         mae = float(np.abs(pr[:, speech] - tr[:, speech]).mean())
-        hit, n_closed = closure_hits(pr, tr)
-        rows.append((name, len(pr), mae, hit, n_closed, cpu))
-    print(f"take {take} ({len(t_bs)} frames), model {model}")
-    print("| system | frames | mouth MAE | lip-closure hits | CPU ms/frame (p50) |")
-    print("|---|---|---|---|---|")
-    for name, n, mae, hit, n_closed, cpu in rows:
-        print(f"| {name} | {n} | {mae:.3f} | {100 * hit:.0f} % of {n_closed} | {cpu:.1f} |")
+        jaw = float(np.abs(pr[:, j] - tr[:, j]).mean())
+        r = float(np.corrcoef(pr[:, j], tr[:, j])[0, 1]) if pr[:, j].std() > 0 else float("nan")
+        hit, n_closed, false = closures(pr, tr)
+        cpu = f"{np.median(np.concatenate(cpus[name])) / 1e6:.1f}" if name in cpus else "-"
+        r_txt = f"{r:.2f}" if np.isfinite(r) else "-"
+        print(f"| {labels[name]} | {len(pr)} | {mae:.3f} | {jaw:.3f} | {r_txt} | "
+              f"{100 * hit:.0f} % of {n_closed} | {100 * false:.0f} % | {cpu} |")  # fmt: skip
     return 0
 
 
