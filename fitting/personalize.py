@@ -22,6 +22,8 @@ Three steps, each a linear least-squares problem on ray correspondences (see
    13 numbers a shape, regularised towards the transferred delta (``expression_ridge``).
    Every other hold frame is held out; the refinement is kept only if it lowers their
    residual by ``expression_min_gain`` (2%), else the transferred deltas stay.
+4. **Jaw calibration** (:func:`calibrate_jaw`): the jawOpen delta is scaled so that the
+   labeller's own fit of the jaw holds returns the prompted jawOpen (mouthClose rebuilt).
 
 Raises :class:`PersonalizeError` (with what to do) when the take has too few usable frames.
 """
@@ -85,6 +87,8 @@ class PersonalizeConfig:
     expression_max_turn_rad: float = 0.15
     expression_max_mm: float = 15.0
     expression_min_gain: float = 0.02  # held-out RMS must fall by this share, else no refinement
+    jaw_calibration_rounds: int = 2
+    jaw_max_gain: float = 0.3  # step 4 scales the jawOpen delta by at most 1 +- this
     fit: FitConfig = field(
         default_factory=lambda: FitConfig(
             iterations=3, gaze=False, solve=SolveConfig(w_l1=1.0, w_prior=0.0, w_landmark=0.0)
@@ -109,6 +113,7 @@ class PersonalizeReport:
     expression_rms_transferred_mm: float
     expression_rms_mm: float
     seconds: float
+    jaw_gain: float = float("nan")  # step 4's scale of the jawOpen delta (nan: not run)
 
     def as_dict(self) -> dict[str, float]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -306,6 +311,10 @@ def personalize(
         rig, rms_transferred, rms_refined = _refine_expressions(
             rig, generic, expr_frames, calibration, cfg, poses[-1], say
         )
+    # ---- 4. jaw calibration ---------------------------------------------------------------
+    jaw_gain = float("nan")
+    if expr_frames and cfg.jaw_calibration_rounds > 0:
+        rig, jaw_gain = calibrate_jaw(rig, expr_frames, calibration, cfg, poses[-1], say)
     report = PersonalizeReport(
         neutral_frames=len(neutral_frames),
         expression_frames=len(expr_frames),
@@ -313,6 +322,7 @@ def personalize(
         neutral_rms_mm=rms_neutral,
         expression_rms_transferred_mm=rms_transferred,
         expression_rms_mm=rms_refined,
+        jaw_gain=jaw_gain,
         seconds=time.perf_counter() - t_start,
     )
     prov = {
@@ -470,6 +480,67 @@ def _refine_expressions(
         say("expression refinement did not lower the residual: kept the transferred deltas")
         return transferred, rms_first, rms_first
     return rig, rms_first, rms_last
+
+
+def calibrate_jaw(
+    rig: FaceRig,
+    frames: Sequence[EnrollFrame],
+    calibration: CameraCalibration,
+    cfg: PersonalizeConfig,
+    pose_start: F64,
+    say: Callable[[str], None] = lambda _m: None,
+    fit: FitConfig | None = None,
+) -> tuple[FaceRig, float]:
+    """Step 4: scale the jawOpen delta so that the labeller's own fit (all weights free,
+    ``fit``: the labeller's default :class:`FitConfig` without gaze) of the holds where the
+    jaw was prompted returns the prompted jawOpen; mouthClose is rebuilt from it.
+
+    Why: the refined jawOpen still read 10-15% low on the holds and on speech alike (a
+    gain: correlation 0.998 with the truth on sim takes), because the free fit shares the
+    chin's motion with mouthLowerDown*/mouthRollLower, which the jaw hold also prompts.
+    The holds are the only truth an enrollment has; the gain (least squares of fitted
+    against prompted jawOpen) is bounded by ``cfg.jaw_max_gain``. Returns the rig and the
+    total scale applied.
+    """
+    jaw, close = INDEX["jawOpen"], INDEX["mouthClose"]
+    holds = [f for f in frames if f.weights[jaw] >= 0.1]
+    fit_cfg = fit or FitConfig(gaze=False)
+    total = 1.0
+    if not holds:
+        return rig, float("nan")
+    poses: list[F64 | None] = [None] * len(holds)
+    for rnd in range(cfg.jaw_calibration_rounds):
+        fitter = FrameFitter(rig, calibration, fit_cfg)
+        num = den = 0.0
+        prev = pose_start
+        for i, fr in enumerate(holds):
+            start = poses[i]
+            if start is None:
+                start = fitter.coarse_pose(fr.depth_mm, prev, fr.weights)
+            w, pose = fr.weights.copy(), start
+            for _ in range(3):
+                res = fitter.fit(w, pose, depth_mm=fr.depth_mm)
+                w, pose = res.weights, res.pose
+            poses[i] = prev = pose
+            num += float(w[jaw] * fr.weights[jaw])
+            den += float(fr.weights[jaw] ** 2)
+        # fitted = gain * prompted: the delta is 1/gain too large, and scaling it by the
+        # gain brings the fit to the prompt (the total scale stays within the bound)
+        gain = num / den
+        lo, hi = 1.0 - cfg.jaw_max_gain, 1.0 + cfg.jaw_max_gain
+        step = float(np.clip(total * gain, lo, hi) / total)
+        say(f"jaw calibration round {rnd + 1}: fitted/prompted jawOpen {gain:.3f}")
+        deltas = np.asarray(rig.deltas_mm, dtype=np.float64).copy()
+        deltas[jaw] *= step
+        deltas[close] = close_lips_delta(deltas[jaw])
+        total *= step
+        rig = FaceRig(
+            neutral_mm=rig.neutral_mm, faces=rig.faces, deltas_mm=deltas.astype(np.float32),
+            landmark_vertices=rig.landmark_vertices, name=rig.name, provenance=rig.provenance,
+            seam_mm=rig.seam_mm, nostril_mm=rig.nostril_mm, warp_centres_mm=rig.warp_centres_mm,
+            warp_sigmas_mm=rig.warp_sigmas_mm, warp_vectors_mm=rig.warp_vectors_mm,
+        )  # fmt: skip
+    return rig, total
 
 
 def locked_for(weights: dict[str, float]) -> tuple[F64, npt.NDArray[np.bool_]]:

@@ -170,7 +170,8 @@ def run(args: argparse.Namespace) -> int:
     rig.save(out)
     print(f"neutral fit RMS {report.neutral_rms_generic_mm:.2f} mm (generic) -> "
           f"{report.neutral_rms_mm:.2f} mm; expressions {report.expression_rms_transferred_mm:.2f}"
-          f" -> {report.expression_rms_mm:.2f} mm; {report.seconds:.0f} s")  # fmt: skip
+          f" -> {report.expression_rms_mm:.2f} mm; jawOpen scaled by {report.jaw_gain:.2f};"
+          f" {report.seconds:.0f} s")  # fmt: skip
     print(f"rig: {out}")
     return 0
 
