@@ -170,6 +170,7 @@ class FrameFitter:
                      "mouthDimpleRight", "tongueOut"):  # fmt: skip
             self._l1_scale[INDEX[name]] = self.cfg.antagonist_l1_scale
         self._eye_cache: dict[str, Any] = {}
+        self._canon_v: F64 | None = None
         # the largest vertex motion of each shape at weight 1 (mm): bounds how far the mesh
         # moved since the cached scene was built
         self._delta_max_mm = np.linalg.norm(d, axis=2).max(axis=1).astype(np.float64)
@@ -178,6 +179,17 @@ class FrameFitter:
         self.last_seal: tuple[float, float] = (float("nan"), float("nan"))
 
     # -- model -------------------------------------------------------------------------
+
+    def canonical_vertices(self) -> F64:
+        """Every vertex's canonical point (the rig's inverse warp), computed once: a hit's
+        canonical point is the barycentric mix of its triangle's (the warp is smooth over a
+        triangle), which spares the paint the inverse warp per pixel."""
+        if self._canon_v is None:
+            self._canon_v = self.rig.canonical_exact(self.neutral)
+        return self._canon_v
+
+    def _canonical_hits(self, tri: npt.NDArray[np.int64], bary: F64) -> F64:
+        return np.einsum("nk,nkc->nc", bary, self.canonical_vertices()[self.faces[tri]])
 
     def vertices(self, weights: F64) -> F64:
         """All rig vertices in the head frame for ``weights``."""
@@ -631,13 +643,13 @@ class FrameFitter:
         for sgn, side in ((1.0, "Left"), (-1.0, "Right")):
             ex = sgn * EYE_X_MM
             if side not in self._eye_cache:
-                q = rig.canonical(self.neutral)
+                q = self.canonical_vertices()
                 near = (np.abs(q[:, 0] - ex) < 18.0) & (np.abs(q[:, 1] - EYE_Y_MM) < 14.0)
                 near &= q[:, 2] < -60.0
                 self._eye_cache[side] = np.nonzero(near)[0]
             ids = self._eye_cache[side]
             if "tris" not in self._eye_cache:
-                q = rig.canonical(self.neutral)
+                q = self.canonical_vertices()
                 near = (np.abs(np.abs(q[:, 0]) - EYE_X_MM) < 20.0) & (
                     np.abs(q[:, 1] - EYE_Y_MM) < 16.0
                 )
@@ -673,12 +685,12 @@ class FrameFitter:
             tri = self._eye_cache["tris"][hit["primitive_ids"].numpy()[ok]]
             bc = hit["primitive_uvs"].numpy()[ok].astype(np.float64)
             bary = np.stack([1.0 - bc[:, 0] - bc[:, 1], bc[:, 0], bc[:, 1]], axis=1)
-            p_neutral = np.einsum("nk,nkc->nc", bary, self.neutral[self.faces[tri]])
-            lab = rig.paint(p_neutral, weights)
+            q_all = self._canonical_hits(tri, bary)
+            lab = rig.paint_canonical(q_all, weights)
             opening = np.isin(lab, (Region.SCLERA, Region.IRIS, Region.PUPIL))
             if opening.sum() < 25:
                 continue  # closed or too small to see: keep the solve's values
-            q = rig.canonical(p_neutral[opening])
+            q = q_all[opening]
             bgr_op = img[vv[ok][opening].astype(int), uu[ok][opening].astype(int)]  # (K, 3)
             grey_op = bgr_op.mean(axis=1, keepdims=True)
             # colour features: the chroma (the iris is coloured, the sclera grey, and shading
@@ -740,7 +752,7 @@ class FrameFitter:
         import open3d as o3d
 
         if "mouth_tris" not in self._eye_cache:
-            q = self.rig.canonical(self.neutral)
+            q = self.canonical_vertices()
             near = (np.abs(q[:, 0]) < 34.0) & (q[:, 1] > 22.0) & (q[:, 1] < 82.0)
             tri_near = near[self.faces[self.tris]].all(axis=1)
             self._eye_cache["mouth_tris"] = self.tris[tri_near]
@@ -779,8 +791,7 @@ class FrameFitter:
                 tri = tris[hit["primitive_ids"].numpy()[ok]]
                 bc = hit["primitive_uvs"].numpy()[ok].astype(np.float64)
                 bary = np.stack([1.0 - bc[:, 0] - bc[:, 1], bc[:, 0], bc[:, 1]], axis=1)
-                p_neutral = np.einsum("nk,nkc->nc", bary, self.neutral[self.faces[tri]])
-                lab[ok] = self.rig.paint(p_neutral, w)
+                lab[ok] = self.rig.paint_canonical(self._canonical_hits(tri, bary), w)
             labels.append(lab)
         pocket = (Region.MOUTH_INTERIOR, Region.TEETH, Region.TONGUE)
         differ = np.isin(labels[0], pocket) & (labels[1] == Region.LIPS)

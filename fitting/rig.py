@@ -188,6 +188,12 @@ class FaceRig:
             q[~inside] = self._invert_exact(p[~inside])
         return q
 
+    def canonical_exact(self, points_neutral_mm: np.ndarray) -> np.ndarray:
+        """:meth:`canonical` by the fixed point alone (no grid): for a few thousand points
+        (the labeller's vertices), cheaper than building the grid (about a second)."""
+        p = np.asarray(points_neutral_mm, dtype=np.float64)
+        return p if self.warp_centres_mm.shape[0] == 0 else self._invert_exact(p)
+
     def _invert_exact(self, p: np.ndarray) -> np.ndarray:
         q = p.copy()
         for _ in range(3):  # fixed point q = p - W(q); |grad W| < 0.3 by construction
@@ -229,7 +235,17 @@ class FaceRig:
         # Only the face is painted: skip the back of the head before inverting the warp
         # (which moves points by well under 15 mm).
         idx = np.nonzero(p[:, 2] < -35.0)[0]
-        q = self.canonical(p[idx])
+        out[idx] = self.paint_canonical(self.canonical(p[idx]), w)
+        return out
+
+    def paint_canonical(self, canonical_mm: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """:meth:`paint` of points already in canonical coordinates (``canonical`` of
+        neutral points): the labeller carries each vertex's canonical point and mixes them
+        barycentrically, which spares it the inverse warp per hit."""
+        q = np.asarray(canonical_mm, dtype=np.float64)
+        w = np.asarray(weights, dtype=np.float64).reshape(-1)
+        out = np.zeros(q.shape[0], dtype=np.uint8)
+        idx = np.arange(q.shape[0])
         keep = q[:, 2] < -50.0
         idx, q = idx[keep], q[keep]
         if idx.size == 0:
