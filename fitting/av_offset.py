@@ -9,10 +9,12 @@ its neighbours (sub-frame, sub-hop resolution).
 
 Lips lead their sound: a mouth opens about 50-100 ms before the vowel it makes is heard,
 so even a perfectly synchronised take shows the envelope *after* the mouth. The check
-subtracts a calibrated constant ``expected_lead_ms`` (default 80 ms: measured on the
-simulator, whose speech model leads by ``speech.lead_ms = 80``; for real speech the
-literature puts it at 50-100 ms, so calibrate it on a take with a known-good sync and pass
-it with ``--av-lead-ms``). What is reported is ``audio_late_ms``: positive when the sound
+subtracts a calibrated constant ``expected_lead_ms`` (default :data:`SIM_LIP_LEAD_MS` = 91
+ms: the raw lag measured on four 8 s sim takes of subject 3, seeds 7-10, two of them with
+40 ms microphone latency; the sim's ``speech.lead_ms`` is 80, the envelope's own rise adds
+the rest, and the content moves it by +-4 ms between takes; for real speech the literature
+puts the lead at 50-100 ms, so calibrate it on a take with a known-good sync and pass it
+with ``--av-lead-ms``). What is reported is ``audio_late_ms``: positive when the sound
 comes later than it should (e.g. microphone latency), negative when early. The production
 budget (EBU R37 / ITU-R BT.1359): audio at most 5 ms early and 15 ms late.
 """
@@ -26,6 +28,7 @@ import numpy.typing as npt
 
 F64 = npt.NDArray[np.float64]
 
+SIM_LIP_LEAD_MS = 91.0  # the simulator's lips-to-envelope lag at zero latency (see above)
 BUDGET_EARLY_MS = 5.0
 BUDGET_LATE_MS = 15.0
 GRID_HZ = 100.0
@@ -87,7 +90,7 @@ def estimate_av_offset(
     env_t_ns: F64,
     envelope: F64,
     *,
-    expected_lead_ms: float = 85.0,
+    expected_lead_ms: float = SIM_LIP_LEAD_MS,
     max_lag_ms: float = 400.0,
 ) -> AvOffset:
     """Cross-correlate the lip opening with the speech envelope (see the module docstring).

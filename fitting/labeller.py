@@ -32,6 +32,7 @@ import numpy.typing as npt
 
 from capture.errors import AvrigError
 from fitting.arkit import INDEX, N_BLENDSHAPES
+from fitting.av_offset import SIM_LIP_LEAD_MS
 from fitting.frame_fit import FitConfig, FitResult, FrameFitter
 from fitting.geometry import axis_angle_to_matrix, project
 from fitting.labels import FrameLabel, LabelsWriter, labels_path
@@ -61,7 +62,7 @@ class LabelConfig:
     landmark_model: str | None = None
     chunk_frames: int = 300
     av_check: bool = True
-    expected_lead_ms: float = 85.0
+    expected_lead_ms: float = SIM_LIP_LEAD_MS
     interp_prior_weight: float = 1.0
 
     def __post_init__(self) -> None:
