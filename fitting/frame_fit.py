@@ -637,7 +637,7 @@ class FrameFitter:
         sx = np.linspace(-1.0, 1.0, 33) * GAZE_X_MM
         sy = np.linspace(-1.0, 1.0, 25) * GAZE_Y_MM
         gx, gy = np.meshgrid(sx, sy, indexing="ij")
-        total = np.zeros(gx.size)
+        per_eye: list[tuple[F64, Any, float]] = []
         eyes = 0
         scene = None
         for sgn, side in ((1.0, "Left"), (-1.0, "Right")):
@@ -696,29 +696,49 @@ class FrameFitter:
             # colour features: the chroma (the iris is coloured, the sclera grey, and shading
             # under the lid or a highlight change it little) and, weakly, the brightness
             val = np.concatenate([bgr_op - grey_op, cfg_gaze_grey * grey_op], axis=1)
-            # score of each shift: the split's between-class spread in colour (Otsu's
-            # criterion with a soft-edged disc as the split), which needs no model of the
-            # iris colour and survives a specular highlight on it
-            d = np.sqrt(
-                (q[None, :, 0] - ex - gx.reshape(-1, 1)) ** 2
-                + (q[None, :, 1] - EYE_Y_MM - gy.reshape(-1, 1)) ** 2
-            )
-            inside = np.clip((IRIS_RADIUS_MM - d) / 1.2 + 0.5, 0.0, 1.0).astype(np.float32)
-            n_in = inside.sum(axis=1)
-            n_out = inside.shape[1] - n_in
-            s_in = inside @ val
-            mean_in = s_in / np.maximum(n_in, 1e-6)[:, None]
-            mean_out = (val.sum(axis=0)[None] - s_in) / np.maximum(n_out, 1e-6)[:, None]
-            score = np.linalg.norm(mean_in - mean_out, axis=1) * np.sqrt(n_in * n_out)
-            score /= inside.shape[1]
-            score[(n_in < 3) | (n_out < 3)] = 0.0
-            if debug is not None:
-                debug[side] = (q, val, score.reshape(gx.shape))
-            total += score
+            per_eye.append((q, val, ex))
             eyes += 1
         if eyes == 0:
             return None
-        sc2 = total.reshape(gx.shape)
+
+        def score(flat: npt.NDArray[np.int64]) -> F64:
+            # score of each shift: the split's between-class spread in colour (Otsu's
+            # criterion with a soft-edged disc as the split), which needs no model of the
+            # iris colour and survives a specular highlight on it; summed over the eyes
+            out = np.zeros(flat.size)
+            for q, val, ex in per_eye:
+                d = np.sqrt(
+                    (q[None, :, 0] - ex - gx.reshape(-1)[flat, None]) ** 2
+                    + (q[None, :, 1] - EYE_Y_MM - gy.reshape(-1)[flat, None]) ** 2
+                )
+                inside = np.clip((IRIS_RADIUS_MM - d) / 1.2 + 0.5, 0.0, 1.0).astype(np.float32)
+                n_in = inside.sum(axis=1)
+                n_out = inside.shape[1] - n_in
+                s_in = inside @ val
+                mean_in = s_in / np.maximum(n_in, 1e-6)[:, None]
+                mean_out = (val.sum(axis=0)[None] - s_in) / np.maximum(n_out, 1e-6)[:, None]
+                sc = np.linalg.norm(mean_in - mean_out, axis=1) * np.sqrt(n_in * n_out)
+                sc /= inside.shape[1]
+                sc[(n_in < 3) | (n_out < 3)] = 0.0
+                out += sc
+            return out
+
+        # coarse to fine: every 4th shift each way, then the full grid within 4 steps of
+        # the best (the score is smooth at the iris's scale; 144 shifts instead of 825)
+        sc2 = np.full(gx.shape, -np.inf)
+        ci, cj = np.meshgrid(np.arange(0, len(sx), 4), np.arange(0, len(sy), 4), indexing="ij")
+        flat = np.ravel_multi_index((ci.ravel(), cj.ravel()), gx.shape)
+        sc2.reshape(-1)[flat] = score(flat)
+        i0, j0 = np.unravel_index(int(np.argmax(sc2)), gx.shape)
+        fi, fj = np.meshgrid(
+            np.arange(max(i0 - 4, 0), min(i0 + 5, len(sx))),
+            np.arange(max(j0 - 4, 0), min(j0 + 5, len(sy))),
+            indexing="ij",
+        )
+        flat = np.ravel_multi_index((fi.ravel(), fj.ravel()), gx.shape)
+        sc2.reshape(-1)[flat] = score(flat)
+        if debug is not None:
+            debug["score"] = sc2
         i, j = np.unravel_index(int(np.argmax(sc2)), gx.shape)
         ix = sx[i] + _parabola(sc2[max(i - 1, 0) : i + 2, j], i, len(sx)) * (sx[1] - sx[0])
         iy = sy[j] + _parabola(sc2[i, max(j - 1, 0) : j + 2], j, len(sy)) * (sy[1] - sy[0])
