@@ -79,6 +79,7 @@ class FitConfig:
     recast_every: int = 1
     fine_iterations: int = 1
     depth_stride: int = 2
+    coarse_stride: int = 3
     robust_mm: float = 3.0
     max_residual_mm: float = 15.0
     box_margin_px: int = 6
@@ -91,7 +92,7 @@ class FitConfig:
     gate_max_rmse_mm: float = 3.0
     gate_max_landmark_px: float = 8.0
     gate_min_pairs: int = 300
-    scene_rebuild_mm: float = 1.0
+    scene_rebuild_mm: float = 2.0
     seal_max_open: float = 0.08
     seal_tolerance: float = 0.4
     lips_min_pixels: int = 8
@@ -99,8 +100,8 @@ class FitConfig:
     scene_rebuild_rad: float = 0.05
 
     def __post_init__(self) -> None:
-        if self.iterations < 1 or self.depth_stride < 1:
-            raise ValueError("iterations and depth_stride must be >= 1")
+        if self.iterations < 1 or self.depth_stride < 1 or self.coarse_stride < 1:
+            raise ValueError("iterations, depth_stride and coarse_stride must be >= 1")
         if not 0 < self.min_depth_mm < self.max_depth_mm:
             raise ValueError("need 0 < min_depth_mm < max_depth_mm")
         if self.robust_mm <= 0 or self.max_residual_mm <= 0:
@@ -463,7 +464,7 @@ class FrameFitter:
                     # coarse to fine: sparser rays while the pose still moves, full density
                     # for the last iterations
                     fine = it >= iters - cfg.fine_iterations
-                    stride = None if fine else cfg.depth_stride + 1
+                    stride = None if fine else cfg.coarse_stride
                     if cfg.scene_rebuild_mm > 0:
                         hits = self._cast_cached(w, pose, depth_mm, stride)
                     else:
