@@ -14,10 +14,16 @@ depth frame and depth frames per second, and the wall time of 2 takes with 1 and
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+# one BLAS thread, set before numpy loads (set later it is ignored, and two spinning BLAS
+# threads on a shared 2-core machine quadrupled the CPU time per frame)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 
@@ -82,9 +88,6 @@ def main() -> int:
     ap.add_argument("--enroll", action="store_true")
     ap.add_argument("--landmarks", default="none")
     args = ap.parse_args()
-    import os
-
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from fitting.labeller import LabelConfig, label_take
     from fitting.rig import FaceRig, generic_rig
 
@@ -123,14 +126,19 @@ def main() -> int:
         [rows[("generic", t.stem)]["mae"] for t in takes]
     )
     print(f"personalised rig lowers the MAE by {100 * gain:.0f}% against the generic rig")
+    depth_frames = {t.stem: 0 for t in takes}
+    for take in takes:
+        truth = np.load(take.with_name(take.stem + ".truth.npz"))
+        depth_frames[take.stem] = int(len(truth["depth_seq"]) - truth["depth_dropped"].sum())
     for w in (1, 2):
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "avrig", "label", *map(str, takes), "--workers",
                         str(w), "--force", "--landmarks", args.landmarks], check=True,
                        capture_output=True)  # fmt: skip
         wall = time.perf_counter() - t0
-        n = sum(rows[("personal", t.stem)] and 1 for t in takes)
-        print(f"avrig label, 2 takes, --workers {w}: {wall:.1f} s wall ({n} takes)")
+        n = sum(depth_frames.values())
+        print(f"avrig label, 2 takes, --workers {w}: {wall:.1f} s wall, {n} depth frames "
+              f"({n / wall:.1f} depth frames/s)")  # fmt: skip
     return 0
 
 

@@ -92,7 +92,7 @@ class FitConfig:
     gate_max_rmse_mm: float = 3.0
     gate_max_landmark_px: float = 8.0
     gate_min_pairs: int = 300
-    scene_rebuild_mm: float = 2.0
+    scene_rebuild_mm: float = 1.0
     seal_max_open: float = 0.08
     seal_tolerance: float = 0.4
     lips_min_pixels: int = 8

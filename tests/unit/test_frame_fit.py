@@ -84,3 +84,54 @@ def test_fit_needs_an_observation() -> None:
     s, cal, _ = _scene()
     with pytest.raises(ValueError):
         FrameFitter(s.rig, cal).fit(np.zeros(52), np.zeros(6))
+
+
+def test_the_cached_scene_fits_as_a_scene_per_cast_does() -> None:
+    s, cal, _ = _scene()
+    w = np.zeros(52)
+    w[INDEX["jawOpen"]] = 0.25
+    w[INDEX["mouthFunnel"]] = 0.4
+    pose = np.array([0.05, 0.12, -0.02, -6.0, 4.0, 610.0])
+    r = _render(w, pose, seed=3)
+    out = []
+    for rebuild_mm in (0.0, 1.0):  # 0: a fresh scene for every cast (the reference)
+        ff = FrameFitter(s.rig, cal, FitConfig(gaze=False, scene_rebuild_mm=rebuild_mm))
+        start = ff.coarse_pose(r.depth_mm, pose + np.array([0, 0, 0, 4.0, -3.0, 8.0]), w * 0)
+        res = ff.fit(np.zeros(52), start, depth_mm=r.depth_mm)
+        res = ff.fit(res.weights, res.pose, depth_mm=r.depth_mm)
+        out.append((res, ff.scene_builds))
+    (ref, _), (cached, builds) = out
+    # fewer BVH builds than casts (8 casts over the two fits), as good an answer (nearly
+    # collinear shapes may trade a little between the two runs from a cold start)
+    assert builds < 8
+    err_ref, err_cached = np.abs(ref.weights - w).mean(), np.abs(cached.weights - w).mean()
+    assert err_cached <= err_ref + 0.003, (err_ref, err_cached)
+    for name in ("jawOpen", "mouthFunnel"):
+        assert abs(cached.weights[INDEX[name]] - ref.weights[INDEX[name]]) < 0.02
+    assert np.linalg.norm(cached.pose[3:] - ref.pose[3:]) < 0.1
+
+
+def test_lips_pressed_together_are_labelled_sealed() -> None:
+    """A bilabial closure: the jaw is open (0.15) and mouthClose holds the lips together,
+    so the opening jawOpen - mouthClose is 0; the free solve alone lands a few hundredths
+    away, the sealed model brings it to contact."""
+    s, cal, _ = _scene()
+    w = np.zeros(52)
+    w[INDEX["jawOpen"]] = w[INDEX["mouthClose"]] = 0.15
+    w[INDEX["mouthPressLeft"]] = w[INDEX["mouthPressRight"]] = 0.3
+    pose = np.array([0.02, -0.1, 0.0, 3.0, -2.0, 600.0])
+    r = _render(w, pose, seed=4)
+    ff = FrameFitter(s.rig, cal, FitConfig(gaze=False))
+    start = ff.coarse_pose(r.depth_mm, pose + np.array([0, 0, 0, 3.0, 3.0, 6.0]), w * 0)
+    res = ff.fit(np.zeros(52), start, depth_mm=r.depth_mm)
+    res = ff.fit(res.weights, res.pose, depth_mm=r.depth_mm)
+    opening = res.weights[INDEX["jawOpen"]] - res.weights[INDEX["mouthClose"]]
+    assert abs(opening) <= 0.02, opening
+    assert abs(res.weights[INDEX["jawOpen"]] - 0.15) < 0.03
+    # and an open mouth is not sealed
+    w2 = np.zeros(52)
+    w2[INDEX["jawOpen"]] = 0.25
+    r2 = _render(w2, pose, seed=5)
+    res2 = ff.fit(res.weights, res.pose, depth_mm=r2.depth_mm)
+    res2 = ff.fit(res2.weights, res2.pose, depth_mm=r2.depth_mm)
+    assert res2.weights[INDEX["jawOpen"]] - res2.weights[INDEX["mouthClose"]] > 0.15

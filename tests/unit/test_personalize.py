@@ -55,3 +55,39 @@ def test_too_few_neutral_frames_is_an_error_with_a_hint() -> None:
     with pytest.raises(PersonalizeError) as e:
         personalize(generic_rig(), frames, cal)
     assert e.value.hint
+
+
+def test_jaw_calibration_makes_the_labeller_read_the_prompted_jaw() -> None:
+    """Step 4 on the generic rig and a subject whose jaw travels differently: after the
+    calibration the labeller's free fit of a jaw hold reads the prompted jawOpen."""
+    from fitting.arkit import INDEX
+    from fitting.frame_fit import FitConfig, FrameFitter
+    from fitting.personalize import calibrate_jaw, locked_for
+    from sim.render import RenderConfig, Renderer, oak_d_calibration
+    from sim.subject import make_subject
+
+    s = make_subject(3)  # its jawOpen delta is about 0.78 of the generic one
+    cal = oak_d_calibration()
+    ren = Renderer(cal, s.rig, s.palette, RenderConfig(cast_threads=1))
+    w, locked = locked_for({"jawOpen": 0.9, "mouthLowerDownLeft": 0.3,
+                            "mouthLowerDownRight": 0.3})  # fmt: skip
+    frames = []
+    for k, yaw in enumerate((-0.15, 0.15)):
+        pose = np.array([0.0, yaw, 0.0, 0.0, 0.0, 600.0])
+        r = ren.render(w, pose, 0.0, np.random.default_rng(30 + k), with_depth=True)
+        frames.append(EnrollFrame("jaw_open", r.depth_mm, None, w, locked))
+    p0 = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 600.0])
+
+    def read_jaw(rig) -> float:
+        ff = FrameFitter(rig, cal, FitConfig(gaze=False))
+        x, pose = w.copy(), ff.coarse_pose(frames[0].depth_mm, p0, w)
+        for _ in range(3):
+            res = ff.fit(x, pose, depth_mm=frames[0].depth_mm)
+            x, pose = res.weights, res.pose
+        return float(x[INDEX["jawOpen"]])
+
+    before = read_jaw(generic_rig())
+    rig, gain = calibrate_jaw(generic_rig(), frames, cal, PersonalizeConfig(), p0)
+    after = read_jaw(rig)
+    assert gain < 0.95  # the generic jaw travels too far for this subject
+    assert abs(after - 0.9) < abs(before - 0.9) and abs(after - 0.9) < 0.05, (before, after)
