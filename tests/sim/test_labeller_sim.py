@@ -21,7 +21,7 @@ pytestmark = pytest.mark.sim
 @functools.lru_cache(maxsize=1)
 def _rig_and_take(tmp: str):
     from avrig.pipelines import open_backend
-    from fitting.personalize import EnrollFrame, PersonalizeConfig, personalize
+    from fitting.personalize import EnrollFrame, PersonalizeConfig, locked_for, personalize
     from fitting.rig import generic_rig
     from sim.render import RenderConfig, Renderer, oak_d_calibration
     from sim.subject import make_subject
@@ -35,7 +35,16 @@ def _rig_and_take(tmp: str):
         pose = np.array([0.05 * np.sin(k), yaw, 0.0, 0.0, 0.0, 600.0])
         r = ren.render(np.zeros(52), pose, 0.0, np.random.default_rng(100 + k))
         frames.append(EnrollFrame("neutral", r.depth_mm, None, np.zeros(52), np.ones(52, bool)))
-    rig, _ = personalize(generic_rig(), frames, cal, PersonalizeConfig(identity_rounds=3))
+    # the jaw hold of the enrollment script, which calibrates the jaw (personalize step 4);
+    # no expression refinement (expression_rounds=0 measures and keeps the transfer): CI time
+    jaw = {"jawOpen": 0.9, "mouthLowerDownLeft": 0.3, "mouthLowerDownRight": 0.3}
+    w_jaw, locked = locked_for(jaw)
+    for k, yaw in enumerate((-0.2, 0.0, 0.2)):
+        pose = np.array([0.0, yaw, 0.0, 0.0, 0.0, 600.0])
+        r = ren.render(w_jaw, pose, 0.0, np.random.default_rng(200 + k))
+        frames.append(EnrollFrame("jaw_open", r.depth_mm, None, w_jaw, locked))
+    pcfg = PersonalizeConfig(identity_rounds=3, expression_rounds=0)
+    rig, _ = personalize(generic_rig(), frames, cal, pcfg)
     out = Path(tmp)
     cfg = out / "sim.toml"
     cfg.write_text("seed = 21\n[subject]\nseed = 4\n[mic]\nlatency_ms = 40.0\n")
@@ -99,9 +108,11 @@ def test_personalised_rig_labels_a_take(setup) -> None:
     assert e.mean() <= 0.7 * e_gen.mean(), (e.mean(), e_gen.mean())
 
 
-@pytest.mark.xfail(strict=True, reason="measured here: MAE 0.04 over 52, jawOpen 0.04, "
-                   "rotation 0.8 deg, A/V 53 ms for 40 (3.5 s take): not yet at the issue's "
-                   "bounds (docs/labeller.md, 'accuracy')")  # fmt: skip
+@pytest.mark.xfail(strict=True, reason="measured here (subject 4, 3.5 s take, rig without "
+                   "expression refinement): MAE 0.033 over 52 (vertical gaze 0.25 of it on "
+                   "eyeLookUp*), rotation 0.72 deg, A/V 47.9 ms for 40; jawOpen 0.011 and "
+                   "mouthClose 0.012 hold. The 8 s bench takes meet them all "
+                   "(docs/labeller.md, 'Measured')")  # fmt: skip
 def test_accuracy_bounds(setup) -> None:
     from fitting.labeller import LabelConfig, label_take
     from fitting.labels import read_labels
