@@ -177,6 +177,7 @@ class FrameFitter:
         self._delta_max_mm = np.linalg.norm(d, axis=2).max(axis=1).astype(np.float64)
         self._scene_cache: dict[str, Any] | None = None
         self.scene_builds = 0
+        # diagnostics of the last sealed-lips test: (objective increase, free opening)
         self.last_seal: tuple[float, float] = (float("nan"), float("nan"))
 
     # -- model -------------------------------------------------------------------------
