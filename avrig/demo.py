@@ -4,8 +4,8 @@ Everything the rig does, end to end, with no hardware and no network:
 
 1. enroll each training subject (``avrig enroll --backend sim``'s own ``run``: the scripted
    enrollment take, then the personalised rig ``rig.npz``), two subjects at once in separate
-   processes; the enrollment take is rendered at a low frame rate (``enroll_fps``) and one
-   depth frame per expression hold is used, which is what makes it fit the time budget;
+   processes; the enrollment take is rendered at a low frame rate (``enroll_fps``: the rig
+   uses only a few depth frames per hold), which is what makes it fit the time budget;
 2. record speech takes of the same subjects and of a held-out one (the same Recorder as
    ``avrig record --backend sim``, virtual pacing: as fast as the renderer goes), the sim's
    ground truth beside each;
@@ -58,7 +58,9 @@ class DemoConfig:
             frames per 2-3 s hold, so a low rate loses nothing and renders several times
             faster).
         frames_per_hold: depth frames per expression hold the rig is refined from (``avrig
-            enroll --frames-per-hold``; the neutral hold always gives 8).
+            enroll --frames-per-hold``, its default 3; the neutral hold always gives 8). One
+            costs a third of the personalisation time, but the rig's jaw then rests on one
+            frame per hold and the labels' jawOpen is worse (docs/live.md).
         landmarks: the labeller's landmark source (``avrig label --landmarks``); "none"
             labels from depth alone and needs no MediaPipe model.
         workers: processes for the enrollments and the labelling (one per core).
@@ -81,7 +83,7 @@ class DemoConfig:
     height: int = 400
     rgb_fps: float = 30.0
     enroll_fps: float = 5.0
-    frames_per_hold: int = 1
+    frames_per_hold: int = 3
     landmarks: str = "none"
     workers: int = 2
     preview_port: int | None = 8080
@@ -104,7 +106,7 @@ class DemoConfig:
         if not 2.0 <= self.enroll_fps <= self.rgb_fps or self.frames_per_hold < 1:
             raise ConfigError(
                 "enroll_fps must be within 2..rgb_fps and frames_per_hold >= 1",
-                hint="Use enroll_fps 5 and frames_per_hold 1.",
+                hint="Use enroll_fps 5 and frames_per_hold 3.",
             )
         if self.landmarks not in ("auto", "mediapipe", "none"):
             raise ConfigError("landmarks must be auto, mediapipe or none", hint="Use none.")
@@ -240,13 +242,18 @@ def _enroll(cfg: DemoConfig) -> set[str]:
                 s: pool.submit(_enroll_worker, argv, str(log)) for s, (argv, log) in jobs.items()
             }
             while True:
-                done = 0
-                for _s, (_argv, log) in jobs.items():
+                done, last = 0, []
+                for s, (_argv, log) in jobs.items():
                     text = log.read_text() if log.is_file() else ""
                     lines = text.splitlines()
                     done += sum(1 for ln in lines if ln.startswith("[") and "/" in ln[:8])
                     done += sum(1 for ln in lines if ln.startswith("rig: "))
+                    # the rig's fit has no fixed number of steps: show its latest line
+                    fit = [ln.strip() for ln in lines if "round" in ln]
+                    if fit:
+                        last.append(f"{s}: {fit[-1]}")
                 bar.n = min(done, total)
+                bar.set_postfix_str("; ".join(last), refresh=False)
                 bar.refresh()
                 if all(f.done() for f in futs.values()):
                     break

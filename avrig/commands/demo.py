@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 QUICK = dict(train_seconds=4.0, held_out_seconds=3.0, n_train_subjects=1, steps=30,
-             batch_size=8, width=320, height=200)  # fmt: skip
+             batch_size=8, width=320, height=200, frames_per_hold=1)  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:

@@ -6,7 +6,6 @@ from __future__ import annotations
 import csv
 import json
 import re
-import time
 from pathlib import Path
 
 import numpy as np
@@ -40,12 +39,10 @@ def _labels_vs_truth(take: Path) -> tuple[float, float, float, set[str], int]:
 
 def test_quick_demo_completes_and_leaves_its_outputs(tmp_path: Path, capsys) -> None:
     out = tmp_path / "demo"
-    t0 = time.perf_counter()
+    # (how long it takes is a benchmark's business, docs/benchmarks.md: not timed here)
     rc = main(["demo", "--quick", "--no-preview", "--no-progress", "--out", str(out)])
-    elapsed = time.perf_counter() - t0
     text = capsys.readouterr().out
     assert rc == 0
-    assert elapsed < 240
     for step in STEPS:
         assert f"[demo {step}]" in text
     assert "ground truth stands in" not in text and "sim-truth" not in text
@@ -84,10 +81,9 @@ def test_quick_demo_completes_and_leaves_its_outputs(tmp_path: Path, capsys) -> 
     assert "frames sent" in text and "dropped by avrig 0" in text
     assert str(out / "demo_live.csv") in text
     # A second run reuses the rig, the takes, the labels, the dataset and the model.
-    t1 = time.perf_counter()
     assert main(["demo", "--quick", "--no-preview", "--no-progress", "--out", str(out)]) == 0
     again = capsys.readouterr().out
     assert "enrolled before" in again and "labelled before, kept" in again
     assert "trained before with these settings, reused" in again
     assert "labelled in" not in again and "neutral fit RMS" not in again
-    assert time.perf_counter() - t1 < 60
+    assert "rendering..." not in again
