@@ -2,20 +2,23 @@
 
 The lips' opening (``jawOpen - mouthClose`` of the labels, at each RGB frame's host time)
 and the speech envelope (RMS of 10 ms hops of the audio, each hop placed on the host
-timeline through the take's fitted audio clock model, never by block arrival) are both
-resampled to 100 Hz on host time, high-passed (1 s moving mean removed) and normalised;
-the lag maximising their cross-correlation is refined by a parabola through the peak and
-its neighbours (sub-frame, sub-hop resolution).
+timeline through the take's fitted audio clock model, never by block arrival; taken in log
+units, floored 60 dB under its peak, so that every syllable counts and not only the
+loudest vowels) are both resampled to 100 Hz on host time, high-passed (1 s moving mean
+removed) and normalised; the lag maximising their cross-correlation is refined by a
+parabola through the peak and its neighbours (sub-frame, sub-hop resolution). The lips'
+frame rate does not move it: the same lips at 30 and 60 fps read within 0.5 ms.
 
 Lips lead their sound: a mouth opens about 50-100 ms before the vowel it makes is heard,
 so even a perfectly synchronised take shows the envelope *after* the mouth. The check
-subtracts a calibrated constant ``expected_lead_ms`` (default :data:`SIM_LIP_LEAD_MS` = 91
-ms: the raw lag measured on four 8 s sim takes of subject 3, seeds 7-10, two of them with
-40 ms microphone latency; the sim's ``speech.lead_ms`` is 80, the envelope's own rise adds
-the rest, and the content moves it by +-4 ms between takes; for real speech the literature
-puts the lead at 50-100 ms, so calibrate it on a take with a known-good sync and pass it
-with ``--av-lead-ms``). What is reported is ``audio_late_ms``: positive when the sound
-comes later than it should (e.g. microphone latency), negative when early. The production
+subtracts a calibrated constant ``expected_lead_ms`` (default :data:`SIM_LIP_LEAD_MS` = 92
+ms: the median raw lag of the sim's *true* lips against the envelope over 25 sim takes,
+30 and 60 fps, 4-12 s, voices kal and slt, latency taken off; the sim's
+``speech.lead_ms`` is 80, the envelope's own rise adds the rest, and the content moves it
+from take to take, std 3.7 ms, 83-98 ms; for real speech the literature puts the lead at
+50-100 ms, so calibrate it on a take with a known-good sync and pass it with
+``--av-lead-ms``). What is reported is ``audio_late_ms``: positive when the sound comes
+later than it should (e.g. microphone latency), negative when early. The production
 budget (EBU R37 / ITU-R BT.1359): audio at most 5 ms early and 15 ms late.
 """
 
@@ -28,10 +31,11 @@ import numpy.typing as npt
 
 F64 = npt.NDArray[np.float64]
 
-SIM_LIP_LEAD_MS = 91.0  # the simulator's lips-to-envelope lag at zero latency (see above)
+SIM_LIP_LEAD_MS = 92.0  # the simulator's lips-to-envelope lag at zero latency (see above)
 BUDGET_EARLY_MS = 5.0
 BUDGET_LATE_MS = 15.0
 GRID_HZ = 100.0
+ENVELOPE_FLOOR = 1e-3  # of the envelope's peak (-60 dB): the log envelope's floor
 
 
 @dataclass(frozen=True)
@@ -75,6 +79,18 @@ def speech_envelope(
     return t, rms
 
 
+def _log_envelope(envelope: F64) -> F64:
+    """The envelope in log units (natural log of RMS), floored 60 dB under its peak.
+
+    Why: on the linear RMS the loudest vowels dominate the correlation, and with them the
+    content: the lag read from the sim's own true lips spread over 80-107 ms across 25
+    takes (std 6.6 ms); on the log envelope every syllable counts alike (83-98 ms, std
+    3.7 ms). The floor keeps digital silence finite."""
+    env = np.asarray(envelope, dtype=np.float64)
+    peak = float(env.max()) if env.size else 0.0
+    return np.log(env + max(peak, 1e-12) * ENVELOPE_FLOOR)
+
+
 def _prep(t_ns: F64, y: F64, grid_ns: F64) -> F64:
     g = np.interp(grid_ns, t_ns, y)
     k = int(GRID_HZ)  # 1 s moving mean removed: only the syllable rhythm is left
@@ -109,7 +125,7 @@ def estimate_av_offset(
     step_ns = 1e9 / GRID_HZ
     grid = np.arange(t0, t1, step_ns)
     a = _prep(mouth_t_ns, mouth_open, grid)
-    b = _prep(env_t_ns, envelope, grid)
+    b = _prep(env_t_ns, _log_envelope(envelope), grid)
     max_lag = int(max_lag_ms / 1000.0 * GRID_HZ)
     lags = np.arange(-max_lag, max_lag + 1)
     n = len(grid)

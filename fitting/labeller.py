@@ -19,6 +19,7 @@ its final name only when complete; a complete one is kept unless ``force``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -217,7 +218,7 @@ def label_take(
                         start_i = int(z["next"])
             except (OSError, KeyError, ValueError):
                 start_i = 0
-        fitter = FrameFitter(rig, cal, cfg.fit)
+        fitter = FrameFitter(rig, cal, _fit_for_depth_rate(cfg.fit, depth_t_a))
         lm_src, lm_name = _open_landmarks(cfg)
         try:
             _run_fits(reader, fitter, cfg, lm_src, rgb_t_a, depth_of_rgb, start_i, n,
@@ -237,7 +238,7 @@ def label_take(
         "frames": str(n),
         "depth_frames": str(int((depth_of_rgb >= 0).sum())),
         "trusted": str(int(trusted.sum())),
-        "fit_config": json.dumps(_cfg_dict(cfg)),
+        "fit_config": json.dumps(_cfg_dict(dataclasses.replace(cfg, fit=fitter.cfg))),
         "interpolation": "RGB frames without depth: weights linear, pose slerp+lerp between "
         "the neighbouring depth fits, then a landmark fit with that prior; gaze from the frame",
     }
@@ -357,6 +358,22 @@ def _run_fits(
                    sources, reasons, obs_lm)  # fmt: skip
     if progress is not None:
         progress(int(done.sum()), n)
+
+
+def _fit_for_depth_rate(fit: FitConfig, depth_t_ns: npt.NDArray[np.int64]) -> FitConfig:
+    """``fit`` with its Gauss-Newton iterations scaled by the depth frame interval over 30 fps
+    (the rate its defaults are set for), at most 3x.
+
+    Why: each depth fit is warm-started from the previous depth frame, and a robust step
+    covers only part of a large change (pairs beyond ``robust_mm`` are down-weighted), so
+    at 15 fps depth 4 iterations stopped short and the lips lagged the truth by 10-17 ms
+    (jawOpen - mouthClose, sim takes of ``avrig demo``), which the A/V check read as audio
+    12-14 ms early; 8 iterations: -1 ms, and the opening's RMS error 0.092 -> 0.018."""
+    if len(depth_t_ns) < 2:
+        return fit
+    period_ns = float(np.median(np.diff(depth_t_ns)))
+    k = int(np.clip(round(period_ns * 30.0 / 1e9), 1, 3))
+    return fit if k == 1 else dataclasses.replace(fit, iterations=fit.iterations * k)
 
 
 def _fit_depth_frame(
