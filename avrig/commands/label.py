@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="landmark source (auto: MediaPipe when installed and its model is found)",
     )  # fmt: skip
     parser.add_argument(
-        "--av-lead-ms", type=float, default=91.0,  # fitting.av_offset.SIM_LIP_LEAD_MS
+        "--av-lead-ms", type=float, default=92.0,  # fitting.av_offset.SIM_LIP_LEAD_MS (tested)
         help="the lips' natural lead over the sound, subtracted by the A/V check",
     )  # fmt: skip
 

@@ -71,3 +71,14 @@ def test_no_speech_is_not_reliable() -> None:
     t_video, mouth, et, _ = _case(0.0)
     res = estimate_av_offset(t_video, mouth, et, np.zeros_like(et))
     assert not res.reliable and res.warning() is not None
+
+
+def test_avrig_label_subtracts_the_calibrated_lead_by_default():
+    import argparse
+
+    from avrig.commands import label
+    from fitting.av_offset import SIM_LIP_LEAD_MS
+
+    parser = argparse.ArgumentParser()
+    label.add_arguments(parser)
+    assert parser.parse_args(["take.mcap"]).av_lead_ms == SIM_LIP_LEAD_MS
