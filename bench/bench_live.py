@@ -59,7 +59,10 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_live_"))
     model = args.model or _model(context, tmp / f"{context}.onnx")
     cfg = SimConfig(pacing="realtime", duration_s=args.seconds + 0.5)
-    world = SimWorld(cfg)
+    # With the pre-rendered loop the camera must take its frames from ``_render`` (the render
+    # threads' path): render worker processes would render every frame live instead, taking
+    # the CPU the pipeline is measured on and holding their render-ahead in memory.
+    world = SimWorld(cfg, render_processes=2 if args.render else 0)
     if not args.render:
         t0 = time.perf_counter()
         pre = SimWorld(cfg.replace(pacing="virtual", duration_s=LOOP_FRAMES / 60 + 1))

@@ -59,12 +59,14 @@ def held_out_takes(demo_dir: Path) -> list[Path]:
 def run_avrig(take: Path, model: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(seq, (N, 52) predictions, per-frame worker CPU ns) through the live path."""
     from inference.live import LiveConfig, run_live
+    from inference.runtime import OnnxModel
     from sync.replay import SessionReplay
 
+    context = OnnxModel(model).net_config["context"]  # run the model in its own context
     frames: list = []
     with SessionReplay(take, speed=None) as replay:
         stats = run_live(
-            LiveConfig(model_path=model, virtual_time=True, read_timeout_s=5.0),
+            LiveConfig(model_path=model, context=context, virtual_time=True, read_timeout_s=5.0),
             replay.camera,
             replay.microphone,
             on_frame=frames.append,
@@ -144,8 +146,11 @@ def main(argv: list[str] | None = None) -> int:
             truths["zeros"].append(truths["avrig"][-1])
     finally:
         mp.close()
+    from inference.runtime import OnnxModel
+
+    context = OnnxModel(model).net_config["context"]
     labels = {
-        "avrig": "avrig (causal, live path, audio + video)",
+        "avrig": f"avrig ({context}, live path, audio + video)",
         "mediapipe": "MediaPipe Face Landmarker (video only)",
         "zeros": "all zeros (neutral face)",
     }
