@@ -95,6 +95,9 @@ def test_personalised_rig_labels_a_take(setup) -> None:
     assert all(s for s in lab.source) and any(s.startswith("interp") for s in lab.source)
     e, rot, tr = _errors(lab, truth, rig, true_rig)
     assert np.median(rot) < 1.5 and np.median(tr) < 2.0  # the bounds: test_accuracy_bounds
+    # the issue's bounds that this short take and unrefined rig already meet: the jaw
+    # (calibrated from the enrollment's jaw hold) and the lips' closure
+    assert e[:, 17].mean() <= 0.02 and e[:, 18].mean() <= 0.02, (e[:, 17].mean(), e[:, 18].mean())
     # the injected 40 ms microphone latency is seen as late audio, outside the budget
     assert res.av_offset is not None and res.av_offset["audio_late_ms"] > 15.0
     assert not res.av_offset["within_budget"]
