@@ -465,11 +465,16 @@ class AudioFeatures:
         self.latest_arrival_ns = block.stamp.t_arrival_ns
         self.last_samples = block.samples
 
-    def poll(self) -> None:
-        """Take every block queued so far."""
+    def poll(self, until_frame: int | None = None) -> None:
+        """Take every block queued so far, or only until frames before ``until_frame`` exist.
+
+        The bound matters when the microphone runs ahead of the camera (a take replayed as
+        fast as it reads): draining it all would push a frame's window out of the ring
+        (``_RING_FRAMES``, 2.56 s) before the frame asks for it.
+        """
         if self._blocks is None:
             return
-        while True:
+        while until_frame is None or self._stream is None or self.n_frames < until_frame:
             try:
                 b = self._blocks.get_nowait()
             except queue.Empty:
@@ -482,7 +487,7 @@ class AudioFeatures:
     def wait_for(self, stop_frame: int, deadline: Callable[[], bool]) -> bool:
         """Take blocks until frames before ``stop_frame`` exist; False if ``deadline()`` says
         stop waiting first or the microphone ended."""
-        self.poll()
+        self.poll(until_frame=stop_frame)
         assert self._blocks is not None or self.ended
         while self.n_frames < stop_frame or self._stream is None:
             if self.ended or deadline():
@@ -617,9 +622,9 @@ class _Worker:
         end_sample = (stop - 1) * HOP_SAMPLES + WIN_SAMPLES
         if self.audio_stalled:
             before = feats.latest_arrival_ns
-            feats.poll()
-            self.audio_stalled = feats.latest_arrival_ns == before
+            feats.poll(until_frame=stop)
             ok = feats.n_frames >= stop
+            self.audio_stalled = not ok and feats.latest_arrival_ns == before
         else:
             ok = feats.wait_for(stop, self._deadline(b))
             self.audio_stalled = not ok

@@ -216,3 +216,21 @@ def test_cli_missing_oak_camera_is_a_clear_error(models) -> None:
                        env=env, timeout=90, cwd=REPO)  # fmt: skip
     assert r.returncode == 2, r.stderr[-2000:]
     assert "avrig live: No OAK" in r.stderr
+
+
+def test_a_microphone_far_ahead_of_the_camera_keeps_each_frames_window() -> None:
+    """A take replayed as fast as it reads can queue seconds of audio before the camera's
+    frame asks for its window: taking only what the frame needs keeps the window in the ring."""
+    rng = np.random.default_rng(4)
+    audio = (rng.normal(0, 3000, 16_000 * 8)).astype(np.int16)
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    for pos in range(0, audio.size, 1024):  # 8 s queued at once: more than the ring holds
+        q.put(block(pos, audio[pos : pos + 1024], arrival_ns=pos))
+    feats = AudioFeatures(q)
+    offline = log_mel(audio)
+    for s in (8000.0, 16_000.0 * 3, 16_000.0 * 6.5):  # frames in take order
+        first, stop = window_bounds(s, "noncausal")
+        assert feats.wait_for(stop, deadline=lambda: False)
+        w = feats.window(first, stop)
+        assert w is not None, (s, feats.n_frames, stop)
+        np.testing.assert_allclose(w, offline[first:stop], atol=1e-5)
