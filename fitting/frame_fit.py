@@ -203,6 +203,13 @@ class FrameFitter:
 
     # -- correspondences -----------------------------------------------------------------
 
+    def _facing_tris(self, cam: F64) -> npt.NDArray[np.int64]:
+        """The face triangles whose front faces the camera (``cam``: vertices in camera
+        coordinates, the camera at the origin): back faces are culled from the ray casts."""
+        f = self.faces[self.tris]
+        a, b, c = cam[f[:, 0]], cam[f[:, 1]], cam[f[:, 2]]
+        return self.tris[np.einsum("ij,ij->i", np.cross(b - a, c - a), a) < 0.0]
+
     def _scene(self, weights: F64, pose: F64) -> dict[str, Any]:
         """The ray-casting scene of the rig at ``weights``, in the head frame.
 
@@ -231,10 +238,7 @@ class FrameFitter:
         head = self.vertices(weights)
         rot = axis_angle_to_matrix(pose[:3])
         cam = head @ rot.T + pose[3:]
-        f = self.faces[self.tris]
-        a, b, c = cam[f[:, 0]], cam[f[:, 1]], cam[f[:, 2]]
-        facing = np.einsum("ij,ij->i", np.cross(b - a, c - a), a) < 0.0
-        tri_ids = self.tris[facing]
+        tri_ids = self._facing_tris(cam)
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(
             o3d.core.Tensor(np.ascontiguousarray(head, dtype=np.float32)),
@@ -299,10 +303,7 @@ class FrameFitter:
         v = (y0 + vv * s).astype(np.float64)
         dirs = np.stack([(u - cal.cx) / cal.fx, (v - cal.cy) / cal.fy, np.ones_like(u)], axis=1)
         if scene is None:
-            f = self.faces[self.tris]
-            a, b, c = cam[f[:, 0]], cam[f[:, 1]], cam[f[:, 2]]
-            facing = np.einsum("ij,ij->i", np.cross(b - a, c - a), a) < 0.0
-            tri_ids = self.tris[facing]
+            tri_ids = self._facing_tris(cam)
             rc = o3d.t.geometry.RaycastingScene()
             rc.add_triangles(
                 o3d.core.Tensor(cam.astype(np.float32)),
