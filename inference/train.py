@@ -44,7 +44,14 @@ import torch
 
 from capture.errors import ConfigError
 from inference.features import NormStats
-from inference.losses import LOSS_WEIGHTS, VALID_HEAD_POSE, loss_terms, total_loss
+from inference.losses import (
+    LOSS_WEIGHTS,
+    VALID_BLENDSHAPES,
+    VALID_HEAD_POSE,
+    VALID_LANDMARKS,
+    loss_terms,
+    total_loss,
+)
 from inference.model import AVNet, NetConfig, load_weights
 from inference.runtime import ModelError
 from inference.shards import ClipBatch, ClipDataset, ShardSet
@@ -250,8 +257,6 @@ def target_means(
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Mean blendshapes (52) and landmarks (68, 2) of the valid rows of ``dataset``; 0 and the
     crop centre where there are none."""
-    from inference.losses import VALID_BLENDSHAPES, VALID_LANDMARKS
-
     valid = dataset.field_sample("valid")
     bs = dataset.field_sample("blendshapes").astype(np.float64)
     lm = dataset.field_sample("landmarks").astype(np.float64)
