@@ -87,26 +87,15 @@ def open_backend(
         )
     if name == "sim":
         from sim.config import load_sim_config
-        from sim.devices import SimWorld
 
         overrides: dict[str, Any] = {}
         if seconds is not None:
             overrides["duration_s"] = float(seconds)
-        cfg = load_sim_config(sim_config_path, **overrides)
-        world = SimWorld(cfg, cache_dir=cache_dir, progress=progress)
-        return Backend(
-            name="sim",
-            camera=world.camera,
-            microphone=world.microphone,
-            virtual_time=cfg.pacing == "virtual",
-            world=world,
-            read_timeout_s=15.0,
-            session_extra={
-                "sim_config": str(sim_config_path) if sim_config_path else "(defaults)",
-                "sim_seed": str(cfg.seed),
-                "sim_subject_seed": str(cfg.subject.seed),
-                "sim_pacing": cfg.pacing,
-            },
+        return sim_backend(
+            load_sim_config(sim_config_path, **overrides),
+            cache_dir=cache_dir,
+            progress=progress,
+            config_label=str(sim_config_path) if sim_config_path else "(defaults)",
         )
     raise ConfigError(f"unknown backend {name!r}", hint=f"Use one of {', '.join(BACKENDS)}.")
 
