@@ -43,17 +43,14 @@ def evaluate(labels_file: Path, rig, truth) -> dict[str, float]:
     from scipy.spatial.transform import Rotation as R
 
     from fitting.arkit import INDEX
+    from fitting.geometry import rigid_align
     from fitting.labels import read_labels
     from sim.subject import make_subject
 
     lab = read_labels(labels_file)
     true = make_subject(int(truth["subject_seed"])).rig
     f = np.nonzero(rig.neutral_mm[:, 2] < -60)[0]
-    a, b = rig.neutral_mm[f], true.neutral_mm[f]
-    ca, cb = a.mean(0), b.mean(0)
-    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
-    ra = (u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt).T
-    ta = cb - ra @ ca
+    ra, ta = rigid_align(rig.neutral_mm[f], true.neutral_mm[f])
     ok, idx = lab.trusted, lab.rgb_seq
     rp = R.from_rotvec(lab.head_pose[:, :3]) * R.from_matrix(ra).inv()
     tp = lab.head_pose[:, 3:] - rp.apply(ta)

@@ -39,6 +39,17 @@ def matrix_to_axis_angle(rot: npt.ArrayLike) -> F64:
     return flat.reshape((*m.shape[:-2], 3))
 
 
+def rigid_align(src: npt.ArrayLike, dst: npt.ArrayLike) -> tuple[F64, F64]:
+    """The rotation ``R`` and translation ``t`` that best map ``src`` onto ``dst`` (N x 3,
+    corresponding rows) in the least-squares sense, ``dst ~ src @ R.T + t`` (Kabsch: the SVD
+    of the cross-covariance, with the reflection removed)."""
+    a, b = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    rot = (u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt).T
+    return rot, cb - rot @ ca
+
+
 def pose_points(points_head: npt.ArrayLike, pose: npt.ArrayLike) -> F64:
     """Head-frame points (..., N, 3) in the camera frame for poses (..., 6)."""
     p = np.asarray(points_head, dtype=np.float64)

@@ -64,12 +64,10 @@ def setup(tmp_path_factory):
 def _errors(labels, truth, rig, true_rig):
     from scipy.spatial.transform import Rotation as R
 
+    from fitting.geometry import rigid_align
+
     f = np.nonzero(rig.neutral_mm[:, 2] < -60)[0]
-    a, b = rig.neutral_mm[f], true_rig.neutral_mm[f]
-    ca, cb = a.mean(0), b.mean(0)
-    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
-    ra = (u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt).T
-    ta = cb - ra @ ca
+    ra, ta = rigid_align(rig.neutral_mm[f], true_rig.neutral_mm[f])
     idx = labels.rgb_seq
     rp = R.from_rotvec(labels.head_pose[:, :3]) * R.from_matrix(ra).inv()
     tp = labels.head_pose[:, 3:] - rp.apply(ta)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fitting.geometry import rigid_align
 from fitting.personalize import EnrollFrame, PersonalizeConfig, PersonalizeError, personalize
 from fitting.rig import generic_rig
 
@@ -35,10 +36,8 @@ def test_identity_fit_moves_the_neutral_towards_the_subject() -> None:
     def shape_error(v: np.ndarray) -> float:
         # after the best rigid alignment: a head frame is only defined up to one
         a, b = v[face], s.rig.neutral_mm[face]
-        ca, cb = a.mean(0), b.mean(0)
-        u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
-        r = (u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt).T
-        return float(np.linalg.norm((a - ca) @ r.T + cb - b, axis=1).mean())
+        r, t = rigid_align(a, b)
+        return float(np.linalg.norm(a @ r.T + t - b, axis=1).mean())
 
     err_generic = shape_error(gen.neutral_mm)
     err_personal = shape_error(rig.neutral_mm)

@@ -7,7 +7,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from capture.messages import CameraCalibration
-from fitting.geometry import axis_angle_to_matrix, project
+from fitting.geometry import axis_angle_to_matrix, project, rigid_align
 from fitting.solve import (
     SolveConfig,
     depth_equations,
@@ -112,3 +112,15 @@ def test_pose_block_is_solved_exactly_and_left_unbounded() -> None:
     hi = np.concatenate([np.full(3, np.inf), np.ones(7)])
     x = box_qp(a.T @ a, a.T @ b, np.zeros(10), np.zeros(10), lo=lo, hi=hi, free=3)
     assert np.abs(x - x_true).max() < 1e-6  # free values far outside [0, 1] are reached
+
+
+def test_rigid_align_recovers_a_rotation_and_translation_without_reflecting() -> None:
+    rng = np.random.default_rng(5)
+    src = rng.normal(0, 50, (200, 3))
+    rot = axis_angle_to_matrix([0.2, -0.4, 0.1])
+    t = np.array([3.0, -7.0, 600.0])
+    r_fit, t_fit = rigid_align(src, src @ rot.T + t + rng.normal(0, 0.01, (200, 3)))
+    assert np.abs(r_fit - rot).max() < 1e-4 and np.abs(t_fit - t).max() < 1e-2
+    # a mirrored target still gets a proper rotation (det +1), never a reflection
+    r_m, _ = rigid_align(src, src * [-1.0, 1.0, 1.0])
+    assert np.linalg.det(r_m) > 0.999
