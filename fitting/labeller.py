@@ -35,7 +35,6 @@ from capture.errors import AvrigError
 from fitting.arkit import INDEX, N_BLENDSHAPES
 from fitting.av_offset import SIM_LIP_LEAD_MS
 from fitting.frame_fit import FitConfig, FitResult, FrameFitter
-from fitting.geometry import axis_angle_to_matrix, project
 from fitting.labels import FrameLabel, LabelsWriter, labels_path
 from fitting.rig import FaceRig
 
@@ -163,8 +162,66 @@ def label_take(
             )
         if info.calibration is None:
             raise LabelError(f"{take} has no /calibration", hint="Re-record the take.")
-        cal = info.calibration
-        # pass 1: the frame index (times and sequence numbers), no images decoded
+        index = TakeIndex.read(reader, take)
+        n = index.n
+        prog = progress_path(take)
+        loaded = None if force else LabelState.load(prog, n)
+        state, start_i = loaded if loaded is not None else (LabelState.empty(n), 0)
+        fitter = FrameFitter(rig, info.calibration, _fit_for_depth_rate(cfg.fit, index.depth_t))
+        lm_src, lm_name = _open_landmarks(cfg)
+        try:
+            _TakeFits(fitter, cfg, lm_src, index, state).run(reader, start_i, prog, progress)
+        finally:
+            if lm_src is not None:
+                lm_src.close()
+        av = None
+        if cfg.av_check and "/audio" in topics:
+            av = _av_check(reader, info, index.rgb_t, state.weights, state.trusted,
+                           cfg.expected_lead_ms)  # fmt: skip
+    depth_frames = int((index.depth_of_rgb >= 0).sum())
+    meta = {
+        "take": str(take.name),
+        "rig": rig.name,
+        "rig_provenance": rig.provenance[:4000],
+        "landmark_source": lm_name,
+        "software_version": software_version,
+        "frames": str(n),
+        "depth_frames": str(depth_frames),
+        "trusted": str(int(state.trusted.sum())),
+        "fit_config": json.dumps(_cfg_dict(dataclasses.replace(cfg, fit=fitter.cfg))),
+        "interpolation": "RGB frames without depth: weights linear, pose slerp+lerp between "
+        "the neighbouring depth fits, then a landmark fit with that prior; gaze from the frame",
+    }
+    if av is not None:
+        meta["av_offset"] = json.dumps(av)
+    state.write(out, meta, index)
+    prog.unlink(missing_ok=True)
+    return LabelResult(out, n, int(state.trusted.sum()), depth_frames, lm_name, av)
+
+
+def _cfg_dict(cfg: LabelConfig) -> dict[str, Any]:
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+
+
+@dataclass(frozen=True)
+class TakeIndex:
+    """The frames of a take, read without decoding an image: each RGB frame's host time and
+    sequence number, each depth frame's host time, and the depth frame paired with each RGB
+    frame (-1: none)."""
+
+    rgb_t: npt.NDArray[np.int64]
+    rgb_seq: npt.NDArray[np.int64]
+    depth_t: npt.NDArray[np.int64]
+    depth_of_rgb: npt.NDArray[np.int64]
+
+    @property
+    def n(self) -> int:
+        return len(self.rgb_t)
+
+    @classmethod
+    def read(cls, reader: Any, take: Path) -> TakeIndex:
+        """Raises:
+        LabelError: the take has no RGB or no depth frames."""
         rgb_t: list[int] = []
         rgb_seq: list[int] = []
         depth_t: list[int] = []
@@ -193,171 +250,290 @@ def label_take(
         paired = np.abs(rgb_t_a[pick] - depth_t_a) < period / 2
         depth_of_rgb = np.full(len(rgb_t_a), -1, dtype=np.int64)
         depth_of_rgb[pick[paired]] = np.nonzero(paired)[0]
-        n = len(rgb_t_a)
-        # state (resumable)
-        W = np.zeros((n, N_BLENDSHAPES), dtype=np.float32)
-        P = np.zeros((n, 6))
-        LM = np.full((n, 68, 2), np.nan)
-        Q = np.full((n, 3), np.nan)  # fitness, rmse, landmark px
-        trusted = np.zeros(n, dtype=bool)
-        done = np.zeros(n, dtype=bool)
-        sources = [""] * n
-        reasons = [""] * n
-        obs_lm = np.full((n, 68, 2), np.nan)
-        prog = progress_path(take)
-        start_i = 0
-        if prog.exists() and not force:
-            try:
-                with np.load(prog, allow_pickle=False) as z:
-                    if int(z["n"]) == n:
-                        W, P, LM, Q = z["W"], z["P"], z["LM"], z["Q"]
-                        trusted, done = z["trusted"], z["done"]
-                        obs_lm = z["obs_lm"]
-                        sources = list(json.loads(str(z["sources"])))
-                        reasons = list(json.loads(str(z["reasons"])))
-                        start_i = int(z["next"])
-            except (OSError, KeyError, ValueError):
-                start_i = 0
-        fitter = FrameFitter(rig, cal, _fit_for_depth_rate(cfg.fit, depth_t_a))
-        lm_src, lm_name = _open_landmarks(cfg)
+        return cls(rgb_t_a, np.array(rgb_seq, dtype=np.int64), depth_t_a, depth_of_rgb)
+
+
+@dataclass
+class LabelState:
+    """Every RGB frame's label so far, one row per frame (resumable: :meth:`save` and
+    :meth:`load` are the progress file).
+
+    ``landmarks_px`` are the fitted rig's landmarks, ``observed_px`` the landmark source's
+    (nan: none); ``quality`` is (ICP fitness, inlier RMSE mm, landmark residual px).
+    """
+
+    weights: npt.NDArray[np.float32]  # (n, 52)
+    poses: F64  # (n, 6)
+    landmarks_px: F64  # (n, 68, 2)
+    quality: F64  # (n, 3)
+    trusted: npt.NDArray[np.bool_]
+    done: npt.NDArray[np.bool_]
+    sources: list[str]
+    reasons: list[str]
+    observed_px: F64  # (n, 68, 2)
+
+    @classmethod
+    def empty(cls, n: int) -> LabelState:
+        return cls(
+            weights=np.zeros((n, N_BLENDSHAPES), dtype=np.float32),
+            poses=np.zeros((n, 6)),
+            landmarks_px=np.full((n, 68, 2), np.nan),
+            quality=np.full((n, 3), np.nan),
+            trusted=np.zeros(n, dtype=bool),
+            done=np.zeros(n, dtype=bool),
+            sources=[""] * n,
+            reasons=[""] * n,
+            observed_px=np.full((n, 68, 2), np.nan),
+        )
+
+    def store(self, i: int, res: FitResult, fitter: FrameFitter) -> None:
+        """Frame ``i`` labelled by the fit ``res``."""
+        self.weights[i] = res.weights
+        self.poses[i] = res.pose
+        self.landmarks_px[i] = fitter.landmarks_px(res.weights, res.pose)
+        q = res.quality
+        self.quality[i] = (q.fitness, q.rmse_mm, q.landmark_px)
+        self.trusted[i] = q.trusted
+        self.reasons[i] = q.reason
+        self.sources[i] = res.source
+        self.done[i] = True
+
+    def flag(self, i: int, reason: str) -> None:
+        """Frame ``i`` has no label: weights 0, pose nan, not trusted, and why."""
+        self.weights[i] = 0.0
+        self.poses[i] = np.nan
+        self.quality[i] = np.nan
+        self.trusted[i] = False
+        self.reasons[i] = reason
+        self.sources[i] = "none"
+        self.done[i] = True
+
+    def usable(self, i: int | None) -> bool:
+        """Frame ``i`` has a trusted label (an end an RGB-only frame can lean on)."""
+        return i is not None and bool(self.done[i]) and bool(self.trusted[i])
+
+    def save(self, path: Path, next_i: int) -> None:
+        """Write the progress file atomically: frames from ``next_i`` on are redone."""
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, n=np.int64(len(self.done)), next=np.int64(next_i), W=self.weights,
+                 P=self.poses, LM=self.landmarks_px, Q=self.quality, trusted=self.trusted,
+                 done=self.done, sources=np.str_(json.dumps(self.sources)),
+                 reasons=np.str_(json.dumps(self.reasons)), obs_lm=self.observed_px)  # fmt: skip
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: Path, n: int) -> tuple[LabelState, int] | None:
+        """The saved state and the frame to go on from, or ``None`` when there is no usable
+        progress file for a take of ``n`` RGB frames."""
+        if not path.exists():
+            return None
         try:
-            _run_fits(reader, fitter, cfg, lm_src, rgb_t_a, depth_of_rgb, start_i, n,
-                      W, P, LM, Q, trusted, done, sources, reasons, obs_lm, prog, progress)  # fmt: skip
-        finally:
-            if lm_src is not None:
-                lm_src.close()
-        av = None
-        if cfg.av_check and "/audio" in topics:
-            av = _av_check(reader, info, rgb_t_a, W, trusted, cfg.expected_lead_ms)
-    meta = {
-        "take": str(take.name),
-        "rig": rig.name,
-        "rig_provenance": rig.provenance[:4000],
-        "landmark_source": lm_name,
-        "software_version": software_version,
-        "frames": str(n),
-        "depth_frames": str(int((depth_of_rgb >= 0).sum())),
-        "trusted": str(int(trusted.sum())),
-        "fit_config": json.dumps(_cfg_dict(dataclasses.replace(cfg, fit=fitter.cfg))),
-        "interpolation": "RGB frames without depth: weights linear, pose slerp+lerp between "
-        "the neighbouring depth fits, then a landmark fit with that prior; gaze from the frame",
-    }
-    if av is not None:
-        meta["av_offset"] = json.dumps(av)
-    writer = LabelsWriter(out, meta)
-    try:
-        for i in range(n):
-            writer.write(FrameLabel(
-                t_host_ns=int(rgb_t_a[i]), rgb_seq=int(rgb_seq[i]), blendshapes=W[i],
-                head_pose=P[i], landmarks_px=LM[i], trusted=bool(trusted[i]), reason=reasons[i],
-                icp_fitness=float(Q[i, 0]), icp_rmse_mm=float(Q[i, 1]),
-                landmark_px=float(Q[i, 2]), source=sources[i],
-                depth_seq=int(depth_of_rgb[i]),
-            ))  # fmt: skip
-        writer.close()
-    except BaseException:
-        writer.abort()
-        raise
-    prog.unlink(missing_ok=True)
-    return LabelResult(out, n, int(trusted.sum()), int((depth_of_rgb >= 0).sum()), lm_name, av)
+            with np.load(path, allow_pickle=False) as z:
+                if int(z["n"]) != n:
+                    return None
+                state = cls(z["W"], z["P"], z["LM"], z["Q"], z["trusted"], z["done"],
+                            list(json.loads(str(z["sources"]))),
+                            list(json.loads(str(z["reasons"]))), z["obs_lm"])  # fmt: skip
+                return state, int(z["next"])
+        except (OSError, KeyError, ValueError):
+            return None
+
+    def write(self, out: Path, meta: dict[str, str], index: TakeIndex) -> None:
+        """The labels file (whole or nothing: :class:`fitting.labels.LabelsWriter`)."""
+        writer = LabelsWriter(out, meta)
+        try:
+            for i in range(len(self.done)):
+                q = self.quality[i]
+                writer.write(FrameLabel(
+                    t_host_ns=int(index.rgb_t[i]), rgb_seq=int(index.rgb_seq[i]),
+                    blendshapes=self.weights[i], head_pose=self.poses[i],
+                    landmarks_px=self.landmarks_px[i], trusted=bool(self.trusted[i]),
+                    reason=self.reasons[i], icp_fitness=float(q[0]), icp_rmse_mm=float(q[1]),
+                    landmark_px=float(q[2]), source=self.sources[i],
+                    depth_seq=int(index.depth_of_rgb[i]),
+                ))  # fmt: skip
+            writer.close()
+        except BaseException:
+            writer.abort()
+            raise
+
+    def landmark_bias(self, depth_of_rgb: npt.NDArray[np.int64]) -> F64:
+        """Per-landmark median offset of the source from the fitted rig on trusted depth
+        frames (a detector's landmarks sit a little off the rig's landmark vertices,
+        consistently)."""
+        sel = self.trusted & (depth_of_rgb >= 0) & np.isfinite(self.observed_px).all(axis=(1, 2))
+        if sel.sum() < 3:
+            return np.zeros((68, 2))
+        return np.median(self.observed_px[sel] - self.landmarks_px[sel], axis=0)
 
 
-def _cfg_dict(cfg: LabelConfig) -> dict[str, Any]:
-    import dataclasses
+class _TakeFits:
+    """Fits every RGB frame of one take into a :class:`LabelState`: depth frames in order,
+    each warm-started from the last trusted one, and the RGB-only frames between two depth
+    frames once both are fitted."""
 
-    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+    def __init__(
+        self, fitter: FrameFitter, cfg: LabelConfig, lm_src: Any, index: TakeIndex,
+        state: LabelState,
+    ) -> None:  # fmt: skip
+        self.fitter = fitter
+        self.cfg = cfg
+        self.lm_src = lm_src
+        self.index = index
+        self.state = state
 
+    def run(
+        self, reader: Any, start_i: int, prog: Path, progress: Callable[[int, int], None] | None
+    ) -> None:
+        """Fit every RGB frame from ``start_i`` on, in chunks of ``cfg.chunk_frames``, the
+        state saved to ``prog`` after each chunk."""
+        from capture.messages import DepthFrame, VideoFrame
 
-def _run_fits(
-    reader: Any,
-    fitter: FrameFitter,
-    cfg: LabelConfig,
-    lm_src: Any,
-    rgb_t: npt.NDArray[np.int64],
-    depth_of_rgb: npt.NDArray[np.int64],
-    start_i: int,
-    n: int,
-    W: npt.NDArray[np.float32],
-    P: F64,
-    LM: F64,
-    Q: F64,
-    trusted: npt.NDArray[np.bool_],
-    done: npt.NDArray[np.bool_],
-    sources: list[str],
-    reasons: list[str],
-    obs_lm: F64,
-    prog: Path,
-    progress: Callable[[int, int], None] | None,
-) -> None:
-    """Fit every RGB frame from ``start_i`` on, in chunks of ``cfg.chunk_frames``."""
-    from capture.messages import DepthFrame, VideoFrame
+        st, ix, n = self.state, self.index, self.index.n
+        rgb_t, depth_of_rgb = ix.rgb_t, ix.depth_of_rgb
+        depth_idx = np.nonzero(depth_of_rgb >= 0)[0]
+        # warm start: the last fitted depth frame before start_i
+        before = depth_idx[depth_idx < start_i]
+        have_prev = len(before) > 0 and st.usable(int(before[-1]))
+        w_prev = st.weights[before[-1]].astype(np.float64) if have_prev else np.zeros(N_BLENDSHAPES)
+        p_prev = st.poses[before[-1]].copy() if have_prev else None
+        pending: list[tuple[int, npt.NDArray[np.uint8] | None]] = []  # RGB-only frames
+        images: dict[int, npt.NDArray[np.uint8]] = {}
+        depths: dict[int, npt.NDArray[np.uint16]] = {}
+        t_index = {int(t): i for i, t in enumerate(rgb_t)}
+        i0 = start_i
+        while i0 < n:
+            i1 = min(n, i0 + self.cfg.chunk_frames)
+            t_lo = int(rgb_t[i0]) - 20_000_000
+            t_hi = int(rgb_t[i1 - 1]) + 20_000_000
+            for rec in reader.messages(["/rgb", "/depth"], start_ns=t_lo, end_ns=t_hi):
+                m = rec.message
+                if isinstance(m, VideoFrame):
+                    i = t_index.get(rec.t_host_ns)
+                    if i is not None and i0 <= i < i1:
+                        images[i] = m.bgr()
+                elif isinstance(m, DepthFrame):
+                    # the RGB frame this depth frame was paired with, by time
+                    i = int(depth_idx[int(np.argmin(np.abs(rgb_t[depth_idx] - rec.t_host_ns)))])
+                    if i0 <= i < i1:
+                        depths[i] = m.depth_mm
+            for i in range(i0, i1):
+                bgr = images.pop(i, None)
+                lm = self._detect(i, bgr)
+                if depth_of_rgb[i] < 0:
+                    pending.append((i, bgr))
+                    continue
+                d = depths.pop(i, None)
+                if d is None:
+                    st.flag(i, "depth frame missing from the file")
+                    continue
+                res = self._fit_depth_frame(d, bgr, lm, w_prev, p_prev)
+                st.store(i, res, self.fitter)
+                st.sources[i] = f"{res.source} (d{int(depth_of_rgb[i])})"
+                if res.quality.trusted:
+                    w_prev, p_prev = res.weights, res.pose
+                elif not res.quality.fitness >= self.fitter.cfg.gate_min_fitness:
+                    p_prev = None  # lost: re-acquire from scratch
+                # the RGB-only frames before this depth frame can be labelled now
+                self._label_between(pending, i)
+                pending = []
+                if progress is not None:
+                    progress(int(st.done.sum()), n)
+            i0 = i1
+            st.save(prog, i0 if not pending else pending[0][0])
+        # frames after the last depth frame: hold the last fit
+        self._label_between(pending, None)
+        if progress is not None:
+            progress(int(st.done.sum()), n)
 
-    depth_idx = np.nonzero(depth_of_rgb >= 0)[0]
-    # warm start: the last fitted depth frame before start_i
-    before = depth_idx[depth_idx < start_i]
-    have_prev = len(before) > 0 and done[before[-1]] and trusted[before[-1]]
-    w_prev = W[before[-1]].astype(np.float64) if have_prev else np.zeros(N_BLENDSHAPES)
-    p_prev = P[before[-1]].copy() if have_prev else None
-    pending: list[tuple[int, npt.NDArray[np.uint8] | None]] = []  # RGB-only frames awaiting
-    images: dict[int, npt.NDArray[np.uint8]] = {}
-    depths: dict[int, npt.NDArray[np.uint16]] = {}
-    t_index = {int(t): i for i, t in enumerate(rgb_t)}
-    chunk = cfg.chunk_frames
-    i0 = start_i
-    while i0 < n:
-        i1 = min(n, i0 + chunk)
-        t_lo = int(rgb_t[i0]) - 20_000_000
-        t_hi = int(rgb_t[i1 - 1]) + 20_000_000
-        for rec in reader.messages(["/rgb", "/depth"], start_ns=t_lo, end_ns=t_hi):
-            m = rec.message
-            if isinstance(m, VideoFrame):
-                i = t_index.get(rec.t_host_ns)
-                if i is not None and i0 <= i < i1:
-                    images[i] = m.bgr()
-            elif isinstance(m, DepthFrame):
-                j = np.nonzero(depth_of_rgb >= 0)[0]
-                # the RGB frame this depth frame was paired with, by time
-                k = int(np.argmin(np.abs(rgb_t[j] - rec.t_host_ns)))
-                i = int(j[k])
-                if i0 <= i < i1:
-                    depths[i] = m.depth_mm
-        for i in range(i0, i1):
-            bgr = images.pop(i, None)
-            lm = None
-            if lm_src is not None and bgr is not None:
-                det = lm_src.detect(bgr, int(rgb_t[i] // 1_000_000))
-                if det is not None:
-                    lm = np.asarray(det.points_px, dtype=np.float64)
-                    obs_lm[i] = lm
-            if depth_of_rgb[i] < 0:
-                pending.append((i, bgr))
+    def _detect(self, i: int, bgr: npt.NDArray[np.uint8] | None) -> F64 | None:
+        if self.lm_src is None or bgr is None:
+            return None
+        det = self.lm_src.detect(bgr, int(self.index.rgb_t[i] // 1_000_000))
+        if det is None:
+            return None
+        lm = np.asarray(det.points_px, dtype=np.float64)
+        self.state.observed_px[i] = lm
+        return lm
+
+    def _fit_depth_frame(
+        self,
+        depth: npt.NDArray[np.uint16],
+        bgr: npt.NDArray[np.uint8] | None,
+        lm: F64 | None,
+        w_prev: F64,
+        p_prev: F64 | None,
+    ) -> FitResult:
+        fitter = self.fitter
+        if p_prev is None:
+            guess = _pnp_pose(fitter, lm) if lm is not None else None
+            if guess is None:
+                guess = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 600.0])
+            p_prev = fitter.coarse_pose(depth, guess, np.zeros(N_BLENDSHAPES))
+            w_prev = np.zeros(N_BLENDSHAPES)
+        return fitter.fit(w_prev, p_prev, depth_mm=depth, landmarks_px=lm, bgr=bgr)
+
+    def _label_between(
+        self, pending: list[tuple[int, npt.NDArray[np.uint8] | None]], right: int | None
+    ) -> None:
+        """RGB frames between two depth fits: interpolation, then landmarks and gaze."""
+        if not pending:
+            return
+        st, fitter = self.state, self.fitter
+        rgb_t, depth_of_rgb = self.index.rgb_t, self.index.depth_of_rgb
+        left_candidates = [j for j in range(pending[0][0] - 1, -1, -1) if depth_of_rgb[j] >= 0]
+        left = left_candidates[0] if left_candidates else None
+        bias = st.landmark_bias(depth_of_rgb)
+        for i, bgr in pending:
+            ends = [e for e in (left, right) if e is not None and st.usable(e)]
+            if not ends:
+                st.flag(i, "no trusted depth fit on either side")
                 continue
-            d = depths.pop(i, None)
-            if d is None:
-                _flag(i, "depth frame missing from the file", W, P, Q, trusted, done,
-                      sources, reasons)  # fmt: skip
-                continue
-            res = _fit_depth_frame(fitter, d, bgr, lm, w_prev, p_prev)
-            _store(i, res, fitter, W, P, LM, Q, trusted, done, sources, reasons, lm)
-            sources[i] = f"{res.source} (d{int(depth_of_rgb[i])})"
-            if res.quality.trusted:
-                w_prev, p_prev = res.weights, res.pose
-            elif not res.quality.fitness >= fitter.cfg.gate_min_fitness:
-                p_prev = None  # lost: re-acquire from scratch
-            # the RGB-only frames before this depth frame can be labelled now
-            _label_between(fitter, cfg, pending, i, depth_of_rgb, rgb_t, W, P, LM, Q,
-                           trusted, done, sources, reasons, obs_lm)  # fmt: skip
-            pending = []
-            if progress is not None:
-                progress(int(done.sum()), n)
-        i0 = i1
-        _save_progress(prog, n, i0 if not pending else pending[0][0], W, P, LM, Q, trusted,
-                       done, sources, reasons, obs_lm)  # fmt: skip
-    # frames after the last depth frame: hold the last fit
-    _label_between(fitter, cfg, pending, None, depth_of_rgb, rgb_t, W, P, LM, Q, trusted, done,
-                   sources, reasons, obs_lm)  # fmt: skip
-    if progress is not None:
-        progress(int(done.sum()), n)
+            if len(ends) == 2:
+                a, b = ends
+                f = float((rgb_t[i] - rgb_t[a]) / max(rgb_t[b] - rgb_t[a], 1))
+                w = (1 - f) * st.weights[a].astype(np.float64) + f * st.weights[b].astype(
+                    np.float64
+                )
+                pose = _interp_pose(st.poses[a], st.poses[b], f)
+                src = f"interp(d{depth_of_rgb[a]},d{depth_of_rgb[b]})"
+                w = self._seal_between(bgr, w, pose, st.weights[a], st.weights[b])
+            else:
+                a = ends[0]
+                w, pose = st.weights[a].astype(np.float64), st.poses[a].copy()
+                src = f"hold(d{depth_of_rgb[a]})"
+            lm = st.observed_px[i] if np.isfinite(st.observed_px[i]).all() else None
+            if lm is not None:
+                lm_c = lm - np.nan_to_num(bias)
+                res = fitter.fit(w, pose, landmarks_px=lm_c, prior=w,
+                                 prior_weight=self.cfg.interp_prior_weight, bgr=bgr)  # fmt: skip
+                res = FitResult(res.weights, res.pose, res.quality, src + "+" + res.source)
+            else:
+                wg = (
+                    fitter.estimate_gaze(bgr, w, pose)
+                    if (bgr is not None and fitter.cfg.gaze)
+                    else None
+                )
+                q = fitter.quality(w, pose, (np.nan, np.nan, 0), None, had_depth=False)
+                res = FitResult(
+                    w if wg is None else wg, pose, q, src + ("+gaze" if wg is not None else "")
+                )
+            st.store(i, res, fitter)
+
+    def _seal_between(
+        self, bgr: npt.NDArray[np.uint8] | None, w: F64, pose: F64, wa: F64, wb: F64
+    ) -> F64:
+        """Between a depth frame with the lips sealed and one with them parted, the linear
+        interpolation parts them halfway; the colour image says which it is
+        (:meth:`FrameFitter.lips_sealed_in_image`), and sealed lips get ``mouthClose =
+        jawOpen``."""
+        j, c = INDEX["jawOpen"], INDEX["mouthClose"]
+        open_a, open_b = float(wa[j] - wa[c]), float(wb[j] - wb[c])
+        if bgr is None or w[j] - w[c] <= 0.02 or min(open_a, open_b) > 0.02:
+            return w
+        sealed = w.copy()
+        sealed[c] = sealed[j]
+        return sealed if self.fitter.lips_sealed_in_image(bgr, w, sealed, pose) else w
 
 
 def _fit_for_depth_rate(fit: FitConfig, depth_t_ns: npt.NDArray[np.int64]) -> FitConfig:
@@ -374,132 +550,6 @@ def _fit_for_depth_rate(fit: FitConfig, depth_t_ns: npt.NDArray[np.int64]) -> Fi
     period_ns = float(np.median(np.diff(depth_t_ns)))
     k = int(np.clip(round(period_ns * 30.0 / 1e9), 1, 3))
     return fit if k == 1 else dataclasses.replace(fit, iterations=fit.iterations * k)
-
-
-def _fit_depth_frame(
-    fitter: FrameFitter,
-    depth: npt.NDArray[np.uint16],
-    bgr: npt.NDArray[np.uint8] | None,
-    lm: F64 | None,
-    w_prev: F64,
-    p_prev: F64 | None,
-) -> FitResult:
-    if p_prev is None:
-        guess = _pnp_pose(fitter, lm) if lm is not None else None
-        if guess is None:
-            guess = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 600.0])
-        p_prev = fitter.coarse_pose(depth, guess, np.zeros(N_BLENDSHAPES))
-        w_prev = np.zeros(N_BLENDSHAPES)
-    return fitter.fit(w_prev, p_prev, depth_mm=depth, landmarks_px=lm, bgr=bgr)
-
-
-def _store(i: int, res: FitResult, fitter: FrameFitter, W, P, LM, Q, trusted, done, sources,
-           reasons, lm) -> None:  # fmt: skip
-    W[i] = res.weights
-    P[i] = res.pose
-    rot = axis_angle_to_matrix(res.pose[:3])
-    head = fitter.lm_neutral + np.einsum("s,slk->lk", res.weights, fitter.lm_deltas)
-    LM[i] = project(head @ rot.T + res.pose[3:], fitter.calibration)
-    Q[i] = (res.quality.fitness, res.quality.rmse_mm, res.quality.landmark_px)
-    trusted[i] = res.quality.trusted
-    reasons[i] = res.quality.reason
-    sources[i] = res.source
-    done[i] = True
-
-
-def _flag(i: int, reason: str, W, P, Q, trusted, done, sources, reasons) -> None:
-    W[i] = 0.0
-    P[i] = np.nan
-    Q[i] = np.nan
-    trusted[i] = False
-    reasons[i] = reason
-    sources[i] = "none"
-    done[i] = True
-
-
-def _label_between(
-    fitter: FrameFitter,
-    cfg: LabelConfig,
-    pending: list[tuple[int, npt.NDArray[np.uint8] | None]],
-    right: int | None,
-    depth_of_rgb: npt.NDArray[np.int64],
-    rgb_t: npt.NDArray[np.int64],
-    W, P, LM, Q, trusted, done, sources, reasons, obs_lm,
-) -> None:  # fmt: skip
-    """RGB frames between two depth fits: interpolation, then landmarks and gaze."""
-    if not pending:
-        return
-    left_candidates = [j for j in range(pending[0][0] - 1, -1, -1) if depth_of_rgb[j] >= 0]
-    left = left_candidates[0] if left_candidates else None
-    bias = _landmark_bias(obs_lm, LM, trusted, depth_of_rgb)
-    for i, bgr in pending:
-        ends = [e for e in (left, right) if e is not None and done[e] and trusted[e]]
-        if not ends:
-            _flag(i, "no trusted depth fit on either side", W, P, Q, trusted, done, sources,
-                  reasons)  # fmt: skip
-            continue
-        if len(ends) == 2:
-            a, b = ends
-            f = float((rgb_t[i] - rgb_t[a]) / max(rgb_t[b] - rgb_t[a], 1))
-            w = (1 - f) * W[a].astype(np.float64) + f * W[b].astype(np.float64)
-            pose = _interp_pose(P[a], P[b], f)
-            src = f"interp(d{depth_of_rgb[a]},d{depth_of_rgb[b]})"
-            w = _seal_between(fitter, bgr, w, pose, W[a], W[b])
-        else:
-            a = ends[0]
-            w, pose = W[a].astype(np.float64), P[a].copy()
-            src = f"hold(d{depth_of_rgb[a]})"
-        lm = obs_lm[i] if np.isfinite(obs_lm[i]).all() else None
-        if lm is not None:
-            lm_c = lm - np.nan_to_num(bias)
-            res = fitter.fit(w, pose, landmarks_px=lm_c, prior=w,
-                             prior_weight=cfg.interp_prior_weight, bgr=bgr)  # fmt: skip
-            res = FitResult(res.weights, res.pose, res.quality, src + "+" + res.source)
-        else:
-            wg = (
-                fitter.estimate_gaze(bgr, w, pose)
-                if (bgr is not None and fitter.cfg.gaze)
-                else None
-            )
-            q = fitter.quality(w, pose, (np.nan, np.nan, 0), None, had_depth=False)
-            res = FitResult(
-                w if wg is None else wg, pose, q, src + ("+gaze" if wg is not None else "")
-            )
-        _store(i, res, fitter, W, P, LM, Q, trusted, done, sources, reasons, lm)
-
-
-def _seal_between(
-    fitter: FrameFitter, bgr: npt.NDArray[np.uint8] | None, w: F64, pose: F64, wa, wb
-) -> F64:
-    """Between a depth frame with the lips sealed and one with them parted, the linear
-    interpolation parts them halfway; the colour image says which it is
-    (:meth:`FrameFitter.lips_sealed_in_image`), and sealed lips get ``mouthClose =
-    jawOpen``."""
-    j, c = INDEX["jawOpen"], INDEX["mouthClose"]
-    open_a, open_b = float(wa[j] - wa[c]), float(wb[j] - wb[c])
-    if bgr is None or w[j] - w[c] <= 0.02 or min(open_a, open_b) > 0.02:
-        return w
-    sealed = w.copy()
-    sealed[c] = sealed[j]
-    return sealed if fitter.lips_sealed_in_image(bgr, w, sealed, pose) else w
-
-
-def _landmark_bias(obs_lm: F64, LM: F64, trusted, depth_of_rgb) -> F64:
-    """Per-landmark median offset of the source from the fitted rig on trusted depth frames
-    (a detector's landmarks sit a little off the rig's landmark vertices, consistently)."""
-    sel = trusted & (depth_of_rgb >= 0) & np.isfinite(obs_lm).all(axis=(1, 2))
-    if sel.sum() < 3:
-        return np.zeros((68, 2))
-    return np.median(obs_lm[sel] - LM[sel], axis=0)
-
-
-def _save_progress(prog: Path, n: int, nxt: int, W, P, LM, Q, trusted, done, sources, reasons,
-                   obs_lm) -> None:  # fmt: skip
-    tmp = prog.with_name(prog.name + ".tmp.npz")
-    np.savez(tmp, n=np.int64(n), next=np.int64(nxt), W=W, P=P, LM=LM, Q=Q, trusted=trusted,
-             done=done, sources=np.str_(json.dumps(sources)), reasons=np.str_(json.dumps(reasons)),
-             obs_lm=obs_lm)  # fmt: skip
-    os.replace(tmp, prog)
 
 
 def _av_check(reader: Any, info: Any, rgb_t, W, trusted, lead_ms: float) -> dict[str, Any] | None:

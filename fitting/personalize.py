@@ -43,6 +43,7 @@ from capture.messages import CameraCalibration
 from fitting.arkit import INDEX, N_BLENDSHAPES
 from fitting.frame_fit import GAZE_SHAPES, FitConfig, FrameFitter
 from fitting.geometry import axis_angle_to_matrix
+from fitting.ray_cast import Hits
 from fitting.rig import FaceRig, close_lips_delta
 from fitting.solve import SolveConfig
 
@@ -137,21 +138,17 @@ def _gauss(points: F64, centres: F64, sigma: float) -> F64:
 
 def _pairs(
     fitter: FrameFitter, frame: EnrollFrame, w: F64, pose: F64, max_mm: float = 6.0
-) -> tuple[dict, F64, F64] | None:
-    """Ray pairs of a frame at the fitted ``(w, pose)``: hits, R, and their residuals."""
-    cam = fitter.posed(w, pose)
-    hits, _ = fitter._cast(cam, frame.depth_mm)
-    if hits["n"] < 200:
+) -> tuple[Hits, F64, F64] | None:
+    """Ray pairs of a frame at the fitted ``(w, pose)`` within ``max_mm``: the hits, each
+    pair's unit normal turned into the head frame (R' m), and their residuals."""
+    hits = fitter.cast(w, pose, frame.depth_mm)
+    if hits.n < 200:
         return None
     rot = axis_angle_to_matrix(pose[:3])
-    m = hits["normal"] / np.linalg.norm(hits["normal"], axis=1, keepdims=True)
-    r0 = (hits["z_rig"] - hits["z_obs"]) * np.einsum("ij,ij->i", m, hits["dirs"])
+    m = hits.normal / np.linalg.norm(hits.normal, axis=1, keepdims=True)
+    r0 = (hits.z_rig - hits.z_obs) * np.einsum("ij,ij->i", m, hits.dirs)
     keep = np.abs(r0) < max_mm
-    for k in ("dirs", "z_obs", "z_rig", "tri", "bary", "normal", "u", "v"):
-        hits[k] = hits[k][keep]
-    hits["n"] = int(keep.sum())
-    hits["m_head"] = m[keep] @ rot
-    return hits, rot, r0[keep]
+    return hits.select(keep), m[keep] @ rot, r0[keep]
 
 
 def _rig_with(
@@ -265,11 +262,11 @@ def personalize(
             got = _pairs(fitter, fr, ws[i], poses[i])
             if got is None:
                 continue
-            hits, _rot, r0 = got
-            vids = fitter.faces[hits["tri"]]
+            hits, m_head, r0 = got
+            vids = fitter.faces[hits.tri]
             # d r / d c_k = sum_v bary_v phi_k(v) (R' m)
-            basis = np.einsum("nv,nvk->nk", hits["bary"], phi[vids])  # (N, K)
-            a = (basis[:, :, None] * hits["m_head"][:, None, :]).reshape(len(r0), 3 * k)
+            basis = np.einsum("nv,nvk->nk", hits.bary, phi[vids])  # (N, K)
+            a = (basis[:, :, None] * m_head[:, None, :]).reshape(len(r0), 3 * k)
             scale = 1000.0 / len(r0)
             h += scale * a.T @ a
             g += scale * a.T @ (-r0)
@@ -410,7 +407,7 @@ def _refine_expressions(
             got = _pairs(fitter, fr, ws[i], poses[i], max_mm=cfg.expression_max_mm)
             if got is None:
                 continue
-            hits, _rot, r0 = got
+            hits, mh, r0 = got
             if i % 2 == 1:
                 # every other hold frame is held out: the refinement is judged on frames it
                 # was not fitted to
@@ -419,9 +416,8 @@ def _refine_expressions(
                 continue
             if rnd == cfg.expression_rounds:
                 continue
-            vids = fitter.faces[hits["tri"]]
-            bary = hits["bary"]
-            mh = hits["m_head"]
+            vids = fitter.faces[hits.tri]
+            bary = hits.bary
             active = [s for s in shapes if ws[i][s] > 0.05 and fr.locked[s]]
             if not active:
                 continue
