@@ -34,7 +34,7 @@ from fitting.arkit import INDEX, N_BLENDSHAPES
 from fitting.fit_geometry import FitGeometry, face_triangles
 from fitting.fit_quality import DepthStats, FitQuality, GateConfig, QualityGate
 from fitting.fit_rows import depth_rows, landmark_rows
-from fitting.gaze import GAZE_SHAPES, PaintedIrisGaze
+from fitting.gaze import GAZE_SHAPES, IrisGaze, PaintedIrisGaze
 from fitting.geometry import axis_angle_to_matrix, matrix_to_axis_angle
 from fitting.lip_seal import ImageSeal, ImageSealConfig, sealed_solution
 from fitting.pose_init import coarse_pose
@@ -44,6 +44,7 @@ from fitting.solve import SolveConfig, box_qp
 
 F64 = npt.NDArray[np.float64]
 N_POSE = 6
+GAZE_METHODS = ("iris", "painted")
 
 __all__ = ["GAZE_SHAPES", "FitConfig", "FitQuality", "FitResult", "FrameFitter", "face_triangles"]
 
@@ -65,7 +66,11 @@ class FitConfig:
     rig's small shape errors (MAE 0.044 against 0.024 on sim frames, true rig 0.026 against
     0.018). ``gaze_grey_weight`` (brightness against chroma in the iris split) 0.2: at 1
     the dark lid line passed for iris and biased vertical gaze up by 0.12-0.15.
-    ``scene_rebuild_mm``/``scene_rebuild_rad``: how far the mesh may move (mm, any vertex)
+    ``gaze_method``: ``iris`` finds the iris as a dark disc of anatomical size in the
+    opening between the fitted lids (:class:`fitting.gaze.IrisGaze`, no model of how the
+    eye is drawn); ``painted`` splits the rig's painted opening by chroma
+    (:class:`fitting.gaze.PaintedIrisGaze`, the estimator before it, which assumes a
+    painted disc: for comparison only). ``scene_rebuild_mm``/``scene_rebuild_rad``: how far the mesh may move (mm, any vertex)
     or the head turn (rad) before the cached ray-casting scene is rebuilt (0: every cast).
     """
 
@@ -87,6 +92,7 @@ class FitConfig:
     gaze: bool = True
     antagonist_l1_scale: float = 3.0
     gaze_grey_weight: float = 0.2
+    gaze_method: str = "iris"
     gate_min_fitness: float = 0.6
     gate_max_rmse_mm: float = 3.0
     gate_max_landmark_px: float = 8.0
@@ -105,6 +111,8 @@ class FitConfig:
             raise ValueError("need 0 < min_depth_mm < max_depth_mm")
         if self.robust_mm <= 0 or self.max_residual_mm <= 0:
             raise ValueError("robust_mm and max_residual_mm must be > 0")
+        if self.gaze_method not in GAZE_METHODS:
+            raise ValueError(f"gaze_method must be one of {GAZE_METHODS}")
         if self.scene_rebuild_mm < 0 or self.scene_rebuild_rad < 0:
             raise ValueError("scene_rebuild_mm and scene_rebuild_rad must be >= 0 (0: always)")
 
@@ -154,7 +162,7 @@ class FrameFitter:
         self._l1_scale = np.ones(N_BLENDSHAPES)
         for name in _ANTAGONISTS:
             self._l1_scale[INDEX[name]] = cfg.antagonist_l1_scale
-        self._gaze: PaintedIrisGaze | None = None
+        self._gaze: IrisGaze | PaintedIrisGaze | None = None
         self._image_seal: ImageSeal | None = None
         # diagnostics of the last sealed-lips test: (objective increase, free opening)
         self.last_seal: tuple[float, float] = (float("nan"), float("nan"))
@@ -206,7 +214,10 @@ class FrameFitter:
         """The eyeLook* weights from the colour image (:mod:`fitting.gaze`); ``None`` when
         neither eye was seen."""
         if self._gaze is None:
-            self._gaze = PaintedIrisGaze(self.geo, self.calibration, self.cfg.gaze_grey_weight)
+            if self.cfg.gaze_method == "iris":
+                self._gaze = IrisGaze(self.geo, self.calibration)
+            else:
+                self._gaze = PaintedIrisGaze(self.geo, self.calibration, self.cfg.gaze_grey_weight)
         return self._gaze(bgr, weights, pose, debug)
 
     def lips_sealed_in_image(
