@@ -255,14 +255,15 @@ class FrameFitter:
         landmark_confidence: F64 | None = None,
         prior: F64 | None = None,
         bgr: npt.NDArray[np.uint8] | None = None,
-        prior_weight: float | None = None,
+        prior_weight: float | F64 | None = None,
         locked: npt.NDArray[np.bool_] | None = None,
     ) -> FitResult:
         """Fit one frame, warm-started at ``(weights0, pose0)``.
 
         ``prior`` (default: ``weights0``) is what the weights are pulled towards with
-        ``prior_weight`` (default ``cfg.solve.w_prior``); a frame without depth is fitted
-        from its landmarks with a strong prior (the interpolation of its depth neighbours).
+        ``prior_weight`` (default ``cfg.solve.w_prior``; or 52 numbers, one per shape); a
+        frame without depth is fitted from its landmarks with a strong prior (the
+        interpolation of its depth neighbours).
         ``locked`` (52 bools) holds those weights at ``weights0`` (enrollment: the prompted
         expression is known, the pose is fitted).
 
@@ -329,7 +330,11 @@ class FrameFitter:
                 kl = sc.w_landmark if depth_mm is not None else 1.0
                 h += kl * (a.T @ a)
                 g += kl * (a.T @ b)
-            if k_prior > 0:
+            if np.ndim(k_prior) > 0:  # one strength per shape (enrollment holds)
+                k_vec = np.asarray(k_prior, dtype=np.float64)
+                h[N_POSE:, N_POSE:] += np.diag(k_vec * 1000.0)
+                g[N_POSE:] += k_vec * 1000.0 * prior_w
+            elif k_prior > 0:
                 h[N_POSE:, N_POSE:] += k_prior * 1000.0 * np.eye(N_BLENDSHAPES)
                 g[N_POSE:] += k_prior * 1000.0 * prior_w
             x0 = np.concatenate([np.zeros(N_POSE), w])

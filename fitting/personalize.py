@@ -14,16 +14,25 @@ Three steps, each a linear least-squares problem on ray correspondences (see
    neutral: ``d' = J(n) d`` with ``J = I + dW/dn`` the warp's Jacobian (a wider cheek stretches
    a smile with it). mouthClose is rebuilt from the subject's jawOpen (the rig's rule: lips meet
    at jawOpen = mouthClose).
-3. **Expression refinement** (after example-based facial rigging, Li et al. 2010). In each
-   prompted expression's hold the weights of the prompted shapes are known; shapes not prompted
-   (blinks happen) are fitted. Each shape's transferred delta ``T_s`` is corrected by a smooth
-   gain field and a small turn, ``D_s = T_s (1 + a_s + b_s tanh(x/20) + sum_j e_sj psi_j) +
-   omega_s x T_s``: a per-shape scale, left/right asymmetry, a coarse RBF field and a rotation,
-   13 numbers a shape, regularised towards the transferred delta (``expression_ridge``).
-   Every other hold frame is held out; the refinement is kept only if it lowers their
-   residual by ``expression_min_gain`` (2%), else the transferred deltas stay.
+3. **Expression refinement** (after example-based facial rigging, Li et al. 2010). No
+   person performs a hold exactly (a late start, an under- or overshoot, a blink, a jaw
+   that drops a little during a smile), so a hold is not taken as its prompt
+   (``hold_model="float"``): every frame is fitted with the shapes the prompt does not name
+   floating (pulled towards 0) and the prompted ones free (pulled weakly to the prompt),
+   which reads each frame's achieved intensity relative to the hold's plateau (its median:
+   the plateau is the prompt; see :func:`achieved_intensity`); the frame is then refitted
+   with the prompted shapes at the prompt times that intensity and the rest floating, and
+   those are the weights the deltas are refined under. Each shape's transferred delta
+   ``T_s`` is corrected by a smooth gain field and a small turn, ``D_s = T_s (1 + a_s + b_s
+   tanh(x/20) + sum_j e_sj psi_j) + omega_s x T_s``: a per-shape scale, left/right
+   asymmetry, a coarse RBF field and a rotation, 13 numbers a shape, regularised towards
+   the transferred delta (``expression_ridge``). Every other hold frame is held out; the
+   refinement is kept only if it lowers their residual by ``expression_min_gain`` (2%),
+   else the transferred deltas stay. A hold given more frames than
+   ``max_frames_per_hold`` keeps its stillest (:func:`select_stable_frames`).
 4. **Jaw calibration** (:func:`calibrate_jaw`): the jawOpen delta is scaled so that the
-   labeller's own fit of the jaw holds returns the prompted jawOpen (mouthClose rebuilt).
+   labeller's own fit of the jaw holds returns their plateau's prompted jawOpen
+   (mouthClose rebuilt). The scale is the subject's, measured on their own holds.
 
 Raises :class:`PersonalizeError` (with what to do) when the take has too few usable frames.
 """
@@ -41,7 +50,7 @@ import numpy.typing as npt
 from capture.errors import AvrigError
 from capture.messages import CameraCalibration
 from fitting.arkit import INDEX, N_BLENDSHAPES
-from fitting.frame_fit import GAZE_SHAPES, FitConfig, FrameFitter
+from fitting.frame_fit import GAZE_SHAPES, FitConfig, FitResult, FrameFitter
 from fitting.geometry import axis_angle_to_matrix
 from fitting.ray_cast import Hits
 from fitting.rig import FaceRig, close_lips_delta
@@ -59,8 +68,9 @@ class EnrollFrame:
     """One depth frame of an enrollment take with what was prompted then.
 
     ``weights`` are the prompted expression's weights (52) and ``locked`` says which of them
-    are known (the prompted shapes, and zeros for every other shape except blinks and gaze,
-    which the subject does on their own).
+    the prompt speaks for (the prompted shapes, and zeros for every other shape except
+    blinks and gaze, which the subject does on their own). How far a performance is taken
+    to follow them is :class:`PersonalizeConfig`'s ``hold_model``.
     """
 
     segment: str
@@ -71,8 +81,24 @@ class EnrollFrame:
     t_host_ns: int = 0
 
 
+HOLD_MODELS = ("float", "locked")
+
+
 @dataclass(frozen=True)
 class PersonalizeConfig:
+    """How a rig is built (see the module docstring).
+
+    Holds: ``hold_model = "float"`` (the default) does not take a hold as performed
+    exactly: the shapes the prompt does not name float (pulled towards 0 with
+    ``float_prior``, the fit's prior units: per-1000-pairs mm^2 per unit weight^2), the
+    prompted shapes are fitted too (pulled weakly to the prompt, ``prompt_prior``) to read
+    each frame's achieved intensity relative to the hold's plateau (its median, which is
+    the prompt), within ``intensity_range``; the refinement then uses the prompt scaled by
+    that intensity and the floating shapes as fitted. ``"locked"``: every shape the prompt
+    names or leaves at 0 is held at the prompt (the model before). ``max_frames_per_hold``
+    (> 0): a hold given more frames keeps the stillest ones (:func:`select_stable_frames`).
+    """
+
     identity_spacing_mm: float = 22.0
     identity_sigma_mm: float = 24.0
     identity_ridge: float = 3.0
@@ -90,6 +116,11 @@ class PersonalizeConfig:
     expression_min_gain: float = 0.02  # held-out RMS must fall by this share, else no refinement
     jaw_calibration_rounds: int = 2
     jaw_max_gain: float = 0.3  # step 4 scales the jawOpen delta by at most 1 +- this
+    hold_model: str = "float"
+    prompt_prior: float = 0.002
+    float_prior: float = 0.5
+    intensity_range: tuple[float, float] = (0.3, 1.6)
+    max_frames_per_hold: int = 0
     fit: FitConfig = field(
         default_factory=lambda: FitConfig(
             iterations=3, gaze=False, solve=SolveConfig(w_l1=1.0, w_prior=0.0, w_landmark=0.0)
@@ -101,6 +132,14 @@ class PersonalizeConfig:
             raise ValueError("identity spacing and sigma must be > 0")
         if min(self.identity_ridge, self.expression_ridge) < 0:
             raise ValueError("ridges must be >= 0")
+        if self.hold_model not in HOLD_MODELS:
+            raise ValueError(f"hold_model must be one of {HOLD_MODELS}")
+        if min(self.prompt_prior, self.float_prior) < 0:
+            raise ValueError("prompt_prior and float_prior must be >= 0")
+        if not 0 < self.intensity_range[0] <= 1 <= self.intensity_range[1]:
+            raise ValueError("intensity_range must be (lo, hi) with 0 < lo <= 1 <= hi")
+        if self.max_frames_per_hold < 0:
+            raise ValueError("max_frames_per_hold must be >= 0 (0: use every frame given)")
 
 
 @dataclass(frozen=True)
@@ -176,13 +215,128 @@ def _rig_with(
     )
 
 
-def _fit_poses(
-    fitter: FrameFitter, frames: Sequence[EnrollFrame], poses: list[F64], ws: list[F64]
-) -> None:
-    for i, fr in enumerate(frames):
-        res = fitter.fit(ws[i], poses[i], depth_mm=fr.depth_mm, locked=fr.locked)
-        poses[i] = res.pose
-        ws[i] = res.weights
+def prompted_mask(frame: EnrollFrame) -> npt.NDArray[np.bool_]:
+    """The shapes the prompt of ``frame`` names (known and non-zero)."""
+    return frame.locked & (frame.weights > 0)
+
+
+def _fit_hold(
+    fitter: FrameFitter,
+    frame: EnrollFrame,
+    w0: F64,
+    pose0: F64,
+    cfg: PersonalizeConfig,
+    intensity: float | None = None,
+) -> FitResult:
+    """One hold frame's fit under ``cfg.hold_model``.
+
+    ``locked``: every known shape held at ``w0`` (the prompt). ``float``: without
+    ``intensity``, every shape fitted, the known ones pulled to the prompt (prompted:
+    ``prompt_prior``, not prompted: ``float_prior`` towards 0); with it, the prompted shapes
+    held at the prompt times ``intensity`` and the others floating as before.
+    """
+    if cfg.hold_model == "locked":
+        return fitter.fit(w0, pose0, depth_mm=frame.depth_mm, locked=frame.locked)
+    prompted = prompted_mask(frame)
+    k = np.where(frame.locked, cfg.float_prior, 0.0)
+    k[prompted] = cfg.prompt_prior
+    if intensity is None:
+        return fitter.fit(w0, pose0, depth_mm=frame.depth_mm, prior=frame.weights, prior_weight=k)
+    w = np.asarray(w0, dtype=np.float64).copy()
+    w[prompted] = frame.weights[prompted] * intensity
+    return fitter.fit(w, pose0, depth_mm=frame.depth_mm, prior=w, prior_weight=k, locked=prompted)
+
+
+def achieved_intensity(
+    frames: Sequence[EnrollFrame], fitted: Sequence[F64], cfg: PersonalizeConfig
+) -> F64:
+    """Each hold frame's achieved intensity of its prompt, relative to its hold's plateau.
+
+    A frame's reading is the least-squares scale of the prompted shapes' fitted weights on
+    the prompt; a hold's plateau is the median reading of its frames (a late start, a
+    tremor or an overshoot moves a few frames, not the median), and the plateau is taken to
+    be the prompt: a whole hold performed uniformly under or over its prompt is a rig whose
+    delta is that much smaller or larger, and nothing in one hold tells the two apart.
+    Frames without prompted shapes read 1.
+    """
+    reading = np.ones(len(frames))
+    for i, (fr, w) in enumerate(zip(frames, fitted, strict=True)):
+        s = prompted_mask(fr)
+        den = float(fr.weights[s] @ fr.weights[s])
+        reading[i] = float(np.asarray(w)[s] @ fr.weights[s]) / den if den > 0 else np.nan
+    out = np.ones(len(frames))
+    lo, hi = cfg.intensity_range
+    for seg in {f.segment for f in frames}:
+        idx = [i for i, f in enumerate(frames) if f.segment == seg and np.isfinite(reading[i])]
+        if not idx:
+            continue
+        plateau = float(np.median(reading[idx]))
+        if plateau > 1e-3:
+            out[idx] = np.clip(reading[idx] / plateau, lo, hi)
+    return out
+
+
+def select_stable_frames(
+    weights: F64, k: int, min_gap: int = 2, min_level: float = 0.7
+) -> list[int]:
+    """The ``k`` frames of a hold (fitted weights, T x 52, in time order) where the face is
+    most still: the smallest central difference of the weights, at least ``min_gap`` frames
+    apart, among the frames where the expression is held (its size, the weights' norm, at
+    least ``min_level`` of the window's 90th percentile: before a late start the face is
+    still too, at rest). The enrollment's hold frames are chosen by it, not by the prompt's
+    clock alone (a subject starts late, overshoots and settles, trembles)."""
+    w = np.asarray(weights, dtype=np.float64)
+    t = len(w)
+    if t <= k:
+        return list(range(t))
+    speed = np.zeros(t)
+    speed[1:-1] = np.linalg.norm(w[2:] - w[:-2], axis=1) / 2.0
+    speed[0] = np.linalg.norm(w[1] - w[0])
+    speed[-1] = np.linalg.norm(w[-1] - w[-2])
+    size = np.linalg.norm(w, axis=1)
+    top = float(np.percentile(size, 90))
+    if top > 0.05:  # an expression (a neutral hold has no size to reach)
+        held = size >= min_level * top
+        if held.sum() >= k:
+            speed = np.where(held, speed, np.inf)
+    chosen: list[int] = []
+    for i in np.argsort(speed, kind="stable"):
+        if all(abs(int(i) - j) >= min_gap for j in chosen):
+            chosen.append(int(i))
+        if len(chosen) == k:
+            break
+    return sorted(chosen)
+
+
+def _stillest(
+    generic: FaceRig,
+    frames: Sequence[EnrollFrame],
+    calibration: CameraCalibration,
+    k: int,
+    pose0: F64,
+) -> list[EnrollFrame]:
+    """Per hold (consecutive frames of one segment), the ``k`` stillest frames by the
+    labeller's free fit with ``generic`` (:func:`select_stable_frames`)."""
+    fitter = FrameFitter(generic, calibration, FitConfig(gaze=False))
+    out: list[EnrollFrame] = []
+    i = 0
+    while i < len(frames):
+        j = i
+        while j < len(frames) and frames[j].segment == frames[i].segment:
+            j += 1
+        hold = list(frames[i:j])
+        if len(hold) > k:
+            pose = fitter.coarse_pose(hold[0].depth_mm, pose0, hold[0].weights)
+            w = hold[0].weights.copy()
+            ws = []
+            for fr in hold:
+                res = fitter.fit(w, pose, depth_mm=fr.depth_mm)
+                w, pose = res.weights, res.pose
+                ws.append(w)
+            hold = [hold[m] for m in select_stable_frames(np.asarray(ws), k)]
+        out.extend(hold)
+        i = j
+    return out
 
 
 def personalize(
@@ -212,6 +366,9 @@ def personalize(
     cfg = cfg or PersonalizeConfig()
     say = progress or (lambda _m: None)
     t_start = time.perf_counter()
+    p0 = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 600.0]) if pose0 is None else np.asarray(pose0)
+    if cfg.max_frames_per_hold > 0:
+        frames = _stillest(generic, frames, calibration, cfg.max_frames_per_hold, p0)
     neutral_frames = [f for f in frames if f.segment == "neutral"]
     expr_frames = [f for f in frames if f.segment != "neutral"]
     if len(neutral_frames) < 3:
@@ -221,7 +378,6 @@ def personalize(
         )
     n_g = np.asarray(generic.neutral_mm, dtype=np.float64)
     d_g = np.asarray(generic.deltas_mm, dtype=np.float64)
-    p0 = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 600.0]) if pose0 is None else np.asarray(pose0)
 
     # ---- 1. identity ---------------------------------------------------------------------
     fitter = FrameFitter(generic, calibration, cfg.fit)
@@ -253,7 +409,7 @@ def personalize(
         for i, fr in enumerate(neutral_frames):
             w0 = ws[i - 1] if i else ws[0]
             p_start = poses[i - 1] if i else poses[0]
-            res = fitter.fit(w0, p_start, depth_mm=fr.depth_mm, locked=fr.locked)
+            res = _fit_hold(fitter, fr, w0, p_start, cfg)
             poses[i], ws[i] = res.pose, res.weights
         h = np.eye(3 * k) * cfg.identity_ridge
         g = np.zeros(3 * k)
@@ -345,7 +501,7 @@ def _neutral_rms(
     fitter = FrameFitter(rig, calibration, cfg.fit)
     sq, cnt = 0.0, 0
     for i, fr in enumerate(frames):
-        res = fitter.fit(ws[i], poses[i], depth_mm=fr.depth_mm, locked=fr.locked)
+        res = _fit_hold(fitter, fr, ws[i], poses[i], cfg)
         poses[i], ws[i] = res.pose, res.weights
         got = _pairs(fitter, fr, ws[i], poses[i])
         if got is not None:
@@ -397,9 +553,16 @@ def _refine_expressions(
             # holds are seconds apart and the head turns meanwhile: a coarse rigid start
             # for every frame (a warm start from the previous hold can converge elsewhere)
             start = poses[i] if rnd else fitter.coarse_pose(fr.depth_mm, prev_pose, ws[i])
-            res = fitter.fit(ws[i], start, depth_mm=fr.depth_mm, locked=fr.locked)
+            res = _fit_hold(fitter, fr, ws[i], start, cfg)
             poses[i], ws[i] = res.pose, res.weights
             prev_pose = res.pose
+        if cfg.hold_model == "float":
+            # the prompted shapes at the prompt times each frame's achieved intensity, the
+            # others refitted with them: the weights the deltas are refined under
+            intensity = achieved_intensity(frames, ws, cfg)
+            for i, fr in enumerate(frames):
+                res = _fit_hold(fitter, fr, ws[i], poses[i], cfg, intensity=float(intensity[i]))
+                poses[i], ws[i] = res.pose, res.weights
         h = np.zeros((n_unk, n_unk))
         g = np.zeros(n_unk)
         sq, cnt = 0.0, 0
@@ -418,7 +581,8 @@ def _refine_expressions(
                 continue
             vids = fitter.faces[hits.tri]
             bary = hits.bary
-            active = [s for s in shapes if ws[i][s] > 0.05 and fr.locked[s]]
+            known = prompted_mask(fr)
+            active = [s for s in shapes if ws[i][s] > 0.05 and known[s]]
             if not active:
                 continue
             blocks = []
@@ -494,9 +658,12 @@ def calibrate_jaw(
     Why: the refined jawOpen still read 10-15% low on the holds and on speech alike (a
     gain: correlation 0.998 with the truth on sim takes), because the free fit shares the
     chin's motion with mouthLowerDown*/mouthRollLower, which the jaw hold also prompts.
-    The holds are the only truth an enrollment has; the gain (least squares of fitted
-    against prompted jawOpen) is bounded by ``cfg.jaw_max_gain``. Returns the rig and the
-    total scale applied.
+    The holds are the only truth an enrollment has: with ``hold_model="float"`` each
+    hold's plateau (the median of its frames' fitted jawOpen: a late start or an overshoot
+    moves a few frames, not the median) is fitted against its prompt, with ``"locked"``
+    every frame against the prompt (least squares either way); the gain is bounded by
+    ``cfg.jaw_max_gain``. It is measured per subject on their own holds, not a constant
+    calibrated on the sim. Returns the rig and the total scale applied.
     """
     jaw, close = INDEX["jawOpen"], INDEX["mouthClose"]
     holds = [f for f in frames if f.weights[jaw] >= 0.1]
@@ -508,6 +675,7 @@ def calibrate_jaw(
     for rnd in range(cfg.jaw_calibration_rounds):
         fitter = FrameFitter(rig, calibration, fit_cfg)
         num = den = 0.0
+        fitted = np.zeros(len(holds))
         prev = pose_start
         for i, fr in enumerate(holds):
             start = poses[i]
@@ -518,8 +686,18 @@ def calibrate_jaw(
                 res = fitter.fit(w, pose, depth_mm=fr.depth_mm)
                 w, pose = res.weights, res.pose
             poses[i] = prev = pose
-            num += float(w[jaw] * fr.weights[jaw])
-            den += float(fr.weights[jaw] ** 2)
+            fitted[i] = float(w[jaw])
+        if cfg.hold_model == "float":
+            # each hold's plateau (the median of its frames' readings: a late start or an
+            # overshoot moves a few frames, not the median) against its prompt
+            for seg in {f.segment for f in holds}:
+                idx = [i for i, f in enumerate(holds) if f.segment == seg]
+                p = float(holds[idx[0]].weights[jaw])
+                num += len(idx) * float(np.median(fitted[idx])) * p
+                den += len(idx) * p * p
+        else:
+            num = float(fitted @ np.array([f.weights[jaw] for f in holds]))
+            den = float(sum(f.weights[jaw] ** 2 for f in holds))
         # fitted = gain * prompted: the delta is 1/gain too large, and scaling it by the
         # gain brings the fit to the prompt (the total scale stays within the bound)
         gain = num / den

@@ -90,3 +90,124 @@ def test_jaw_calibration_makes_the_labeller_read_the_prompted_jaw() -> None:
     after = read_jaw(rig)
     assert gain < 0.95  # the generic jaw travels too far for this subject
     assert abs(after - 0.9) < abs(before - 0.9) and abs(after - 0.9) < 0.05, (before, after)
+
+
+# -- holds not performed as prompted ----------------------------------------------------
+# Depth frames here are ray casts of the fitting rig itself (the generic rig is the
+# subject's true rig): these tests are of the enrollment algorithm, not of how real a face
+# is, so any error left is the algorithm's.
+
+
+def _rig_depth(rig, w: np.ndarray, pose: np.ndarray, cal, seed: int) -> np.ndarray:
+    """Registered depth (mm, uint16) of ``rig`` at ``(w, pose)``, with 0.3 mm noise."""
+    import open3d as o3d
+
+    from fitting.fit_geometry import FitGeometry
+
+    cam = FitGeometry(rig).posed(np.asarray(w, float), np.asarray(pose, float))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(cam.astype(np.float32)),
+                        o3d.core.Tensor(rig.faces.astype(np.uint32)))  # fmt: skip
+    vv, uu = np.mgrid[0 : cal.height, 0 : cal.width].astype(np.float64)
+    d = np.stack([(uu - cal.cx) / cal.fx, (vv - cal.cy) / cal.fy, np.ones_like(uu)], -1)
+    rays = np.concatenate([np.zeros_like(d), d], -1).reshape(-1, 6).astype(np.float32)
+    z = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(cal.height, cal.width)
+    z = z + np.random.default_rng(seed).normal(0, 0.3, z.shape)
+    return np.where(np.isfinite(z), np.round(z), 0).astype(np.uint16)
+
+
+def _cal():
+    from capture.messages import CameraCalibration
+
+    return CameraCalibration(640, 400, 465.6, 465.6, 319.5, 199.5)
+
+
+def _hold(rig, name, prompt: dict, performed: list[dict], seed: int):
+    """Frames of one hold: each performed with its own weights, all prompted ``prompt``."""
+    from fitting.personalize import locked_for
+
+    w_prompt, locked = locked_for(prompt)
+    from fitting.arkit import INDEX
+
+    frames = []
+    for k, perf in enumerate(performed):
+        w = np.zeros(52)
+        for n, v in perf.items():
+            w[INDEX[n]] = v
+        pose = np.array([0.02, -0.15 + 0.1 * k, 0.0, 2.0, -3.0, 600.0])
+        frames.append(EnrollFrame(name, _rig_depth(rig, w, pose, _cal(), seed + k), None,
+                                  w_prompt, locked))  # fmt: skip
+    return frames
+
+
+JAW = {"jawOpen": 0.9, "mouthLowerDownLeft": 0.3, "mouthLowerDownRight": 0.3}
+
+
+def _scaled(prompt: dict, k: float, **extra: float) -> dict:
+    return {**{n: v * k for n, v in prompt.items()}, **extra}
+
+
+def test_jaw_calibration_reads_the_plateau_of_a_hold_with_a_late_start_and_an_overshoot():
+    """The jaw hold starts late (0.55 and 0.8 of the prompt) and overshoots once (1.15);
+    the subject's jaw is the rig's (true gain 1). Taking every frame as the prompt (the
+    locked model) shrinks the jaw; the plateau (the hold's median) does not."""
+    from fitting.personalize import calibrate_jaw
+
+    rig = generic_rig()
+    perf = [_scaled(JAW, k) for k in (0.55, 0.8, 1.0, 1.0, 1.15, 1.0)]
+    frames = _hold(rig, "jaw_open", JAW, perf, seed=40)
+    p0 = np.array([0.0, -0.15, 0.0, 0.0, 0.0, 600.0])
+    _, g_float = calibrate_jaw(rig, frames, _cal(), PersonalizeConfig(jaw_calibration_rounds=1), p0)
+    _, g_locked = calibrate_jaw(rig, frames, _cal(),
+                                PersonalizeConfig(hold_model="locked", jaw_calibration_rounds=1), p0)  # fmt: skip
+    assert abs(g_float - 1.0) < 0.05, g_float
+    assert g_locked < g_float - 0.05, (g_locked, g_float)
+
+
+def test_a_hold_reads_its_achieved_intensity_and_lets_unprompted_shapes_float():
+    """A smile hold performed at 0.5 -> 1.1 of its prompt, with the jaw dropped a little
+    (0.15, not prompted) and a blink: each frame's intensity is read relative to the
+    plateau, and the jaw floats to what was done instead of being held at 0."""
+    from fitting.arkit import INDEX
+    from fitting.frame_fit import FrameFitter
+    from fitting.personalize import _fit_hold, achieved_intensity
+
+    rig = generic_rig()
+    smile = {"mouthSmileLeft": 0.7, "mouthSmileRight": 0.7, "cheekSquintLeft": 0.3,
+             "cheekSquintRight": 0.3}  # fmt: skip
+    ks = (0.5, 0.8, 1.0, 1.0, 1.1)
+    perf = [_scaled(smile, k, jawOpen=0.15, eyeBlinkLeft=0.5) for k in ks]
+    frames = _hold(rig, "smile", smile, perf, seed=60)
+    cfg = PersonalizeConfig()
+    ff = FrameFitter(rig, _cal(), cfg.fit)
+    ws, poses = [], []
+    for k, fr in enumerate(frames):
+        pose0 = np.array([0.02, -0.15 + 0.1 * k, 0.0, 2.0, -3.0, 600.0])
+        start = ff.coarse_pose(fr.depth_mm, pose0 + np.array([0, 0, 0, 3.0, 2.0, 5.0]), fr.weights)
+        res = _fit_hold(ff, fr, fr.weights, start, cfg)
+        res = _fit_hold(ff, fr, res.weights, res.pose, cfg)
+        ws.append(res.weights)
+        poses.append(res.pose)
+    r = achieved_intensity(frames, ws, cfg)
+    assert np.abs(r - np.array(ks)).max() < 0.08, r
+    jaw = []
+    for fr, w, pose, ri in zip(frames, ws, poses, r, strict=True):
+        res = _fit_hold(ff, fr, w, pose, cfg, intensity=float(ri))
+        jaw.append(res.weights[INDEX["jawOpen"]])
+        locked = _fit_hold(ff, fr, fr.weights, pose, PersonalizeConfig(hold_model="locked"))
+        assert locked.weights[INDEX["jawOpen"]] == 0.0  # the old model holds it at the prompt
+    assert np.abs(np.array(jaw) - 0.15).max() < 0.05, jaw
+
+
+def test_the_stillest_frames_of_a_hold_are_chosen():
+    rng = np.random.default_rng(0)
+    t = np.arange(30)
+    level = np.clip((t - 6) / 6.0, 0, 1)  # a late start, then the hold
+    level[24:] += 0.3 * np.sin(np.arange(6))  # then a tremor
+    w = np.zeros((30, 52))
+    w[:, 17] = 0.9 * level + rng.normal(0, 0.002, 30)
+    from fitting.personalize import select_stable_frames
+
+    chosen = select_stable_frames(w, 4)
+    assert len(chosen) == 4 and all(13 <= c <= 23 for c in chosen), chosen
+    assert min(np.diff(chosen)) >= 2
