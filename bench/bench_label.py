@@ -1,6 +1,7 @@
 """Labeller benchmark: accuracy against the sim's truth, speed, and --workers scaling.
 
     python bench/bench_label.py --out /tmp/avrig-bench-label [--seconds 8] [--enroll]
+    python bench/bench_label.py --out OUT --compare-tree OLD_CHECKOUT [--rounds 2]
 
 Records (once) a sim enrollment for subject 3 and builds its rig with ``avrig enroll``
 (``--enroll``; otherwise a rig.npz already in OUT/s3 is used), records speech takes of the
@@ -9,6 +10,12 @@ personalised and the generic rig, and prints: blendshape MAE (all 52, jawOpen, m
 head rotation/translation medians (in the subject's head frame: the rigs' neutrals aligned
 by one Procrustes transform), lips closed at /p b m/ closures, the A/V offset, CPU time per
 depth frame and depth frames per second, and the wall time of 2 takes with 1 and 2 workers.
+
+``--compare-tree DIR`` measures speed side by side instead: a take of ``--seconds`` labelled in a
+fresh process by the code in DIR (e.g. ``git archive`` of an older commit, sharing this
+virtual environment) and by this tree, alternately, ``--rounds`` times each, with the same
+rig; it prints each run's CPU ms per depth frame (the machine is shared: alternating runs
+see the same load, a before and an after figure from different hours do not).
 """
 
 from __future__ import annotations
@@ -78,13 +85,47 @@ def evaluate(labels_file: Path, rig, truth) -> dict[str, float]:
     }  # fmt: skip
 
 
+_LABEL_ONE = """
+import sys, time
+from fitting.labeller import LabelConfig, label_take
+from fitting.rig import FaceRig
+rig = FaceRig.load(sys.argv[2])
+c0, t0 = time.process_time(), time.perf_counter()
+r = label_take(sys.argv[1], rig, LabelConfig(landmarks="none", av_check=False), force=True)
+print(r.depth_frames, time.process_time() - c0, time.perf_counter() - t0)
+"""
+
+
+def compare_trees(take: Path, rig_path: Path, old_tree: Path, rounds: int) -> None:
+    here = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    cpu: dict[str, list[float]] = {"old": [], "new": []}
+    for rnd in range(rounds):
+        for name, tree in (("old", old_tree), ("new", here)):
+            out = subprocess.run([sys.executable, "-c", _LABEL_ONE, str(take), str(rig_path)],
+                                 env={**env, "PYTHONPATH": str(tree)}, check=True,
+                                 capture_output=True, text=True, cwd=tree).stdout.split()  # fmt: skip
+            n, c, w = int(out[-3]), float(out[-2]), float(out[-1])
+            cpu[name].append(1000 * c / n)
+            print(f"round {rnd + 1} {name}: {1000 * c / n:.1f} ms CPU per depth frame, "
+                  f"{n / w:.1f} depth frames/s wall ({n} frames)", flush=True)  # fmt: skip
+    old, new = np.median(cpu["old"]), np.median(cpu["new"])
+    print(f"median CPU per depth frame: old {old:.1f} ms, new {new:.1f} ms ({new / old:.2f}x)")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, default=Path("/tmp/avrig-bench-label"))
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--enroll", action="store_true")
     ap.add_argument("--landmarks", default="none")
+    ap.add_argument("--compare-tree", type=Path, default=None)
+    ap.add_argument("--rounds", type=int, default=2)
     args = ap.parse_args()
+    if args.compare_tree is not None:
+        take = record(args.out, f"speed{args.seconds:g}", args.seconds, 7, 0.0)
+        compare_trees(take, args.out / "s3" / "rig.npz", args.compare_tree, args.rounds)
+        return 0
     from fitting.labeller import LabelConfig, label_take
     from fitting.rig import FaceRig, generic_rig
 

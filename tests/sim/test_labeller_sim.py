@@ -26,6 +26,7 @@ def _rig_and_take(tmp: str):
     from sim.render import RenderConfig, Renderer, oak_d_calibration
     from sim.subject import make_subject
     from sync.recorder import RecordConfig, Recorder
+    from sync.router import RouterConfig
 
     s = make_subject(4)
     cal = oak_d_calibration()
@@ -49,8 +50,11 @@ def _rig_and_take(tmp: str):
     cfg = out / "sim.toml"
     cfg.write_text("seed = 21\n[subject]\nseed = 4\n[mic]\nlatency_ms = 40.0\n")
     b = open_backend("sim", cfg, seconds=3.5)
+    # the sim backend's read timeout (a render under load takes longer than the router's
+    # default 1 s, and the take then ended after its first frame)
     rc = RecordConfig(out_dir=out, subject="s4", take="t1", seconds=3.5, backend="sim",
-                      virtual_time=b.virtual_time)  # fmt: skip
+                      virtual_time=b.virtual_time,
+                      router=RouterConfig(read_timeout_s=b.read_timeout_s))  # fmt: skip
     Recorder(b.camera, b.microphone, rc).run()
     b.write_truth(rc.path.with_name("t1.truth.npz"))
     return rig, rc.path
@@ -123,10 +127,15 @@ def test_accuracy_bounds(setup) -> None:
     truth = dict(np.load(take.with_name("t1.truth.npz")))
     res = label_take(take, rig, LabelConfig(landmarks="none"), force=True)
     e, rot, tr = _errors(read_labels(res.path), truth, rig, make_subject(4).rig)
-    assert np.median(rot) <= 0.5 and np.median(tr) <= 1.0
-    assert res.av_offset is not None and abs(res.av_offset["audio_late_ms"] - 40.0) <= 5.0
-    assert e.mean() <= 0.03
-    assert e[:, 17].mean() <= 0.02 and e[:, 18].mean() <= 0.02
+    late = res.av_offset["audio_late_ms"] if res.av_offset is not None else float("nan")
+    figures = {"rot_deg": float(np.median(rot)), "tr_mm": float(np.median(tr)),
+               "av_late_ms": late, "mae": float(e.mean()), "jaw": float(e[:, 17].mean()),
+               "close": float(e[:, 18].mean()), "eyes": float(e[:, :14].mean())}  # fmt: skip
+    bounds = {"rot_deg": figures["rot_deg"] <= 0.5, "tr_mm": figures["tr_mm"] <= 1.0,
+              "av_late_ms": abs(late - 40.0) <= 5.0, "mae": figures["mae"] <= 0.03,
+              "jaw": figures["jaw"] <= 0.02, "close": figures["close"] <= 0.02}  # fmt: skip
+    # every figure in the message, so the xfail report says exactly what is short
+    assert all(bounds.values()), {k: (round(v, 4), bounds.get(k)) for k, v in figures.items()}
 
 
 def test_a_take_without_a_rig_or_depth_is_a_clear_error(tmp_path, setup) -> None:
