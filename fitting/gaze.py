@@ -221,8 +221,11 @@ class IrisConfig:
     ``min_contrast``: the iris must be darker than the rest of the opening by this many
     grey levels (0-255), else the eye is not read (closed, or nothing dark in it).
     ``highlight_grey``: a pixel this much brighter than its 5x5 neighbourhood is a specular
-    highlight (or glint) and takes no part. ``lid_margin_px``: the opening is shrunk by this
-    at the upper lid, whose lashes and shadow are dark too. ``min_pixels``: fewer visible
+    highlight (or glint) and takes no part. ``lid_margin_mm``: the opening is shrunk by this
+    at the upper lid, whose margin, lashes and shadow are dark too. 0.9 mm (0.7 px at 600 mm):
+    on the current sim's eyes it reads vertical gaze 0.07 too high (10 frames), 2 mm 0.06 too
+    low but horizontal gaze 0.15 too far on an eye looking down and out; to be measured on
+    the new sim's eyes, not tuned on these. ``min_pixels``: fewer visible
     opening pixels and the eye is not read (a blink).
     """
 
@@ -230,7 +233,7 @@ class IrisConfig:
     step_px: float = 0.25
     min_contrast: float = 12.0
     highlight_grey: float = 30.0
-    lid_margin_px: float = 0.7
+    lid_margin_mm: float = 0.9
     min_pixels: int = 20
 
     def __post_init__(self) -> None:
@@ -409,7 +412,8 @@ class IrisGaze:
             if x1 - x0 < 6 or y1 - y0 < 4:
                 continue
             crop = bgr[y0:y1, x0:x1]
-            opening = lid_opening_mask(eye_px - [x0, y0], crop.shape[:2], self.cfg.lid_margin_px)
+            margin_px = cal.fx * self.cfg.lid_margin_mm / z_mm
+            opening = lid_opening_mask(eye_px - [x0, y0], crop.shape[:2], margin_px)
             found = find_iris(crop, opening, r_px, self.cfg)
             if debug is not None:
                 debug["Left" if sgn > 0 else "Right"] = (found, (x0, y0))
