@@ -16,8 +16,8 @@ Three steps, each a linear least-squares problem on ray correspondences (see
    at jawOpen = mouthClose).
 3. **Expression refinement** (after example-based facial rigging, Li et al. 2010). No
    person performs a hold exactly (a late start, an under- or overshoot, a blink, a jaw
-   that drops a little during a smile), so a hold is not taken as its prompt
-   (``hold_model="float"``): every frame is fitted with the shapes the prompt does not name
+   that drops a little during a smile), so with ``hold_model="float"`` a hold is not taken as
+   its prompt: every frame is fitted with the shapes the prompt does not name
    floating (pulled towards 0) and the prompted ones free (pulled weakly to the prompt),
    which reads each frame's achieved intensity relative to the hold's plateau (its median:
    the plateau is the prompt; see :func:`achieved_intensity`); the frame is then refitted
@@ -88,14 +88,17 @@ HOLD_MODELS = ("float", "locked")
 class PersonalizeConfig:
     """How a rig is built (see the module docstring).
 
-    Holds: ``hold_model = "float"`` (the default) does not take a hold as performed
-    exactly: the shapes the prompt does not name float (pulled towards 0 with
+    Holds: ``hold_model = "float"`` does not take a hold as performed exactly: the shapes the prompt does not name float (pulled towards 0 with
     ``float_prior``, the fit's prior units: per-1000-pairs mm^2 per unit weight^2), the
     prompted shapes are fitted too (pulled weakly to the prompt, ``prompt_prior``) to read
     each frame's achieved intensity relative to the hold's plateau (its median, which is
     the prompt), within ``intensity_range``; the refinement then uses the prompt scaled by
-    that intensity and the floating shapes as fitted. ``"locked"``: every shape the prompt
-    names or leaves at 0 is held at the prompt (the model before). ``max_frames_per_hold``
+    that intensity and the floating shapes as fitted. ``"locked"`` (the default): every shape
+    the prompt names or leaves at 0 is held at the prompt (the model before). Why still
+    locked: on the current sim, whose enrollment holds are performed exactly, the floating
+    holds' rig labelled the 8 s bench takes worse (jawOpen MAE 0.029 against 0.008, lips
+    closed at /p b m/ 79% against 97%, docs/labeller.md); they are for the new sim's
+    performed holds, where that is to be measured before they become the default. ``max_frames_per_hold``
     (> 0): a hold given more frames keeps the stillest ones (:func:`select_stable_frames`).
     """
 
@@ -116,7 +119,7 @@ class PersonalizeConfig:
     expression_min_gain: float = 0.02  # held-out RMS must fall by this share, else no refinement
     jaw_calibration_rounds: int = 2
     jaw_max_gain: float = 0.3  # step 4 scales the jawOpen delta by at most 1 +- this
-    hold_model: str = "float"
+    hold_model: str = "locked"
     prompt_prior: float = 0.002
     float_prior: float = 0.5
     intensity_range: tuple[float, float] = (0.3, 1.6)

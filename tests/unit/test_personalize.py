@@ -157,7 +157,9 @@ def test_jaw_calibration_reads_the_plateau_of_a_hold_with_a_late_start_and_an_ov
     perf = [_scaled(JAW, k) for k in (0.55, 0.8, 1.0, 1.0, 1.15, 1.0)]
     frames = _hold(rig, "jaw_open", JAW, perf, seed=40)
     p0 = np.array([0.0, -0.15, 0.0, 0.0, 0.0, 600.0])
-    _, g_float = calibrate_jaw(rig, frames, _cal(), PersonalizeConfig(jaw_calibration_rounds=1), p0)
+    _, g_float = calibrate_jaw(
+        rig, frames, _cal(), PersonalizeConfig(hold_model="float", jaw_calibration_rounds=1), p0
+    )
     _, g_locked = calibrate_jaw(rig, frames, _cal(),
                                 PersonalizeConfig(hold_model="locked", jaw_calibration_rounds=1), p0)  # fmt: skip
     assert abs(g_float - 1.0) < 0.05, g_float
@@ -178,7 +180,7 @@ def test_a_hold_reads_its_achieved_intensity_and_lets_unprompted_shapes_float():
     ks = (0.5, 0.8, 1.0, 1.0, 1.1)
     perf = [_scaled(smile, k, jawOpen=0.15, eyeBlinkLeft=0.5) for k in ks]
     frames = _hold(rig, "smile", smile, perf, seed=60)
-    cfg = PersonalizeConfig()
+    cfg = PersonalizeConfig(hold_model="float")
     ff = FrameFitter(rig, _cal(), cfg.fit)
     ws, poses = [], []
     for k, fr in enumerate(frames):
