@@ -113,11 +113,11 @@ def test_personalised_rig_labels_a_take(setup) -> None:
     assert e.mean() <= 0.7 * e_gen.mean(), (e.mean(), e_gen.mean())
 
 
-@pytest.mark.xfail(strict=True, reason="measured here (subject 4, 3.5 s take, rig without "
-                   "expression refinement): MAE 0.033 over 52 (vertical gaze 0.25 of it on "
-                   "eyeLookUp*), rotation 0.72 deg, A/V 47.9 ms for 40; jawOpen 0.011 and "
-                   "mouthClose 0.012 hold. The 8 s bench takes meet them all "
-                   "(docs/labeller.md, 'Measured')")  # fmt: skip
+@pytest.mark.xfail(strict=True, reason="measured 17 Dec (subject 4, 3.5 s take, rig without "
+                   "expression refinement, iris gaze; run with --runxfail to see the figures): "
+                   "rotation 0.72 deg (bound 0.5), A/V 46.0 ms for 40 (bound 5), MAE 0.038 "
+                   "over 52 (bound 0.03); translation 0.58 mm, jawOpen and mouthClose within "
+                   "0.02 hold. On the current sim, not the new one (docs/labeller.md)")  # fmt: skip
 def test_accuracy_bounds(setup) -> None:
     from fitting.labeller import LabelConfig, label_take
     from fitting.labels import read_labels
@@ -135,7 +135,10 @@ def test_accuracy_bounds(setup) -> None:
               "av_late_ms": abs(late - 40.0) <= 5.0, "mae": figures["mae"] <= 0.03,
               "jaw": figures["jaw"] <= 0.02, "close": figures["close"] <= 0.02}  # fmt: skip
     # every figure in the message, so the xfail report says exactly what is short
-    assert all(bounds.values()), {k: (round(v, 4), bounds.get(k)) for k, v in figures.items()}
+    report = ", ".join(
+        f"{k} {v:.4f}" + ("" if bounds.get(k, True) else " (over)") for k, v in figures.items()
+    )
+    assert all(bounds.values()), report
 
 
 def test_a_take_without_a_rig_or_depth_is_a_clear_error(tmp_path, setup) -> None:
