@@ -16,7 +16,17 @@ class AvrigError(Exception):
     def __init__(self, message: str, *, hint: str | None = None) -> None:
         self.message = message
         self.hint = hint
-        super().__init__(f"{message} {hint}" if hint else message)
+        super().__init__(one_line(message, hint))
+
+
+def one_line(message: str, hint: str | None = None) -> str:
+    """``message`` and ``hint`` as one line of full sentences: "What happened. What next."
+
+    Newlines become spaces and a sentence that lacks its full stop gets one, so errors that
+    are joined or printed after ``avrig COMMAND:`` never run together.
+    """
+    parts = [" ".join(p.split()) for p in (message, hint or "") if p and p.strip()]
+    return " ".join(p if p[-1] in ".!?" else p + "." for p in parts)
 
 
 class MissingBackend(AvrigError):
@@ -57,6 +67,11 @@ class DeviceDisconnected(AvrigError):
 
 class ConfigError(AvrigError):
     """A configuration value is out of range or inconsistent."""
+
+
+class InputError(AvrigError):
+    """A file or folder the operator named is missing or is not what the command reads
+    (a folder for a file, an empty file, a file of another kind)."""
 
 
 class EndOfStream(DeviceDisconnected):

@@ -32,9 +32,14 @@ frames, then ``box`` and ``crop`` are None. While lost, the detector runs every
 
 from __future__ import annotations
 
+import importlib
 import math
+import sys
+import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import numpy.typing as npt
@@ -42,6 +47,45 @@ import numpy.typing as npt
 from capture.errors import ConfigError, MissingBackend
 
 CROP_PX = 128
+_OPENCV_LOCK = threading.Lock()
+_OPENCV_WAIT_S = 10.0
+
+
+def opencv() -> ModuleType:
+    """The ``cv2`` package, fully loaded, whichever thread imported it first.
+
+    OpenCV's loader (``cv2/__init__.py``) takes the package out of ``sys.modules``, imports
+    the native extension under the same name, and only then puts the package back and adds
+    its Python submodules (``cv2.data``, the Haar cascades' folder). A second thread that
+    imports cv2 in that window (the replay thread decoding its first JPEG while the tracker
+    starts) is handed the native extension: it has the functions but no ``cv2.data``, hence
+    "module 'cv2' has no attribute 'data'" once in a few runs. The window closes when the
+    first import puts the package back, after which another import waits on the module lock
+    until the loader is done; so: import again until the package is the one we get.
+
+    Raises:
+        MissingBackend: OpenCV is not installed, or its loader never finishes.
+    """
+    with _OPENCV_LOCK:
+        deadline = time.monotonic() + _OPENCV_WAIT_S
+        while True:
+            try:
+                cv2 = importlib.import_module("cv2")
+            except ImportError as e:
+                raise MissingBackend(
+                    "opencv", hint=f"pip install opencv-contrib-python-headless ({e})"
+                ) from None
+            if hasattr(cv2, "data") and sys.modules.get("cv2") is cv2:
+                return cv2
+            if time.monotonic() > deadline:
+                raise MissingBackend(
+                    "opencv",
+                    hint="cv2 did not finish loading (no cv2.data): reinstall "
+                    "opencv-contrib-python-headless.",
+                )
+            time.sleep(0.001)
+
+
 Box = tuple[float, float, float, float]  # x0, y0, x1, y1 in full-size pixels
 DETECTORS = ("haar", "mediapipe")
 
@@ -218,8 +262,7 @@ class FaceTracker:
     """
 
     def __init__(self, config: FaceTrackConfig | None = None) -> None:
-        import cv2
-
+        cv2 = opencv()
         self.config = config if config is not None else FaceTrackConfig()
         self._cv2 = cv2
         self._haar = None

@@ -31,7 +31,7 @@ class ModelError(AvrigError):
     """A model file (checkpoint or ONNX) is missing, corrupt or not the one expected."""
 
 
-_REEXPORT = "Re-export it from its checkpoint: `python -m inference.export CHECKPOINT OUT.onnx`."
+_REEXPORT = "Give the RUN/model.onnx that `avrig train --out RUN` writes."
 
 
 class OnnxModel:

@@ -800,17 +800,25 @@ class RecoveryReport:
     last_log_ns: int
     bytes_dropped: int
     """Bytes of the original after its last complete record (the interrupted tail)."""
+    rewritten: bool = True
+    """False: the take was complete and every chunk passed its CRC, so nothing was written
+    (``out_path`` is then the take itself)."""
 
 
 def recover(
-    path: str | os.PathLike[str], out_path: str | os.PathLike[str] | None = None
+    path: str | os.PathLike[str],
+    out_path: str | os.PathLike[str] | None = None,
+    *,
+    force: bool = False,
 ) -> RecoveryReport:
     """Rewrite a take that lost its end (kill -9, power loss, full disk) as a proper file.
 
     Every complete, undamaged chunk is kept, message for message (the bytes are copied,
     not re-encoded); damaged chunks are skipped and counted; all metadata records are kept.
     With ``out_path=None`` the file is rewritten in place and the original is kept beside it
-    as ``<take>.mcap.orig``.
+    as ``<take>.mcap.orig``. A take that is complete (it has its footer) and whose chunks all
+    pass their CRC check needs no recovery: it is left alone (``rewritten=False``) unless
+    ``force``.
 
     Raises:
         SessionFormatError: the file is not an MCAP take at all (no header).
@@ -827,6 +835,10 @@ def recover(
         reader = SessionReader(src)
     try:
         scan = reader._scan
+        if scan.complete and not force:
+            healthy = _healthy_report(reader, src)
+            if healthy is not None:
+                return healthy
         try:
             out = open(dst, "wb")
         except OSError as e:
@@ -903,3 +915,19 @@ def recover(
         os.replace(dst, src)
         dst = src
     return RecoveryReport(dst, backup, n_msgs, read, damaged, last_ns, dropped)
+
+
+def _healthy_report(reader: SessionReader, src: Path) -> RecoveryReport | None:
+    """The report of a complete take whose chunks all pass their CRC; None if one fails."""
+    n_msgs = last_ns = 0
+    for ref in reader._scan.chunks:
+        try:
+            records = list(_chunk_records(reader._mm, ref, validate_crc=True))
+        except SessionFormatError:
+            return None
+        for rec in records:
+            if hasattr(rec, "log_time"):
+                n_msgs += 1
+                last_ns = max(last_ns, rec.log_time)
+    n = len(reader._scan.chunks)
+    return RecoveryReport(src, None, n_msgs, n, 0, last_ns, 0, rewritten=False)

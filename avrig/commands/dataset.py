@@ -58,10 +58,15 @@ def expand_takes(paths: list[Path]) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from avrig.commands.checks import output_dir, readable_take
     from inference.dataset import DatasetConfig, build_dataset
 
+    takes = expand_takes(args.takes)
+    for take in takes:
+        readable_take(take)
+    output_dir(args.out, "--out")
     cfg = DatasetConfig(
-        takes=tuple(expand_takes(args.takes)),
+        takes=tuple(takes),
         out_dir=args.out,
         context=args.context,
         targets=args.targets,

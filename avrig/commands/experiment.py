@@ -66,7 +66,10 @@ def record_sim_take(spec: Any, sim_config: Path, takes_dir: Path, cache_dir: Pat
 
 
 def run(args: argparse.Namespace) -> int:
+    from avrig.commands.checks import output_dir
     from inference.experiment import QUICK, ExperimentConfig, run_experiment
+
+    output_dir(args.out, "--out")
 
     kw: dict[str, Any] = dict(QUICK) if args.quick else {}
     for key, value in (

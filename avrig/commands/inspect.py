@@ -105,9 +105,10 @@ def _json_safe(v: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    from avrig.commands.checks import take_file
     from sync.export import inspect_take
 
-    report = inspect_take(args.take)
+    report = inspect_take(take_file(args.take))
     labels = labels_summary(args.take)
     if labels is not None:
         report["labels"] = labels

@@ -39,21 +39,20 @@ def resolve_rig(take: Path, rig: str | None) -> Path | str:
     Raises:
         ConfigError: no rig for the subject.
     """
+    from avrig.commands.checks import rig_file
     from capture.errors import ConfigError
 
     if rig is not None:
         if rig == "generic":
             return "generic"
-        if not Path(rig).exists():
-            raise ConfigError(f"rig {rig} does not exist", hint="Check the --rig path.")
-        return Path(rig)
+        return rig_file(Path(rig))
     p = take.parent / "rig.npz"
     if not p.exists():
         raise ConfigError(
             f"subject {take.parent.name!r} has no rig ({p} is missing)",
-            hint=f"Run avrig enroll --subject {take.parent.name} first, or pass --rig.",
+            hint=f"Run `avrig enroll --subject {take.parent.name}` first, or pass --rig.",
         )
-    return p
+    return rig_file(p)
 
 
 def _label_one(job: tuple[str, str, dict[str, Any], bool, int, Any]) -> dict[str, Any]:
@@ -93,9 +92,10 @@ def run(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise ConfigError("--workers must be >= 1", hint="Use about one per core.")
     jobs = []
+    from avrig.commands.checks import readable_take
+
     for take in args.takes:
-        if not take.exists():
-            raise ConfigError(f"{take} does not exist", hint="Pass recorded .mcap takes.")
+        readable_take(take)
         rig = resolve_rig(take, args.rig)
         jobs.append((str(take), str(rig), {"landmarks": args.landmarks,
                                            "lead_ms": args.av_lead_ms}, args.force))  # fmt: skip

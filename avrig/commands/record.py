@@ -69,10 +69,12 @@ class StatusPrinter:
 
 
 def run(args: argparse.Namespace) -> int:
+    from avrig.commands.checks import output_dir
     from avrig.pipelines import backend_from_args
     from sync.recorder import RecordConfig, Recorder
     from sync.router import RouterConfig
 
+    output_dir(args.out, "--out")
     backend = backend_from_args(args)
     cfg = RecordConfig(
         out_dir=args.out,

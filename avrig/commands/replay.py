@@ -26,14 +26,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from avrig.commands.checks import readable_take
     from avrig.commands.live import live_config, run_with_outputs
-    from capture.errors import ConfigError, DeviceNotFound
+    from capture.errors import ConfigError
     from sync.replay import SessionReplay
 
     if args.speed < 0:
         raise ConfigError(f"--speed {args.speed} is negative", hint="Use 1 for real time.")
-    if not args.take.is_file():
-        raise DeviceNotFound(f"no take at {args.take}", hint="Give the path of a .mcap take.")
+    readable_take(args.take)
     speed = None if args.speed == 0 else args.speed
     cfg = live_config(args, virtual_time=speed is None, read_timeout_s=5.0)
     with SessionReplay(args.take, speed=speed) as replay:
@@ -42,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
             cfg,
             replay.camera,
             None if args.no_mic else replay.microphone,
-            what=f"replaying {args.take} at {'max' if speed is None else speed}x",
+            what=f"replaying {args.take} "
+            + ("as fast as possible" if speed is None else f"at {speed:g}x real time"),
         )
     return 0

@@ -56,8 +56,14 @@ def held_out_of(data: Path, holdout: str | None) -> tuple[str, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from avrig.commands.checks import existing_dir, existing_file, output_dir
     from inference.export import export_checkpoint
     from inference.train import TrainConfig, train
+
+    hint = "Build it first: `avrig dataset build TAKE... --out DS`, then --data DS."
+    existing_dir(args.data, "--data", hint=hint)
+    existing_file(args.data / "index.json", "dataset index", hint=hint)
+    output_dir(args.out, "--out")
 
     cfg = TrainConfig(
         data_dir=args.data,

@@ -179,3 +179,37 @@ def test_follows_a_rendered_sim_face() -> None:
     assert x0 < lo[0] and y0 < lo[1] and x1 > hi[0] and y1 > hi[1], "all 68 landmarks inside"
     moved = centre(boxes[-1]) - centre(boxes[9])
     assert moved[0] == pytest.approx(2.0 * 29, abs=3.0) and abs(moved[1]) < 2.0
+
+
+def test_tracker_starts_while_another_thread_is_inside_opencvs_loader(
+    face_image: np.ndarray, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The replay crash (`module 'cv2' has no attribute 'data'`): while one thread runs
+    cv2's loader, ``sys.modules["cv2"]`` is the bare native extension (no ``cv2.data``) for
+    a moment. That moment is made here on purpose and held for 0.2 s: a tracker started in
+    it must wait for the real package and then find the face."""
+    import sys
+    import threading
+
+    package = sys.modules["cv2"]
+    assert hasattr(package, "data") and not hasattr(package._native, "data")
+    monkeypatch.setitem(sys.modules, "cv2", package._native)  # the loader's window
+    threading.Timer(0.2, lambda: sys.modules.__setitem__("cv2", package)).start()
+    with FaceTracker() as tr:
+        t = tr.update(face_image, 0)
+    assert t.found and t.detected
+
+
+def test_opencv_that_never_finishes_loading_is_a_clear_error(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import sys
+
+    import inference.face_track as ft
+    from capture.errors import MissingBackend
+
+    monkeypatch.setitem(sys.modules, "cv2", sys.modules["cv2"]._native)
+    monkeypatch.setattr(ft, "_OPENCV_WAIT_S", 0.05)
+    with pytest.raises(MissingBackend, match="opencv") as e:
+        FaceTracker()
+    assert "reinstall" in (e.value.hint or "")

@@ -239,3 +239,57 @@ def test_a_truncated_take_still_exports(tmp_path: Path) -> None:
         r = export_mp4(cut, tmp_path / "cut.mp4")
     # the clock record is written at the end, so the cut take places audio by its log times
     assert 0 < r.frames_in < 240 and r.audio_source == "log_times"
+
+
+def test_recover_leaves_a_complete_take_alone_unless_forced(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    take = tmp_path / "whole.mcap"
+    _write_take(take, rgb_start_s=0.0, depth_gap=(9.0, 9.0))
+    before = take.read_bytes()
+    with SessionReader(take) as r:
+        n_chunks = r.chunk_count
+        n_msgs = sum(1 for _ in r.raw_messages())
+    assert main(["recover", str(take)]) == 0
+    out = capsys.readouterr().out
+    assert "is complete" in out and "Nothing to recover" in out and "--force" in out
+    assert f"{n_msgs} messages in {n_chunks} chunks" in out
+    assert take.read_bytes() == before and not (tmp_path / "whole.mcap.orig").exists()
+    assert main(["recover", str(take), "--force"]) == 0
+    assert "recovered" in capsys.readouterr().out
+    assert (tmp_path / "whole.mcap.orig").read_bytes() == before
+
+
+def test_recover_rewrites_a_complete_take_with_a_damaged_chunk(tmp_path: Path) -> None:
+    from sync.session_reader import recover
+
+    take = tmp_path / "whole.mcap"
+    _write_take(take, rgb_start_s=0.0, depth_gap=(9.0, 9.0))
+    with SessionReader(take) as r:
+        ref = r._scan.chunks[1]
+        n_chunks = r.chunk_count
+    data = bytearray(take.read_bytes())
+    data[ref.data_offset + ref.data_len // 2] ^= 0xFF  # inside its compressed records
+    take.write_bytes(bytes(data))
+    report = recover(take, tmp_path / "fixed.mcap")
+    assert report.rewritten and report.chunks_damaged == 1
+    assert report.chunks_read == n_chunks - 1
+
+
+def test_export_refuses_a_truncated_take_and_points_at_recover(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    whole = tmp_path / "whole.mcap"
+    _write_take(whole, rgb_start_s=0.0, depth_gap=(9.0, 9.0))
+    data = whole.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    assert main(["export", str(cut), "--mp4", str(tmp_path / "cut.mp4")]) == 2
+    err = capsys.readouterr().err
+    assert "truncated" in err and f"avrig recover {cut}" in err and "--allow-truncated" in err
+    assert not (tmp_path / "cut.mp4").exists()
+    if shutil.which("ffmpeg") is None:
+        return
+    args = ["export", str(cut), "--mp4", str(tmp_path / "cut.mp4"), "--allow-truncated"]
+    assert main(args) == 0
+    assert "WARNING" in capsys.readouterr().out and (tmp_path / "cut.mp4").stat().st_size > 0
