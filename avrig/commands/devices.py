@@ -3,7 +3,8 @@
 Discovery is passive: OAK cameras are found by their USB vendor id (libusb), never by
 depthai's discovery, which broadcasts on the network. Audio inputs come from PortAudio.
 A missing library is reported in the listing instead of failing it, and the simulator
-(which needs no hardware) is always listed. ``--json`` prints the same as data.
+(which needs no hardware) is always listed. ``--json`` prints the same as data: its
+``problems`` are the ``!`` lines at the end of the table, one for each thing to fix.
 """
 
 from __future__ import annotations
@@ -23,6 +24,10 @@ NO_OAK_HINT = """\
     then run `avrig devices` again. Without a camera, `sim` below works."""
 USB2_HINT = "on a USB2 link: move it to a USB3 port and use a USB3 cable for RGB + depth"
 NO_AUDIO_HINT = "No audio input found. Plug in the USB microphone and check `arecord -l`."
+NO_OAK_PROBLEM = (
+    "No OAK camera found (USB vendor 03e7). Check the cable, the USB3 port and the udev rule "
+    "(`avrig devices` prints it), or record from the simulator with --backend sim."
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -108,8 +113,31 @@ def collect(
     mics, audio_problems = audio_entries(list_audio_inputs)
     return {
         "devices": [*oaks, *mics, sim_entry()],
-        "problems": [*oak_problems, *audio_problems],
+        "problems": [
+            *oak_problems,
+            *device_problems(oaks, listed=not oak_problems),
+            *audio_problems,
+            *([NO_AUDIO_HINT] if not mics and not audio_problems else []),
+        ],
     }
+
+
+def device_problems(oaks: list[dict[str, Any]], *, listed: bool) -> list[str]:
+    """What is wrong with the OAK cameras found (or that none is, when USB was listed)."""
+    if not oaks:
+        return [NO_OAK_PROBLEM] if listed else []
+    out = []
+    for d in oaks:
+        det = d["details"]
+        name = f"OAK {det.get('usb_id', '?')} at bus-port {det.get('location', '?')}"
+        if det.get("state") != "unbooted" and det.get("usb") != "USB3":
+            out.append(f"{name} is {USB2_HINT}.")
+        if not d["serial"]:
+            out.append(
+                f"{name}: serial unreadable ({det.get('serial_error', '?')}); check the udev "
+                "rule (`avrig devices` prints it)."
+            )
+    return out
 
 
 def render(listing: dict[str, Any]) -> str:
@@ -144,7 +172,7 @@ def render(listing: dict[str, Any]) -> str:
             f"{det.get('channels', '?')} ch, default {det.get('default_rate_hz', '?')} Hz"
         )
     if not mics:
-        lines.append(f"  none. {NO_AUDIO_HINT}")
+        lines.append("  none found")
     lines.append("Simulator:")
     for d in devices:
         if d["backend"] == "sim":

@@ -89,3 +89,29 @@ def test_unbooted_oak_on_usb2_is_not_told_to_move(capsys: pytest.CaptureFixture[
     out = capsys.readouterr().out
     assert "unbooted" in out and "re-enumerates" in out
     assert "move it to a USB3 port" not in out
+
+
+@pytest.mark.parametrize(
+    ("usb", "n_problems"),
+    [
+        ([], 2),  # no camera, no microphone
+        ([oak(0xF63B, SPEED_HIGH, (1,), openable=False)], 3),  # + USB2, + serial unreadable
+        ([oak(0xF63B, SPEED_SUPER, (2, 1))], 1),  # only the microphone
+    ],
+    ids=["no-oak", "usb2-no-serial", "good-oak"],
+)
+def test_json_problems_are_the_tables_problems(
+    usb: list, n_problems: int, capsys: pytest.CaptureFixture[str]
+) -> None:
+    def run(as_json: bool) -> str:
+        devices.run(
+            argparse.Namespace(json=as_json),
+            usb_backend=FakeUsbBackend(usb),
+            list_audio_inputs=no_mics,
+        )
+        return capsys.readouterr().out
+
+    problems = json.loads(run(True))["problems"]
+    shown = [line[2:] for line in run(False).splitlines() if line.startswith("! ")]
+    assert problems == shown and len(problems) == n_problems
+    assert any("No audio input found" in p for p in problems)
