@@ -22,6 +22,12 @@ Everything the rig does, end to end, with no hardware and no network:
 
 Everything is kept under ``out_dir`` (``~/.cache/avrig/demo`` by default): a second run reuses
 the rigs, the takes, the labels, the dataset and the model, and only replays.
+
+What can fail late is checked first: the output folder must be writable and the preview
+port is bound (and held) before step 1, so a port in use fails in the first second, not
+after the training. No earlier result is destroyed before its successor exists: the
+dataset, the training run, the model and the live CSV are written under a temporary name
+(``NAME.partial.SUFFIX``) and renamed over the old one only when complete.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ import os
 import shutil
 import sys
 import time
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -429,6 +436,31 @@ def _labels_key(takes: list[Path]) -> dict[str, int]:
     return {str(labels_path(t)): labels_path(t).stat().st_mtime_ns for t in takes}
 
 
+def _partial(path: Path) -> Path:
+    """The temporary name ``path`` is written under until it is complete (emptied first):
+    ``NAME.partial.SUFFIX`` (writers that look at the suffix still see theirs)."""
+    tmp = path.with_name(f"{path.stem}.partial{path.suffix}")
+    if tmp.is_dir():
+        shutil.rmtree(tmp)
+    else:
+        tmp.unlink(missing_ok=True)
+    return tmp
+
+
+def _replace(tmp: Path, path: Path) -> None:
+    """Put the complete ``tmp`` in the place of ``path`` (a file or a folder); the old one
+    goes only now that its successor exists."""
+    if tmp.is_dir() and path.exists():
+        old = path.with_name(path.name + ".old")
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(path, old)
+        os.replace(tmp, path)
+        shutil.rmtree(old)
+    else:
+        os.replace(tmp, path)
+
+
 def _dataset(cfg: DemoConfig, takes: list[Path]) -> Path:
     """Build the shards from the training takes' labels (kept when built from the same)."""
     from inference.dataset import DatasetConfig, build_dataset
@@ -439,14 +471,13 @@ def _dataset(cfg: DemoConfig, takes: list[Path]) -> Path:
         if json.loads((data / "demo.json").read_text()) == key:
             _say("4/6 dataset", f"{data}: built before from these labels, kept")
             return data
-    if data.exists():
-        shutil.rmtree(data)
     _say("4/6 dataset", "face crops (the live tracker), log-mel windows and the labeller's "
          "targets per frame (untrusted frames masked)")  # fmt: skip
+    tmp = _partial(data)
     s = build_dataset(
         DatasetConfig(
             takes=tuple(takes),
-            out_dir=data,
+            out_dir=tmp,
             context="causal",
             targets="labels",
             holdout=(),
@@ -457,7 +488,8 @@ def _dataset(cfg: DemoConfig, takes: list[Path]) -> Path:
     for t in s.takes:
         _say("4/6 dataset", f"  {t.take}: {t.kept}/{t.rgb_frames} frames, face found "
              f"{100 * t.face_found_frac:.0f}%")  # fmt: skip
-    (data / "demo.json").write_text(json.dumps(key))
+    (tmp / "demo.json").write_text(json.dumps(key))
+    _replace(tmp, data)
     return data
 
 
@@ -474,14 +506,13 @@ def _train(cfg: DemoConfig, data: Path) -> Path:
         if json.loads(key_file.read_text()) == key:
             _say("5/6 train", f"{model}: trained before with these settings, reused")
             return model
-    if run.exists():
-        shutil.rmtree(run)
+    run_tmp = _partial(run)
     _say("5/6 train", f"causal audiovisual network, modality dropout (audio 0.25, video 0.25), "
          f"{cfg.steps} steps of {cfg.batch_size} clips")  # fmt: skip
     result = train(
         TrainConfig(
             data_dir=data,
-            out_dir=run,
+            out_dir=run_tmp,
             audio_drop=0.25,
             video_drop=0.25,
             context="causal",
@@ -493,7 +524,10 @@ def _train(cfg: DemoConfig, data: Path) -> Path:
         )
     )
     assert result.checkpoint is not None
-    export_checkpoint(result.checkpoint, model)
+    model_tmp = _partial(model)
+    export_checkpoint(result.checkpoint, model_tmp)
+    _replace(run_tmp, run)
+    _replace(model_tmp, model)
     key_file.write_text(json.dumps(key))
     _say("5/6 train", f"  loss {result.final_loss:.4g}; exported {model}")
     return model
@@ -519,12 +553,41 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         ConfigError, ModelError, OutputError (preview port in use), DatasetError,
         LabelError, DemoError (an enrollment failed).
     """
+
+    t0 = time.perf_counter()
+    _say("start", f"everything goes to {cfg.out_dir} (a second run reuses it)")
+    with ExitStack() as stack:
+        preview = _preflight(cfg, stack)
+        return _run_steps(cfg, t0, preview)
+
+
+def _preflight(cfg: DemoConfig, stack: ExitStack) -> Any:
+    """Check what would otherwise fail at the end: the output folder is writable, and the
+    preview port is free (it is bound now and held until the replay, so nothing takes it
+    meanwhile). Returns the preview server (None without one).
+
+    Raises:
+        OutputError: the preview port is in use. OSError: the folder cannot be written.
+    """
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    probe = cfg.out_dir / ".avrig-write-test"
+    probe.write_bytes(b"")
+    probe.unlink()
+    if cfg.preview_port is None:
+        return None
+    from avrig.commands.live import preview_mesh
+    from inference.preview import PreviewServer
+
+    preview = stack.enter_context(PreviewServer("127.0.0.1", cfg.preview_port, mesh=preview_mesh()))
+    _say("start", f"preview page {preview.url} (frames arrive at step 6)")
+    return preview
+
+
+def _run_steps(cfg: DemoConfig, t0: float, preview_cm: Any) -> DemoResult:
     from inference.live import LiveConfig, run_live
     from inference.outputs import CsvConfig, CsvWriter
     from sync.replay import SessionReplay
 
-    t0 = time.perf_counter()
-    _say("start", f"everything goes to {cfg.out_dir} (a second run reuses it)")
     enrolled = _enroll(cfg)
     takes, held_out, recorded = _record(cfg)
     stale = recorded | {t for t in takes if t.parent.name in enrolled}
@@ -533,21 +596,16 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     model = _train(cfg, data)
 
     csv = cfg.out_dir / "demo_live.csv"
+    csv_tmp = _partial(csv)
     cfg_live = LiveConfig(model_path=model, threads=1, read_timeout_s=5.0)
     fps = round(cfg.rgb_fps)
-    preview_url = None
+    preview_url = None if preview_cm is None else preview_cm.url
     _say("6/6 live", f"replaying the held-out subject's take {held_out} through the live path "
-         f"at {cfg.replay_speed}x")  # fmt: skip
-    with CsvWriter(CsvConfig(csv, fps=fps)) as writer:
-        preview_cm: Any = None
-        if cfg.preview_port is not None:
-            from avrig.commands.live import preview_mesh
-            from inference.preview import PreviewServer
-
-            preview_cm = PreviewServer("127.0.0.1", cfg.preview_port, mesh=preview_mesh())
-            preview_url = preview_cm.url
-            _say("6/6 live", f"open the preview page: {preview_url}")
-        try:
+         f"at {cfg.replay_speed:g}x real time")  # fmt: skip
+    if preview_url:
+        _say("6/6 live", f"open the preview page: {preview_url}")
+    try:
+        with CsvWriter(CsvConfig(csv_tmp, fps=fps)) as writer:
             with SessionReplay(held_out, speed=cfg.replay_speed) as replay:
                 stats = run_live(
                     cfg_live,
@@ -557,9 +615,10 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
                     preview=preview_cm,
                     status=lambda line: _say("6/6 live", line),
                 )
-        finally:
-            if preview_cm is not None:
-                preview_cm.close()
+    except BaseException:
+        csv_tmp.unlink(missing_ok=True)
+        raise
+    _replace(csv_tmp, csv)
     for line in stats.summary_lines():
         _say("6/6 live", line)
     _say("done", f"in {time.perf_counter() - t0:.0f} s. Where to look:")

@@ -33,8 +33,11 @@ QUICK = dict(train_seconds=4.0, held_out_seconds=3.0, n_train_subjects=1, steps=
 
 
 def run(args: argparse.Namespace) -> int:
+    from avrig.commands.checks import output_dir
     from avrig.demo import DemoConfig, run_demo
 
+    if args.out is not None:
+        output_dir(args.out, "--out")
     kw: dict[str, object] = dict(QUICK) if args.quick else {}
     if args.out is not None:
         kw["out_dir"] = args.out
