@@ -118,3 +118,37 @@ def rig_file(path: Path) -> Path:
     except (ValueError, KeyError, EOFError, OSError, zipfile.BadZipFile) as e:
         raise InputError(f"rig {path} is not a rig file ({type(e).__name__})", hint=hint) from None
     return Path(path)
+
+
+def landmark_choice(landmarks: str, landmarker: Path | None) -> tuple[str, str]:
+    """Which landmark source ``avrig label`` will use, and why, in words for the operator:
+    ``("mediapipe" | "none", reason)``. With ``auto`` a missing MediaPipe (package or model
+    file) is not an error, but the reason says so and how to get it.
+
+    Raises:
+        LandmarkError, MissingBackend: ``--landmarks mediapipe`` and MediaPipe is not usable.
+    """
+    from capture.errors import AvrigError
+
+    if landmarks == "none":
+        return "none", "landmarks: none (--landmarks none): labelling from depth alone."
+    try:
+        import importlib.util
+
+        from capture.errors import MissingBackend
+        from fitting.landmarks import find_face_landmarker
+
+        model = find_face_landmarker(landmarker)
+        if importlib.util.find_spec("mediapipe") is None:
+            raise MissingBackend(
+                "mediapipe",
+                hint="pip install --no-deps 'mediapipe>=1.2,<2' && pip install 'avrig[mediapipe]'",
+            )
+    except AvrigError as e:
+        if landmarks == "mediapipe":
+            raise
+        return "none", (
+            f"landmarks: none (--landmarks auto, and MediaPipe is not usable: {e.message}) "
+            f"labelling from depth alone. For MediaPipe landmarks: {e.hint}"
+        )
+    return "mediapipe", f"landmarks: MediaPipe Face Landmarker ({model}, --landmarks {landmarks})."

@@ -28,6 +28,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="landmark source (auto: MediaPipe when installed and its model is found)",
     )  # fmt: skip
     parser.add_argument(
+        "--landmarker", type=Path, default=None, metavar="PATH",
+        help="MediaPipe's face_landmarker.task (default: $AVRIG_FACE_LANDMARKER, "
+        "../shared/models/)",
+    )  # fmt: skip
+    parser.add_argument(
         "--av-lead-ms", type=float, default=92.0,  # fitting.av_offset.SIM_LIP_LEAD_MS (tested)
         help="the lips' natural lead over the sound, subtracted by the A/V check",
     )  # fmt: skip
@@ -62,7 +67,8 @@ def _label_one(job: tuple[str, str, dict[str, Any], bool, int, Any]) -> dict[str
     from fitting.rig import FaceRig, generic_rig
 
     rig = generic_rig() if rig_ref == "generic" else FaceRig.load(rig_ref)
-    cfg = LabelConfig(landmarks=opts["landmarks"], expected_lead_ms=opts["lead_ms"])
+    cfg = LabelConfig(landmarks=opts["landmarks"], landmark_model=opts.get("landmarker"),
+                      expected_lead_ms=opts["lead_ms"])  # fmt: skip
 
     def progress(done: int, total: int) -> None:
         if queue is not None:
@@ -92,12 +98,15 @@ def run(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise ConfigError("--workers must be >= 1", hint="Use about one per core.")
     jobs = []
-    from avrig.commands.checks import readable_take
+    from avrig.commands.checks import landmark_choice, readable_take
 
+    landmarks, why = landmark_choice(args.landmarks, args.landmarker)
+    print(why, file=sys.stderr)
+    landmarker = None if args.landmarker is None else str(args.landmarker)
     for take in args.takes:
         readable_take(take)
         rig = resolve_rig(take, args.rig)
-        jobs.append((str(take), str(rig), {"landmarks": args.landmarks,
+        jobs.append((str(take), str(rig), {"landmarks": landmarks, "landmarker": landmarker,
                                            "lead_ms": args.av_lead_ms}, args.force))  # fmt: skip
     results: list[dict[str, Any]] = []
     bar = tqdm(total=0, unit="frame", desc="labelling", file=sys.stderr)
