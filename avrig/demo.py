@@ -597,7 +597,7 @@ def _run_steps(cfg: DemoConfig, t0: float, preview_cm: Any) -> DemoResult:
 
     csv = cfg.out_dir / "demo_live.csv"
     csv_tmp = _partial(csv)
-    cfg_live = LiveConfig(model_path=model, threads=1, read_timeout_s=5.0)
+    cfg_live = LiveConfig(model_path=model, threads=1, read_timeout_s=5.0, replay=True)
     fps = round(cfg.rgb_fps)
     preview_url = None if preview_cm is None else preview_cm.url
     _say("6/6 live", f"replaying the held-out subject's take {held_out} through the live path "

@@ -43,6 +43,14 @@ Latency (host monotonic ns, per frame; only under a real clock):
   half the exposure, readout, USB);
 * ``microphone``: the completing block's arrival minus the host time of that block's last
   sample (the microphone's own latency: its block length is on top of this, in the window).
+
+On a replay (``LiveConfig.replay``) the take's timeline runs on the replay's own clock (each
+message is due at its recorded host time, re-based and divided by the speed), which the
+synchroniser's clock models (fitted for devices that drift by ppm, not by a factor of two)
+do not follow at another speed than 1. So ``end_to_end`` is then taken from the frame's due
+time on the replay's clock, and ``camera`` / ``microphone`` are not measured: a replay
+releases each message at its recorded capture time, so they would measure nothing.
+``added`` is host clock to host clock and means the same on a replay.
 """
 
 from __future__ import annotations
@@ -129,6 +137,8 @@ class LiveConfig:
             replay as fast as possible): no waiting on the wall clock, no latency figures.
         read_timeout_s: a device read waits at most this (DeviceTimeout beyond it).
         status_interval_s: how often ``status`` is called.
+        replay: the devices are a replayed take (``sync.replay.SessionReplay``): latencies on
+            the replay's own clock, the devices' own not measured (module docstring).
 
     Raises:
         ConfigError: an unknown context or a value out of range.
@@ -145,6 +155,7 @@ class LiveConfig:
     virtual_time: bool = False
     read_timeout_s: float = 1.0
     status_interval_s: float = 1.0
+    replay: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "model_path", Path(self.model_path))
@@ -242,6 +253,7 @@ class LiveStats:
     wall_s: float
     router: RouterResult | None
     context: str
+    replay: bool = False
 
     @property
     def dropped_frames(self) -> int:
@@ -273,7 +285,16 @@ class LiveStats:
                 return "n/a"
             return f"p50 {d['p50']:.2f} ms, p99 {d['p99']:.2f} ms, max {d['max']:.2f} ms"
 
-        if len(self.added_ns):
+        if len(self.added_ns) and self.replay:
+            lines.append(f"latency avrig adds (last input's arrival -> sent): {fmt('added')}")
+            lines.append(
+                f"end to end on the replay's clock (frame due -> sent): {fmt('end_to_end')}"
+            )
+            lines.append(
+                "devices' own: not measured on a replay (it releases each message at its "
+                "recorded capture time)"
+            )
+        elif len(self.added_ns):
             lines.append(f"latency avrig adds (last input's arrival -> sent): {fmt('added')}")
             lines.append(f"end to end (mid-exposure -> sent): {fmt('end_to_end')}")
             lines.append(
@@ -679,10 +700,13 @@ class _Worker:
         if self.now_ns is not None:
             sent = self.now_ns()
             self.added.append(sent - last_input)
-            self.e2e.append(sent - b.t_host_ns)
-            self.camera.append(rgb.stamp.t_arrival_ns - b.t_host_ns)
-            if audio_arrival is not None and t_last_sample is not None:
-                self.mic.append(audio_arrival - t_last_sample)
+            if self.cfg.replay:
+                self.e2e.append(sent - rgb.stamp.t_host_ns)  # its due time, replay's clock
+            else:
+                self.e2e.append(sent - b.t_host_ns)
+                self.camera.append(rgb.stamp.t_arrival_ns - b.t_host_ns)
+                if audio_arrival is not None and t_last_sample is not None:
+                    self.mic.append(audio_arrival - t_last_sample)
         self.seq.append(rgb.stamp.seq)
         self.n_outputs += 1
         self.n_video_missing += not video_ok
@@ -854,6 +878,7 @@ def _stats(
         wall_s=wall_s,
         router=result,
         context=cfg.context,
+        replay=cfg.replay,
     )
 
 

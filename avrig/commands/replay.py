@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--speed {args.speed} is negative", hint="Use 1 for real time.")
     readable_take(args.take)
     speed = None if args.speed == 0 else args.speed
-    cfg = live_config(args, virtual_time=speed is None, read_timeout_s=5.0)
+    cfg = live_config(args, virtual_time=speed is None, read_timeout_s=5.0, replay=True)
     with SessionReplay(args.take, speed=speed) as replay:
         run_with_outputs(
             args,

@@ -1,0 +1,58 @@
+"""`avrig replay --speed S`: latencies are taken on the replay's own clock.
+
+The synchroniser's clock models follow devices that drift by ppm; a replay at half speed runs
+the take's timeline at a factor of two, so latencies through them grew with the position in
+the take (p50 4966 ms on a 10 s take at 0.5x). On the replay's clock they do not."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from avrig.cli import main
+from tests.unit.test_inspect_export import _write_take
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    import torch
+
+    from inference.export import export_onnx
+    from inference.features import NormStats
+    from inference.model import AVNet, NetConfig
+
+    torch.manual_seed(0)
+    d = tmp_path_factory.mktemp("model")
+    return export_onnx(AVNet(NetConfig(context="causal")), NormStats.identity(), d / "c.onnx")
+
+
+def test_half_speed_latencies_do_not_grow_through_the_take(model: Path, tmp_path: Path) -> None:
+    from inference.live import LiveConfig, run_live
+    from sync.replay import SessionReplay
+
+    take = tmp_path / "t.mcap"
+    _write_take(take, rgb_start_s=0.0, depth_gap=(9.0, 9.0))  # 4 s at 60 fps
+    cfg = LiveConfig(model_path=model, read_timeout_s=5.0, replay=True)
+    with SessionReplay(take, speed=0.5) as replay:
+        stats = run_live(cfg, replay.camera, replay.microphone, [])
+    assert stats.n_outputs > 200
+    assert len(stats.camera_ns) == 0 and len(stats.microphone_ns) == 0  # not measured
+    # through the clock models the latency grew by 1 s per second of take at 0.5x: the
+    # slope of end-to-end latency over the take's time is that error, and must be near 0
+    take_s = (stats.seq - stats.seq[0]) / 60.0
+    slope = np.polyfit(take_s, stats.end_to_end_ns / 1e9, 1)[0]
+    assert abs(slope) < 0.25, f"end-to-end latency grows {slope:.2f} s per take second"
+    lines = "\n".join(stats.summary_lines())
+    assert "on the replay's clock" in lines and "not measured on a replay" in lines
+
+
+def test_speed_zero_says_as_fast_as_possible(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    take = tmp_path / "t.mcap"
+    _write_take(take, rgb_start_s=0.0, depth_gap=(9.0, 9.0))
+    assert main(["replay", str(take), "--model", str(model), "--speed", "0"]) == 0
+    err = capsys.readouterr().err
+    assert "as fast as possible" in err and "maxx" not in err
