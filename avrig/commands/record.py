@@ -44,15 +44,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 class StatusPrinter:
-    """One updating line on a terminal (carriage return), plain lines otherwise."""
+    """One updating line on a terminal (carriage return), plain lines otherwise.
 
-    def __init__(self, stream: Any = None) -> None:
+    The recorder's rates are per second of wall time. From the simulator with virtual
+    pacing the take's time runs as fast as the renderer goes, which under load is slower
+    than real time: then 60 frames per take second show as, say, 12/s. The line then says
+    so, with the pace and the rates per second of take time.
+    """
+
+    SLOW_PACE = 0.9  # below this fraction of real time, say that the take runs slow
+
+    def __init__(self, stream: Any = None, *, clock: Any = None) -> None:
+        import time
+
         self.stream = stream if stream is not None else sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self._width = 0
+        self._clock = clock if clock is not None else time.monotonic
+        self._last: tuple[float, float] = (self._clock(), 0.0)  # (wall s, take s)
+
+    def pace_note(self, status: Any) -> str:
+        """ "" at real time; else how fast the take runs and its rates in take time."""
+        wall, take = self._clock(), float(status.elapsed_s)
+        wall0, take0 = self._last
+        self._last = (wall, take)
+        if wall - wall0 <= 0 or take <= take0:
+            return ""
+        pace = (take - take0) / (wall - wall0)
+        if pace >= self.SLOW_PACE:
+            return ""
+        rates = " ".join(f"{k} {v / pace:.0f}" for k, v in status.rate_hz.items())
+        return (
+            f"  [rendering slower than real time: {pace:.2f}x; the rates are per wall "
+            f"second, per take second: {rates}]"
+        )
 
     def __call__(self, status: Any) -> None:
-        line = status.line()
+        line = status.line() + self.pace_note(status)
         if self.tty:
             pad = max(0, self._width - len(line))
             self.stream.write("\r" + line + " " * pad)
