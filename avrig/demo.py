@@ -23,6 +23,10 @@ Everything the rig does, end to end, with no hardware and no network:
 Everything is kept under ``out_dir`` (``~/.cache/avrig/demo`` by default): a second run reuses
 the rigs, the takes, the labels, the dataset and the model, and only replays.
 
+Before step 1 it measures this machine for a few seconds (``avrig.demo_budget``: training
+steps with 1 and 2 torch threads, rendered frames, the load) and says how long the run will
+take here; it trains with the thread count that was fastest.
+
 What can fail late is checked first: the output folder must be writable and the preview
 port is bound (and held) before step 1, so a port in use fails in the first second, not
 after the training. No earlier result is destroyed before its successor exists: the
@@ -73,7 +77,8 @@ class DemoConfig:
         workers: processes for the enrollments and the labelling (one per core).
         preview_port: the preview page's port (0: any free one); None: no preview.
         replay_speed: 1.0 replays in real time.
-        threads: torch / ONNX Runtime threads.
+        threads: the most torch threads to train with: the calibration at the start times
+            a training step with each count up to this and trains with the fastest.
         progress: progress bars.
 
     Raises:
@@ -493,7 +498,7 @@ def _dataset(cfg: DemoConfig, takes: list[Path]) -> Path:
     return data
 
 
-def _train(cfg: DemoConfig, data: Path) -> Path:
+def _train(cfg: DemoConfig, data: Path, threads: int) -> Path:
     """Train and export (kept when trained before on the same dataset and settings)."""
     from inference.export import export_checkpoint
     from inference.train import TrainConfig, train
@@ -508,7 +513,7 @@ def _train(cfg: DemoConfig, data: Path) -> Path:
             return model
     run_tmp = _partial(run)
     _say("5/6 train", f"causal audiovisual network, modality dropout (audio 0.25, video 0.25), "
-         f"{cfg.steps} steps of {cfg.batch_size} clips")  # fmt: skip
+         f"{cfg.steps} steps of {cfg.batch_size} clips, {threads} torch thread(s)")  # fmt: skip
     result = train(
         TrainConfig(
             data_dir=data,
@@ -518,7 +523,7 @@ def _train(cfg: DemoConfig, data: Path) -> Path:
             context="causal",
             steps=cfg.steps,
             batch_size=cfg.batch_size,
-            num_threads=cfg.threads,
+            num_threads=threads,
             checkpoint_every=cfg.steps,
             progress=cfg.progress,
         )
@@ -558,7 +563,32 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
     _say("start", f"everything goes to {cfg.out_dir} (a second run reuses it)")
     with ExitStack() as stack:
         preview = _preflight(cfg, stack)
-        return _run_steps(cfg, t0, preview)
+        threads = _expect(cfg)
+        return _run_steps(cfg, t0, preview, threads)
+
+
+def _expect(cfg: DemoConfig) -> int:
+    """Say how long this run will take here, from a calibration made now; returns the torch
+    thread count to train with (the fastest here now). A run with its model already made
+    only replays."""
+    from avrig.demo_budget import calibrate, estimate_s
+
+    if (cfg.out_dir / "model.onnx").is_file() and (cfg.out_dir / "model.json").is_file():
+        _say("start", f"a model from an earlier run is there: this run may only replay "
+             f"(about {cfg.held_out_seconds / cfg.replay_speed + 15:.0f} s)")  # fmt: skip
+        return cfg.threads
+    _say("start", "measuring this machine (a few training steps and rendered frames)...")
+    cal = calibrate(cfg.width, cfg.height, cfg.batch_size, cfg.threads)
+    est = estimate_s(cfg, cal)
+    steps = ", ".join(f"{k} {v:.0f} s" for k, v in est.items())
+    per_step = ", ".join(f"{s:.2f} s with {t} thread{'s' if t > 1 else ''}"
+                         for t, s in cal.step_s.items())  # fmt: skip
+    _say("start", f"this will take about {sum(est.values()) / 60:.0f} minutes on this machine "
+         f"now, if nothing is reused ({steps}): a training step takes {per_step} (training "
+         f"with {cal.threads}), a frame renders in {cal.frame_wall_s * 1e3:.0f} ms "
+         f"({cal.frame_cpu_s * 1e3:.0f} ms of CPU), load average {cal.load:.1f} on "
+         f"{cal.cores} cores")  # fmt: skip
+    return cal.threads
 
 
 def _preflight(cfg: DemoConfig, stack: ExitStack) -> Any:
@@ -583,7 +613,7 @@ def _preflight(cfg: DemoConfig, stack: ExitStack) -> Any:
     return preview
 
 
-def _run_steps(cfg: DemoConfig, t0: float, preview_cm: Any) -> DemoResult:
+def _run_steps(cfg: DemoConfig, t0: float, preview_cm: Any, threads: int) -> DemoResult:
     from inference.live import LiveConfig, run_live
     from inference.outputs import CsvConfig, CsvWriter
     from sync.replay import SessionReplay
@@ -593,7 +623,7 @@ def _run_steps(cfg: DemoConfig, t0: float, preview_cm: Any) -> DemoResult:
     stale = recorded | {t for t in takes if t.parent.name in enrolled}
     accuracy, _ = _label(cfg, takes, stale)
     data = _dataset(cfg, takes)
-    model = _train(cfg, data)
+    model = _train(cfg, data, threads)
 
     csv = cfg.out_dir / "demo_live.csv"
     csv_tmp = _partial(csv)

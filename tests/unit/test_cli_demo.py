@@ -73,3 +73,22 @@ def test_replace_swaps_a_folder_only_once_the_new_one_is_complete(tmp_path: Path
     ftmp.write_text("new")
     demo._replace(ftmp, f)
     assert f.read_text() == "new" and not ftmp.exists()
+
+
+def test_the_expectation_follows_what_the_calibration_measured() -> None:
+    from avrig.demo_budget import Calibration, estimate_s
+
+    cfg = demo.DemoConfig(progress=False)
+    quiet = Calibration({1: 0.8, 2: 0.45}, 0.0233, 0.0240, load=0.2, cores=2)
+    # one competing CPU-bound process: two threads wait on each other at every barrier
+    busy = Calibration({1: 0.9, 2: 2.5}, 0.0233, 0.0466, load=2.0, cores=2)
+    assert quiet.threads == 2 and busy.threads == 1
+    q, b = estimate_s(cfg, quiet), estimate_s(cfg, busy)
+    assert q["train"] == pytest.approx(400 * 0.45) and b["train"] == pytest.approx(400 * 0.9)
+    frames = (2 * 2 * 12.0 + 10.0) * 30.0
+    assert q["record"] == pytest.approx(frames * 0.0240)
+    # at the reference's core speed, quiet, the unmeasured steps are the reference's own
+    assert q["enroll"] == pytest.approx(106.0, rel=0.01) and q["label"] == pytest.approx(29.0)
+    # a second process on two cores: the two worker processes get 2/3 of a core each
+    assert b["enroll"] == pytest.approx(106.0 * 1.5, rel=0.01)
+    assert b["replay"] == q["replay"] == 10.0
