@@ -92,22 +92,21 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    from avrig.commands.checks import landmark_choice, readable_take
     from capture.errors import ConfigError
     from fitting.av_offset import AvOffset
 
     if args.workers < 1:
         raise ConfigError("--workers must be >= 1", hint="Use about one per core.")
     jobs = []
-    from avrig.commands.checks import landmark_choice, readable_take
-
     landmarks, why = landmark_choice(args.landmarks, args.landmarker)
-    print(why, file=sys.stderr)
     landmarker = None if args.landmarker is None else str(args.landmarker)
     for take in args.takes:
         readable_take(take)
         rig = resolve_rig(take, args.rig)
         jobs.append((str(take), str(rig), {"landmarks": landmarks, "landmarker": landmarker,
                                            "lead_ms": args.av_lead_ms}, args.force))  # fmt: skip
+    print(why, file=sys.stderr)
     results: list[dict[str, Any]] = []
     bar = tqdm(total=0, unit="frame", desc="labelling", file=sys.stderr)
     totals: dict[int, int] = {}

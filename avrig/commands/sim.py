@@ -43,12 +43,12 @@ def run(args: argparse.Namespace) -> int:
         print("\n".join(lines).split('"""')[0].rstrip())
         return 0
 
+    from capture.errors import ConfigError
     from sim.config import load_sim_config
     from sim.snapshot import snapshot
 
     if args.frames < 1:
-        print("avrig sim snapshot: --frames must be at least 1", file=sys.stderr)
-        return 2
+        raise ConfigError(f"--frames {args.frames} is below 1", hint="Use e.g. --frames 6.")
     cfg = load_sim_config(args.sim_config)
     paths = snapshot(
         cfg,
