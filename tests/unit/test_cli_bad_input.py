@@ -170,12 +170,16 @@ def test_an_unknown_option_shows_the_subcommands_usage(
 
 
 def test_a_closed_pipe_ends_quietly(tmp_path: Path) -> None:
+    """`avrig inspect TAKE | head`: the reader is gone before avrig writes (its end of the pipe
+    is closed at once), so every write fails with EPIPE; avrig ends as Unix tools do."""
     take = _good_take(tmp_path)
     env = {**os.environ, "PYTHONPATH": str(REPO), "DEPTHAI_TELEMETRY": "0"}
-    # `avrig inspect TAKE --json | head -1`: the reader stops after one line
-    p = subprocess.run(
-        f"{sys.executable} -m avrig inspect {take} --json | head -1",
-        shell=True, env=env, capture_output=True, text=True, timeout=120,
+    p = subprocess.Popen(
+        [sys.executable, "-m", "avrig", "inspect", str(take)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
     )  # fmt: skip
-    assert p.stdout.strip() == "{"
-    assert "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr, p.stderr
+    assert p.stdout is not None and p.stderr is not None
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 141  # 128 + SIGPIPE, as a shell reports `yes | head`
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
