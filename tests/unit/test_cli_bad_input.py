@@ -183,3 +183,18 @@ def test_a_closed_pipe_ends_quietly(tmp_path: Path) -> None:
     err = p.stderr.read().decode()
     assert p.wait(timeout=120) == 141  # 128 + SIGPIPE, as a shell reports `yes | head`
     assert "Traceback" not in err and "BrokenPipe" not in err, err
+
+
+def test_errors_are_full_sentences_on_one_line() -> None:
+    from capture.errors import ConfigError, one_line
+
+    assert one_line("no take at x", "Give a take") == "no take at x. Give a take."
+    assert one_line("two\nlines.", None) == "two lines."
+    assert str(ConfigError("bad value", hint="Use 1.")) == "bad value. Use 1."
+    assert one_line("Is it?", "Check `ls`") == "Is it? Check `ls`."
+
+
+def test_the_top_level_usage_for_an_unknown_command(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["inspekt", "x.mcap"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: avrig ") and "invalid choice: 'inspekt'" in err
