@@ -39,11 +39,14 @@ def test_half_speed_latencies_do_not_grow_through_the_take(model: Path, tmp_path
         stats = run_live(cfg, replay.camera, replay.microphone, [])
     assert stats.n_outputs > 200
     assert len(stats.camera_ns) == 0 and len(stats.microphone_ns) == 0  # not measured
-    # through the clock models the latency grew by 1 s per second of take at 0.5x: the
-    # slope of end-to-end latency over the take's time is that error, and must be near 0
+    # Through the clock models the end-to-end latency grew by 1 s per second of take at 0.5x.
+    # A worker that falls behind on a loaded machine also makes latencies grow, but then
+    # avrig's own share (host clock to host clock) grows alike: the error is the growth of
+    # end to end beyond avrig's share, and must be near 0.
     take_s = (stats.seq - stats.seq[0]) / 60.0
-    slope = np.polyfit(take_s, stats.end_to_end_ns / 1e9, 1)[0]
-    assert abs(slope) < 0.25, f"end-to-end latency grows {slope:.2f} s per take second"
+    beyond_s = (stats.end_to_end_ns - stats.added_ns) / 1e9
+    slope = np.polyfit(take_s, beyond_s, 1)[0]
+    assert abs(slope) < 0.25, f"end to end grows {slope:.2f} s per take second beyond avrig's"
     lines = "\n".join(stats.summary_lines())
     assert "on the replay's clock" in lines and "not measured on a replay" in lines
 
