@@ -93,7 +93,7 @@ def test_corrupt_or_foreign_model_files_raise_model_error(exported, tmp_path):
     junk.write_bytes(path.read_bytes()[:5000])
     with pytest.raises(ModelError, match="not a readable ONNX") as e:
         OnnxModel(junk)
-    assert "inference.export" in str(e.value)  # the hint says how to fix it
+    assert "avrig train" in str(e.value)  # the hint says how to fix it
     m = onnx.load(str(path))
     for p in m.metadata_props:
         if p.key == "avrig.blendshape_names":
