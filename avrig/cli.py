@@ -11,7 +11,8 @@ stays fast.
 file was wanted, no permission, a full disk) become one line, ``avrig COMMAND: what
 happened. What to do next.``, and exit code 2; a closed pipe (``avrig inspect TAKE | head``)
 ends quietly as Unix tools do; Ctrl-C is exit code 130. Any other exception is a bug of
-avrig and keeps its traceback.
+avrig and keeps its traceback. A warning (a truncated take read up to its last complete
+chunk) is one line too: ``avrig COMMAND: warning: ...``.
 """
 
 from __future__ import annotations
@@ -140,6 +141,17 @@ def _silence_stdout() -> None:
         pass
 
 
+def _one_line_warnings(name: str) -> None:
+    """Warnings as ``avrig COMMAND: warning: ...`` on one line, not Python's two (the
+    source file and line, then the line of code that warned)."""
+    import warnings
+
+    def fmt(message: Warning | str, *_: object, **__: object) -> str:
+        return f"{name}: warning: {one_line(str(message))}\n"
+
+    warnings.formatwarning = fmt
+
+
 def main(argv: list[str] | None = None) -> int:
     # depthai looks up a telemetry host at import unless told not to; avrig never phones home.
     os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
@@ -159,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
     )
     name = f"avrig {args.command}"
+    _one_line_warnings(name)
     try:
         code = int(args._run(args) or 0)
         sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit

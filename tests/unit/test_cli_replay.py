@@ -59,3 +59,26 @@ def test_speed_zero_says_as_fast_as_possible(
     assert main(["replay", str(take), "--model", str(model), "--speed", "0"]) == 0
     err = capsys.readouterr().err
     assert "as fast as possible" in err and "maxx" not in err
+
+
+def test_a_truncated_take_replays_with_a_one_line_warning(model: Path, tmp_path: Path) -> None:
+    """In a subprocess: pytest records warnings itself, so only a real run shows how they
+    print."""
+    import os
+    import subprocess
+    import sys
+
+    whole = tmp_path / "whole.mcap"
+    _write_take(whole, rgb_start_s=0.0, depth_gap=(9.0, 9.0))
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])
+    repo = Path(__file__).resolve().parents[2]
+    p = subprocess.run(
+        [sys.executable, "-m", "avrig", "replay", str(cut), "--model", str(model), "--speed", "0"],
+        env={**os.environ, "PYTHONPATH": str(repo), "DEPTHAI_TELEMETRY": "0"},
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    lines = [line for line in p.stderr.splitlines() if "warning" in line.lower()]
+    assert lines and all(line.startswith("avrig replay: warning: ") for line in lines), p.stderr
+    assert "avrig recover" in lines[0] and "warnings.warn" not in p.stderr
