@@ -22,6 +22,8 @@ import errno
 import importlib
 import os
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, NoReturn
 
 from capture.errors import AvrigError, one_line
@@ -141,15 +143,21 @@ def _silence_stdout() -> None:
         pass
 
 
-def _one_line_warnings(name: str) -> None:
+@contextmanager
+def _one_line_warnings(name: str) -> Iterator[None]:
     """Warnings as ``avrig COMMAND: warning: ...`` on one line, not Python's two (the
-    source file and line, then the line of code that warned)."""
+    source file and line, then the line of code that warned), while the command runs."""
     import warnings
 
     def fmt(message: Warning | str, *_: object, **__: object) -> str:
         return f"{name}: warning: {one_line(str(message))}\n"
 
+    saved = warnings.formatwarning
     warnings.formatwarning = fmt
+    try:
+        yield
+    finally:
+        warnings.formatwarning = saved
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -171,10 +179,10 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
     )
     name = f"avrig {args.command}"
-    _one_line_warnings(name)
     try:
-        code = int(args._run(args) or 0)
-        sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit
+        with _one_line_warnings(name):
+            code = int(args._run(args) or 0)
+            sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit
         return code
     except BrokenPipeError:
         _silence_stdout()
