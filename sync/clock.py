@@ -34,6 +34,7 @@ exact) and :meth:`ClockModel.to_host` subtracts the integer reference before mul
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 from dataclasses import asdict, dataclass
@@ -429,6 +430,7 @@ class OnlineClockFit:
         t_host_ns: int | None = None,
         *,
         span_ticks: int = 0,
+        new_session: bool = False,
     ) -> Verdict:
         """Add one reading: the stream's ``tick`` and when it arrived.
 
@@ -439,6 +441,9 @@ class OnlineClockFit:
             span_ticks: ticks the message covers after ``tick`` (an audio block's length):
                 a block cannot arrive before its last sample, so the arrival pairs with
                 ``tick + span_ticks``.
+            new_session: the device was reopened before this reading (the router saw it
+                go and come back): start a new epoch whatever the ticks say, so no line is
+                ever fitted across two device sessions.
 
         Returns:
             ``"ok"``; ``"reset"`` when this reading began a new epoch (it is used in it);
@@ -446,6 +451,8 @@ class OnlineClockFit:
         """
         cfg = self.config
         verdict = self.classify(tick, t_arrival_ns, span_ticks=span_ticks)
+        if new_session and self._tick0 is not None:
+            verdict = "reset"
         if verdict == "bad_timestamp":
             return verdict
         if verdict == "reset":
@@ -564,3 +571,132 @@ class OnlineClockFit:
             latency_floor_ns=cfg.latency_floor_ns,
             epoch=self.epoch,
         )
+
+
+SegmentStart = Literal["start", "device reset", "unplugged", "reopened", "clock reset"]
+SEGMENT_STARTS: tuple[str, ...] = ("start", "device reset", "unplugged", "reopened", "clock reset")
+
+
+@dataclass(frozen=True, slots=True)
+class ClockSegment:
+    """One device session of one stream: its own clock model and the span it covers.
+
+    A take has one segment per stream unless a device went away and came back (an OAK
+    reset, a microphone unplugged) or its clock restarted: each session's offset and drift
+    are fitted on that session's readings alone, never across the break.
+
+    Attributes:
+        stream: ``rgb``, ``depth`` or ``audio``.
+        index: 0, 1, ... in the take.
+        model: the session's final clock model (what its ticks map through).
+        t_first_host_ns, t_last_host_ns: host times (MCAP log_time) of the session's first
+            and last recorded message: a message of the stream belongs to the segment whose
+            span holds its log time.
+        tick_first, tick_last: the same messages' ticks (device ns, or first sample).
+        n_messages: messages of the stream recorded in the session.
+        began: why the session began: ``start`` (the take's start), ``device reset`` (the
+            device rebooted: clock and sequence numbers restarted), ``unplugged`` (it was
+            gone and came back), ``reopened`` (the driver reopened it after a stream
+            error), ``clock reset`` (its clock jumped with no outage seen).
+    """
+
+    stream: str
+    index: int
+    model: ClockModel
+    t_first_host_ns: int
+    t_last_host_ns: int
+    tick_first: int
+    tick_last: int
+    n_messages: int
+    began: str = "start"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "stream": self.stream,
+            "index": self.index,
+            "model": self.model.as_dict(),
+            "t_first_host_ns": self.t_first_host_ns,
+            "t_last_host_ns": self.t_last_host_ns,
+            "tick_first": self.tick_first,
+            "tick_last": self.tick_last,
+            "n_messages": self.n_messages,
+            "began": self.began,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ClockSegment:
+        """The inverse of :meth:`as_dict`.
+
+        Raises:
+            ValueError: a key is missing or a value is out of range.
+        """
+        try:
+            return cls(
+                stream=str(d["stream"]),
+                index=int(d["index"]),
+                model=ClockModel.from_dict(d["model"]),
+                t_first_host_ns=int(d["t_first_host_ns"]),
+                t_last_host_ns=int(d["t_last_host_ns"]),
+                tick_first=int(d["tick_first"]),
+                tick_last=int(d["tick_last"]),
+                n_messages=int(d["n_messages"]),
+                began=str(d.get("began", "start")),
+            )
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"not a clock segment: {e!r}") from e
+
+
+@dataclass(frozen=True, slots=True)
+class StreamGap:
+    """The span between two sessions of a stream, in which nothing of it was recorded.
+
+    ``t_from_ns`` is the host time of the last message before, ``t_to_ns`` of the first
+    after (so a 60 fps stream's gap is at least a frame period even with no outage);
+    ``reason`` is the next session's ``began``.
+    """
+
+    stream: str
+    reason: str
+    t_from_ns: int
+    t_to_ns: int
+
+    @property
+    def duration_ns(self) -> int:
+        return self.t_to_ns - self.t_from_ns
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "stream": self.stream,
+            "reason": self.reason,
+            "t_from_ns": self.t_from_ns,
+            "t_to_ns": self.t_to_ns,
+            "duration_ns": self.duration_ns,
+        }
+
+
+def gaps_between(segments: list[ClockSegment]) -> list[StreamGap]:
+    """The gaps between consecutive segments of one stream (in take order)."""
+    ordered = sorted(segments, key=lambda s: s.index)
+    return [
+        StreamGap(b.stream, b.began, a.t_last_host_ns, b.t_first_host_ns)
+        for a, b in itertools.pairwise(ordered)
+    ]
+
+
+def segment_at(segments: list[ClockSegment], t_host_ns: int) -> ClockSegment:
+    """The segment a message recorded at host time ``t_host_ns`` belongs to: the one whose
+    span holds it, else the nearest (a message pinned at a reset lies just outside).
+
+    Raises:
+        ValueError: ``segments`` is empty.
+    """
+    if not segments:
+        raise ValueError("no clock segments")
+    best, best_d = segments[0], math.inf
+    for s in segments:
+        if s.t_first_host_ns <= t_host_ns <= s.t_last_host_ns:
+            return s
+        d = min(abs(t_host_ns - s.t_first_host_ns), abs(t_host_ns - s.t_last_host_ns))
+        if d < best_d:
+            best, best_d = s, d
+    return best

@@ -287,6 +287,9 @@ class _StatusSink:
     def set_loss(self, loss: Mapping[str, Any]) -> None:
         self.writer.set_loss(loss)
 
+    def set_segments(self, segments: Mapping[str, Any], gaps: list[Mapping[str, Any]]) -> None:
+        self.writer.set_segments(segments, gaps)
+
 
 @contextlib.contextmanager
 def _sigint_deferred() -> Iterator[list[int]]:

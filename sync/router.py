@@ -30,12 +30,20 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from types import TracebackType
 from typing import Any, Protocol, Self
 
-from capture.errors import ConfigError, EndOfStream
+from capture.errors import (
+    ConfigError,
+    DeviceBusy,
+    DeviceDisconnected,
+    DeviceNotFound,
+    DeviceTimeout,
+    EndOfStream,
+)
 from capture.messages import AudioBlock, DepthFrame, VideoFrame
 from capture.protocols import Microphone, RGBDCamera
 from sync.accounting import LossReport
@@ -70,6 +78,63 @@ class Sink(Protocol):
     def set_loss(self, loss: Mapping[str, Any]) -> None: ...
 
 
+class Reopenable(Protocol):
+    """A device that can be reopened after it went away (the OAK by serial number, the
+    microphone by name, the simulator): the router calls ``reconnect`` after a
+    ``DeviceDisconnected`` from ``read`` until it returns.
+
+    ``reconnect(timeout_s)`` tries once, waiting at most ``timeout_s``, and returns why the
+    device had gone, as the device showed it (``"device reset"``: it came back with its
+    clock and sequence numbers restarted; ``"unplugged"``: it had left the bus; ``"reopened"``:
+    a stream error, the same device reopened).
+
+    Raises (from ``reconnect``): DeviceNotFound, DeviceBusy, DeviceTimeout or
+    DeviceDisconnected while it is not back (the router tries again).
+    """
+
+    def reconnect(self, timeout_s: float) -> str: ...
+
+
+@dataclass(slots=True)
+class Outage:
+    """A device that went away during a run: when (host monotonic s), why, and whether it
+    came back. Written by the device's reader thread; read by status lines."""
+
+    device: str
+    error: str
+    lost_at_s: float
+    back_at_s: float | None = None
+    reason: str | None = None
+    gave_up: bool = False
+
+    @property
+    def duration_s(self) -> float | None:
+        return None if self.back_at_s is None else self.back_at_s - self.lost_at_s
+
+    def line(self) -> str:
+        """What happened, for the operator."""
+        what = {"camera": "camera (RGB + depth)", "microphone": "microphone (audio)"}.get(
+            self.device, self.device
+        )
+        if self.gave_up:
+            return f"{what} lost and did not come back: {self.error}"
+        if self.back_at_s is None:
+            return f"{what} lost, reopening; the other streams keep recording"
+        return f"{what} back after {self.duration_s:.1f} s ({self.reason}); recording continues"
+
+
+@dataclass(frozen=True, slots=True)
+class _NewSession:
+    """Queued by a reader after its device was reopened, before its first new message."""
+
+    streams: tuple[StreamName, ...]
+    reason: str
+
+
+_STREAMS_OF = {"camera": ("rgb", "depth"), "microphone": ("audio",)}
+_NOT_BACK_YET = (DeviceNotFound, DeviceBusy, DeviceTimeout, DeviceDisconnected)
+
+
 BundleConsumer = Callable[[Bundle], None]
 """Called on the pump thread for each bundle, in RGB order: enqueue and return quickly."""
 
@@ -92,6 +157,10 @@ class RouterConfig:
             run ahead of real time) or drop the message as ``buffer_full`` (right for a live
             device, whose driver must keep being drained). ``None``: wait under virtual
             time (``now_ns=None``), drop under a real clock.
+        reconnect_timeout_s: how long a device that went away (``DeviceDisconnected``) is
+            tried again (``reconnect``, see :class:`Reopenable`) while the other devices
+            keep being read; 0 ends the run at the first disconnect, as does a device
+            without ``reconnect``.
     """
 
     sync: SyncConfig = field(default_factory=SyncConfig)
@@ -100,8 +169,14 @@ class RouterConfig:
     poll_s: float = 0.005
     metadata_interval_ns: int = 5_000_000_000
     block_when_full: bool | None = None
+    reconnect_timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
+        if self.reconnect_timeout_s < 0:
+            raise ConfigError(
+                f"reconnect_timeout_s must be >= 0, got {self.reconnect_timeout_s}",
+                hint="Use 0 to stop at the first disconnect, or e.g. 30.",
+            )
         if not (self.read_timeout_s > 0 and self.poll_s > 0):
             raise ConfigError(
                 "read_timeout_s and poll_s must be positive",
@@ -124,6 +199,9 @@ class RouterResult:
     n_incomplete: int
     driver_overflows: int
     error: BaseException | None
+    segments: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    gaps: list[dict[str, Any]] = field(default_factory=list)
+    outages: tuple[Outage, ...] = ()
 
     def loss_dict(self) -> dict[str, Any]:
         """``loss.as_dict()`` with the microphone driver's own overflow count added."""
@@ -142,7 +220,7 @@ class _Reader:
         self.dropped: dict[StreamName, int] = {}
         self.thread: threading.Thread | None = None
         self.ended = False
-        self.queue: queue.Queue[Message] = queue.Queue(queue_size)
+        self.queue: queue.Queue[Message | _NewSession] = queue.Queue(queue_size)
         self.head: Message | None = None  # the pump's next message from this device
 
 
@@ -195,6 +273,7 @@ class Router:
         self._n_incomplete = 0
         self._next_meta_ns: int | None = None
         self._result: RouterResult | None = None
+        self._outages: list[Outage] = []
 
     # --- lifetime ------------------------------------------------------------------------
 
@@ -281,11 +360,66 @@ class Router:
                 self._error = err
         self._stop.set()
 
+    def outages(self) -> list[Outage]:
+        """Devices that went away during the run, oldest first (live objects: a current
+        outage gets ``back_at_s`` when its device returns)."""
+        return list(self._outages)
+
+    def _reopen(self, r: _Reader, err: DeviceDisconnected) -> bool:
+        """Reopen ``r``'s device after it went away, while the other readers go on; True
+        when it is back (or the run is stopping), False to end the run with ``err``."""
+        reconnect = getattr(r.device, "reconnect", None)
+        limit_s = self.config.reconnect_timeout_s
+        if reconnect is None or limit_s <= 0:
+            return False
+        outage = Outage(r.name, str(err), time.monotonic())
+        self._outages.append(outage)
+        deadline = outage.lost_at_s + limit_s
+        while not self._stop.is_set():
+            try:
+                reason = str(reconnect(min(self.config.read_timeout_s, limit_s)))
+            except _NOT_BACK_YET as e:
+                if isinstance(e, EndOfStream):
+                    raise
+                if time.monotonic() >= deadline:
+                    outage.gave_up = True
+                    return False
+                self._stop.wait(self.config.poll_s * 20)
+                continue
+            streams = _STREAMS_OF.get(r.name, ())
+            self._put(r, _NewSession(streams, reason))  # type: ignore[arg-type]
+            outage.reason, outage.back_at_s = reason, time.monotonic()
+            return True
+        return True
+
+    def _put(self, r: _Reader, item: Message | _NewSession) -> None:
+        """Queue a marker, waiting for room whatever ``block_when_full`` says."""
+        while not self._stop.is_set():
+            try:
+                r.queue.put(item, timeout=self.config.poll_s)
+                break
+            except queue.Full:
+                continue
+        self._wake.set()
+
     def _read_loop(self, r: _Reader) -> None:
         timeout_s = self.config.read_timeout_s
         try:
             while not self._stop.is_set():
-                msg = r.device.read(timeout_s)
+                try:
+                    msg = r.device.read(timeout_s)
+                except EndOfStream:
+                    raise
+                except DeviceDisconnected as e:
+                    if self._reopen(r, e):
+                        continue
+                    if self.config.reconnect_timeout_s > 0 and hasattr(r.device, "reconnect"):
+                        raise DeviceDisconnected(
+                            f"The {r.name} went away and did not come back within "
+                            f"{self.config.reconnect_timeout_s:.0f} s ({e.message}).",
+                            hint="Check its cable; what was recorded before is kept.",
+                        ) from e
+                    raise
                 if self._block_when_full:
                     while not self._stop.is_set():
                         try:
@@ -323,12 +457,17 @@ class Router:
         return self._now_ns() if self._now_ns is not None else self.sync.latest_arrival_ns
 
     def _take(self, r: _Reader) -> Message | None:
-        """The next message of ``r``: its head, or its queue's next, or None."""
-        if r.head is None:
+        """The next message of ``r``: its head, or its queue's next, or None. A reopened
+        device's marker is applied on the way (it precedes the device's next message)."""
+        while r.head is None:
             try:
-                r.head = r.queue.get_nowait()
+                item = r.queue.get_nowait()
             except queue.Empty:
                 return None
+            if isinstance(item, _NewSession):
+                self.sync.begin_session(item.streams, item.reason)
+            else:
+                r.head = item
         return r.head
 
     def _next(self) -> Message | None:
@@ -398,6 +537,9 @@ class Router:
         result = self._make_result()
         self._sink.set_clocks(result.clocks)
         self._sink.set_loss(result.loss_dict())
+        set_segments = getattr(self._sink, "set_segments", None)
+        if set_segments is not None:
+            set_segments(result.segments, result.gaps)
 
     def _pump_loop(self) -> None:
         cfg = self.config
@@ -437,6 +579,7 @@ class Router:
             overflows = int(mic.overflows) if mic is not None else 0
         except Exception:  # a closed device may refuse; the count is advisory
             overflows = 0
+        segments = self.sync.segments()
         return RouterResult(
             loss=self.sync.accounting().with_extra_drops(extra),
             clocks=self.sync.clocks(),
@@ -444,4 +587,7 @@ class Router:
             n_incomplete=self._n_incomplete,
             driver_overflows=overflows,
             error=self._error,
+            segments={k: [s.as_dict() for s in v] for k, v in segments.items()},
+            gaps=[g.as_dict() for g in self.sync.gaps()],
+            outages=tuple(self._outages),
         )

@@ -42,10 +42,12 @@ from capture.messages import (
     Stamp,
     VideoFrame,
 )
+from sync.clock import ClockModel, ClockSegment, segment_at
 from sync.session_schema import (
     AUDIO_ENCODING,
     META_CLOCKS,
     META_LOSS,
+    META_SEGMENTS,
     META_SESSION,
     TOPIC_AUDIO,
     TOPIC_CALIBRATION,
@@ -103,6 +105,45 @@ class SessionInfo:
     loss: dict[str, Any]
     calibration: CameraCalibration | None
     complete: bool
+    segments: dict[str, list[ClockSegment]] = field(default_factory=dict)
+    gaps: list[dict[str, Any]] = field(default_factory=list)
+
+    def clock_segments(self, stream: str) -> list[ClockSegment]:
+        """``stream``'s clock segments (one per device session, take order). A take written
+        before segments existed has one, spanning the take, from ``avrig.clocks``.
+
+        Raises:
+            SessionFormatError: the take has no clock model for ``stream``.
+        """
+        segs = self.segments.get(stream)
+        if segs:
+            return segs
+        d = self.clocks.get(stream)
+        if not isinstance(d, dict):
+            raise SessionFormatError(
+                f"{self.path} has no clock model for {stream} (avrig.clocks).",
+                hint="Run `avrig recover` on the take, or re-record it.",
+            )
+        try:
+            model = ClockModel.from_dict(d)
+        except ValueError as e:
+            raise SessionFormatError(
+                f"{self.path}: the {stream} clock model is unreadable: {e}",
+                hint="Run `avrig recover` on the take.",
+            ) from None
+        lo, hi = -(2**63), 2**63 - 1
+        return [ClockSegment(stream, 0, model, lo, hi, lo, hi, 0, "start")]
+
+    def to_host(self, stream: str, tick: int, t_log_ns: int) -> int:
+        """Host ns of a recorded message's ``tick`` (device ns, or first sample for audio)
+        through the final model of the session it was recorded in (found by its log time):
+        the best time the take knows, better than the online ``log_time`` in a session's
+        first seconds.
+
+        Raises:
+            SessionFormatError: no clock model for ``stream``.
+        """
+        return int(segment_at(self.clock_segments(stream), t_log_ns).model.to_host(int(tick)))
 
     @property
     def subject(self) -> str:
@@ -533,6 +574,30 @@ def _json_map(values: dict[str, str]) -> dict[str, Any]:
     return out
 
 
+def _segments(path: Path, values: dict[str, str]) -> dict[str, list[ClockSegment]]:
+    """``avrig.segments`` decoded (the ``gaps`` entry aside).
+
+    Raises:
+        SessionFormatError: a segment entry is malformed.
+    """
+    out: dict[str, list[ClockSegment]] = {}
+    for stream, entries in _json_map(values).items():
+        if stream == "gaps":
+            continue
+        try:
+            if not isinstance(entries, list):
+                raise ValueError("not a list")
+            out[stream] = sorted(
+                (ClockSegment.from_dict(e) for e in entries), key=lambda s: s.index
+            )
+        except (ValueError, TypeError, AttributeError) as e:
+            raise SessionFormatError(
+                f"{path}: {META_SEGMENTS} entry {stream!r} is malformed: {e}",
+                hint="Run `avrig recover` on the take, or read it with its clocks only.",
+            ) from None
+    return out
+
+
 # -- the reader -------------------------------------------------------------------------------
 
 
@@ -606,9 +671,12 @@ class SessionReader:
             session: dict[str, str] = {}
             clocks: dict[str, str] = {}
             loss: dict[str, str] = {}
+            seg_map: dict[str, str] = {}
             for name, values in self._scan.metadata:
                 if name == META_SESSION and not session:
                     session = dict(values)
+                elif name == META_SEGMENTS:
+                    seg_map = dict(values)
                 elif name == META_CLOCKS:
                     clocks = dict(values)
                 elif name == META_LOSS:
@@ -635,6 +703,8 @@ class SessionReader:
                 loss=_json_map(loss),
                 calibration=cal,
                 complete=self.complete,
+                segments=_segments(self.path, seg_map),
+                gaps=[g for g in _json_map(seg_map).get("gaps", []) if isinstance(g, dict)],
             )
         return self._info
 

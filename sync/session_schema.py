@@ -27,6 +27,9 @@ TOPICS = (TOPIC_RGB, TOPIC_DEPTH, TOPIC_AUDIO, TOPIC_CALIBRATION)
 META_SESSION = "avrig.session"
 META_CLOCKS = "avrig.clocks"
 META_LOSS = "avrig.loss"
+META_SEGMENTS = "avrig.segments"
+"""Clock segments per stream (one per device session) and the gaps between them; a take
+without it (written before segments existed) has one segment per stream, ``avrig.clocks``."""
 
 PROFILE = "avrig"
 """MCAP header profile: tells a reader the file follows docs/session_format.md."""

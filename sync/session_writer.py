@@ -45,6 +45,7 @@ from sync.session_schema import (
     FORMAT_VERSION,
     META_CLOCKS,
     META_LOSS,
+    META_SEGMENTS,
     META_SESSION,
     PROFILE,
     RGB_FRAME_ID,
@@ -397,6 +398,17 @@ class SessionWriter:
         """
         self._check_usable()
         self._enqueue(("meta", META_CLOCKS, _string_map(clocks)), 0)
+
+    def set_segments(
+        self, segments: Mapping[str, Any], gaps: list[Mapping[str, Any]] | None = None
+    ) -> None:
+        """Record each stream's clock segments (one per device session, each with its own
+        model: ``ClockSegment.as_dict()``) and the gaps between them (``avrig.segments``).
+        May be called again; the reader keeps the last record."""
+        self._check_usable()
+        values = dict(segments)
+        values["gaps"] = list(gaps or [])
+        self._enqueue(("meta", META_SEGMENTS, _string_map(values)), 0)
 
     def set_loss(self, loss: Mapping[str, Any]) -> None:
         """Record per-stream loss counts (``avrig.loss``): received, dropped by reason,

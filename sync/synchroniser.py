@@ -37,7 +37,15 @@ import numpy.typing as npt
 from capture.errors import ConfigError
 from capture.messages import NS_PER_S, AudioBlock, DepthFrame, VideoFrame
 from sync.accounting import LossReport, StreamCounters, freeze
-from sync.clock import ClockEvent, ClockFitConfig, ClockModel, OnlineClockFit
+from sync.clock import (
+    ClockEvent,
+    ClockFitConfig,
+    ClockModel,
+    ClockSegment,
+    OnlineClockFit,
+    StreamGap,
+    gaps_between,
+)
 
 Message = VideoFrame | DepthFrame | AudioBlock
 StreamName = Literal["rgb", "depth", "audio"]
@@ -176,6 +184,7 @@ class _Item:
     pinned_ns: int | None = None  # host time fixed with a model from before a clock reset
     model: ClockModel | None = None  # the model ``t_host_ns`` was mapped with
     t_host_ns: int = 0
+    epoch: int = 0  # the clock fit's epoch (device session) the message belongs to
 
 
 class _AudioRing:
@@ -252,6 +261,20 @@ class _Stream:
         self.counters = StreamCounters()
         self.fit: OnlineClockFit | None = None
         self.last_seq: int | None = None
+        self.new_session: str | None = None  # the device was reopened: why (begin_session)
+        # per epoch: [t_first, t_last, tick_first, tick_last, n] of the released messages
+        self.seg_stats: dict[int, list[int]] = {}
+        self.seg_models: dict[int, ClockModel] = {}  # final model of each ended epoch
+        self.seg_began: dict[int, str] = {0: "start"}
+
+    def seen(self, item: _Item, t_host_ns: int) -> None:
+        st = self.seg_stats.get(item.epoch)
+        if st is None:
+            self.seg_stats[item.epoch] = [t_host_ns, t_host_ns, item.tick, item.tick, 1]
+            return
+        st[0], st[1] = min(st[0], t_host_ns), max(st[1], t_host_ns)
+        st[2], st[3] = min(st[2], item.tick), max(st[3], item.tick)
+        st[4] += 1
 
 
 class Synchroniser:
@@ -281,6 +304,25 @@ class Synchroniser:
 
     # --- input ---------------------------------------------------------------------------
 
+    def begin_session(
+        self, streams: tuple[StreamName, ...] | list[StreamName], reason: str
+    ) -> None:
+        """The device delivering ``streams`` was reopened (``reason``: ``device reset``,
+        ``unplugged``, ``reopened``): the next message of each starts a new clock segment,
+        whatever its ticks say, so no model is fitted across the two sessions.
+
+        Raises:
+            ValueError: an unknown stream or reason.
+        """
+        from sync.clock import SEGMENT_STARTS
+
+        if reason not in SEGMENT_STARTS or reason == "start":
+            raise ValueError(f"unknown session start {reason!r}; known: {SEGMENT_STARTS[1:]}")
+        for name in streams:
+            if name not in self._streams:
+                raise ValueError(f"unknown stream {name!r}")
+            self._streams[name].new_session = reason
+
     def push(self, msg: Message) -> bool:
         """Take one message; False when it was dropped (and counted with its reason).
 
@@ -308,7 +350,15 @@ class Synchroniser:
         fit = st.fit
         assert fit is not None
         verdict = fit.classify(tick, stamp.t_arrival_ns, span_ticks=span)
+        reopened, st.new_session = st.new_session, None
+        old_model = self._models[name]
+        forced = reopened is not None and old_model is not None
+        if forced:
+            verdict = "reset"
         if verdict == "reset":
+            assert old_model is not None
+            st.seg_models[fit.epoch] = old_model
+            st.seg_began[fit.epoch + 1] = reopened if reopened is not None else "clock reset"
             self._on_reset(name, fit)
             st.last_seq = None
         elif st.last_seq is not None and stamp.seq <= st.last_seq:
@@ -321,7 +371,7 @@ class Synchroniser:
             if msg.first_sample < self._audio_next:
                 c.drop("sample_overlap")
                 return False
-        fit.add(tick, stamp.t_arrival_ns, stamp.t_host_ns, span_ticks=span)
+        fit.add(tick, stamp.t_arrival_ns, stamp.t_host_ns, span_ticks=span, new_session=forced)
         self._refresh_model(name)
         c.clock_resets = fit.n_resets
         c.time_gaps = fit.n_gaps
@@ -331,7 +381,7 @@ class Synchroniser:
             c.seq_gaps += 1
             c.seq_missing += stamp.seq - st.last_seq - 1
         st.last_seq = stamp.seq
-        item = _Item(msg, tick)
+        item = _Item(msg, tick, epoch=fit.epoch)
         if isinstance(msg, VideoFrame):
             self._rgb.append(item)
             while len(self._rgb) > self.config.max_pending_rgb:
@@ -441,8 +491,11 @@ class Synchroniser:
         return item.t_host_ns
 
     def _forward(self, name: StreamName, item: _Item) -> None:
-        self._streams[name].counters.forwarded += 1
-        self._forwarded.append(Forwarded(name, item.msg, self._host(name, item)))
+        st = self._streams[name]
+        st.counters.forwarded += 1
+        t = self._host(name, item)
+        st.seen(item, t)
+        self._forwarded.append(Forwarded(name, item.msg, t))
 
     def _audio_window_start(self, t_host_ns: int) -> tuple[int, int] | None:
         model = self._models["audio"]
@@ -517,6 +570,7 @@ class Synchroniser:
             reason=reason,
         )
         self._streams["rgb"].counters.forwarded += 1
+        self._streams["rgb"].seen(item, t)
         self._forwarded.append(Forwarded("rgb", item.msg, t))
         self._last_rgb_t = t
         self._bundles.append(bundle)
@@ -612,6 +666,31 @@ class Synchroniser:
     def clocks(self) -> dict[str, Any]:
         """The clock models as JSON-able dicts (for the session's ``avrig.clocks``)."""
         return {name: m.as_dict() for name, m in self.models().items()}
+
+    def segments(self) -> dict[str, list[ClockSegment]]:
+        """Each stream's device sessions so far, each with its own final clock model and the
+        host-time span of the messages released in it (``avrig.segments``)."""
+        out: dict[str, list[ClockSegment]] = {}
+        for name, st in self._streams.items():
+            if st.fit is None:
+                continue
+            segs = []
+            for i, epoch in enumerate(sorted(st.seg_stats)):
+                model = st.seg_models.get(epoch)
+                if model is None and epoch == st.fit.epoch:
+                    model = self._models[name]
+                if model is None:
+                    continue
+                t0, t1, k0, k1, n = st.seg_stats[epoch]
+                began = st.seg_began.get(epoch, "clock reset")
+                segs.append(ClockSegment(name, i, model, t0, t1, k0, k1, n, began))
+            if segs:
+                out[name] = segs
+        return out
+
+    def gaps(self) -> list[StreamGap]:
+        """The spans between device sessions of every stream, with their reasons."""
+        return [g for segs in self.segments().values() for g in gaps_between(segs)]
 
     def events(self) -> list[ClockEvent]:
         """Recent clock resets and gaps of every stream, oldest first per stream."""
