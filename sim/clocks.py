@@ -18,6 +18,7 @@ real A/V lag that no timestamp reveals, which the labeller's A/V check must find
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,11 @@ import numpy.typing as npt
 from sim.config import CameraSection, MicSection
 
 NS = 1_000_000_000
+# A reset OAK's device clock counts from its boot: its first frame after the reset is stamped
+# about this much device time after zero.
+DEVICE_BOOT_NS = 400_000_000
+# Noise and drops of a device's later sessions come from other hash streams than its first.
+_SESSION_SEED_STEP = 7919
 I64 = npt.NDArray[np.int64]
 
 # Stereo depth is computed on the device after both images are read out: it reaches the
@@ -41,6 +47,9 @@ class CameraClock:
     t_start_ns: int
     seed: int
     device_t0_ns: int = 0
+    device_origin_ns: int | None = None
+    """Device stamp of frame 0; None: the host start plus ``offset_s`` (a device clock
+    that has run since long before the take)."""
 
     @property
     def period_host_ns(self) -> float:
@@ -58,7 +67,9 @@ class CameraClock:
     def device_time(self, k: npt.ArrayLike) -> I64:
         """The device stamp of frame ``k``: exact on the device clock."""
         k = np.asarray(k, dtype=np.int64)
-        base = self.device_t0_ns + round(self.cfg.offset_s * NS) + self.t_start_ns
+        base = self.device_origin_ns
+        if base is None:
+            base = self.device_t0_ns + round(self.cfg.offset_s * NS) + self.t_start_ns
         return base + np.round(k * (NS / self.cfg.rgb_fps)).astype(np.int64)
 
     def host_stamp(self, k: npt.ArrayLike, stream: int) -> I64:
@@ -158,3 +169,79 @@ def _hash_normal(seed: int, stream: int, k: I64) -> npt.NDArray[np.float64]:
     u1 = _hash_uniform(seed, stream * 2 + 100, k)
     u2 = _hash_uniform(seed, stream * 2 + 101, k)
     return np.sqrt(-2.0 * np.log1p(-u1)) * np.cos(2.0 * np.pi * u2)
+
+
+@dataclass(frozen=True)
+class CameraSession:
+    """One session of the simulated camera, between its start, a reset and the take's end.
+
+    Frame ``j`` of the session is the take's frame ``first_frame + j`` (what is rendered);
+    ``clock`` times it by ``j``. A later session's clock starts at zero (the device
+    rebooted) and its sequence numbers count from 0 again.
+    """
+
+    index: int
+    first_frame: int
+    n_rgb: int
+    n_depth: int
+    clock: CameraClock
+
+
+def camera_sessions(
+    cfg: CameraSection, t_start_ns: int, seed: int, n_frames: int, t_perf0_ns: int
+) -> list[CameraSession]:
+    """The camera's sessions over a take of ``n_frames`` frames on one exposure grid:
+    ``camera.reset_at_s`` (performance time) ends the first, and the next begins with the
+    first frame of the grid after ``reset_outage_s``, on a depth instant (a synced OAK
+    starts its streams together)."""
+    base = CameraClock(cfg, t_start_ns, seed)
+    every = cfg.depth_every
+
+    def n_depth(n_rgb: int) -> int:
+        return -(-n_rgb // every)
+
+    t_reset = t_perf0_ns + round(cfg.reset_at_s * NS)
+    t_back = t_reset + round(cfg.reset_outage_s * NS)
+    p = base.period_host_ns
+    k0 = max(1, math.ceil((t_reset - t_start_ns) / p))
+    k1 = math.ceil(math.ceil((t_back - t_start_ns) / p) / every) * every
+    if cfg.reset_at_s == 0 or k0 >= n_frames or k1 >= n_frames:
+        return [CameraSession(0, 0, n_frames, n_depth(n_frames), base)]
+    later = CameraClock(
+        cfg,
+        int(base.true_time(k1)),
+        seed + _SESSION_SEED_STEP,
+        device_origin_ns=DEVICE_BOOT_NS,
+    )
+    return [
+        CameraSession(0, 0, k0, n_depth(k0), base),
+        CameraSession(1, k1, n_frames - k1, n_depth(n_frames - k1), later),
+    ]
+
+
+@dataclass(frozen=True)
+class MicSession:
+    """One session of the simulated microphone: its sample count starts at 0 at
+    ``clock.t_start_ns`` (true host time)."""
+
+    index: int
+    n_blocks: int
+    clock: MicClock
+
+
+def mic_sessions(
+    cfg: MicSection, t_start_ns: int, seed: int, n_blocks: int, t_perf0_ns: int, t_end_ns: int
+) -> list[MicSession]:
+    """The microphone's sessions: ``mic.unplug_at_s`` (performance time) ends the first
+    after its last whole block; it is plugged back ``unplug_s`` later and its stream starts
+    again from sample 0, until ``t_end_ns``."""
+    base = MicClock(cfg, t_start_ns, seed)
+    block_ns = cfg.block_frames * NS / base.rate_true_hz
+    t_unplug = t_perf0_ns + round(cfg.unplug_at_s * NS)
+    t_back = t_unplug + round(cfg.unplug_s * NS)
+    b0 = int((t_unplug - t_start_ns) // block_ns)
+    n1 = int((t_end_ns - t_back) // block_ns)
+    if cfg.unplug_at_s == 0 or b0 >= n_blocks or b0 < 1 or n1 < 1:
+        return [MicSession(0, n_blocks, base)]
+    later = MicClock(cfg, t_back, seed + _SESSION_SEED_STEP)
+    return [MicSession(0, b0, base), MicSession(1, n1, later)]

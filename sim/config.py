@@ -29,6 +29,10 @@ Example (every key is optional; these are the defaults)::
     drop_rate = 0.0          # fraction of frames lost in transport (sequence gaps)
     host_stamps = true       # the SDK's host-synced stamp (depthai's getTimestamp) is given
     exposure_us = 8000
+    reset_at_s = 0.0         # the camera resets this far into the take (0: never): its link
+                             # errors, it is off the bus for reset_outage_s, then comes back
+                             # with its device clock and sequence numbers restarted from zero
+    reset_outage_s = 1.5     # how long a reset camera is gone (an OAK reboots in 1-3 s)
 
     [mic]
     rate_hz = 16000
@@ -39,6 +43,10 @@ Example (every key is optional; these are the defaults)::
                              # timestamp shows (a real A/V lag)
     transport_ms = 10.0      # block arrival after its last sample
     overflow_rate = 0.0      # fraction of blocks lost to input overflows
+    unplug_at_s = 0.0        # the microphone is unplugged this far into the take (0: never):
+                             # its stream errors, it is gone for unplug_s, then it is back
+                             # (same name; its sample count restarts from zero)
+    unplug_s = 1.0           # how long it stays unplugged
 
     [video]
     condition = "clean"      # clean | noisy | dark | blur | occluded
@@ -99,6 +107,8 @@ class CameraSection:
     drop_rate: float = 0.0
     host_stamps: bool = True
     exposure_us: int = 8000
+    reset_at_s: float = 0.0
+    reset_outage_s: float = 1.5
 
     def __post_init__(self) -> None:
         _check(160 <= self.width <= 1920 and 120 <= self.height <= 1080, "camera.width/height",
@@ -113,6 +123,11 @@ class CameraSection:
         _check(0 <= self.drop_rate < 0.5, "camera.drop_rate", "must be within 0..0.5")
         _check(0 < self.exposure_us < 1e6 / self.rgb_fps, "camera.exposure_us",
                "must be positive and shorter than a frame")  # fmt: skip
+        _check(self.reset_at_s == 0 or self.reset_at_s >= 0.5, "camera.reset_at_s",
+               "must be 0 (never) or at least 0.5 s into the take")  # fmt: skip
+        _check(
+            0.1 <= self.reset_outage_s <= 60, "camera.reset_outage_s", "must be within 0.1..60 s"
+        )
 
     @property
     def depth_every(self) -> int:
@@ -129,6 +144,8 @@ class MicSection:
     latency_ms: float = 0.0
     transport_ms: float = 10.0
     overflow_rate: float = 0.0
+    unplug_at_s: float = 0.0
+    unplug_s: float = 1.0
 
     def __post_init__(self) -> None:
         _check(self.rate_hz == 16_000, "mic.rate_hz", "must be 16000 (the simulator's speech rate)")
@@ -138,6 +155,9 @@ class MicSection:
         _check(-100 <= self.latency_ms <= 500, "mic.latency_ms", "must be within -100..500")
         _check(0 <= self.transport_ms <= 500, "mic.transport_ms", "must be within 0..500")
         _check(0 <= self.overflow_rate < 0.5, "mic.overflow_rate", "must be within 0..0.5")
+        _check(self.unplug_at_s == 0 or self.unplug_at_s >= 0.5, "mic.unplug_at_s",
+               "must be 0 (never) or at least 0.5 s into the take")  # fmt: skip
+        _check(0.05 <= self.unplug_s <= 60, "mic.unplug_s", "must be within 0.05..60 s")
 
     @property
     def block_s(self) -> float:
@@ -169,6 +189,12 @@ class SimConfig:
         _check(self.kind in KINDS, "kind", f"must be one of {KINDS}")
         _check(0.5 <= self.duration_s <= 4 * 3600, "duration_s", "must be within 0.5..14400 s")
         exact_div(self.mic.rate_hz, 100)  # 10 ms hops must be whole samples
+        _check(self.camera.reset_at_s + self.camera.reset_outage_s < self.duration_s
+               or self.camera.reset_at_s == 0, "camera.reset_at_s",
+               "plus reset_outage_s must end before duration_s")  # fmt: skip
+        _check(self.mic.unplug_at_s + self.mic.unplug_s < self.duration_s
+               or self.mic.unplug_at_s == 0, "mic.unplug_at_s",
+               "plus unplug_s must end before duration_s")  # fmt: skip
 
     def replace(self, **changes: Any) -> SimConfig:
         """A copy with top-level keys or dotted section keys changed: ``replace(**{"camera.drift_ppm": 5})``."""

@@ -19,6 +19,7 @@ Pacing:
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import multiprocessing as mp
 import os
@@ -35,7 +36,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from capture.errors import ConfigError, DeviceTimeout, EndOfStream
+from capture.errors import (
+    ConfigError,
+    DeviceDisconnected,
+    DeviceNotFound,
+    DeviceTimeout,
+    EndOfStream,
+)
 from capture.messages import (
     AudioBlock,
     AudioMode,
@@ -49,7 +56,14 @@ from capture.messages import (
 )
 from capture.protocols import OpenCloseContext
 from fitting.geometry import project_points
-from sim.clocks import CameraClock, MicClock
+from sim.clocks import (
+    CameraClock,
+    CameraSession,
+    MicClock,
+    MicSession,
+    camera_sessions,
+    mic_sessions,
+)
 from sim.config import SimConfig
 
 if TYPE_CHECKING:
@@ -545,6 +559,22 @@ class SimWorld:
         return MicClock(self.cfg.mic, self.t0_ns + MIC_START_NS, self.cfg.seed)
 
     @property
+    def camera_sessions(self) -> list[CameraSession]:
+        """The camera's sessions: one, or two around a reset (``camera.reset_at_s``)."""
+        return camera_sessions(
+            self.cfg.camera, self.t0_ns + CAMERA_START_NS, self.cfg.seed, self.n_rgb_frames,
+            self.t0_ns,
+        )  # fmt: skip
+
+    @property
+    def mic_sessions(self) -> list[MicSession]:
+        """The microphone's sessions: one, or two around an unplug (``mic.unplug_at_s``)."""
+        return mic_sessions(
+            self.cfg.mic, self.t0_ns + MIC_START_NS, self.cfg.seed, self.n_audio_blocks,
+            self.t0_ns, self.t0_ns + round(self.cfg.duration_s * NS),
+        )  # fmt: skip
+
+    @property
     def n_rgb_frames(self) -> int:
         # the period does not depend on the start: a clock at 0 leaves the timeline unfixed
         end = self.cfg.duration_s * NS - CAMERA_START_NS
@@ -636,7 +666,59 @@ class SimWorld:
             "phones": phones,
             "subject_seed": np.int64(self.cfg.subject.seed),
             "perf_t0_true_ns": np.int64(self.t0_ns),
-        }
+        } | self._session_truth()  # sessions decide what was dropped where a device reset
+
+    def _session_truth(self) -> dict[str, Any]:
+        """The devices' sessions as they really happened (``camera.reset_at_s``,
+        ``mic.unplug_at_s``); a take without either has one session each, and then
+        ``rgb_device_seq == rgb_seq`` and ``rgb_session`` is all 0.
+
+        Per frame of the take's exposure grid (``rgb_seq``): ``rgb_session`` (-1: the
+        camera was down, nothing was exposed), ``rgb_device_seq`` (the sequence number the
+        device gave it, -1 when down), ``rgb_dropped`` (lost in transport); the same for
+        depth. Per microphone session: ``audio_session_t0_true_ns`` (true host time of the
+        session's sample 0), ``audio_session_blocks``; ``audio_blocks_lost`` (first session)
+        and ``audio_session_blocks_lost`` (session, block) to overflows. ``events``: what
+        happened, with true host times (``kind``, ``t_from_true_ns``, ``t_to_true_ns``).
+        """
+        every = self.cfg.camera.depth_every
+        n_rgb, n_depth = self.n_rgb_frames, self.n_depth_frames
+        out: dict[str, Any] = {}
+        events = []
+        cams = self.camera_sessions
+        for stream, n, step, name in ((0, n_rgb, 1, "rgb"), (1, n_depth, every, "depth")):
+            session = np.full(n, -1, np.int64)
+            seq = np.full(n, -1, np.int64)
+            dropped = np.zeros(n, bool)
+            for cs in cams:
+                count = cs.n_rgb if stream == 0 else cs.n_depth
+                lo = cs.first_frame // step
+                j = np.arange(count, dtype=np.int64)
+                session[lo : lo + count], seq[lo : lo + count] = cs.index, j
+                dropped[lo : lo + count] = cs.clock.dropped(j, stream)
+            out[f"{name}_session"], out[f"{name}_device_seq"] = session, seq
+            out[f"{name}_dropped"] = dropped
+        for a, b in itertools.pairwise(cams):
+            t_from = int(a.clock.true_time(a.n_rgb - 1)) + 1
+            events.append(("camera reset", t_from, int(b.clock.true_time(0))))
+        mics = self.mic_sessions
+        frames = self.cfg.mic.block_frames
+        out["audio_session_t0_true_ns"] = np.array([m.clock.t_start_ns for m in mics], np.int64)
+        out["audio_session_blocks"] = np.array([m.n_blocks for m in mics], np.int64)
+        lost = [
+            (m.index, int(b))
+            for m in mics
+            for b in np.flatnonzero(m.clock.overflowed(np.arange(m.n_blocks)))
+        ]
+        out["audio_session_blocks_lost"] = np.array(lost, np.int64).reshape(-1, 2)
+        out["audio_blocks_lost"] = np.array([b for s_, b in lost if s_ == 0], np.int64)
+        for a, b in itertools.pairwise(mics):
+            t_from = int(a.clock.true_time(a.n_blocks * frames))
+            events.append(("mic unplugged", t_from, int(b.clock.t_start_ns)))
+        out["events"] = np.array(
+            events, dtype=[("kind", "U16"), ("t_from_true_ns", "i8"), ("t_to_true_ns", "i8")]
+        )
+        return out
 
     def write_truth(self, path: str | Path) -> Path:
         """Write the ``<take>.truth.npz`` sidecar (loads with ``np.load`` without pickle)."""
@@ -660,6 +742,8 @@ class _SimDevice(OpenCloseContext):
     def __init__(self, world: SimWorld) -> None:
         self.world = world
         self._open = False
+        self.out_of_turn = 0
+        """Virtual pacing: messages handed over without waiting for the other device."""
 
     def open(self) -> None:
         if self._open:
@@ -687,15 +771,16 @@ class _SimDevice(OpenCloseContext):
         """Wait until a message due at ``t_arrival_ns`` may be handed over; its arrival stamp.
 
         Raises:
-            DeviceTimeout: it is not due within ``timeout_s``.
+            DeviceTimeout: realtime pacing, and it is not due within ``timeout_s``.
         """
         conductor = self.world.conductor
         if conductor is not None:
+            # Waiting for the other device is only a matter of order, not of time: if it
+            # has not advanced within the timeout (a loaded machine, a consumer that holds
+            # its reader, or a device nobody reads) this one goes on out of turn. A router
+            # merges its devices in arrival order anyway; the stamps are the same.
             if not conductor.wait_turn(id(self), t_arrival_ns, timeout_s):
-                raise DeviceTimeout(
-                    f"{type(self).__name__}: the other simulated device did not advance in {timeout_s} s.",
-                    hint="Read both simulated devices (one thread each), or close the one not in use.",
-                )
+                self.out_of_turn += 1
             return t_arrival_ns
         if not self.world.sleep_until(t_arrival_ns, timeout_s):
             raise DeviceTimeout(
@@ -711,6 +796,11 @@ class SimCamera(_SimDevice):
     Depth frame ``j`` is taken at the same instant as colour frame ``j * depth_every`` (as an
     OAK with synced sensors) and arrives a few ms later (stereo matching on the device).
     Frames lost in transport leave gaps in the sequence numbers.
+
+    With ``camera.reset_at_s`` the camera resets mid-take, with the symptoms an OAK shows: a
+    read raises ``DeviceDisconnected`` (the link broke), the device is not found again for
+    ``reset_outage_s``, and when :meth:`reconnect` finds it its device clock and sequence
+    numbers start again from zero.
     """
 
     def __init__(self, world: SimWorld) -> None:
@@ -723,8 +813,12 @@ class SimCamera(_SimDevice):
         self._ahead: ProcessRenderAhead | None = None
         self._renders: dict[int, Future[RenderedFrame]] = {}
         self._frames: dict[int, RenderedFrame] = {}
-        self._next = [0, 0]  # next frame index of (rgb, depth)
+        self._next = [0, 0]  # next frame index of (rgb, depth) in the session
+        self._passed = [0, 0]  # frames of (rgb, depth) in the sessions before this one
         self._delivered = [0, 0]
+        self._late = 0
+        self._session = 0
+        self._link_down = False
 
     @property
     def mode(self) -> CameraMode:
@@ -744,9 +838,14 @@ class SimCamera(_SimDevice):
             details={"condition": cfg.video.condition, "pacing": cfg.pacing},
         )
 
+    @property
+    def late_frames(self) -> int:
+        """Frames skipped under realtime pacing because rendering fell behind their time."""
+        return self._late
+
     def _on_open(self) -> None:
-        self._clock = self.world.camera_clock
-        self._n = (self.world.n_rgb_frames, self.world.n_depth_frames)
+        self._sessions = self.world.camera_sessions
+        self._enter_session(0)
         self._every = self.world.cfg.camera.depth_every
         world = self.world
         self._ahead = None
@@ -758,10 +857,21 @@ class SimCamera(_SimDevice):
                 self._pool = ThreadPoolExecutor(
                     world._render_workers, thread_name_prefix="sim-render"
                 )
-        self._skip_dropped(0)
-        self._skip_dropped(1)
         if self.world.conductor is not None:
             self.world.conductor.join(id(self), self._next_arrival())
+
+    def _enter_session(self, index: int) -> None:
+        if index > 0:
+            self._passed = [self._passed[i] + self._next[i] for i in (0, 1)]
+        sess = self._sessions[index]
+        self._session = index
+        self._clock = sess.clock
+        self._first = sess.first_frame
+        self._n = (sess.n_rgb, sess.n_depth)
+        self._next = [0, 0]
+        self._every = self.world.cfg.camera.depth_every
+        self._skip_dropped(0)
+        self._skip_dropped(1)
 
     def _on_close(self) -> None:
         if self._pool is not None:
@@ -786,7 +896,22 @@ class SimCamera(_SimDevice):
         k = j if stream == 0 else j * self._every
         return int(self._clock.arrival(k, stream)[0])
 
+    def _session_over(self) -> bool:
+        return self._next[0] >= self._n[0] and self._next[1] >= self._n[1]
+
+    def _reset_due(self) -> bool:
+        return self._session_over() and self._session + 1 < len(self._sessions)
+
+    def _link_error_arrival(self) -> int:
+        """When the host notices the reset: when the next frame would have arrived."""
+        return int(self._clock.arrival(self._n[0], 0)[0])
+
     def _next_arrival(self) -> int:
+        if self._link_down:
+            nxt = self._sessions[self._session + 1].clock
+            return int(min(nxt.arrival(0, 0)[0], nxt.arrival(0, 1)[0]))
+        if self._reset_due():
+            return self._link_error_arrival()
         return min(self._arrival(0), self._arrival(1))
 
     def _render(self, k: int) -> RenderedFrame:
@@ -794,10 +919,10 @@ class SimCamera(_SimDevice):
         return self.world.frame_maker(k)
 
     def _frame(self, k: int, wait_s: float) -> RenderedFrame:
-        """Frame ``k``: pre-rendered, from the worker processes (queued ``LOOKAHEAD_S``
-        ahead) or from the render threads (queued ``PREFETCH_FRAMES`` ahead). Depth frame
-        ``j`` is colour frame ``j * depth_every``'s render, so a frame is kept until both
-        streams are past it.
+        """The take's frame ``k``: pre-rendered, from the worker processes (queued
+        ``LOOKAHEAD_S`` ahead) or from the render threads (queued ``PREFETCH_FRAMES`` ahead).
+        Depth frame ``j`` is colour frame ``j * depth_every``'s render, so a frame is kept
+        until both streams are past it.
 
         Raises:
             DeviceTimeout: the worker processes did not render it within ``wait_s``.
@@ -814,7 +939,7 @@ class SimCamera(_SimDevice):
             frame = self._ahead.get(k, wait_s)
         else:
             assert self._pool is not None
-            for ahead in range(k, min(k + PREFETCH_FRAMES, self._n[0])):
+            for ahead in range(k, min(k + PREFETCH_FRAMES, self._first + self._n[0])):
                 if ahead not in self._renders:
                     self._renders[ahead] = self._pool.submit(self._render, ahead)
             for old in [i for i in self._renders if i < k]:
@@ -827,24 +952,46 @@ class SimCamera(_SimDevice):
         """The next colour or depth frame, in arrival order. Colour frames come MJPEG-encoded
         (``image`` is None; ``bgr()`` decodes), as from an OAK's on-device encoder.
 
+        Under realtime pacing a frame the renderer could not make by its time is skipped
+        (a sequence gap, counted in :attr:`late_frames`): a loaded machine slows the
+        simulated camera down to what it can render instead of stopping the take.
+
         Raises:
             EndOfStream: the performance is over.
-            DeviceTimeout: no frame is due within ``timeout_s``, or realtime rendering fell
-                that far behind.
+            DeviceDisconnected: the camera reset (``camera.reset_at_s``); call
+                :meth:`reconnect`.
+            DeviceTimeout: no frame is due within ``timeout_s``.
         """
         if not self._open:
             self.open()
-        stream = 0 if self._arrival(0) <= self._arrival(1) else 1
-        j = self._next[stream]
-        if j >= self._n[stream]:
-            raise EndOfStream(
-                "the simulated performance is over.",
-                hint="Use a longer duration_s in the sim config.",
-            )
-        k = j if stream == 0 else j * self._every
-        t_arrival = int(self._clock.arrival(k, stream)[0])
-        wait_s = max(t_arrival - time.monotonic_ns(), 0) / NS + timeout_s
-        frame = self._frame(k, wait_s)
+        while True:
+            if self._link_down:
+                raise self._link_error()
+            if self._reset_due():
+                self._hand_over(self._link_error_arrival(), timeout_s)
+                self._link_down = True
+                if self.world.conductor is not None:
+                    self.world.conductor.advance(id(self), self._next_arrival())
+                raise self._link_error()
+            stream = 0 if self._arrival(0) <= self._arrival(1) else 1
+            j = self._next[stream]
+            if j >= self._n[stream]:
+                raise EndOfStream(
+                    "the simulated performance is over.",
+                    hint="Use a longer duration_s in the sim config.",
+                )
+            k = j if stream == 0 else j * self._every
+            t_arrival = int(self._clock.arrival(k, stream)[0])
+            wait_s = max(t_arrival - time.monotonic_ns(), 0) / NS + timeout_s
+            try:
+                frame = self._frame(self._first + k, wait_s)
+            except DeviceTimeout:
+                if self.world.cfg.pacing != "realtime":
+                    raise
+                self._late += 1
+                self._advance(stream, delivered=False)
+                continue
+            break
         t_arrival = self._hand_over(t_arrival, timeout_s)
         cfg = self.world.cfg.camera
         stamp = Stamp(
@@ -862,17 +1009,53 @@ class SimCamera(_SimDevice):
         else:
             assert frame.depth_mm is not None
             msg = DepthFrame(stamp, frame.depth_mm, exposure_us=cfg.exposure_us)
+        self._advance(stream, delivered=True)
+        return msg
+
+    def _advance(self, stream: int, *, delivered: bool) -> None:
         self._next[stream] += 1
-        self._delivered[stream] += 1
+        self._delivered[stream] += delivered
         self._skip_dropped(stream)
         if self.world.conductor is not None:
             self.world.conductor.advance(id(self), self._next_arrival())
-        return msg
+
+    def _link_error(self) -> DeviceDisconnected:
+        return DeviceDisconnected(
+            f"Simulated OAK-D {self.info.serial}: the link broke (X_LINK_ERROR); the device "
+            "is resetting.",
+            hint="It is reopened by serial number when it is back.",
+        )
+
+    def reconnect(self, timeout_s: float) -> str:
+        """Reopen the camera after a reset, as the OAK driver reopens by serial number.
+
+        Returns ``"device reset"`` (its clock and sequence numbers start again from zero),
+        or ``"reopened"`` when the link was not down.
+
+        Raises:
+            DeviceNotFound: it is still rebooting after ``timeout_s`` (realtime pacing; under
+                virtual pacing the outage is in the time stamps).
+        """
+        if not self._link_down:
+            return "reopened"
+        nxt = self._sessions[self._session + 1]
+        if self.world.conductor is None and not self.world.sleep_until(
+            int(nxt.clock.t_start_ns), timeout_s
+        ):
+            raise DeviceNotFound(
+                f"No OAK with serial {self.info.serial} on the bus yet (it is rebooting).",
+                hint="Waiting for it to come back.",
+            )
+        self._link_down = False
+        self._enter_session(self._session + 1)
+        if self.world.conductor is not None:
+            self.world.conductor.advance(id(self), self._next_arrival())
+        return "device reset"
 
     def counts(self) -> dict[str, SimCounts]:
         out = {}
         for stream, name in ((0, "rgb"), (1, "depth")):
-            generated = self._next[stream]
+            generated = self._passed[stream] + self._next[stream]
             out[name] = SimCounts(
                 generated, self._delivered[stream], generated - self._delivered[stream]
             )
@@ -884,6 +1067,11 @@ class SimMicrophone(_SimDevice):
 
     Blocks lost to an input overflow are not delivered; the next block is flagged and its
     ``first_sample`` skips ahead over the lost samples.
+
+    With ``mic.unplug_at_s`` it is unplugged mid-take, with the symptoms a USB microphone
+    shows: a read raises ``DeviceDisconnected`` (the stream stopped), it is not found for
+    ``unplug_s``, and when :meth:`reconnect` finds it again (by name) its stream starts from
+    sample 0.
     """
 
     def __init__(self, world: SimWorld) -> None:
@@ -891,9 +1079,12 @@ class SimMicrophone(_SimDevice):
         mic = world.cfg.mic
         self._mode = AudioMode(rate_hz=mic.rate_hz, block_frames=mic.block_frames)
         self._block = 0
+        self._passed = 0
         self._delivered = 0
         self._overflows = 0
         self._pending_overflow = False
+        self._session = 0
+        self._unplugged = False
 
     @property
     def mode(self) -> AudioMode:
@@ -911,11 +1102,20 @@ class SimMicrophone(_SimDevice):
 
     def _on_open(self) -> None:
         _ = self.world.performance
-        self._clock = self.world.mic_clock
-        self._n = self.world.n_audio_blocks
-        self._skip_lost()
+        self._sessions = self.world.mic_sessions
+        self._enter_session(0)
         if self.world.conductor is not None:
             self.world.conductor.join(id(self), self._next_arrival())
+
+    def _enter_session(self, index: int) -> None:
+        if index > 0:
+            self._passed += self._block
+        self._session = index
+        self._clock = self._sessions[index].clock
+        self._n = self._sessions[index].n_blocks
+        self._block = 0
+        self._pending_overflow = False
+        self._skip_lost()
 
     def _skip_lost(self) -> None:
         while self._block < self._n and bool(self._clock.overflowed(self._block)[0]):
@@ -923,14 +1123,20 @@ class SimMicrophone(_SimDevice):
             self._overflows += 1
             self._pending_overflow = True
 
+    def _unplug_due(self) -> bool:
+        return self._block >= self._n and self._session + 1 < len(self._sessions)
+
     def _next_arrival(self) -> int:
-        if self._block >= self._n:
+        if self._unplugged:
+            return int(self._sessions[self._session + 1].clock.arrival(0)[0])
+        if self._block >= self._n and not self._unplug_due():
             return np.iinfo(np.int64).max
+        # at the unplug: when the next block would have arrived
         return int(self._clock.arrival(self._block)[0])
 
     def samples(self, first: int, count: int) -> npt.NDArray[np.int16]:
-        """The recorded samples ``first .. first + count``: the performance's microphone
-        signal resampled onto this microphone's drifting sample clock."""
+        """The recorded samples ``first .. first + count`` of the current session: the
+        performance's microphone signal resampled onto this microphone's drifting clock."""
         perf = self.world.performance
         t_sound = self._clock.sound_time(np.arange(first, first + count))
         pos = (t_sound - self.world.t0_ns) / NS * perf.rate_hz
@@ -941,10 +1147,20 @@ class SimMicrophone(_SimDevice):
 
         Raises:
             EndOfStream: the performance is over.
+            DeviceDisconnected: the microphone was unplugged (``mic.unplug_at_s``); call
+                :meth:`reconnect`.
             DeviceTimeout: no block is due within ``timeout_s``.
         """
         if not self._open:
             self.open()
+        if self._unplugged:
+            raise self._stream_error()
+        if self._unplug_due():
+            self._hand_over(self._next_arrival(), timeout_s)
+            self._unplugged = True
+            if self.world.conductor is not None:
+                self.world.conductor.advance(id(self), self._next_arrival())
+            raise self._stream_error()
         b = self._block
         if b >= self._n:
             raise EndOfStream(
@@ -976,8 +1192,40 @@ class SimMicrophone(_SimDevice):
             self.world.conductor.advance(id(self), self._next_arrival())
         return block
 
+    def _stream_error(self) -> DeviceDisconnected:
+        return DeviceDisconnected(
+            f"{self.info.name}: the input stream stopped (the device is gone).",
+            hint="It is reopened by name when it is back.",
+        )
+
+    def reconnect(self, timeout_s: float) -> str:
+        """Reopen the microphone by name after it was unplugged.
+
+        Returns ``"unplugged"`` (it had gone; its stream starts again from sample 0), or
+        ``"reopened"`` when it had not gone.
+
+        Raises:
+            DeviceNotFound: it is still unplugged after ``timeout_s`` (realtime pacing).
+        """
+        if not self._unplugged:
+            return "reopened"
+        nxt = self._sessions[self._session + 1]
+        if self.world.conductor is None and not self.world.sleep_until(
+            int(nxt.clock.t_start_ns), timeout_s
+        ):
+            raise DeviceNotFound(
+                f"No input device named {self.info.name!r} (it is unplugged).",
+                hint="Waiting for it to come back.",
+            )
+        self._unplugged = False
+        self._enter_session(self._session + 1)
+        if self.world.conductor is not None:
+            self.world.conductor.advance(id(self), self._next_arrival())
+        return "unplugged"
+
     def counts(self) -> SimCounts:
-        return SimCounts(self._block, self._delivered, self._block - self._delivered)
+        generated = self._passed + self._block
+        return SimCounts(generated, self._delivered, generated - self._delivered)
 
 
 _LANCZOS_A = 8
