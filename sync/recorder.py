@@ -51,7 +51,7 @@ from capture.errors import (
 from capture.messages import NS_PER_S, AudioBlock, DepthFrame, VideoFrame
 from capture.protocols import Microphone, RGBDCamera
 from sync.accounting import LossReport
-from sync.router import Router, RouterConfig, RouterResult
+from sync.router import Outage, Router, RouterConfig, RouterResult
 from sync.session_schema import SessionWriteError
 from sync.session_writer import SessionWriter, WriterConfig, take_path
 
@@ -126,6 +126,9 @@ class RecordStatus:
         drift_ppm: fitted drift of each clock (``rgb`` for the camera, ``audio``).
         disk_mb_s: growth of the take's file over the interval, MB (1e6 bytes) per second.
         file_bytes: the file's size now.
+        outages: what a device that went away is doing, for the operator (a device lost
+            and being reopened, or back after how long and why), while current or for
+            ``OUTAGE_SHOWN_S`` after it ended.
     """
 
     elapsed_s: float
@@ -137,6 +140,7 @@ class RecordStatus:
     drift_ppm: dict[str, float]
     disk_mb_s: float
     file_bytes: int
+    outages: tuple[str, ...] = ()
 
     def line(self) -> str:
         """The status as one line of text (see docs/recording.md)."""
@@ -155,10 +159,22 @@ class RecordStatus:
             if not math.isfinite(self.audio_dbfs)
             else f"  audio {self.audio_dbfs:6.1f} dBFS (peak {self.audio_peak_dbfs:5.1f})"
         )
+        events = "".join(f"  | {o}" for o in self.outages)
         return (
             f"{self.elapsed_s:7.1f} s  {rates}  drops {sum(self.dropped.values())}{level}"
-            f"  drift ppm {drift or '-'}  disk {self.disk_mb_s:5.2f} MB/s"
+            f"  drift ppm {drift or '-'}  disk {self.disk_mb_s:5.2f} MB/s{events}"
         )
+
+
+OUTAGE_SHOWN_S = 10.0
+"""A device's outage stays on the status line this long (wall time) after it came back."""
+
+
+def outage_lines(outages: list[Outage], now_s: float) -> tuple[str, ...]:
+    """The status-line texts of the outages that are current or ended recently."""
+    return tuple(
+        o.line() for o in outages if o.back_at_s is None or now_s - o.back_at_s <= OUTAGE_SHOWN_S
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -176,6 +192,11 @@ class RecordResult:
         stopped: why the take ended.
         error: the device or disk error that ended it, if one did.
         loss: the synchroniser's report (``received == forwarded + dropped``).
+        segments: each stream's clock segments (``ClockSegment.as_dict()``): one per device
+            session, more where a device reset or was unplugged and came back.
+        gaps: the spans between a stream's sessions, with their reasons
+            (``StreamGap.as_dict()``).
+        outages: the devices that went away during the take (and came back, or not).
     """
 
     path: Path
@@ -186,6 +207,9 @@ class RecordResult:
     stopped: StopReason
     error: AvrigError | None
     loss: LossReport | None
+    segments: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    gaps: list[dict[str, Any]] = field(default_factory=list)
+    outages: tuple[Outage, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -460,6 +484,7 @@ class Recorder:
                     drift_ppm=dict(sink.drift_ppm),
                     disk_mb_s=(size - last_bytes) / dt / 1e6,
                     file_bytes=size,
+                    outages=outage_lines(router.outages(), now),
                 )
             )
             last_t, last_n, last_bytes = now, n, size
@@ -495,6 +520,9 @@ class Recorder:
             stopped=stopped,
             error=error,
             loss=None if outcome is None else outcome.loss,
+            segments={} if outcome is None else dict(outcome.segments),
+            gaps=[] if outcome is None else list(outcome.gaps),
+            outages=() if outcome is None else outcome.outages,
         )
 
 

@@ -106,10 +106,14 @@ class Outage:
     back_at_s: float | None = None
     reason: str | None = None
     gave_up: bool = False
+    gap_ns: int | None = None
+    """Arrival of the device's first message after it came back minus its last before: the
+    outage in the devices' time (also under virtual time, where wall time says nothing)."""
 
     @property
     def duration_s(self) -> float | None:
-        return None if self.back_at_s is None else self.back_at_s - self.lost_at_s
+        """How long nothing came from the device (known once its first message is back)."""
+        return None if self.gap_ns is None else self.gap_ns / 1e9
 
     def line(self) -> str:
         """What happened, for the operator."""
@@ -120,7 +124,8 @@ class Outage:
             return f"{what} lost and did not come back: {self.error}"
         if self.back_at_s is None:
             return f"{what} lost, reopening; the other streams keep recording"
-        return f"{what} back after {self.duration_s:.1f} s ({self.reason}); recording continues"
+        after = "" if self.duration_s is None else f" after {self.duration_s:.1f} s"
+        return f"{what} back{after} ({self.reason}); recording continues"
 
 
 @dataclass(frozen=True, slots=True)
@@ -222,6 +227,8 @@ class _Reader:
         self.ended = False
         self.queue: queue.Queue[Message | _NewSession] = queue.Queue(queue_size)
         self.head: Message | None = None  # the pump's next message from this device
+        self.last_arrival_ns: int | None = None
+        self.reopened: Outage | None = None  # its first message after it came back is due
 
 
 class Router:
@@ -389,6 +396,7 @@ class Router:
             streams = _STREAMS_OF.get(r.name, ())
             self._put(r, _NewSession(streams, reason))  # type: ignore[arg-type]
             outage.reason, outage.back_at_s = reason, time.monotonic()
+            r.reopened = outage
             return True
         return True
 
@@ -420,6 +428,10 @@ class Router:
                             hint="Check its cable; what was recorded before is kept.",
                         ) from e
                     raise
+                t_arrival = msg.stamp.t_arrival_ns
+                if r.reopened is not None and r.last_arrival_ns is not None:
+                    r.reopened.gap_ns = t_arrival - r.last_arrival_ns
+                r.reopened, r.last_arrival_ns = None, t_arrival
                 if self._block_when_full:
                     while not self._stop.is_set():
                         try:

@@ -454,7 +454,15 @@ class Synchroniser:
             and rgb.epoch == depth.epoch
             and rgb.n_points > 0
         )
-        self._models["depth"] = rgb.model if shared and rgb is not None else depth.model
+        if shared and rgb is not None:
+            self._models["depth"] = rgb.model
+        elif rgb is not None and rgb.clock_id == depth.clock_id and rgb.epoch > depth.epoch:
+            # the camera was reopened and RGB is already in its new session, depth not yet:
+            # depth's last frames of the old session map through RGB's final model of it
+            old = self._streams["rgb"].seg_models.get(depth.epoch)
+            self._models["depth"] = old if old is not None else depth.model
+        else:
+            self._models["depth"] = depth.model
 
     def _on_reset(self, name: StreamName, fit: OnlineClockFit) -> None:
         """Fix the host times of this stream's buffered messages with the old model."""
