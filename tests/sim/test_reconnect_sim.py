@@ -14,14 +14,12 @@ Images are not rendered (a fixed tiny frame stands in: the sync does not look at
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from sim.config import CameraSection, MicSection, SimConfig
 from sim.devices import RenderedFrame, SimWorld
-from sync.recorder import Recorder, RecordConfig, RecordStatus
+from sync.recorder import RecordConfig, Recorder, RecordStatus
 from sync.session_reader import SessionReader
 
 pytestmark = pytest.mark.sim
@@ -42,7 +40,11 @@ CFG = SimConfig(
         reset_outage_s=OUTAGE_S,
     ),
     mic=MicSection(
-        drift_ppm=-300.0, jitter_ms=1.0, overflow_rate=0.01, unplug_at_s=UNPLUG_AT_S, unplug_s=UNPLUG_S
+        drift_ppm=-300.0,
+        jitter_ms=1.0,
+        overflow_rate=0.01,
+        unplug_at_s=UNPLUG_AT_S,
+        unplug_s=UNPLUG_S,
     ),
 )
 
