@@ -746,6 +746,10 @@ class OakStreams:
         """RGB frames that went out with only their JPEG or only their image."""
         return self._pairer.unpaired if self._pairer else 0
 
+    def peek(self) -> CameraMessage | None:
+        """The next frame :meth:`read` will return, if one is already here."""
+        return self._ready[0] if self._ready else None
+
     def read(self, timeout_s: float) -> CameraMessage:
         """The next frame, waiting up to ``timeout_s``.
 
@@ -821,6 +825,14 @@ class OakStreams:
         except RuntimeError as e:
             raise translate_error(e, device_id=self._device_id, streaming=True) from e
         t_arrival_ns = time.monotonic_ns()
+        if not any(m is not None for m in got.values()) and any(
+            q.isClosed() for q in self._queues.values()
+        ):
+            # getAny returns nothing, without an error, once a queue is closed: the pipeline
+            # was torn down under us (the device went away)
+            raise translate_error(
+                RuntimeError("MessageQueue was closed"), device_id=self._device_id, streaming=True
+            )
         batch: list[CameraMessage] = []
         for name, msg in got.items():
             if msg is None:
@@ -883,6 +895,11 @@ class OakCamera(OpenCloseContext):
     MJPEG), starts it, waits for the first frames and checks the mode they show against the
     config, and reads the RGB calibration. A failure anywhere in ``open`` releases the device.
 
+    When the device drops off the bus (a bumped cable, a reset), ``read`` raises
+    DeviceDisconnected; :meth:`reconnect` then reopens the same device by serial number,
+    with the same mode, and says what it saw (an OAK that went away reboots: its device
+    clock and sequence numbers start again from zero).
+
     Raises (from ``open``/``__enter__``): MissingBackend, DeviceNotFound, DeviceBusy,
     DevicePermissionDenied, UsbLinkTooSlow, ModeMismatch, DeviceTimeout. From ``read``:
     DeviceTimeout, DeviceDisconnected.
@@ -897,6 +914,9 @@ class OakCamera(OpenCloseContext):
         self._mode: CameraMode | None = None
         self._calibration: CameraCalibration | None = None
         self._info: DeviceInfo | None = None
+        self._last: tuple[int, int] | None = None  # (device ns, seq) of the last RGB frame
+        self._serial: str | None = None  # of the device opened, to reopen the same one
+        self._granted: CameraMode | None = None  # the mode it granted, to ask again
 
     # -- lifetime -----------------------------------------------------------------------
 
@@ -914,19 +934,21 @@ class OakCamera(OpenCloseContext):
         """
         if self._streams is not None:
             return
+        self._open(self.config)
+
+    def _open(self, cfg: OakConfig) -> None:
         self._mode = self._calibration = self._info = None
         require_depthai()
         import depthai as dai
 
-        cfg = self.config
         try:
-            device = self._connect()
+            device = self._connect(cfg)
             self._device = device
             device_id = device.getDeviceId()
             speed = device.getUsbSpeed()
             cfg = check_usb_link(speed, cfg)
             self._opened = cfg
-            pipeline = dai.Pipeline(device)
+            pipeline = self._make_pipeline(device)
             self._pipeline = pipeline
             queues = self._build_graph(pipeline, cfg)
             pipeline.start()
@@ -952,6 +974,7 @@ class OakCamera(OpenCloseContext):
                     "depthai": dai.__version__,
                 },
             )
+            self._serial, self._granted = device_id, self._mode
         except BaseException as e:
             self.close()
             if isinstance(e, AvrigError | KeyboardInterrupt):
@@ -971,8 +994,53 @@ class OakCamera(OpenCloseContext):
             self._mode.depth_fps,
         )
 
-    def _connect(self) -> dai.Device:
-        """Find and connect to the configured device (the only place that searches).
+    def reconnect(self, timeout_s: float) -> str:
+        """Reopen the device after it went away: the same serial number, the same mode.
+
+        Returns:
+            ``"device reset"`` when its first frames show the device clock or the sequence
+            numbers started again (what an OAK does after dropping off the bus: it reboots),
+            else ``"reopened"``.
+
+        Raises:
+            DeviceNotFound: it is not (yet) back on the bus within ``timeout_s``.
+            DeviceBusy, DevicePermissionDenied, UsbLinkTooSlow, DeviceTimeout: as ``open``.
+            ModeMismatch: it came back with another mode than before.
+            RuntimeError: it was never opened.
+        """
+        serial = self._serial
+        if serial is None:
+            raise RuntimeError("OakCamera.reconnect: the camera was never opened")
+        before, last = self._granted, self._last
+        self.close()
+        cfg = replace(
+            self._opened,
+            device_id=serial,
+            search_timeout_s=max(0.1, timeout_s),
+        )
+        self._open(cfg)
+        if before is not None and self._mode is not None:
+            try:
+                check_mode(before, self._mode, fps_tolerance=cfg.fps_tolerance)
+            except ModeMismatch:
+                self.close()
+                raise
+        assert self._streams is not None
+        first = self._streams.peek()
+        if last is None or first is None:
+            return "reopened"
+        restarted = first.stamp.t_device_ns < last[0] or first.stamp.seq < last[1]
+        return "device reset" if restarted else "reopened"
+
+    @staticmethod
+    def _make_pipeline(device: dai.Device) -> dai.Pipeline:
+        require_depthai()
+        import depthai as dai
+
+        return dai.Pipeline(device)
+
+    def _connect(self, cfg: OakConfig) -> dai.Device:
+        """Find and connect to the device ``cfg`` names (the only place that searches).
 
         Raises:
             DeviceNotFound, DeviceBusy, DevicePermissionDenied.
@@ -980,7 +1048,6 @@ class OakCamera(OpenCloseContext):
         require_depthai()
         import depthai as dai
 
-        cfg = self.config
         deadline = time.monotonic() + cfg.search_timeout_s
         try:
             while True:
@@ -1128,8 +1195,16 @@ class OakCamera(OpenCloseContext):
             DeviceDisconnected: the device went away.
         """
         if self._streams is None:
-            raise RuntimeError("OakCamera is not open")
-        return self._streams.read(timeout_s)
+            if self._serial is None:
+                raise RuntimeError("OakCamera is not open")
+            raise DeviceDisconnected(
+                f"The OAK {self._serial} is not open (it went away).",
+                hint="Reopen it (the recorder does so by itself) or replug it.",
+            )
+        msg = self._streams.read(timeout_s)
+        if isinstance(msg, VideoFrame):
+            self._last = (msg.stamp.t_device_ns, msg.stamp.seq)
+        return msg
 
 
 if TYPE_CHECKING:

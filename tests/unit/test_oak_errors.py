@@ -297,7 +297,7 @@ class RecordingDevice:
 
 def test_a_half_done_open_releases_the_device(monkeypatch) -> None:
     device = RecordingDevice()
-    monkeypatch.setattr(OakCamera, "_connect", lambda self: device)
+    monkeypatch.setattr(OakCamera, "_connect", lambda self, cfg: device)
     cam = OakCamera(OakConfig())
     with pytest.raises(UsbLinkTooSlow):
         cam.open()
