@@ -101,6 +101,10 @@ class MicrophoneConfig:
         latency_s: PortAudio's suggested input latency: seconds, or ``"low"``/``"high"``.
         capture_rate_hz: the rate to open the device at; ``None`` means ``rate_hz`` where the
             device accepts it and the device's default rate otherwise (then resampled).
+        stall_timeout_s: no block for this long while the stream says it runs is a stall
+            (a USB microphone that dropped off the bus often leaves its stream "active" and
+            silent): ``read`` then raises DeviceDisconnected, and :meth:`reconnect
+            <SoundDeviceMicrophone.reconnect>` reopens it.
     """
 
     device: int | str | None = None
@@ -109,8 +113,14 @@ class MicrophoneConfig:
     queue_blocks: int = 200
     latency_s: float | str = "low"
     capture_rate_hz: int | None = None
+    stall_timeout_s: float = 1.0
 
     def __post_init__(self) -> None:
+        if not 0 < self.stall_timeout_s <= 60:
+            raise ConfigError(
+                f"stall_timeout_s must be in (0, 60] s, got {self.stall_timeout_s}",
+                hint="use 1 s: a 10 ms block stream silent for a second has stopped",
+            )
         if self.rate_hz <= 0 or self.block_frames <= 0 or self.queue_blocks <= 0:
             raise ConfigError(
                 "rate_hz, block_frames and queue_blocks must be positive",
@@ -340,6 +350,10 @@ class SoundDeviceMicrophone(OpenCloseContext):
     block after a drop skips ahead in ``first_sample`` by exactly the samples lost; after an
     overflow the loss is unknown, so the timeline cannot skip, only the flag is set.
 
+    When the stream errors or stalls (the microphone was unplugged), ``read`` raises
+    DeviceDisconnected; :meth:`reconnect` then finds the same microphone by name (its
+    PortAudio index may have changed) and reopens it; its ``first_sample`` starts again at 0.
+
     Raises (from ``open``): MissingBackend, DeviceNotFound, DeviceBusy,
     DevicePermissionDenied, ModeMismatch. From ``read``: DeviceTimeout, DeviceDisconnected.
     """
@@ -367,6 +381,9 @@ class SoundDeviceMicrophone(OpenCloseContext):
         self._clock_id = ""
         self._on_alsa = False
         self._timestamp_fallback_logged = False
+        self._last_block_s = 0.0  # monotonic s of the last block read (stall detection)
+        self._name: str | None = None  # of the device opened, to find it again
+        self._seen_gone = False  # reconnect: it was missing from the device list
 
     # ----------------------------------------------------------------- lifetime
 
@@ -385,6 +402,70 @@ class SoundDeviceMicrophone(OpenCloseContext):
             dev = sd.query_devices(cfg.device, kind="input")
         except (ValueError, sd.PortAudioError) as e:
             raise translate_error(e, wanted) from e
+        self._start(sd, dev)
+
+    def reconnect(self, timeout_s: float) -> str:
+        """Reopen the microphone after its stream stopped: the same device, found by name
+        (PortAudio may number it differently once it is plugged back in).
+
+        Returns:
+            ``"unplugged"`` when it was missing from the device list before it came back,
+            else ``"reopened"`` (a stream error; the device stayed).
+
+        Raises:
+            DeviceNotFound: no input of that name within ``timeout_s``.
+            DeviceBusy, DevicePermissionDenied, ModeMismatch: as ``open``.
+            RuntimeError: it was never opened.
+        """
+        name = self._name
+        if name is None:
+            raise RuntimeError("SoundDeviceMicrophone.reconnect: the microphone was never opened")
+        self.close()
+        sd = self._import()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            dev = self._find_input(sd, name)
+            if dev is not None:
+                break
+            self._seen_gone = True
+            if time.monotonic() >= deadline:
+                raise DeviceNotFound(
+                    f"Audio input {name!r} is not connected.",
+                    hint="Plug the microphone back in; recording goes on without audio meanwhile.",
+                )
+            time.sleep(min(0.2, max(0.0, deadline - time.monotonic())))
+        self._queue = queue.Queue(maxsize=self.config.queue_blocks)
+        self._finished = threading.Event()
+        self._next_index = self._expected_input = 0
+        self._start(sd, dev)
+        reason = "unplugged" if self._seen_gone else "reopened"
+        self._seen_gone = False
+        return reason
+
+    @staticmethod
+    def _find_input(sd: ModuleType, name: str) -> dict[str, Any] | None:
+        """The input device called ``name`` after PortAudio lists the devices again (it
+        lists them once per initialisation, so a replugged device needs a fresh one)."""
+        terminate, initialize = getattr(sd, "_terminate", None), getattr(sd, "_initialize", None)
+        if terminate is not None and initialize is not None:
+            try:
+                terminate()
+                initialize()
+            except sd.PortAudioError as e:
+                log.debug("re-initialising PortAudio: %s", e)
+                return None
+        try:
+            devices = list(sd.query_devices())
+        except sd.PortAudioError:
+            return None
+        for d in devices:
+            if str(d["name"]) == name and int(d.get("max_input_channels", 1)) > 0:
+                return dict(d)
+        return None
+
+    def _start(self, sd: ModuleType, dev: Any) -> None:
+        """Open and start a stream on ``dev`` (a ``query_devices`` entry)."""
+        cfg = self.config
         name = str(dev["name"])
         index = int(dev["index"])
         hostapi = _hostapi_name(sd, dev)
@@ -424,6 +505,8 @@ class SoundDeviceMicrophone(OpenCloseContext):
             stream.close()
             raise
         self._stream = stream
+        self._name = name
+        self._last_block_s = time.monotonic()
         slug = "alsa" if self._on_alsa else hostapi.lower().replace(" ", "-")
         self._clock_id = f"{slug}:{name}:adc"
         self._info = DeviceInfo(
@@ -551,12 +634,19 @@ class SoundDeviceMicrophone(OpenCloseContext):
                         f"Audio input {self._info.name!r} stopped delivering.",
                         hint="Check the USB cable, then run `avrig devices`.",
                     ) from None
+                silent_s = time.monotonic() - self._last_block_s
+                if silent_s >= self.config.stall_timeout_s:
+                    raise DeviceDisconnected(
+                        f"Audio input {self._info.name!r} stalled (nothing for {silent_s:.1f} s).",
+                        hint="Check the USB cable, then run `avrig devices`.",
+                    ) from None
                 raise DeviceTimeout(
                     f"No audio from {self._info.name!r} within {timeout_s:g} s.",
                     hint="Check that the input is not muted or held by another program.",
                 ) from None
             block = self._convert(item)
             if block is not None:
+                self._last_block_s = time.monotonic()
                 return block
 
     def _stamp_ns(self, adc_s: float, current_s: float, arrival_ns: int, frames: int) -> int:

@@ -21,6 +21,8 @@ from scipy.signal import resample_poly
 from capture.errors import (
     ConfigError,
     DeviceBusy,
+    DeviceDisconnected,
+    DeviceNotFound,
     DevicePermissionDenied,
     DeviceTimeout,
     MissingBackend,
@@ -416,3 +418,55 @@ def test_streaming_resampler_restarts_after_a_gap() -> None:
     first, _ = rs.push(np.ones(4800))
     assert first == 3200  # output index of input sample 9600
     assert rs.output_position(first) == 9600
+
+
+class PluggableSoundDevice(FakeSoundDevice):
+    """The fake with a device list PortAudio re-reads on ``_initialize`` (as sounddevice's
+    private ``_terminate``/``_initialize`` make it do): unplug it and it is not listed."""
+
+    def __init__(self) -> None:
+        super().__init__(default_rate=16_000)
+        self.plugged = True
+        self.inits = 0
+
+    def _terminate(self) -> None: ...
+
+    def _initialize(self) -> None:
+        self.inits += 1
+
+    def query_devices(self, device: Any = None, kind: str | None = None) -> Any:
+        if device is None and kind is None:
+            return [self.device] if self.plugged else []
+        return super().query_devices(device, kind)
+
+
+def test_an_unplugged_microphone_stalls_then_is_reopened_by_name_at_its_new_index() -> None:
+    sd = PluggableSoundDevice()
+    mic = fake_mic(sd, stall_timeout_s=0.05)
+    block = np.arange(BLOCK, dtype=np.int16).reshape(-1, 1)
+    with mic:
+        cb = sd.streams[0].callback
+        for k in range(3):
+            cb(block, BLOCK, TimeInfo(100.0 + k * 0.01, 100.02 + k * 0.01), Status())
+        got = [mic.read(0.1).first_sample for _ in range(3)]
+        # unplugged: the callback stops, the stream still says it is active
+        sd.plugged = False
+        with pytest.raises(DeviceTimeout):
+            mic.read(0.01)  # a short silence is only a timeout
+        with pytest.raises(DeviceDisconnected, match="stalled"):
+            mic.read(0.1)
+        with pytest.raises(DeviceNotFound, match="not connected"):
+            mic.reconnect(0.05)
+        assert sd.streams[0].closed
+        sd.plugged = True
+        sd.device = dict(sd.device, index=4)  # back, numbered differently
+        assert mic.reconnect(0.5) == "unplugged"
+        assert sd.streams[-1].kw["device"] == 4 and sd.inits >= 2
+        cb = sd.streams[-1].callback
+        cb(block, BLOCK, TimeInfo(105.0, 105.02), Status())
+        again = mic.read(0.1)
+        # a stream error with the device still there is "reopened"
+        assert mic.reconnect(0.5) == "reopened"
+    assert got == [0, 160, 320]
+    assert again.first_sample == 0 and not again.overflow  # a new timeline from sample 0
+    assert again.stamp.t_device_ns == 105_000_000_000
