@@ -19,7 +19,9 @@ The MP4 has one timeline, starting (time 0) at the host time of the take's first
 * **Audio** is placed by host time: sample ``k`` of the recorded timeline is at
   ``model.to_host(k)`` through the take's fitted audio clock model (``avrig.clocks``), so
   the microphone's drift is taken out (it is resampled onto the host clock at the nominal
-  rate). Without a usable model (none stored, a clock reset during the take, or one that
+  rate). A take whose microphone was reopened has one model per session
+  (``avrig.segments``): each block goes through its own session's model, and the outage
+  between them is silence. Without a usable model (none stored, a clock reset during the take, or one that
   disagrees with the recorded times) each block is placed at its ``/audio`` log time, which
   is the host time of its first sample as mapped while recording. Audio before the first
   video frame is trimmed, a late start is padded with silence, and samples lost in the
@@ -45,7 +47,7 @@ import numpy.typing as npt
 
 from capture.errors import AvrigError, ConfigError, MissingBackend
 from capture.messages import NS_PER_S, AudioBlock, VideoFrame
-from sync.clock import ClockModel
+from sync.clock import ClockModel, ClockSegment, segment_at
 from sync.session_reader import SessionReader, SessionTruncatedWarning
 from sync.session_schema import TOPIC_AUDIO, TOPIC_DEPTH, TOPIC_RGB, SessionFormatError
 
@@ -201,6 +203,26 @@ def inspect_take(path: str | os.PathLike[str]) -> dict[str, Any]:
         "streams": streams,
         "loss": info.loss,
         "clocks": info.clocks,
+        "segments": {
+            stream: [_segment_summary(seg) for seg in segs]
+            for stream, segs in info.segments.items()
+        },
+        "gaps": list(info.gaps),
+    }
+
+
+def _segment_summary(seg: ClockSegment) -> dict[str, Any]:
+    m = seg.model
+    return {
+        "index": seg.index,
+        "began": seg.began,
+        "first_ns": seg.t_first_host_ns,
+        "last_ns": seg.t_last_host_ns,
+        "seconds": (seg.t_last_host_ns - seg.t_first_host_ns) / NS_PER_S,
+        "messages": seg.n_messages,
+        "drift_ppm": m.drift_ppm,
+        "source": m.source,
+        "host_jitter_ns": m.host_jitter_ns,
     }
 
 
@@ -271,18 +293,28 @@ def _audio_model(info_clocks: dict[str, Any], loss: dict[str, Any]) -> ClockMode
     return model
 
 
+def _audio_segments(info: Any) -> list[ClockSegment] | ClockModel | None:
+    """The audio's clock segments (one model per microphone session), or the one model of a
+    take without segments, or None."""
+    segs = info.segments.get("audio")
+    if segs and all(s.model.unit == "sample" for s in segs):
+        return list(segs)
+    return _audio_model(info.clocks, info.loss)
+
+
 def audio_track(
     blocks: list[tuple[int, AudioBlock]],
-    model: ClockModel | None,
+    model: ClockModel | list[ClockSegment] | None,
     t0_host_ns: int,
     n_out: int,
 ) -> tuple[npt.NDArray[np.int16], AudioSource, float, float]:
     """The audio resampled onto the output timeline: ``n_out`` samples at the recorded
     nominal rate, output sample ``m`` at host time ``t0_host_ns + m / rate``.
 
-    ``blocks`` are ``(log_time_ns, block)`` in order. Returns the samples, how they were
-    placed, the MP4 time of the first recorded sample, and the seconds of silence put in
-    for samples the take lacks.
+    ``blocks`` are ``(log_time_ns, block)`` in order; ``model`` is one clock model, or the
+    take's audio segments (each block through the model of the session its log time falls
+    in). Returns the samples, how they were placed, the MP4 time of the first recorded
+    sample, and the seconds of silence put in for samples the take lacks.
     """
     if not blocks or n_out <= 0:
         return np.zeros(max(n_out, 0), np.int16), "none", 0.0, 0.0
@@ -292,7 +324,14 @@ def audio_track(
     source: AudioSource = "log_times"
     ns_per_sample = NS_PER_S / rate
     host_starts = logs
-    if model is not None:
+    per_block: npt.NDArray[np.float64] | None = None
+    if isinstance(model, list):
+        segs = [segment_at(model, int(t)) for t in logs]
+        mapped = np.array([s.model.to_host(int(f)) for s, f in zip(segs, firsts, strict=True)])
+        if float(np.median(np.abs(mapped - logs))) <= _MODEL_AGREEMENT_NS:
+            source, host_starts = "clock_model", mapped.astype(np.int64)
+            per_block = np.array([s.model.ns_per_tick for s in segs], np.float64)
+    elif model is not None:
         mapped = np.asarray(model.to_host(firsts), np.int64)
         if float(np.median(np.abs(mapped - logs))) <= _MODEL_AGREEMENT_NS:
             source, ns_per_sample, host_starts = "clock_model", model.ns_per_tick, mapped
@@ -303,7 +342,11 @@ def audio_track(
     offs = np.arange(values.size, dtype=np.float64) - np.repeat(
         np.cumsum(counts) - counts, counts
     ).astype(np.float64)
-    t = np.repeat(starts, counts) + offs * ns_per_sample
+    if per_block is not None:
+        ns_per_sample = float(np.median(per_block))
+        t = np.repeat(starts, counts) + offs * np.repeat(per_block, counts)
+    else:
+        t = np.repeat(starts, counts) + offs * ns_per_sample
     # A hole between blocks (lost samples) must be silence, not a straight line across it:
     # pin zeros one sample inside each side of every hole.
     step = np.diff(t)
@@ -373,7 +416,7 @@ def export_mp4(
         rate = blocks[0][1].rate_hz if blocks else 16_000
         n_audio = math.ceil(n_slots / fps * rate)
         samples, source, audio_start_s, missing_s = audio_track(
-            blocks, _audio_model(info.clocks, info.loss), t0, n_audio
+            blocks, _audio_segments(info), t0, n_audio
         )
         del blocks
         with tempfile.TemporaryDirectory(prefix="avrig-export-") as tmp:

@@ -91,7 +91,31 @@ def format_report(r: dict[str, Any]) -> str:
             )
     else:
         lines += ["", "  clocks: no avrig.clocks record"]
+    lines += _segment_lines(r)
     return "\n".join(lines)
+
+
+def _segment_lines(r: dict[str, Any]) -> list[str]:
+    """A device that went away and came back: its sessions (each with its own clock
+    model) and the gaps between them, with their reasons."""
+    segs, gaps = r.get("segments") or {}, r.get("gaps") or []
+    if not gaps and all(len(v) <= 1 for v in segs.values()):
+        return []
+    t0 = r["span"]["first_ns"]
+    lines = ["", "  clock segments (avrig.segments: one per device session)"]
+    for name, entries in segs.items():
+        for e in entries:
+            lines.append(
+                f"    {name:<7}#{e['index']}  {e['began']:<13}from +{(e['first_ns'] - t0) / 1e9:.2f} s"
+                f"  {e['seconds']:.2f} s  {e['messages']} msgs  drift {e['drift_ppm']:+.2f} ppm"
+            )
+    lines += ["", "  gaps (nothing recorded from the stream)"]
+    for g in gaps:
+        lines.append(
+            f"    {g['stream']:<7}{g['reason']:<13}{g['duration_ns'] / 1e9:.2f} s"
+            f" from +{(g['t_from_ns'] - t0) / 1e9:.2f} s"
+        )
+    return lines
 
 
 def _json_safe(v: Any) -> Any:

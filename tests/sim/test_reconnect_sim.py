@@ -169,3 +169,56 @@ def test_host_times_within_a_quarter_millisecond_on_both_sides_of_each_break(
         err = np.array(errors[side])
         assert len(err) > 1000 if stream == "audio" else len(err) > 400
         assert np.percentile(err, 99) < 0.25, (stream, side, np.percentile(err, [50, 99]))
+
+
+def test_inspect_shows_each_segment_and_gap(take: dict) -> None:
+    from avrig.commands.inspect import format_report
+    from sync.export import inspect_take
+
+    report = inspect_take(take["result"].path)
+    assert [s["began"] for s in report["segments"]["audio"]] == ["start", "unplugged"]
+    text = format_report(report)
+    assert "clock segments" in text
+    gap_lines = [x for x in text.splitlines() if "s from +" in x and "#" not in x]
+    assert sorted(x.split()[0] for x in gap_lines) == ["audio", "depth", "rgb"]
+    assert any("unplugged" in x for x in gap_lines)
+    assert any("device reset" in x for x in gap_lines)
+
+
+def test_the_mp4_audio_stays_aligned_on_both_sides_of_the_unplug(take: dict) -> None:
+    from sync.export import _audio_segments, audio_track
+
+    info, truth = take["info"], take["truth"]
+    blocks = [(t, m) for t, m in take["msgs"]["audio"]]
+    t0 = take["msgs"]["rgb"][0][0]
+    rate = 16_000
+    n_out = int(55 * rate)
+    out, source, _, missing_s = audio_track(blocks, _audio_segments(info), t0, n_out)
+    assert source == "clock_model"
+    assert UNPLUG_S - 0.05 < missing_s  # the outage is silence, not stretched audio
+    # what the MP4 should hold at each output sample's host time: the recorded samples at
+    # their true times (each session on its own clock)
+    t_true, vals = [], []
+    t0s, rate_true = truth["audio_session_t0_true_ns"], float(truth["audio_rate_true_hz"])
+    segs = info.clock_segments("audio")
+    for t_log, m in blocks:
+        s = _segment(segs, t_log).index
+        t_true.append(t0s[s] + (m.first_sample + np.arange(m.n_samples)) * 1e9 / rate_true)
+        vals.append(m.samples)
+    t_true_a, vals_a = np.concatenate(t_true), np.concatenate(vals).astype(np.float64)
+    unplug = next(g for g in info.gaps if g["stream"] == "audio")
+    for lo_ns, hi_ns in (
+        (unplug["t_from_ns"] - 3e9, unplug["t_from_ns"] - 1e9),
+        (unplug["t_to_ns"] + 1e9, unplug["t_to_ns"] + 3e9),
+    ):
+        m = np.arange(int((lo_ns - t0) * rate / 1e9), int((hi_ns - t0) * rate / 1e9))
+        got = out[m].astype(np.float64)
+        # the shift (us) that best lines the MP4's audio up with the truth: within 0.25 ms
+        shifts_us = np.arange(-1000.0, 1001.0, 15.625)
+        corr = [
+            np.corrcoef(got, np.interp(t0 + m * 1e9 / rate + d * 1e3, t_true_a, vals_a))[0, 1]
+            for d in shifts_us
+        ]
+        best = int(np.argmax(corr))
+        assert abs(shifts_us[best]) <= 250, (shifts_us[best], corr[best])
+        assert corr[best] > 0.95
