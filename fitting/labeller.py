@@ -509,17 +509,15 @@ def _av_check(reader: Any, info: Any, rgb_t, W, trusted, lead_ms: float) -> dict
     from sync.clock import ClockModel, audio_sample_time
 
     clock = info.clocks.get("audio")
-    blocks = []
-    for rec in reader.messages(["/audio"]):
-        if isinstance(rec.message, AudioBlock):
-            blocks.append((rec.t_host_ns, rec.message))
+    take_audio = reader.take_audio()  # one sample timeline across a reopened microphone
+    blocks = [(t, b) for t, b in take_audio.blocks if isinstance(b, AudioBlock)]
     if not blocks:
         return None
     rate = blocks[0][1].rate_hz
     samples = np.concatenate([b.samples for _, b in blocks])
     first = np.concatenate([b.first_sample + np.arange(len(b.samples)) for _, b in blocks])
-    model = None
-    if isinstance(clock, dict):
+    model = take_audio.model
+    if model is None and isinstance(clock, dict):
         try:
             model = ClockModel.from_dict(clock)
         except (ValueError, KeyError, TypeError):

@@ -314,9 +314,9 @@ def _read_audio(reader: Any, path: Path) -> _TakeAudio:
     from capture.messages import AudioBlock
 
     blocks: list[AudioBlock] = []
-    for rec in reader.messages(["/audio"]):
-        assert isinstance(rec.message, AudioBlock)
-        blocks.append(rec.message)
+    for _t, block in reader.take_audio().blocks:  # one timeline across a reopened microphone
+        assert isinstance(block, AudioBlock)
+        blocks.append(block)
     if not blocks:
         raise DatasetError(
             f"{path} has no audio.",
@@ -405,7 +405,7 @@ def _build_take(
                 f"{path} has no fitted audio clock model (avrig.clocks).",
                 hint="The take was not closed properly: run `avrig recover` on it.",
             )
-        clock = ClockModel.from_dict(info.clocks["audio"])
+        clock = reader.take_audio().model or ClockModel.from_dict(info.clocks["audio"])
         truth: dict[str, Any] = {}
         tp = truth_path(path)
         if tp.is_file():

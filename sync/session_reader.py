@@ -27,7 +27,7 @@ import struct
 import warnings
 import zlib
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
@@ -86,6 +86,20 @@ class Recorded:
     topic: str
     t_host_ns: int
     message: Message
+
+
+@dataclass(frozen=True, slots=True)
+class TakeAudio:
+    """A take's audio blocks on one sample timeline (:meth:`SessionReader.take_audio`).
+
+    ``blocks`` are ``(log_time_ns, block)`` in order, ``first_sample`` on the take's
+    timeline; ``model`` maps that timeline to host ns (None: the take has no audio clock);
+    ``offsets`` is what was added to each microphone session's ``first_sample``.
+    """
+
+    blocks: list[tuple[int, AudioBlock]]
+    model: ClockModel | None
+    offsets: tuple[int, ...]
 
 
 @dataclass(frozen=True, slots=True)
@@ -637,6 +651,7 @@ class SessionReader:
                 stacklevel=2,
             )
         self._info: SessionInfo | None = None
+        self._take_audio: TakeAudio | None = None
 
     def __enter__(self) -> Self:
         return self
@@ -783,6 +798,54 @@ class SessionReader:
             yield Recorded(
                 channel.topic, msg.log_time, _decode(channel.topic, schema, channel, msg)
             )
+
+    def take_audio(self) -> TakeAudio:
+        """The take's audio on one sample timeline, for consumers that index audio by
+        sample (features, the A/V check) across a microphone that was reopened.
+
+        Each session's ``first_sample`` restarts at 0; here session ``k`` is moved to where
+        its sample 0 falls on the first session's sample clock (its host time through its
+        own model, back through the first session's model), never overlapping the session
+        before: the outage becomes missing samples, not time squeezed out. The timeline maps
+        to host time through the first session's model (``model``). A take with one session
+        comes back as recorded.
+
+        The placement is exact at each session's start; within a session it drifts by the
+        difference of the two sessions' fitted rates (the same microphone: a few ppm, tens
+        of microseconds over a minute).
+        """
+        if self._take_audio is not None:
+            return self._take_audio
+        self._take_audio = self._read_take_audio()
+        return self._take_audio
+
+    def _read_take_audio(self) -> TakeAudio:
+        info = self.info
+        blocks: list[tuple[int, AudioBlock]] = [
+            (rec.t_host_ns, rec.message)
+            for rec in self.messages([TOPIC_AUDIO])
+            if isinstance(rec.message, AudioBlock)
+        ]
+        try:
+            segs = info.clock_segments("audio")
+        except SessionFormatError:
+            return TakeAudio(blocks, None, (0,))
+        ref = segs[0].model
+        if len(segs) == 1:
+            return TakeAudio(blocks, ref, (0,))
+        offsets = [0]
+        ends = [0] * len(segs)
+        for t, b in blocks:
+            i = segment_at(segs, t).index
+            ends[i] = max(ends[i], b.first_sample + b.n_samples)
+        for seg in segs[1:]:
+            start = round(ref.to_tick(seg.model.to_host(0)))
+            offsets.append(max(start, offsets[-1] + ends[seg.index - 1]))
+        moved = []
+        for t, b in blocks:
+            off = offsets[segment_at(segs, t).index]
+            moved.append((t, b if off == 0 else replace(b, first_sample=b.first_sample + off)))
+        return TakeAudio(moved, ref, tuple(offsets))
 
     def summary(self) -> TakeSummary:
         """Per-topic counts, durations, rates and gaps, for ``avrig inspect``."""

@@ -222,3 +222,58 @@ def test_the_mp4_audio_stays_aligned_on_both_sides_of_the_unplug(take: dict) -> 
         best = int(np.argmax(corr))
         assert abs(shifts_us[best]) <= 250, (shifts_us[best], corr[best])
         assert corr[best] > 0.95
+
+
+def test_take_audio_lays_both_microphone_sessions_on_one_timeline(take: dict) -> None:
+    """What the dataset build and the labeller's A/V check read: one sample timeline and one
+    model, each sample within 0.25 ms of when it was really digitised."""
+    truth = take["truth"]
+    with SessionReader(take["result"].path) as r:
+        audio = r.take_audio()
+        segs = r.info.clock_segments("audio")
+    assert audio.model is not None and len(audio.offsets) == 2
+    firsts = np.array([b.first_sample for _, b in audio.blocks])
+    assert np.all(np.diff(firsts) > 0)  # in order, no overlap
+    t0s, rate_true = truth["audio_session_t0_true_ns"], float(truth["audio_rate_true_hz"])
+    err = []
+    for (t_log, b), (_, orig) in zip(audio.blocks, take["msgs"]["audio"], strict=True):
+        s = _segment(segs, t_log).index
+        true = t0s[s] + orig.first_sample * 1e9 / rate_true
+        err.append(abs(audio.model.to_host(b.first_sample) - true) / 1e6)
+    assert np.percentile(err, 99) < 0.25, np.percentile(err, [50, 99])
+    # the outage is a hole of about its length in the timeline
+    hole = (audio.offsets[1] - firsts[firsts < audio.offsets[1]].max()) / 16_000
+    assert UNPLUG_S <= hole < UNPLUG_S + 0.1
+
+
+def test_the_segmented_take_replays_through_the_router(take: dict) -> None:
+    from sync.replay import SessionReplay
+    from sync.router import Router
+
+    replay = SessionReplay(take["result"].path, speed=None)
+    with replay, replay.camera, replay.microphone:
+        sink_rows: list[str] = []
+
+        class Count:
+            def write_rgb(self, f, t):  # type: ignore[no-untyped-def]
+                sink_rows.append("rgb")
+
+            def write_depth(self, f, t):  # type: ignore[no-untyped-def]
+                sink_rows.append("depth")
+
+            def write_audio(self, b, t):  # type: ignore[no-untyped-def]
+                sink_rows.append("audio")
+
+            def set_clocks(self, c):  # type: ignore[no-untyped-def]
+                pass
+
+            def set_loss(self, loss):  # type: ignore[no-untyped-def]
+                pass
+
+        router = Router(camera=replay.camera, microphone=replay.microphone, sink=Count())
+        with router:
+            result = router.wait(timeout_s=300)
+    assert result.error is None
+    for stream in ("rgb", "depth", "audio"):
+        assert sink_rows.count(stream) == len(take["msgs"][stream])
+        assert len(result.segments[stream]) == 2  # the break is seen again on playback
