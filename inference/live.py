@@ -69,6 +69,7 @@ from inference.face_track import FaceTrackConfig, FaceTracker, Track
 from inference.features import (
     HOP_SAMPLES,
     N_MELS,
+    PAST_FRAMES,
     WIN_SAMPLES,
     StreamingLogMel,
     context_frames,
@@ -78,7 +79,7 @@ from inference.outputs import LiveFrame
 from inference.runtime import CROP_PX, ModelError, OnnxModel
 from inference.smoothing import OutputSmoother, SmoothingConfig
 from sync.replay import EndOfStream as ReplayEnd
-from sync.router import Router, RouterConfig, RouterResult
+from sync.router import Router, RouterConfig, RouterResult, outage_lines
 from sync.synchroniser import Bundle, SyncConfig
 
 log = logging.getLogger(__name__)
@@ -403,11 +404,37 @@ class AudioTap(OpenCloseContext):
     def read(self, timeout_s: float) -> AudioBlock:
         try:
             block = self.microphone.read(timeout_s)
+        except DeviceDisconnected as e:
+            # a microphone the router will reopen is not the end of the audio: the features
+            # restart on the new timeline when its blocks come
+            if isinstance(e, EndOfStream | ReplayEnd) or not self.reopenable:
+                self.blocks.put(None)
+            raise
         except BaseException:
             self.blocks.put(None)
             raise
         self.blocks.put(block)
         return block
+
+    @property
+    def reopenable(self) -> bool:
+        return callable(getattr(self.microphone, "reconnect", None))
+
+    def reconnect(self, timeout_s: float) -> str:
+        """The microphone's own ``reconnect`` (the router reopens it through the tap).
+
+        Raises:
+            DeviceDisconnected: this microphone cannot be reopened (the run ends).
+            DeviceNotFound, DeviceBusy, DeviceTimeout: as the microphone's.
+        """
+        reconnect = getattr(self.microphone, "reconnect", None)
+        if reconnect is None:
+            self.blocks.put(None)
+            raise DeviceDisconnected(
+                f"{self.microphone.info.name or 'The microphone'} cannot be reopened.",
+                hint="Replug it and start again.",
+            )
+        return str(reconnect(timeout_s))
 
 
 class AudioFeatures:
@@ -588,14 +615,88 @@ class _Worker:
         self.cpu: list[int] = []
         self.infer: list[int] = []
         self.router_stats: Callable[[], Mapping[str, Any]] = dict
+        self.camera_down: Callable[[], bool] = lambda: False
+        """Whether the camera is away now (the router is reopening it)."""
+        self.n_audio_only = 0
+        self._audio_map: tuple[int, int, float] | None = None  # (sample, host ns, rate)
+        self._last_seq = 0
+        self._last_t_ns = 0  # time of the last output (video or audio-only)
+        self._prev_rgb_t_ns: int | None = None
+        self._rgb_period_ns = _DEFAULT_PERIOD_NS
         self.thread = threading.Thread(target=self._loop, name="avrig-live", daemon=True)
 
     def _loop(self) -> None:
         try:
-            while (b := self.bundles.get()) is not None:
+            while True:
+                try:
+                    b = self.bundles.get(timeout=_AUDIO_ONLY_PERIOD_S)
+                except queue.Empty:
+                    # no frames: while the camera is away (and under a real clock), the
+                    # outputs go on from the audio alone, as the model was trained to
+                    if self.now_ns is not None and self.camera_down():
+                        self.process_audio_only()
+                    continue
+                if b is None:
+                    break
                 self.process(b)
         except BaseException as e:  # the model, an output: stop the run with it
             self.error = e
+
+    def process_audio_only(self) -> None:
+        """One output from the newest audio window and no video (the camera is away, under
+        a real clock): the video input zeroed, its controls easing to neutral; its time is
+        the window's, through the audio clock."""
+        feats = self.features
+        feats.poll()
+        amap = self._audio_map
+        n = self.cfg.audio_frames
+        if amap is None or feats.ended or feats.n_frames < n:
+            return
+        first, stop = feats.n_frames - n, feats.n_frames
+        future = n - PAST_FRAMES - 1
+        current_sample = (stop - 1 - future) * HOP_SAMPLES + WIN_SAMPLES // 2
+        t = amap[1] + round((current_sample - amap[0]) * 1e9 / amap[2])
+        self._audio_only_frame(t, feats.window(first, stop))
+
+    def _fill_hole(self, t_next_ns: int) -> None:
+        """Audio-only outputs, one a frame period, for a stretch without video frames
+        before ``t_next_ns`` (the camera was away, or its frames were lost) that the idle
+        path did not cover already (the worker was behind)."""
+        prev, amap = self._prev_rgb_t_ns, self._audio_map
+        if prev is None or amap is None or t_next_ns - prev <= _HOLE_NS:
+            return
+        period = self._rgb_period_ns
+        t = max(prev, self._last_t_ns) + period
+        while t < t_next_ns - period // 2:
+            s = amap[0] + (t - amap[1]) * amap[2] / 1e9
+            first, stop = window_bounds(s, self.cfg.context)
+            self.features.poll(until_frame=stop)
+            self._audio_only_frame(t, self.features.window(first, stop))
+            t += period
+
+    def _audio_only_frame(self, t: int, mel: npt.NDArray[np.float32] | None) -> None:
+        if mel is None or t <= self._last_t_ns:
+            return
+        out = self.model.predict(self._zero_crop, mel, audio_present=True, video_present=False)
+        weights, pose = self.smoother.update(out["blendshapes"], out["head_pose"], t, False)
+        self._last_t_ns = t
+        frame = LiveFrame(
+            t_host_ns=t,
+            seq=self._last_seq,
+            blendshapes=weights,
+            head_pose=pose,
+            video_ok=False,
+            audio_ok=True,
+        )
+        for o in self.outputs:
+            o.send(frame)
+        if self.preview is not None:
+            self.preview.publish(
+                frame, None, _level_db(self.features.last_samples), stats=self.router_stats()
+            )
+        if self.on_frame is not None:
+            self.on_frame(frame)
+        self.n_audio_only += 1
 
     def _deadline(self, b: Bundle) -> Callable[[], bool]:
         """When to give up waiting for a frame's audio."""
@@ -617,6 +718,7 @@ class _Worker:
         if (feats.ended and feats.n_frames == 0) or w is None or w.rate_host_hz <= 0:
             feats.poll()
             return self._zero_mel, False, None, None
+        self._audio_map = (w.first_sample, w.t0_host_ns, w.rate_host_hz)
         s = w.first_sample + (b.t_host_ns - w.t0_host_ns) * w.rate_host_hz / 1e9
         first, stop = window_bounds(s, self.cfg.context)
         end_sample = (stop - 1) * HOP_SAMPLES + WIN_SAMPLES
@@ -636,6 +738,10 @@ class _Worker:
         return mel, True, arrival, t_last
 
     def process(self, b: Bundle) -> None:
+        self._fill_hole(b.t_host_ns)
+        if self._prev_rgb_t_ns is not None and 0 < b.t_host_ns - self._prev_rgb_t_ns < _HOLE_NS:
+            self._rgb_period_ns = b.t_host_ns - self._prev_rgb_t_ns
+        self._prev_rgb_t_ns = b.t_host_ns
         cpu0 = time.thread_time_ns()
         self.n_bundles_seen += 1
         rgb = b.rgb
@@ -647,9 +753,12 @@ class _Worker:
         t_inf = time.perf_counter_ns()
         out = self.model.predict(crop, mel, audio_present=audio_ok, video_present=video_ok)
         infer_ns = time.perf_counter_ns() - t_inf
+        # after audio-only outputs (the camera was away) time goes on from the newest
+        t_smooth = max(b.t_host_ns, self._last_t_ns + 1)
         weights, pose = self.smoother.update(
-            out["blendshapes"], out["head_pose"], b.t_host_ns, video_ok
+            out["blendshapes"], out["head_pose"], t_smooth, video_ok
         )
+        self._last_t_ns, self._last_seq = t_smooth, rgb.stamp.seq
         last_input = rgb.stamp.t_arrival_ns
         if audio_arrival is not None:
             last_input = max(last_input, audio_arrival)
@@ -689,6 +798,14 @@ class _Worker:
         self.n_audio_missing += not audio_ok
         self.infer.append(infer_ns)
         self.cpu.append(time.thread_time_ns() - cpu0)
+
+
+_GOES_ON = "live outputs continue from the other modality"
+_AUDIO_ONLY_PERIOD_S = 1.0 / 60.0
+_DEFAULT_PERIOD_NS = 16_666_667
+_HOLE_NS = 100_000_000
+"""No video frame for this long: the outputs go on from the audio alone, a frame period apart."""
+"""While the camera is away, outputs from the audio alone at about a camera's frame rate."""
 
 
 def _is_end(err: BaseException | None) -> bool:
@@ -745,9 +862,16 @@ def run_live(
             "face_lost": worker.n_video_missing,
             "audio_missing": worker.n_audio_missing,
             "queued": r.n_bundles - worker.n_bundles_seen,
+            "audio_only_frames": worker.n_audio_only,
+            "devices": "; ".join(outage_lines(router.outages(), time.monotonic(), _GOES_ON))
+            or "ok",
         }
 
+    def camera_down() -> bool:
+        return any(o.device == "camera" and o.back_at_s is None for o in router.outages())
+
     worker.router_stats = health
+    worker.camera_down = camera_down
     t0 = time.monotonic()
     result: RouterResult | None = None
     error: BaseException | None = None
@@ -803,7 +927,9 @@ def _watch(
             return
         if status is not None and now >= next_status:
             next_status += cfg.status_interval_s
-            status(_status_line(worker, now - t0))
+            line = _status_line(worker, now - t0)
+            outages = outage_lines(router.outages(), now, _GOES_ON)
+            status(line + "".join(f"  | {o}" for o in outages))
         time.sleep(0.05)
 
 

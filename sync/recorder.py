@@ -51,7 +51,7 @@ from capture.errors import (
 from capture.messages import NS_PER_S, AudioBlock, DepthFrame, VideoFrame
 from capture.protocols import Microphone, RGBDCamera
 from sync.accounting import LossReport
-from sync.router import Outage, Router, RouterConfig, RouterResult
+from sync.router import Outage, Router, RouterConfig, RouterResult, outage_lines
 from sync.session_schema import SessionWriteError
 from sync.session_writer import SessionWriter, WriterConfig, take_path
 
@@ -128,7 +128,7 @@ class RecordStatus:
         file_bytes: the file's size now.
         outages: what a device that went away is doing, for the operator (a device lost
             and being reopened, or back after how long and why), while current or for
-            ``OUTAGE_SHOWN_S`` after it ended.
+            ``sync.router.OUTAGE_SHOWN_S`` after it ended.
     """
 
     elapsed_s: float
@@ -164,17 +164,6 @@ class RecordStatus:
             f"{self.elapsed_s:7.1f} s  {rates}  drops {sum(self.dropped.values())}{level}"
             f"  drift ppm {drift or '-'}  disk {self.disk_mb_s:5.2f} MB/s{events}"
         )
-
-
-OUTAGE_SHOWN_S = 10.0
-"""A device's outage stays on the status line this long (wall time) after it came back."""
-
-
-def outage_lines(outages: list[Outage], now_s: float) -> tuple[str, ...]:
-    """The status-line texts of the outages that are current or ended recently."""
-    return tuple(
-        o.line() for o in outages if o.back_at_s is None or now_s - o.back_at_s <= OUTAGE_SHOWN_S
-    )
 
 
 @dataclass(frozen=True, slots=True)

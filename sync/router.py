@@ -115,17 +115,32 @@ class Outage:
         """How long nothing came from the device (known once its first message is back)."""
         return None if self.gap_ns is None else self.gap_ns / 1e9
 
-    def line(self) -> str:
-        """What happened, for the operator."""
+    def line(self, goes_on: str = "recording continues") -> str:
+        """What happened, for the operator; ``goes_on`` says what carries on meanwhile."""
         what = {"camera": "camera (RGB + depth)", "microphone": "microphone (audio)"}.get(
             self.device, self.device
         )
         if self.gave_up:
             return f"{what} lost and did not come back: {self.error}"
         if self.back_at_s is None:
-            return f"{what} lost, reopening; the other streams keep recording"
+            return f"{what} lost, reopening; {goes_on}"
         after = "" if self.duration_s is None else f" after {self.duration_s:.1f} s"
-        return f"{what} back{after} ({self.reason}); recording continues"
+        return f"{what} back{after} ({self.reason}); {goes_on}"
+
+
+OUTAGE_SHOWN_S = 10.0
+"""A device's outage stays on status lines this long (wall time) after it came back."""
+
+
+def outage_lines(
+    outages: list[Outage], now_s: float, goes_on: str = "recording continues"
+) -> tuple[str, ...]:
+    """The status-line texts of the outages that are current or ended recently."""
+    return tuple(
+        o.line(goes_on)
+        for o in outages
+        if o.back_at_s is None or now_s - o.back_at_s <= OUTAGE_SHOWN_S
+    )
 
 
 @dataclass(frozen=True, slots=True)
