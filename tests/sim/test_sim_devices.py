@@ -207,3 +207,21 @@ def test_realtime_pacing_delivers_every_message_on_time_with_the_virtual_stamps(
             assert np.array_equal(r.depth_mm, v.depth_mm)
     for r, v in zip(r_mic, v_mic, strict=True):
         assert np.array_equal(r.samples, v.samples)
+
+
+def test_a_virtual_paced_device_goes_on_when_the_other_is_not_read(cache: Path) -> None:
+    """Issue #16: waiting for the other device is a matter of order, not time: a loaded
+    machine (or a camera open and never read) slows the microphone down, it does not stop it."""
+    from sim.devices import RenderedFrame
+
+    world = SimWorld(SimConfig(duration_s=1.0), cache_dir=cache)
+    world._frame_maker = object()  # type: ignore[assignment]  # never renders: never read
+    world.camera._render = lambda k: RenderedFrame(b"\xff\xd8\xff\xd9", None)  # type: ignore[method-assign]
+    blocks = []
+    with world.camera, world.microphone as mic:
+        with pytest.raises(EndOfStream):
+            while True:
+                blocks.append(mic.read(0.02))
+    assert len(blocks) == mic.counts().delivered == world.n_audio_blocks
+    assert mic.out_of_turn > 0
+    assert [b.first_sample for b in blocks] == [i * 160 for i in range(len(blocks))]

@@ -86,3 +86,25 @@ def test_bad_values_name_the_key(tmp_path: Path, text: str, names: str) -> None:
 def test_missing_file_says_which(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="does not exist"):
         load_sim_config(tmp_path / "nope.toml")
+
+
+def test_reset_and_unplug_keys_default_to_never_and_are_checked(tmp_path: Path) -> None:
+    cfg = SimConfig()
+    assert (cfg.camera.reset_at_s, cfg.camera.reset_outage_s) == (0.0, 1.5)
+    assert (cfg.mic.unplug_at_s, cfg.mic.unplug_s) == (0.0, 1.0)
+    f = tmp_path / "sim.toml"
+    f.write_text("duration_s = 20\n[camera]\nreset_at_s = 5\nreset_outage_s = 2\n"
+                 "[mic]\nunplug_at_s = 9.5\nunplug_s = 0.5\n")  # fmt: skip
+    cfg = load_sim_config(f)
+    assert (cfg.camera.reset_at_s, cfg.camera.reset_outage_s) == (5.0, 2.0)
+    assert (cfg.mic.unplug_at_s, cfg.mic.unplug_s) == (9.5, 0.5)
+    for text, key in (
+        ("[camera]\nreset_at_s = 0.1\n", "camera.reset_at_s"),
+        ("[camera]\nreset_outage_s = 0\n", "camera.reset_outage_s"),
+        ("duration_s = 5\n[camera]\nreset_at_s = 4.5\n", "camera.reset_at_s"),
+        ("duration_s = 5\n[mic]\nunplug_at_s = 4.5\n", "mic.unplug_at_s"),
+        ("[mic]\nunplug_s = 100\n", "mic.unplug_s"),
+    ):
+        f.write_text(text)
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+            load_sim_config(f)
