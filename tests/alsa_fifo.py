@@ -68,6 +68,10 @@ class FifoAlsaDevice:
         self.conf = self.directory / f"{name}.conf"
         self.reopens = 0
         self.written_frames = 0
+        self.pause_at_frame: int | None = (
+            None  # after this many frames to one reader: stop writing (once) for pause_s
+        )
+        self.pause_s = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -138,6 +142,11 @@ class FifoAlsaDevice:
                             data += silence[: 2 * (period - len(chunk))]
                     else:
                         data = silence
+                    if self.pause_at_frame is not None and sent >= self.pause_at_frame:
+                        # the microphone goes silent (unplugged): reads block, the stream stalls
+                        self.pause_at_frame = None
+                        time.sleep(self.pause_s)
+                        t0 += self.pause_s
                     os.write(fd, data)
                     pos += period
                     sent += period
@@ -159,6 +168,7 @@ def run_capture(
     config: dict[str, Any] | None = None,
     env: dict[str, str] | None = None,
     timeout_s: float = 30.0,
+    reconnect: bool = False,
 ) -> dict[str, Any]:
     """Capture ``seconds`` of audio with SoundDeviceMicrophone in a fresh interpreter.
 
@@ -175,6 +185,7 @@ def run_capture(
         str(out),
         "--config",
         json.dumps(config or {}),
+        *(["--reconnect"] if reconnect else []),
     ]
     child_env = env if env is not None else (device.env if device else dict(os.environ))
     proc = subprocess.run(
@@ -186,9 +197,12 @@ def run_capture(
     return result
 
 
-def _child(seconds: float, out: Path, config: dict[str, Any]) -> dict[str, Any]:
-    """Runs in the fresh interpreter: open the microphone, read blocks, save them."""
-    from capture.errors import AvrigError
+def _child(
+    seconds: float, out: Path, config: dict[str, Any], reconnect: bool = False
+) -> dict[str, Any]:
+    """Runs in the fresh interpreter: open the microphone, read blocks, save them; with
+    ``reconnect``, reopen it when its stream stops (the events are in the summary)."""
+    from capture.errors import AvrigError, DeviceDisconnected
     from capture.microphone import MicrophoneConfig, SoundDeviceMicrophone, list_input_devices
 
     try:
@@ -196,10 +210,18 @@ def _child(seconds: float, out: Path, config: dict[str, Any]) -> dict[str, Any]:
         mic = SoundDeviceMicrophone(MicrophoneConfig(**config))
         rows = []
         chunks = []
+        events: list[dict[str, Any]] = []
         with mic:
             t_end = time.monotonic() + seconds
             while time.monotonic() < t_end:
-                b = mic.read(timeout_s=2.0)
+                try:
+                    b = mic.read(timeout_s=1.0 if reconnect else 2.0)  # as the router reads
+                except DeviceDisconnected as e:
+                    if not reconnect:
+                        raise
+                    events.append({"error": e.message, "when_ns": time.monotonic_ns()})
+                    events[-1]["reason"] = mic.reconnect(10.0)
+                    continue
                 rows.append(
                     (
                         b.first_sample,
@@ -230,6 +252,7 @@ def _child(seconds: float, out: Path, config: dict[str, Any]) -> dict[str, Any]:
         "listed": listed,
         "info": {"name": info.name, "serial": info.serial, "details": info.details},
         "clock_id": b.stamp.clock_id if rows else "",
+        "events": events,
         **counters,
     }
 
@@ -241,8 +264,9 @@ def main() -> None:
     p.add_argument("--seconds", type=float, required=True)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--config", default="{}")
+    p.add_argument("--reconnect", action="store_true")
     a = p.parse_args()
-    print(json.dumps(_child(a.seconds, a.out, json.loads(a.config))))
+    print(json.dumps(_child(a.seconds, a.out, json.loads(a.config), a.reconnect)))
 
 
 if __name__ == "__main__":

@@ -470,3 +470,27 @@ def test_an_unplugged_microphone_stalls_then_is_reopened_by_name_at_its_new_inde
     assert got == [0, 160, 320]
     assert again.first_sample == 0 and not again.overflow  # a new timeline from sample 0
     assert again.stamp.t_device_ns == 105_000_000_000
+
+
+def test_a_real_alsa_input_that_stalls_is_reopened_by_name_and_starts_from_zero(
+    tmp_path: Path,
+) -> None:
+    """The real PortAudio path: the FIFO's writer stops for 2 s (the device went silent, as
+    a USB microphone pulled out can leave its stream), the driver calls it a stall, and
+    ``reconnect`` re-lists PortAudio's devices, finds it by name and reads it again."""
+    sent = np.random.default_rng(8).integers(-32768, 32768, size=6 * RATE_HZ).astype(np.int16)
+    with FifoAlsaDevice(
+        tmp_path, sent, rate_hz=RATE_HZ, period_frames=BLOCK, name="avrigstall"
+    ) as dev:
+        dev.pause_at_frame, dev.pause_s = RATE_HZ, 2.0
+        summary = run_capture(dev, seconds=5.0, out=tmp_path / "cap.npz", reconnect=True,
+                              config={"device": "avrigstall", "stall_timeout_s": 0.5})  # fmt: skip
+    assert "error" not in summary, summary
+    (event,) = summary["events"]
+    assert "stalled" in event["error"] and event["reason"] == "reopened"
+    blocks = np.load(tmp_path / "cap.npz")["blocks"]
+    first = blocks[:, 0]
+    restart = int(np.flatnonzero(np.diff(first) < 0)[0]) + 1
+    assert first[restart] == 0 and restart > 50  # a second of audio, then from 0 again
+    assert len(first) - restart > 150  # the stream runs on after the reopen
+    assert np.all(np.diff(first[restart:]) == BLOCK)
