@@ -191,6 +191,18 @@ def inspect_take(path: str | os.PathLike[str]) -> dict[str, Any]:
                 coverage=min(s.samples / rate / span_s, 1.0) if rate > 0 and span_s > 0 else 0.0,
                 start_offset_s=(s.first_ns - lo) / NS_PER_S,
             )
+        segs = info.segments.get(topic.lstrip("/"), [])
+        if len(segs) > 1:
+            # a device that was reopened: rates over its sessions, not across the gaps
+            inside_s = sum((g.t_last_host_ns - g.t_first_host_ns) / NS_PER_S for g in segs)
+            if inside_s > 0:
+                entry["rate_hz"] = (s.count - len(segs)) / inside_s
+            if topic == TOPIC_AUDIO:
+                n = sum(g.n_messages for g in segs)
+                rate = sum(g.model.rate_hz * g.n_messages for g in segs) / n
+                entry["sample_rate_hz"] = rate
+                if span_s > 0:
+                    entry["coverage"] = min(s.samples / rate / span_s, 1.0)
         streams[topic] = entry
     return {
         "path": str(info.path),

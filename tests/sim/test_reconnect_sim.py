@@ -177,6 +177,12 @@ def test_inspect_shows_each_segment_and_gap(take: dict) -> None:
 
     report = inspect_take(take["result"].path)
     assert [s["began"] for s in report["segments"]["audio"]] == ["start", "unplugged"]
+    # rates over the sessions, not across the gaps; coverage shows the outage
+    audio, rgb = report["streams"]["/audio"], report["streams"]["/rgb"]
+    assert abs(audio["sample_rate_hz"] - 16_000 * (1 - 300e-6)) < 1.0
+    # (and the 1 % of blocks lost to overflows)
+    assert abs(audio["coverage"] - (1 - UNPLUG_S / report["span"]["seconds"]) + 0.01) < 0.005
+    assert 0.98 * 60 < rgb["rate_hz"] < 1.001 * 60 * (1 + 300e-6)  # 1 % of frames dropped
     text = format_report(report)
     assert "clock segments" in text
     gap_lines = [x for x in text.splitlines() if "s from +" in x and "#" not in x]
