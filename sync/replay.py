@@ -15,6 +15,11 @@ Time on playback:
   ``t_host_ns`` of the replayed stamp is that due time; ``t_arrival_ns`` is when ``read``
   released it (real-time pacing), or the due time itself with ``speed=None``
   (as fast as possible: the recorded host times shifted, no sleeping).
+* A segmented take (a device went away and came back while recording, ``avrig.segments``)
+  replays the break as it happened: where the recorded device's next session begins, ``read``
+  raises ``DeviceDisconnected`` and ``reconnect`` resumes (paced: once its first message is
+  due) and returns the recorded reason (``device reset``, ``unplugged``), so the router and
+  the synchroniser see what they saw live.
 * The end of the take raises :class:`EndOfStream`, a :class:`~capture.errors.DeviceDisconnected`:
   code that already stops cleanly when a device goes away stops at the end of a take;
   code that wants to tell the two apart catches ``EndOfStream`` first.
@@ -33,7 +38,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Self
 
-from capture.errors import DeviceDisconnected, DeviceTimeout, EndOfStream
+from capture.errors import DeviceDisconnected, DeviceNotFound, DeviceTimeout, EndOfStream
 from capture.messages import (
     NS_PER_S,
     AudioBlock,
@@ -47,6 +52,7 @@ from capture.messages import (
     VideoFrame,
 )
 from capture.protocols import OpenCloseContext
+from sync.clock import segment_at
 from sync.session_reader import Recorded, SessionReader
 from sync.session_schema import TOPIC_AUDIO, TOPIC_DEPTH, TOPIC_RGB, SessionFormatError
 
@@ -100,11 +106,44 @@ class _Stream:
         self._window = window
         self._it: Iterator[Recorded] | None = None
         self._next: Recorded | None = None
+        self._session = 0  # the recorded device session of the last message handed out
+        self._gone: str | None = None  # why the device went away here, until reconnect
 
     def open(self) -> None:
         self._it = self._reader.messages(self._topics, *self._window)
         self._next = None
+        self._session = 0
+        self._gone = None
         self._clock.start()
+
+    def _session_of(self, rec: Recorded) -> tuple[int, str]:
+        """The recorded device session ``rec`` belongs to, and why that session began."""
+        segs = self._reader.info.segments.get(rec.topic.lstrip("/"), [])
+        if len(segs) <= 1:
+            return 0, "start"
+        seg = segment_at(segs, rec.t_host_ns)
+        return seg.index, seg.began
+
+    def reconnect(self, timeout_s: float, what: str) -> str:
+        """After the device went away in the take: wait (paced) until its next session's
+        first message is due, and say why it had gone, as recorded.
+
+        Raises:
+            DeviceNotFound: paced, and it is not due within ``timeout_s``.
+        """
+        if self._gone is None or self._next is None:
+            return "reopened"
+        if self._clock.speed is not None:
+            wait_ns = self._clock.due_ns(self._next.t_host_ns) - time.monotonic_ns()
+            if wait_ns > timeout_s * NS_PER_S:
+                time.sleep(max(timeout_s, 0.0))
+                raise DeviceNotFound(
+                    f"replay {what}: the recorded device is still away",
+                    hint="It comes back where the take does.",
+                )
+        reason, self._gone = self._gone, None
+        self._session = self._session_of(self._next)[0]
+        return reason
 
     def close(self) -> None:
         self._it = None
@@ -129,6 +168,16 @@ class _Stream:
                     hint="The recording ended; open it again to replay from the start.",
                 )
         rec = self._next
+        session, began = self._session_of(rec)
+        if session > self._session and began != "clock reset":
+            # the recorded device went away here (a reset, an unplug): as it did live
+            self._gone = began
+        if self._gone is not None:
+            raise DeviceDisconnected(
+                f"replay {what}: the recorded device went away here ({self._gone})",
+                hint="reconnect() resumes at its next session, as the router does.",
+            )
+        self._session = session
         due = self._clock.due_ns(rec.t_host_ns)
         if self._clock.speed is None:
             self._next = None
@@ -202,12 +251,21 @@ class ReplayCamera(OpenCloseContext):
     def info(self) -> DeviceInfo:
         return self._replay.device_info("camera")
 
+    def reconnect(self, timeout_s: float) -> str:
+        """Resume after the recorded camera went away (a segmented take); see ``read``.
+
+        Raises:
+            DeviceNotFound: paced, and its next session is not due within ``timeout_s``.
+        """
+        return self._stream.reconnect(timeout_s, "camera")
+
     def read(self, timeout_s: float) -> CameraMessage:
         """The next recorded frame (colour or depth, in recorded host-time order).
 
         Raises:
             EndOfStream: the take has ended. DeviceTimeout: the next frame is due later
-            than ``timeout_s`` (a gap in the take).
+            than ``timeout_s`` (a gap in the take). DeviceDisconnected: the recorded camera
+            went away here (a reset in a segmented take): :meth:`reconnect` resumes.
         """
         rec, due, arrival = self._stream.read(timeout_s, "camera")
         msg = rec.message
@@ -249,6 +307,14 @@ class ReplayMicrophone(OpenCloseContext):
     def info(self) -> DeviceInfo:
         return self._replay.device_info("microphone")
 
+    def reconnect(self, timeout_s: float) -> str:
+        """Resume after the recorded microphone went away (a segmented take).
+
+        Raises:
+            DeviceNotFound: paced, and its next session is not due within ``timeout_s``.
+        """
+        return self._stream.reconnect(timeout_s, "microphone")
+
     @property
     def overflows(self) -> int:
         """Recorded overflow flags among the blocks replayed so far."""
@@ -259,7 +325,8 @@ class ReplayMicrophone(OpenCloseContext):
 
         Raises:
             EndOfStream: the take has ended. DeviceTimeout: the next block is due later
-            than ``timeout_s``.
+            than ``timeout_s``. DeviceDisconnected: the recorded microphone went away here
+            (an unplug in a segmented take): :meth:`reconnect` resumes.
         """
         rec, due, arrival = self._stream.read(timeout_s, "microphone")
         block = rec.message

@@ -282,4 +282,7 @@ def test_the_segmented_take_replays_through_the_router(take: dict) -> None:
     assert result.error is None
     for stream in ("rgb", "depth", "audio"):
         assert sink_rows.count(stream) == len(take["msgs"][stream])
-        assert len(result.segments[stream]) == 2  # the break is seen again on playback
+        # the break is replayed as it happened, with its recorded reason
+        began = [seg["began"] for seg in result.segments[stream]]
+        assert began == ["start", "unplugged" if stream == "audio" else "device reset"]
+    assert {o.reason for o in result.outages} == {"device reset", "unplugged"}
