@@ -18,6 +18,12 @@ arrival order (a message goes in once every running device has one queued) and "
 latest arrival pushed, so a reader that runs ahead cannot time out the other device's
 bundles, and the run is deterministic.
 
+A device that goes away (``DeviceDisconnected``) and can be reopened (:class:`Reopenable`:
+the OAK by serial number, the microphone by name, the simulator, a segmented replay) is
+reopened by its reader while the other readers go on, within ``reconnect_timeout_s``; its
+next message starts a new clock segment (``Synchroniser.begin_session``) and
+:meth:`Router.outages` tells status lines what happened.
+
 Stopping: :meth:`Router.stop` (or the end of every device) ends the readers, then the pump
 drains the queue, flushes the synchroniser (pending bundles go out marked ``flush``) and
 writes the final clocks and loss to the sink. A device error (DeviceDisconnected,

@@ -22,6 +22,12 @@ Every accepted message also leaves exactly once through :meth:`Synchroniser.pop_
 every stream at full rate; refused messages are counted with a reason (``sync.accounting``).
 Memory is bounded: pending RGB frames, buffered depth frames and the audio ring are sized
 from the config; the oldest is forced out (emitted or forwarded, never lost) when full.
+
+A device session (the span between a device's start, a reset or reopen, and the next) is a
+clock segment: each stream's fit starts again at a reset its ticks show or at
+:meth:`Synchroniser.begin_session` (the router reopened the device), and
+:meth:`Synchroniser.segments` gives each session's own final model and span (``gaps``: the
+spans between them, with their reasons).
 """
 
 from __future__ import annotations
