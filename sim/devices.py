@@ -783,9 +783,11 @@ class _SimDevice(OpenCloseContext):
                 self.out_of_turn += 1
             return t_arrival_ns
         if not self.world.sleep_until(t_arrival_ns, timeout_s):
+            what = "camera" if isinstance(self, SimCamera) else "microphone"
             raise DeviceTimeout(
-                f"{type(self).__name__}: no message within {timeout_s} s.",
-                hint="Use a read timeout longer than a frame period.",
+                f"The simulated {what} has nothing to send for the next {timeout_s:g} s.",
+                hint="Its next message is due later than the read waits: use a longer read "
+                'timeout, or pacing = "virtual" in the sim config.',
             )
         return max(t_arrival_ns, time.monotonic_ns())
 
