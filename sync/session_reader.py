@@ -27,7 +27,7 @@ import struct
 import warnings
 import zlib
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
@@ -42,10 +42,12 @@ from capture.messages import (
     Stamp,
     VideoFrame,
 )
+from sync.clock import ClockModel, ClockSegment, segment_at
 from sync.session_schema import (
     AUDIO_ENCODING,
     META_CLOCKS,
     META_LOSS,
+    META_SEGMENTS,
     META_SESSION,
     TOPIC_AUDIO,
     TOPIC_CALIBRATION,
@@ -87,6 +89,20 @@ class Recorded:
 
 
 @dataclass(frozen=True, slots=True)
+class TakeAudio:
+    """A take's audio blocks on one sample timeline (:meth:`SessionReader.take_audio`).
+
+    ``blocks`` are ``(log_time_ns, block)`` in order, ``first_sample`` on the take's
+    timeline; ``model`` maps that timeline to host ns (None: the take has no audio clock);
+    ``offsets`` is what was added to each microphone session's ``first_sample``.
+    """
+
+    blocks: list[tuple[int, AudioBlock]]
+    model: ClockModel | None
+    offsets: tuple[int, ...]
+
+
+@dataclass(frozen=True, slots=True)
 class SessionInfo:
     """A take's metadata records, decoded.
 
@@ -103,6 +119,45 @@ class SessionInfo:
     loss: dict[str, Any]
     calibration: CameraCalibration | None
     complete: bool
+    segments: dict[str, list[ClockSegment]] = field(default_factory=dict)
+    gaps: list[dict[str, Any]] = field(default_factory=list)
+
+    def clock_segments(self, stream: str) -> list[ClockSegment]:
+        """``stream``'s clock segments (one per device session, take order). A take written
+        before segments existed has one, spanning the take, from ``avrig.clocks``.
+
+        Raises:
+            SessionFormatError: the take has no clock model for ``stream``.
+        """
+        segs = self.segments.get(stream)
+        if segs:
+            return segs
+        d = self.clocks.get(stream)
+        if not isinstance(d, dict):
+            raise SessionFormatError(
+                f"{self.path} has no clock model for {stream} (avrig.clocks).",
+                hint="Run `avrig recover` on the take, or re-record it.",
+            )
+        try:
+            model = ClockModel.from_dict(d)
+        except ValueError as e:
+            raise SessionFormatError(
+                f"{self.path}: the {stream} clock model is unreadable: {e}",
+                hint="Run `avrig recover` on the take.",
+            ) from None
+        lo, hi = -(2**63), 2**63 - 1
+        return [ClockSegment(stream, 0, model, lo, hi, lo, hi, 0, "start")]
+
+    def to_host(self, stream: str, tick: int, t_log_ns: int) -> int:
+        """Host ns of a recorded message's ``tick`` (device ns, or first sample for audio)
+        through the final model of the session it was recorded in (found by its log time):
+        the best time the take knows, better than the online ``log_time`` in a session's
+        first seconds.
+
+        Raises:
+            SessionFormatError: no clock model for ``stream``.
+        """
+        return int(segment_at(self.clock_segments(stream), t_log_ns).model.to_host(int(tick)))
 
     @property
     def subject(self) -> str:
@@ -533,6 +588,30 @@ def _json_map(values: dict[str, str]) -> dict[str, Any]:
     return out
 
 
+def _segments(path: Path, values: dict[str, str]) -> dict[str, list[ClockSegment]]:
+    """``avrig.segments`` decoded (the ``gaps`` entry aside).
+
+    Raises:
+        SessionFormatError: a segment entry is malformed.
+    """
+    out: dict[str, list[ClockSegment]] = {}
+    for stream, entries in _json_map(values).items():
+        if stream == "gaps":
+            continue
+        try:
+            if not isinstance(entries, list):
+                raise ValueError("not a list")
+            out[stream] = sorted(
+                (ClockSegment.from_dict(e) for e in entries), key=lambda s: s.index
+            )
+        except (ValueError, TypeError, AttributeError) as e:
+            raise SessionFormatError(
+                f"{path}: {META_SEGMENTS} entry {stream!r} is malformed: {e}",
+                hint="Run `avrig recover` on the take, or read it with its clocks only.",
+            ) from None
+    return out
+
+
 # -- the reader -------------------------------------------------------------------------------
 
 
@@ -572,6 +651,7 @@ class SessionReader:
                 stacklevel=2,
             )
         self._info: SessionInfo | None = None
+        self._take_audio: TakeAudio | None = None
 
     def __enter__(self) -> Self:
         return self
@@ -606,9 +686,12 @@ class SessionReader:
             session: dict[str, str] = {}
             clocks: dict[str, str] = {}
             loss: dict[str, str] = {}
+            seg_map: dict[str, str] = {}
             for name, values in self._scan.metadata:
                 if name == META_SESSION and not session:
                     session = dict(values)
+                elif name == META_SEGMENTS:
+                    seg_map = dict(values)
                 elif name == META_CLOCKS:
                     clocks = dict(values)
                 elif name == META_LOSS:
@@ -635,6 +718,8 @@ class SessionReader:
                 loss=_json_map(loss),
                 calibration=cal,
                 complete=self.complete,
+                segments=_segments(self.path, seg_map),
+                gaps=[g for g in _json_map(seg_map).get("gaps", []) if isinstance(g, dict)],
             )
         return self._info
 
@@ -713,6 +798,54 @@ class SessionReader:
             yield Recorded(
                 channel.topic, msg.log_time, _decode(channel.topic, schema, channel, msg)
             )
+
+    def take_audio(self) -> TakeAudio:
+        """The take's audio on one sample timeline, for consumers that index audio by
+        sample (features, the A/V check) across a microphone that was reopened.
+
+        Each session's ``first_sample`` restarts at 0; here session ``k`` is moved to where
+        its sample 0 falls on the first session's sample clock (its host time through its
+        own model, back through the first session's model), never overlapping the session
+        before: the outage becomes missing samples, not time squeezed out. The timeline maps
+        to host time through the first session's model (``model``). A take with one session
+        comes back as recorded.
+
+        The placement is exact at each session's start; within a session it drifts by the
+        difference of the two sessions' fitted rates (the same microphone: a few ppm, tens
+        of microseconds over a minute).
+        """
+        if self._take_audio is not None:
+            return self._take_audio
+        self._take_audio = self._read_take_audio()
+        return self._take_audio
+
+    def _read_take_audio(self) -> TakeAudio:
+        info = self.info
+        blocks: list[tuple[int, AudioBlock]] = [
+            (rec.t_host_ns, rec.message)
+            for rec in self.messages([TOPIC_AUDIO])
+            if isinstance(rec.message, AudioBlock)
+        ]
+        try:
+            segs = info.clock_segments("audio")
+        except SessionFormatError:
+            return TakeAudio(blocks, None, (0,))
+        ref = segs[0].model
+        if len(segs) == 1:
+            return TakeAudio(blocks, ref, (0,))
+        offsets = [0]
+        ends = [0] * len(segs)
+        for t, b in blocks:
+            i = segment_at(segs, t).index
+            ends[i] = max(ends[i], b.first_sample + b.n_samples)
+        for seg in segs[1:]:
+            start = round(ref.to_tick(seg.model.to_host(0)))
+            offsets.append(max(start, offsets[-1] + ends[seg.index - 1]))
+        moved = []
+        for t, b in blocks:
+            off = offsets[segment_at(segs, t).index]
+            moved.append((t, b if off == 0 else replace(b, first_sample=b.first_sample + off)))
+        return TakeAudio(moved, ref, tuple(offsets))
 
     def summary(self) -> TakeSummary:
         """Per-topic counts, durations, rates and gaps, for ``avrig inspect``."""
