@@ -10,6 +10,13 @@ Stages, in data-flow order (threads in brackets):
    tap whose ``read`` also hands each block to the worker (enqueue, nothing more), so the
    worker's log-mel runs on the audio as it arrives rather than on the synchroniser's
    fixed window.
+1b. **Hand-over** [router -> worker]: :class:`BundleSlot`. Under a real clock it holds ONE
+   bundle, the newest: a bundle the worker has not taken before the next one comes is
+   dropped as ``stale``, and one that waited longer than ``LiveConfig.shed_age_ns`` in the
+   slot is dropped as ``late`` when taken, so under CPU contention frames are shed instead
+   of queued and the latency stays bounded. Every drop is counted by reason
+   (``LiveStats.shed``). Under virtual time nothing is dropped (a FIFO): there is no
+   deadline to keep.
 2. **Face crop** [worker]: :class:`BackgroundDetectTracker`, the shared
    :class:`~inference.face_track.FaceTracker` with its periodic re-detection (tens of ms
    with Haar) moved to a thread of its own, so no frame waits for the detector while the
@@ -129,6 +136,11 @@ class LiveConfig:
             replay as fast as possible): no waiting on the wall clock, no latency figures.
         read_timeout_s: a device read waits at most this (DeviceTimeout beyond it).
         status_interval_s: how often ``status`` is called.
+        shed_stale_frames: under a real clock, keep only the newest bundle for the worker
+            (see :class:`BundleSlot`); False queues every bundle (the latency then grows
+            without bound whenever the worker is slower than the camera).
+        shed_age_ns: a bundle that waited longer than this for the worker is dropped as
+            late (default 25 ms: 1.5 frame intervals at 60 fps).
 
     Raises:
         ConfigError: an unknown context or a value out of range.
@@ -145,9 +157,15 @@ class LiveConfig:
     virtual_time: bool = False
     read_timeout_s: float = 1.0
     status_interval_s: float = 1.0
+    shed_stale_frames: bool = True
+    shed_age_ns: int = 25 * _MS
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "model_path", Path(self.model_path))
+        if not 0 < self.shed_age_ns <= 1_000 * _MS:
+            raise ConfigError(
+                f"shed_age_ns must be in (0, 1 s], got {self.shed_age_ns}", hint="Use the default."
+            )
         if self.context not in ("causal", "noncausal"):
             raise ConfigError(
                 f"context must be 'causal' or 'noncausal', got {self.context!r}",
@@ -213,11 +231,16 @@ class LiveStats:
         rgb_seq_missing: RGB frames lost before the synchroniser (sequence gaps: the
             device or its link dropped them) and ``rgb_buffer_full``: dropped by the
             router's queue (avrig fell behind).
+        shed: bundles the hand-over dropped instead of queueing, by reason ("stale":
+            replaced by a newer frame before the worker took it, "late": waited longer than
+            ``shed_age_ns``); under virtual time always zero.
         seq: device sequence number of each frame sent.
         added_ns, end_to_end_ns, camera_ns, microphone_ns: per frame (see the module
             docstring); empty under virtual time. ``microphone_ns`` only where the frame's
             audio came from a block (so it may be shorter).
         cpu_ns: worker thread CPU time per frame (crop, features, network, smoothing, sends).
+        detector_cpu_ns: the background detector thread's CPU time over the whole run (not
+            in ``cpu_ns``; add it for the pipeline's full cost).
         infer_ns: wall time of the network call per frame.
         wall_s: the run's length.
         router: the router's result (per-stream accounting, clock models).
@@ -232,6 +255,7 @@ class LiveStats:
     n_inline_detections: int
     rgb_seq_missing: int
     rgb_buffer_full: int
+    shed: dict[str, int]
     seq: npt.NDArray[np.int64]
     added_ns: npt.NDArray[np.int64]
     end_to_end_ns: npt.NDArray[np.int64]
@@ -239,13 +263,15 @@ class LiveStats:
     microphone_ns: npt.NDArray[np.int64]
     cpu_ns: npt.NDArray[np.int64]
     infer_ns: npt.NDArray[np.int64]
+    detector_cpu_ns: int
     wall_s: float
     router: RouterResult | None
     context: str
 
     @property
     def dropped_frames(self) -> int:
-        """Frames avrig itself lost: refused by a full queue, or delivered without an output."""
+        """Frames avrig itself lost: refused by a full queue, or delivered without an output
+        (shed by the hand-over, ``shed``, or cut off by a failure)."""
         return self.rgb_buffer_full + (self.n_bundles - self.n_outputs)
 
     def latency_ms(self) -> dict[str, dict[str, float | None]]:
@@ -262,7 +288,9 @@ class LiveStats:
         lines = [
             f"{self.n_outputs}/{self.n_bundles} frames sent in {self.wall_s:.1f} s ({fps:.1f} fps), "
             f"{self.context} model; face lost in {self.n_video_missing}, "
-            f"audio missing in {self.n_audio_missing}; dropped by avrig {self.dropped_frames}, "
+            f"audio missing in {self.n_audio_missing}; dropped by avrig {self.dropped_frames} "
+            f"(shed stale {self.shed.get('stale', 0)}, late {self.shed.get('late', 0)}; "
+            f"router queue full {self.rgb_buffer_full}), "
             f"lost before avrig (sequence gaps) {self.rgb_seq_missing}",
         ]
         lat = self.latency_ms()
@@ -283,6 +311,9 @@ class LiveStats:
         else:
             lines.append("latency: not measured (virtual time)")
         lines.append(f"worker CPU per frame: {fmt('cpu')}; network call: {fmt('infer')}")
+        if self.n_outputs:
+            per = self.detector_cpu_ns / self.n_outputs / 1e6
+            lines.append(f"background detector CPU: {per:.2f} ms per frame sent (mean)")
         return lines
 
 
@@ -311,6 +342,7 @@ class BackgroundDetectTracker(FaceTracker):
         self._flowed: npt.NDArray[np.float64] | None = None
         self.n_inline_detections = 0
         self.n_background_detections = 0
+        self.background_cpu_ns = 0  # the detector thread's CPU time (the worker's is counted apart)
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
@@ -362,9 +394,22 @@ class BackgroundDetectTracker(FaceTracker):
             self.n_background_detections += 1
             self._pending_raw = tracked.copy()
             self._pending = self._pool.submit(
-                super()._detect, np.array(bgr, copy=True), np.array(work, copy=True), scale, t_ms
+                self._timed_detect,
+                np.array(bgr, copy=True),
+                np.array(work, copy=True),
+                scale,
+                t_ms,
             )
         return tracked.copy()  # agrees with the track: no change now, features re-seeded
+
+    def _timed_detect(
+        self, bgr: npt.NDArray[np.uint8], work: npt.NDArray[np.uint8], scale: float, t_ms: int
+    ) -> npt.NDArray[np.float64] | None:
+        t0 = time.thread_time_ns()
+        try:
+            return FaceTracker._detect(self, bgr, work, scale, t_ms)
+        finally:
+            self.background_cpu_ns += time.thread_time_ns() - t0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -526,6 +571,66 @@ def _level_db(samples: npt.NDArray[np.int16]) -> float | None:
 
 
 # ---------------------------------------------------------------------------------------------
+# The hand-over from the router to the worker: latest frame wins
+
+
+class BundleSlot:
+    """The router's bundles for the worker: one slot (newest wins) or, without shedding, a FIFO.
+
+    ``put`` runs on the router's pump and never blocks. With ``shed`` a bundle still in the
+    slot when the next comes is dropped as ``stale``; ``get`` drops a bundle that waited
+    longer than ``max_age_ns`` in the slot (by ``now_ns``, from its ``put``) as ``late`` and waits for a newer one. ``None``
+    marks the end: ``get`` returns the bundle still held first, then None.
+
+    Attributes:
+        shed: {"stale": n, "late": n}, bundles dropped by reason.
+    """
+
+    def __init__(
+        self, *, shed: bool, max_age_ns: int, now_ns: Callable[[], int] | None = None
+    ) -> None:
+        self._shed = shed
+        self._max_age_ns = max_age_ns
+        self._now_ns = now_ns
+        self._items: deque[tuple[Bundle, int]] = deque()
+        self._ended = False
+        self._cond = threading.Condition()
+        self.shed: dict[str, int] = {"stale": 0, "late": 0}
+
+    def put(self, bundle: Bundle | None) -> None:
+        with self._cond:
+            if bundle is None:
+                self._ended = True
+            else:
+                if self._shed and self._items:
+                    self._items.popleft()
+                    self.shed["stale"] += 1
+                self._items.append((bundle, self._now_ns() if self._now_ns is not None else 0))
+            self._cond.notify()
+
+    def get(self) -> Bundle | None:
+        with self._cond:
+            while True:
+                self._cond.wait_for(lambda: bool(self._items) or self._ended)
+                if not self._items:
+                    return None
+                b, t_put = self._items.popleft()
+                if (
+                    self._shed
+                    and self._now_ns is not None
+                    and not self._ended
+                    and self._now_ns() - t_put > self._max_age_ns
+                ):
+                    self.shed["late"] += 1
+                    continue
+                return b
+
+    @property
+    def n_shed(self) -> int:
+        return sum(self.shed.values())
+
+
+# ---------------------------------------------------------------------------------------------
 # The worker
 
 
@@ -571,7 +676,11 @@ class _Worker:
         self.on_frame = on_frame
         self.now_ns = now_ns
         self.smoother = OutputSmoother(cfg.smoothing)
-        self.bundles: queue.SimpleQueue[Bundle | None] = queue.SimpleQueue()
+        self.bundles = BundleSlot(
+            shed=cfg.shed_stale_frames and now_ns is not None,
+            max_age_ns=cfg.shed_age_ns,
+            now_ns=now_ns,
+        )
         self.error: BaseException | None = None
         self.audio_stalled = False
         self._zero_crop = np.zeros((CROP_PX, CROP_PX), np.uint8)
@@ -744,7 +853,8 @@ def run_live(
             "rgb_seq_missing": rgb.get("seq_missing", 0),
             "face_lost": worker.n_video_missing,
             "audio_missing": worker.n_audio_missing,
-            "queued": r.n_bundles - worker.n_bundles_seen,
+            "queued": r.n_bundles - worker.n_bundles_seen - worker.bundles.n_shed,
+            "shed": dict(worker.bundles.shed),
         }
 
     worker.router_stats = health
@@ -844,6 +954,7 @@ def _stats(
         n_inline_detections=getattr(tracker, "n_inline_detections", tracker.n_detections),
         rgb_seq_missing=int(rgb.get("seq_missing", 0)),
         rgb_buffer_full=int(dropped.get("buffer_full", 0)),
+        shed=dict(worker.bundles.shed),
         seq=arr(worker.seq),
         added_ns=arr(worker.added),
         end_to_end_ns=arr(worker.e2e),
@@ -851,6 +962,7 @@ def _stats(
         microphone_ns=arr(worker.mic),
         cpu_ns=arr(worker.cpu),
         infer_ns=arr(worker.infer),
+        detector_cpu_ns=int(getattr(tracker, "background_cpu_ns", 0)),
         wall_s=wall_s,
         router=result,
         context=cfg.context,
@@ -861,6 +973,7 @@ __all__ = [
     "AudioFeatures",
     "AudioTap",
     "BackgroundDetectTracker",
+    "BundleSlot",
     "LiveConfig",
     "LiveOutput",
     "LiveStats",

@@ -61,11 +61,15 @@ _CSV_ORDER = list(BLENDSHAPE_NAMES)
 for _a, _b in (("jawLeft", "jawRight"), ("mouthLeft", "mouthRight")):
     _i, _j = _CSV_ORDER.index(_a), _CSV_ORDER.index(_b)
     _CSV_ORDER[_i], _CSV_ORDER[_j] = _CSV_ORDER[_j], _CSV_ORDER[_i]
+# avrig adds two columns after the app's 63 (receivers match columns by name): the frame's
+# input coverage and which inputs fed it (LiveFrame.confidence, LiveFrame.modalities).
+AVRIG_CSV_EXTRA: tuple[str, ...] = ("Confidence", "Modalities")
 LIVE_LINK_CSV_HEADER: tuple[str, ...] = (
     "Timecode",
     "BlendShapeCount",
     *(_pascal(n) for n in _CSV_ORDER),
     *LIVE_LINK_EXTRA_CURVES,
+    *AVRIG_CSV_EXTRA,
 )
 _CSV_INDEX = np.array([BLENDSHAPE_NAMES.index(n) for n in _CSV_ORDER])
 del _a, _b, _i, _j
@@ -96,6 +100,9 @@ class LiveFrame:
         end_to_end_latency_ns: from the frame's mid-exposure to this result (None when not
             measured).
 
+    ``modalities`` ("both", "audio", "video", "none") says which inputs fed the frame and
+    ``confidence`` how much of the model's input the frame had (see :func:`input_coverage`).
+
     Raises:
         ValueError: arrays of the wrong shape or not finite.
     """
@@ -125,6 +132,46 @@ class LiveFrame:
         object.__setattr__(self, "head_pose", pose)
         if self.face_box is not None:
             object.__setattr__(self, "face_box", tuple(float(v) for v in self.face_box))
+
+    @property
+    def modalities(self) -> str:
+        """Which inputs fed this frame: "both", "audio" (face lost), "video" (no audio in
+        time) or "none"."""
+        return modalities(self.video_ok, self.audio_ok)
+
+    @property
+    def confidence(self) -> float:
+        """The frame's input coverage in [0, 1] (:func:`input_coverage`)."""
+        return input_coverage(self.video_ok, self.audio_ok)
+
+
+# The network's two kinds of control (docs/architecture.md): the 31 speech controls (x_av)
+# take audio and video, the 21 others (x_v: eyes, brows, nose) video alone.
+N_SPEECH_CONTROLS = 31
+N_VIDEO_CONTROLS = N_BLENDSHAPES - N_SPEECH_CONTROLS
+
+
+def modalities(video_ok: bool, audio_ok: bool) -> str:
+    """ "both", "audio", "video" or "none": the inputs a frame had."""
+    if video_ok and audio_ok:
+        return "both"
+    if audio_ok:
+        return "audio"
+    return "video" if video_ok else "none"
+
+
+def input_coverage(video_ok: bool, audio_ok: bool) -> float:
+    """The share of the model's per-control inputs that a frame had: each speech control
+    counts its two inputs (audio, video), each video-only control its one, over all 52.
+
+    Both present: 1.0; video only: (21 + 31/2) / 52 = 0.70 (the speech controls lose their
+    audio); audio only: (31/2) / 52 = 0.30 (the eyes, brows and nose have no input and ease
+    to neutral); neither: 0. It says how much of the input the frame had, not how right
+    the prediction is: the network reports no uncertainty of its own.
+    """
+    speech = N_SPEECH_CONTROLS * (int(video_ok) + int(audio_ok)) / 2.0
+    video = N_VIDEO_CONTROLS * int(video_ok)
+    return (speech + video) / N_BLENDSHAPES
 
 
 # ---------------------------------------------------------------------------------------------
@@ -170,13 +217,63 @@ def head_yaw_pitch_roll(rvec: npt.ArrayLike) -> tuple[float, float, float]:
     return -a, -b, c
 
 
+# How far an eye turns when its eyeLook coefficient is 1, radians. ARKit does not publish
+# the angle at which eyeLookIn/Out/Up/Down saturate; these are the convention avrig sends
+# (about the range of human gaze without turning the head), applied the same way in both
+# directions so a receiver can undo them.
+EYE_YAW_AT_FULL_RAD = math.radians(30.0)
+EYE_PITCH_AT_FULL_RAD = math.radians(25.0)
+_IX = {n: i for i, n in enumerate(BLENDSHAPE_NAMES)}
+
+
+def eye_yaw_pitch_roll(blendshapes: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """(left yaw, pitch, roll, right yaw, pitch, roll), radians, from the eyeLook shapes.
+
+    Signed as the head's angles (:func:`head_yaw_pitch_roll`): yaw > 0 looks toward the
+    performer's left (the left eye's "out", the right eye's "in"), pitch > 0 looks up; roll
+    is 0 (ARKit has no eye-roll shape).
+    """
+    w = np.asarray(blendshapes, dtype=np.float64).reshape(-1)
+
+    def g(name: str) -> float:
+        return float(w[_IX[name]])
+
+    left_yaw = (g("eyeLookOutLeft") - g("eyeLookInLeft")) * EYE_YAW_AT_FULL_RAD
+    right_yaw = (g("eyeLookInRight") - g("eyeLookOutRight")) * EYE_YAW_AT_FULL_RAD
+    left_pitch = (g("eyeLookUpLeft") - g("eyeLookDownLeft")) * EYE_PITCH_AT_FULL_RAD
+    right_pitch = (g("eyeLookUpRight") - g("eyeLookDownRight")) * EYE_PITCH_AT_FULL_RAD
+    return np.array([left_yaw, left_pitch, 0.0, right_yaw, right_pitch, 0.0])
+
+
 def live_link_curves(frame: LiveFrame) -> npt.NDArray[np.float32]:
     """The 61 Live Link Face curves of a frame: 52 shapes, head yaw/pitch/roll (rad), and
-    eye yaw/pitch/roll, sent as 0 (avrig predicts gaze only as the eyeLook shapes)."""
+    each eye's yaw/pitch/roll (rad, from the eyeLook shapes: :func:`eye_yaw_pitch_roll`)."""
     out = np.zeros(LIVE_LINK_N_CURVES, dtype=np.float32)
     out[:N_BLENDSHAPES] = frame.blendshapes
     out[N_BLENDSHAPES : N_BLENDSHAPES + 3] = head_yaw_pitch_roll(frame.head_pose[:3])
+    out[N_BLENDSHAPES + 3 :] = eye_yaw_pitch_roll(frame.blendshapes)
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Timecode from the rig's clock
+
+
+def wall_offset_ns() -> int:
+    """Local wall-clock time minus host monotonic time, ns, measured now: the map from
+    the rig's clock to time of day (what a timecode counts from), local time as the Live
+    Link Face app's timecode is."""
+    import time
+
+    mono = time.monotonic_ns()
+    wall = time.time_ns()
+    utc_offset_s = time.localtime(wall // 1_000_000_000).tm_gmtoff
+    return wall + utc_offset_s * 1_000_000_000 - mono
+
+
+def time_of_day_ns(t_host_ns: int, offset_ns: int) -> int:
+    """Nanoseconds since local midnight of host time ``t_host_ns`` (see :func:`wall_offset_ns`)."""
+    return (t_host_ns + offset_ns) % (86_400 * 1_000_000_000)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -284,6 +381,7 @@ class VmcConfig:
     port: int = VMC_DEFAULT_PORT
     reference_mm: tuple[float, float, float] = (0.0, 0.0, 600.0)
     send_root: bool = True
+    send_head_bone: bool = True
     max_datagram_bytes: int = 65000
 
     def __post_init__(self) -> None:
@@ -296,10 +394,16 @@ class VmcConfig:
 
 
 class VmcSender(_UdpOutput):
-    """Sends each frame as VMC: ``/VMC/Ext/Root/Pos`` ("root", p.x p.y p.z, q.x q.y q.z q.w)
-    for the head, ``/VMC/Ext/Blend/Val`` (name, value) for each of the 52 ARKit names (VRM
-    "perfect sync" names, case-sensitive), ``/VMC/Ext/Blend/Apply``, and ``/VMC/Ext/T``
-    (seconds since the first frame), in one OSC bundle with an immediate time tag.
+    """Sends each frame as VMC, in one OSC bundle with an immediate time tag:
+
+    * ``/VMC/Ext/OK`` (int loaded 1, int calibration state 3 "calibrated", int calibration
+      mode 0 "normal", int tracking status: 1 while the face is tracked, 0 when lost);
+    * ``/VMC/Ext/T`` (float seconds since the first frame, on the rig's clock);
+    * ``/VMC/Ext/Root/Pos`` ("root", p.x p.y p.z, q.x q.y q.z q.w) for the head;
+    * ``/VMC/Ext/Bone/Pos`` ("Head", 0 0 0, q.x q.y q.z q.w): the head's rotation on the
+      humanoid Head bone (its local position left at 0: avrig knows no skeleton);
+    * ``/VMC/Ext/Blend/Val`` (name, value) for each of the 52 ARKit names (VRM "perfect
+      sync" names, case-sensitive), then ``/VMC/Ext/Blend/Apply``.
 
     Raises:
         OutputError: the host does not resolve.
@@ -325,10 +429,13 @@ class VmcSender(_UdpOutput):
         """The frame's datagrams (OSC bundles), in sending order."""
         if self._t0_ns is None:
             self._t0_ns = frame.t_host_ns
-        f, s = "f", "s"
-        messages: list[bytes] = []
+        f, s, i = "f", "s", "i"
+        messages: list[bytes] = [
+            self._message("/VMC/Ext/OK", (1, i), (3, i), (0, i), (int(frame.video_ok), i)),
+            self._message("/VMC/Ext/T", ((frame.t_host_ns - self._t0_ns) / 1e9, f)),
+        ]
+        (px, py, pz), (qx, qy, qz, qw) = vmc_root(frame.head_pose, self.config.reference_mm)
         if self.config.send_root:
-            (px, py, pz), (qx, qy, qz, qw) = vmc_root(frame.head_pose, self.config.reference_mm)
             messages.append(
                 self._message(
                     "/VMC/Ext/Root/Pos",
@@ -336,10 +443,17 @@ class VmcSender(_UdpOutput):
                     *((v, f) for v in (px, py, pz, qx, qy, qz, qw)),
                 )
             )
+        if self.config.send_head_bone:
+            messages.append(
+                self._message(
+                    "/VMC/Ext/Bone/Pos",
+                    ("Head", s),
+                    *((v, f) for v in (0.0, 0.0, 0.0, qx, qy, qz, qw)),
+                )
+            )
         for name, value in zip(BLENDSHAPE_NAMES, frame.blendshapes.tolist(), strict=True):
             messages.append(self._message("/VMC/Ext/Blend/Val", (name, s), (value, f)))
         messages.append(self._message("/VMC/Ext/Blend/Apply"))
-        messages.append(self._message("/VMC/Ext/T", ((frame.t_host_ns - self._t0_ns) / 1e9, f)))
         return _bundles(messages, self.config.max_datagram_bytes)
 
     def send(self, frame: LiveFrame) -> None:
@@ -375,8 +489,10 @@ class LiveLinkConfig:
     """Where to send Live Link Face packets, and as whom.
 
     ``fps``/``fps_denominator`` is the frame rate the frame time is counted in (the app's
-    default is 60). ``t0_host_ns`` is the host time of frame 0; None takes the first frame
-    sent, so one output's frame numbers start at 0.
+    default is 60). ``timecode``: "time_of_day" (default) counts frames since local
+    midnight on the rig's clock (host monotonic mapped to wall time once, at start), the
+    timecode the app sends and Take Recorder lines up; "from_start" counts from
+    ``t0_host_ns`` (None: the first frame sent).
 
     Raises:
         OutputError: a bad port, frame rate, or a name that does not fit the packet.
@@ -389,9 +505,14 @@ class LiveLinkConfig:
     fps: int = 60
     fps_denominator: int = 1
     t0_host_ns: int | None = None
+    timecode: str = "time_of_day"
 
     def __post_init__(self) -> None:
         _check_port(self.port, "Live Link")
+        if self.timecode not in ("time_of_day", "from_start"):
+            raise OutputError(
+                f"unknown timecode {self.timecode!r}.", hint="Use time_of_day or from_start."
+            )
         if not (0 < self.fps <= 1000 and 0 < self.fps_denominator <= 1000):
             raise OutputError(
                 f"frame rate {self.fps}/{self.fps_denominator} is not a positive rate.",
@@ -415,8 +536,8 @@ def frame_time(t_host_ns: int, t0_ns: int, fps: int, denominator: int) -> tuple[
 
 
 class LiveLinkSender(_UdpOutput):
-    """Sends each frame as one Live Link Face packet (version 6), the layout Epic's iOS app
-    sends to Unreal's Live Link: all integers and floats big-endian.
+    """Sends each frame as one legacy Live Link Face packet (version 6, the ARKit layout
+    Epic's iOS app sends to Unreal's "LiveLinkFace" ARKit source): big-endian throughout.
 
     ``uint8 version`` ``int32 len`` + device id (UTF-8) ``int32 len`` + subject name (UTF-8)
     ``int32 frame number`` ``float32 sub-frame`` ``int32 fps numerator`` ``int32 fps
@@ -441,19 +562,143 @@ class LiveLinkSender(_UdpOutput):
             + len(name).to_bytes(4, "big")
             + name
         )
-        self._t0_ns = self.config.t0_host_ns
+        self._clock = _FrameClock(self.config)
 
     def encode(self, frame: LiveFrame) -> bytes:
         """The frame's packet."""
-        if self._t0_ns is None:
-            self._t0_ns = frame.t_host_ns
         cfg = self.config
-        number, sub = frame_time(frame.t_host_ns, self._t0_ns, cfg.fps, cfg.fps_denominator)
+        number, sub = self._clock.frame_time(frame.t_host_ns)
         return (
             self._prefix
             + struct.pack(">ifii", number, sub, cfg.fps, cfg.fps_denominator)
             + bytes([LIVE_LINK_N_CURVES])
             + live_link_curves(frame).astype(">f4").tobytes()
+        )
+
+    def send(self, frame: LiveFrame) -> None:
+        """Send one frame (never blocks; refused datagrams are counted in ``stats``)."""
+        self._send_datagram(self.encode(frame))
+        self.stats.frames += 1
+
+
+class _FrameClock:
+    """Frame number and sub-frame of a host time, as a Live Link config asks (timecode)."""
+
+    def __init__(self, cfg: LiveLinkConfig | MetaHumanLinkConfig) -> None:
+        self.cfg = cfg
+        self._t0_ns = cfg.t0_host_ns
+        self._offset_ns = wall_offset_ns() if cfg.timecode == "time_of_day" else None
+
+    def frame_time(self, t_host_ns: int) -> tuple[int, float]:
+        cfg = self.cfg
+        if self._offset_ns is not None:
+            t = time_of_day_ns(t_host_ns, self._offset_ns)
+            return frame_time(t, 0, cfg.fps, cfg.fps_denominator)
+        if self._t0_ns is None:
+            self._t0_ns = t_host_ns
+        return frame_time(t_host_ns, self._t0_ns, cfg.fps, cfg.fps_denominator)
+
+
+# ---------------------------------------------------------------------------------------------
+# MetaHuman Live Link (Unreal 5.6+): the LiveLinkFaceSource UDP packet
+
+METAHUMAN_PACKET_VERSION = 1
+METAHUMAN_CONTROL_SCALE = 65535  # the receiver divides each uint16 by UINT16_MAX
+
+
+@dataclass(frozen=True)
+class MetaHumanLinkConfig:
+    """Where to send MetaHuman Live Link packets (Unreal 5.6's ``LiveLinkFaceSource``).
+
+    ``subject_id`` must be the id the receiver selected for this subject and ``port`` the
+    UDP port it listens on: Unreal learns both, and the control names, over the Live Link
+    Face control connection (a TCP session the app serves), which avrig does not implement
+    (docs/live_outputs.md). ``control_names`` are the controls in packet order (default:
+    the 52 ARKit names). Timecode as :class:`LiveLinkConfig`.
+
+    Raises:
+        OutputError: a bad port, frame rate, or an id that does not fit the packet.
+    """
+
+    host: str = "127.0.0.1"
+    port: int = LIVE_LINK_DEFAULT_PORT
+    subject_id: str = "avrig"
+    control_names: tuple[str, ...] = BLENDSHAPE_NAMES
+    fps: int = 60
+    fps_denominator: int = 1
+    t0_host_ns: int | None = None
+    timecode: str = "time_of_day"
+    version: int = METAHUMAN_PACKET_VERSION
+
+    def __post_init__(self) -> None:
+        _check_port(self.port, "MetaHuman Live Link")
+        if not (0 < self.fps <= 1000 and 0 < self.fps_denominator <= 1000):
+            raise OutputError(
+                f"frame rate {self.fps}/{self.fps_denominator} is not a positive rate.",
+                hint="Use the camera's rate, e.g. fps=60, fps_denominator=1.",
+            )
+        if not self.subject_id or len(self.subject_id.encode("utf-8")) > 65535:
+            raise OutputError(
+                "the subject id must be 1..65535 bytes of UTF-8.", hint="Use 'avrig'."
+            )
+        if set(self.control_names) - set(BLENDSHAPE_NAMES):
+            raise OutputError(
+                "control_names holds names that are not ARKit blendshapes.",
+                hint="Use names from fitting.arkit.BLENDSHAPE_NAMES.",
+            )
+        if self.timecode not in ("time_of_day", "from_start"):
+            raise OutputError(
+                f"unknown timecode {self.timecode!r}.", hint="Use time_of_day or from_start."
+            )
+
+
+def metahuman_head_pose(
+    head_pose: npt.ArrayLike, reference_mm: Sequence[float] = (0.0, 0.0, 600.0)
+) -> tuple[float, ...]:
+    """The packet's 6 head values: roll, pitch, yaw (degrees), x, y, z (centimetres, the
+    head's displacement from ``reference_mm`` in the camera frame). The receiver does not
+    state units; these are Unreal's own (degrees, cm)."""
+    pose = np.asarray(head_pose, dtype=np.float64).reshape(6)
+    yaw, pitch, roll = head_yaw_pitch_roll(pose[:3])
+    d_cm = (pose[3:] - np.asarray(reference_mm, dtype=np.float64)) / 10.0
+    return (math.degrees(roll), math.degrees(pitch), math.degrees(yaw), *map(float, d_cm))
+
+
+class MetaHumanLinkSender(_UdpOutput):
+    """Sends each frame as one MetaHuman Live Link packet, the layout Unreal 5.6's
+    ``FLiveLinkFacePacket::Read`` takes (little-endian: ``FArrayReader`` without byte
+    swapping):
+
+    ``uint16 version`` ``uint16 len`` + subject id (UTF-8) ``int32 frame number`` ``float32
+    sub-frame`` ``int32 fps numerator`` ``int32 fps denominator`` ``uint16 control count``
+    ``count x uint16`` (value x 65535, rounded) ``6 x float32`` head roll pitch yaw x y z.
+
+    Raises:
+        OutputError: the host does not resolve.
+    """
+
+    _what = "MetaHuman Live Link"
+
+    def __init__(self, config: MetaHumanLinkConfig | None = None) -> None:
+        self.config = config if config is not None else MetaHumanLinkConfig()
+        super().__init__(self.config.host, self.config.port)
+        sid = self.config.subject_id.encode("utf-8")
+        self._prefix = struct.pack("<HH", self.config.version, len(sid)) + sid
+        self._index = np.array([_IX[n] for n in self.config.control_names], dtype=np.int64)
+        self._clock = _FrameClock(self.config)
+
+    def encode(self, frame: LiveFrame) -> bytes:
+        """The frame's packet."""
+        cfg = self.config
+        number, sub = self._clock.frame_time(frame.t_host_ns)
+        values = np.rint(
+            frame.blendshapes[self._index].astype(np.float64) * METAHUMAN_CONTROL_SCALE
+        )
+        return (
+            self._prefix
+            + struct.pack("<ifiiH", number, sub, cfg.fps, cfg.fps_denominator, len(values))
+            + values.astype("<u2").tobytes()
+            + struct.pack("<6f", *metahuman_head_pose(frame.head_pose))
         )
 
     def send(self, frame: LiveFrame) -> None:
@@ -505,7 +750,8 @@ class CsvConfig:
 
 class CsvWriter:
     """Writes frames as rows of a Live Link Face CSV: header ``Timecode,BlendShapeCount,``
-    then the 61 curves with the app's capitalised names, in the app's column order.
+    then the 61 curves with the app's capitalised names, in the app's column order, then
+    avrig's ``Confidence`` (input coverage, 0-1) and ``Modalities`` (both/audio/video/none).
 
     Raises:
         OutputError: the file cannot be created.
@@ -535,7 +781,8 @@ class CsvWriter:
         values = np.concatenate([curves[_CSV_INDEX], curves[N_BLENDSHAPES:]])
         # 9 significant digits round-trip a float32 exactly.
         row = ",".join(format(float(v), ".9g") for v in values)
-        self._file.write(f"{tc},{LIVE_LINK_N_CURVES},{row}\n")
+        extra = f"{frame.confidence:.4f},{frame.modalities}"
+        self._file.write(f"{tc},{LIVE_LINK_N_CURVES},{row},{extra}\n")
         self.stats.frames += 1
         if self.stats.frames % cfg.flush_every_frames == 0:
             self._file.flush()
@@ -545,6 +792,82 @@ class CsvWriter:
             self._file.close()
 
     def __enter__(self) -> CsvWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# JSON lines
+
+
+@dataclass(frozen=True)
+class JsonlConfig:
+    """Where to write one JSON object per frame (``flush_every_frames`` as the CSV)."""
+
+    path: Path
+    flush_every_frames: int = 30
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "path", Path(self.path))
+        if self.flush_every_frames < 1:
+            raise OutputError("flush_every_frames must be at least 1.", hint="Use 30.")
+
+
+def frame_record(frame: LiveFrame) -> dict[str, Any]:
+    """A frame as plain JSON types: ``t_host_ns``, ``seq``, ``blendshapes`` (name -> value),
+    ``head_pose`` (rx ry rz rad, tx ty tz mm), ``video_ok``, ``audio_ok``, ``modalities``,
+    ``confidence``, ``face_box`` and the latencies (ns, or null)."""
+    return {
+        "t_host_ns": int(frame.t_host_ns),
+        "seq": int(frame.seq),
+        "blendshapes": dict(
+            zip(BLENDSHAPE_NAMES, (float(v) for v in frame.blendshapes), strict=True)
+        ),
+        "head_pose": [float(v) for v in frame.head_pose],
+        "video_ok": bool(frame.video_ok),
+        "audio_ok": bool(frame.audio_ok),
+        "modalities": frame.modalities,
+        "confidence": round(frame.confidence, 6),
+        "face_box": None if frame.face_box is None else list(frame.face_box),
+        "added_latency_ns": frame.added_latency_ns,
+        "end_to_end_latency_ns": frame.end_to_end_latency_ns,
+    }
+
+
+class JsonlWriter:
+    """Writes each frame as one line of JSON (:func:`frame_record`).
+
+    Raises:
+        OutputError: the file cannot be created.
+    """
+
+    def __init__(self, config: JsonlConfig) -> None:
+        import json
+
+        self._json = json
+        self.config = config
+        self.stats = OutputStats()
+        try:
+            config.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file: IO[str] = open(config.path, "w", encoding="utf-8")
+        except OSError as exc:
+            raise OutputError(
+                f"cannot create {config.path} ({exc.strerror}).", hint="Choose a writable path."
+            ) from None
+
+    def send(self, frame: LiveFrame) -> None:
+        self._file.write(self._json.dumps(frame_record(frame)) + "\n")
+        self.stats.frames += 1
+        if self.stats.frames % self.config.flush_every_frames == 0:
+            self._file.flush()
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+
+    def __enter__(self) -> JsonlWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

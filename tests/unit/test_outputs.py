@@ -26,6 +26,7 @@ from inference.outputs import (
     OutputError,
     VmcConfig,
     VmcSender,
+    eye_yaw_pitch_roll,
     head_yaw_pitch_roll,
 )
 
@@ -189,7 +190,9 @@ def test_live_link_packets_decode_to_the_sent_values() -> None:
     rx.bind(("127.0.0.1", 0))
     rx.settimeout(2.0)
     rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-    cfg = LiveLinkConfig(port=rx.getsockname()[1], subject_name="perf1", fps=50)
+    cfg = LiveLinkConfig(
+        port=rx.getsockname()[1], subject_name="perf1", fps=50, timecode="from_start"
+    )
     packets = []
     try:
         with LiveLinkSender(cfg) as tx:
@@ -207,7 +210,7 @@ def test_live_link_packets_decode_to_the_sent_values() -> None:
         np.testing.assert_array_equal(p["values"][:52], frame_values(k))
         yaw, pitch, roll = head_yaw_pitch_roll(frame_pose(k)[:3])
         np.testing.assert_allclose(p["values"][52:55], [yaw, pitch, roll], atol=1e-6)
-        np.testing.assert_array_equal(p["values"][55:], 0.0)
+        np.testing.assert_allclose(p["values"][55:], eye_yaw_pitch_roll(frame_values(k)), atol=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -248,9 +251,9 @@ def test_csv_has_live_link_header_and_one_row_per_frame(tmp_path: Path) -> None:
         rows = list(csv.reader(f))
     header, body = rows[0], rows[1:]
     assert header[:4] == ["Timecode", "BlendShapeCount", "EyeBlinkLeft", "EyeLookDownLeft"]
-    assert len(header) == 2 + 61 and header[-9:] == [
+    assert len(header) == 2 + 61 + 2 and header[-11:] == [
         "HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll",
-        "RightEyeYaw", "RightEyePitch", "RightEyeRoll",
+        "RightEyeYaw", "RightEyePitch", "RightEyeRoll", "Confidence", "Modalities",
     ]  # fmt: skip
     # the app's own column order: JawRight before JawLeft, MouthRight before MouthLeft
     assert header.index("JawRight") < header.index("JawLeft")
@@ -317,3 +320,140 @@ def test_live_frame_clips_and_checks() -> None:
         LiveFrame(0, 0, np.zeros(51), np.zeros(6))
     with pytest.raises(ValueError, match="6 finite"):
         LiveFrame(0, 0, np.zeros(52), np.array([0, 0, 0, 0, 0, np.nan]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Newer receivers: VMC state/time/head bone, Live Link timecode and eyes, MetaHuman Live Link
+
+
+def _osc_messages(datagrams: list[bytes]) -> list:
+    out = []
+    for d in datagrams:
+        out += list(osc_bundle.OscBundle(d))
+    return out
+
+
+def test_vmc_sends_tracking_state_time_and_the_head_bone() -> None:
+    tx = VmcSender(VmcConfig())
+    rvec = np.array([0.2, -0.1, 0.05])
+    try:
+        first = _osc_messages(
+            tx.encode(LiveFrame(7_000_000_000, 1, np.zeros(52), [*rvec, 0, 0, 600]))
+        )
+        lost = _osc_messages(
+            tx.encode(LiveFrame(7_250_000_000, 2, np.zeros(52), [*rvec, 0, 0, 600], video_ok=False))
+        )
+    finally:
+        tx.close()
+    by = {m.address: m.params for m in first}
+    assert by["/VMC/Ext/OK"] == [1, 3, 0, 1], "loaded, calibrated, normal mode, tracking"
+    assert {m.address: m.params for m in lost}["/VMC/Ext/OK"][3] == 0, "face lost: not tracking"
+    assert by["/VMC/Ext/T"][0] == 0.0
+    assert {m.address: m.params for m in lost}["/VMC/Ext/T"][0] == pytest.approx(0.25)
+    name, *p_q = by["/VMC/Ext/Bone/Pos"]
+    assert name == "Head"
+    np.testing.assert_allclose(p_q[3:], Rotation.from_rotvec(rvec).as_quat(), atol=1e-6)
+    np.testing.assert_allclose(p_q[3:], by["/VMC/Ext/Root/Pos"][4:], atol=0)
+
+
+def test_live_link_timecode_is_the_time_of_day_on_the_rigs_clock() -> None:
+    cfg = LiveLinkConfig(fps=60)
+    tx = LiveLinkSender(cfg)
+    try:
+        now = time.monotonic_ns()
+        a = decode_live_link(tx.encode(LiveFrame(now, 1, np.zeros(52), np.zeros(6))))
+        b = decode_live_link(tx.encode(LiveFrame(now + 500_000_000, 2, np.zeros(52), np.zeros(6))))
+    finally:
+        tx.close()
+    lt = time.localtime()
+    seconds_today = lt.tm_hour * 3600 + lt.tm_min * 60 + lt.tm_sec
+    got_s = (a["frame"] + a["sub"]) / 60
+    assert abs(got_s - seconds_today) < 2.0 or abs(got_s - seconds_today) > 86_398
+    assert (b["frame"] + b["sub"]) - (a["frame"] + a["sub"]) == pytest.approx(30, abs=1e-3)
+
+
+def test_eye_angles_follow_the_eye_look_shapes() -> None:
+    names = list(BLENDSHAPE_NAMES)
+    w = np.zeros(52)
+    w[names.index("eyeLookOutLeft")] = 1.0  # left eye toward the performer's left
+    w[names.index("eyeLookInRight")] = 1.0  # right eye toward the performer's left too
+    w[names.index("eyeLookUpLeft")] = 0.5
+    w[names.index("eyeLookDownRight")] = 0.2
+    ly, lp, lr, ry, rp, rr = eye_yaw_pitch_roll(w)
+    assert ly == pytest.approx(np.radians(30)) and ry == pytest.approx(np.radians(30))
+    assert lp == pytest.approx(0.5 * np.radians(25)) and rp == pytest.approx(-0.2 * np.radians(25))
+    assert lr == rr == 0.0
+
+
+def decode_metahuman(packet: bytes) -> dict:
+    """Unreal 5.6's FLiveLinkFacePacket::Read, field by field (FArrayReader: little-endian)."""
+    off = 0
+    (version, n) = struct.unpack_from("<HH", packet, off)
+    off += 4
+    subject = packet[off : off + n].decode("utf-8")
+    off += n
+    frame, sub, num, den = struct.unpack_from("<ifii", packet, off)
+    off += 16
+    (count,) = struct.unpack_from("<H", packet, off)
+    off += 2
+    controls = struct.unpack_from(f"<{count}H", packet, off)
+    off += 2 * count
+    head = struct.unpack_from("<6f", packet, off)
+    off += 24
+    assert off == len(packet), "no trailing bytes"
+    return dict(version=version, subject=subject, frame=frame, sub=sub, fps=(num, den),
+                controls=np.array(controls) / 65535.0, head=np.array(head))  # fmt: skip
+
+
+def test_metahuman_packets_decode_to_the_sent_values() -> None:
+    from inference.outputs import MetaHumanLinkConfig, MetaHumanLinkSender
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    cfg = MetaHumanLinkConfig(
+        port=rx.getsockname()[1], subject_id="sub-7f3a", fps=50, timecode="from_start"
+    )
+    try:
+        with MetaHumanLinkSender(cfg) as tx:
+            for k in range(10):
+                tx.send(make_frame(k))
+            packets = [decode_metahuman(rx.recv(4096)) for _ in range(10)]
+    finally:
+        rx.close()
+    for k, p in enumerate(packets):
+        assert p["version"] == 1 and p["subject"] == "sub-7f3a" and p["fps"] == (50, 1)
+        assert p["frame"] + p["sub"] == pytest.approx(k, abs=1e-4)
+        np.testing.assert_allclose(p["controls"], frame_values(k), atol=0.5 / 65535 + 1e-9)
+        yaw, pitch, roll = np.degrees(head_yaw_pitch_roll(frame_pose(k)[:3]))
+        np.testing.assert_allclose(p["head"][:3], [roll, pitch, yaw], atol=1e-4)
+        # centimetres from the reference 600 mm in front of the camera
+        np.testing.assert_allclose(p["head"][3:], [0.5 * k, -0.3, 2.0 + 0.1 * k], atol=1e-5)
+
+
+def test_csv_and_jsonl_say_which_inputs_fed_each_frame(tmp_path: Path) -> None:
+    import json
+
+    from inference.outputs import JsonlConfig, JsonlWriter
+
+    flags = [(True, True), (True, False), (False, True), (False, False)]
+    frames = [
+        LiveFrame(10**9 + k, k, frame_values(k), frame_pose(k), video_ok=v, audio_ok=a)
+        for k, (v, a) in enumerate(flags)
+    ]
+    with (
+        CsvWriter(CsvConfig(tmp_path / "t.csv")) as c,
+        JsonlWriter(JsonlConfig(tmp_path / "t.jsonl")) as j,
+    ):
+        for f in frames:
+            c.send(f)
+            j.send(f)
+    with open(tmp_path / "t.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    lines = [json.loads(x) for x in (tmp_path / "t.jsonl").read_text().splitlines()]
+    expected = [("both", 1.0), ("video", (21 + 15.5) / 52), ("audio", 15.5 / 52), ("none", 0.0)]
+    for row, rec, (mod, conf) in zip(rows[1:], lines, expected, strict=True):
+        assert row[-1] == mod and float(row[-2]) == pytest.approx(conf, abs=1e-4)
+        assert rec["modalities"] == mod and rec["confidence"] == pytest.approx(conf)
+    assert lines[0]["blendshapes"]["jawOpen"] == pytest.approx(float(frame_values(0)[17]))
+    assert lines[2]["head_pose"] == pytest.approx(frame_pose(2).tolist())
