@@ -18,7 +18,7 @@ from capture.errors import AvrigError
 
 # (command, module under avrig.commands, one-line help)
 COMMANDS: tuple[tuple[str, str, str], ...] = (
-    ("devices", "devices", "list OAK cameras, audio inputs and the simulator"),
+    ("devices", "devices", "list OAK cameras, webcams, audio inputs and the simulator"),
     ("sim", "sim", "simulator tools: snapshot pictures, the default config"),
     ("record", "record", "record a take (RGB, depth, audio) into an MCAP file"),
     ("inspect", "inspect", "show a take's streams, gaps, drops, clocks and coverage"),
@@ -32,6 +32,7 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("experiment", "experiment", "the paper's experiment on a simulated corpus"),
     ("live", "live", "run the model live: preview page, VMC, Live Link Face, CSV"),
     ("replay", "replay", "play a recorded take through the live path"),
+    ("animate", "animate", "animate a video or sound file: CSV, JSON lines, labels, MP4"),
     ("demo", "demo", "the whole rig end to end on the simulator (no hardware needed)"),
 )
 

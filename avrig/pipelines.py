@@ -16,7 +16,7 @@ from typing import Any
 from capture.errors import ConfigError
 from capture.protocols import Microphone, RGBDCamera
 
-BACKENDS = ("oak", "sim")
+BACKENDS = ("oak", "sim", "webcam")
 
 
 @dataclass
@@ -24,7 +24,7 @@ class Backend:
     """A camera and a microphone to record from, and what the backend adds.
 
     Attributes:
-        name: ``oak`` or ``sim``.
+        name: ``oak``, ``webcam`` or ``sim``.
         camera, microphone: not yet opened.
         virtual_time: the devices run on a virtual host clock (the sim with virtual pacing).
         world: the sim's ``SimWorld`` (ground truth, its own counts); ``None`` for hardware.
@@ -32,6 +32,8 @@ class Backend:
         read_timeout_s: how long a device read may wait before the take fails with
             DeviceTimeout: a second for hardware (60 fps; a silent second is a dead link),
             longer for the sim, whose first frames wait for its renderer under CPU load.
+        expect_depth: the camera delivers depth (False for a webcam): the synchroniser
+            then does not wait for it.
     """
 
     name: str
@@ -41,6 +43,7 @@ class Backend:
     world: Any = None
     session_extra: dict[str, Any] | None = None
     read_timeout_s: float = 1.0
+    expect_depth: bool = True
 
     def write_truth(self, path: Path) -> Path | None:
         """The sim's ground truth sidecar (``<take>.truth.npz``); nothing for hardware."""
@@ -61,6 +64,8 @@ def open_backend(
     seconds: float | None = None,
     mic_device: int | str | None = None,
     oak_device: str | None = None,
+    camera: int | str | None = None,
+    camera_latency_ms: float | None = None,
     cache_dir: Path | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> Backend:
@@ -72,6 +77,23 @@ def open_backend(
     Raises:
         ConfigError: an unknown backend, a bad sim config, or sim-only options for ``oak``.
     """
+    if name == "webcam":
+        if sim_config_path is not None:
+            raise ConfigError(
+                "--sim-config is for the sim backend", hint="Drop it, or use --backend sim."
+            )
+        from capture.microphone import MicrophoneConfig, SoundDeviceMicrophone
+        from capture.webcam import WebcamCamera, WebcamConfig
+
+        latency_ns = None if camera_latency_ms is None else round(camera_latency_ms * 1e6)
+        return Backend(
+            name="webcam",
+            camera=WebcamCamera(
+                WebcamConfig(source=0 if camera is None else camera, latency_ns=latency_ns)
+            ),
+            microphone=SoundDeviceMicrophone(MicrophoneConfig(device=mic_device)),
+            expect_depth=False,
+        )
     if name == "oak":
         if sim_config_path is not None:
             raise ConfigError(
@@ -135,23 +157,41 @@ def add_device_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-config", type=Path, default=None, help="sim config TOML (sim only)")
     parser.add_argument("--cache", type=Path, default=None, help="speech cache folder (sim only)")
     parser.add_argument(
-        "--mic", default=None, help="audio input: index or part of its name (oak backend)"
+        "--mic", default=None, help="audio input: index or part of its name (oak, webcam)"
     )
     parser.add_argument("--device", default=None, help="OAK device id or name (default: first)")
+    parser.add_argument(
+        "--camera",
+        default=None,
+        metavar="INDEX|PATH",
+        help="webcam: a V4L2 index, a /dev/video path, or a video file or pipe (default 0)",
+    )
+    parser.add_argument(
+        "--camera-latency-ms",
+        type=float,
+        default=None,
+        help="webcam without buffer timestamps: its measured latency (default: assume 1.5 "
+        "frame intervals)",
+    )
 
 
 def backend_from_args(args: argparse.Namespace) -> Backend:
     """:func:`open_backend` from the options of :func:`add_device_arguments` plus
     ``--backend`` and ``--seconds``, with progress on stderr."""
+    from capture.webcam import parse_source
+
     mic: int | str | None = args.mic
     if isinstance(mic, str) and mic.isdigit():
         mic = int(mic)
+    camera = getattr(args, "camera", None)
     return open_backend(
         args.backend,
         args.sim_config,
         seconds=args.seconds,
         mic_device=mic,
         oak_device=args.device,
+        camera=None if camera is None else parse_source(camera),
+        camera_latency_ms=getattr(args, "camera_latency_ms", None),
         cache_dir=args.cache,
         progress=lambda m: print(f"  {m}", file=sys.stderr),
     )

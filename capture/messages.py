@@ -185,7 +185,11 @@ class AudioBlock:
 
 @dataclass(frozen=True, slots=True)
 class CameraMode:
-    """The streams a camera delivers: what was asked for, or what a device granted."""
+    """The streams a camera delivers: what was asked for, or what a device granted.
+
+    ``has_depth`` is False for a colour-only camera (a webcam): it delivers no
+    :class:`DepthFrame`, and its depth fields are 0.
+    """
 
     rgb_width: int = 1280
     rgb_height: int = 720
@@ -193,12 +197,16 @@ class CameraMode:
     depth_width: int = 640
     depth_height: int = 400
     depth_fps: float = 30.0
+    has_depth: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("rgb_width", "rgb_height", "depth_width", "depth_height"):
+        sizes = ("rgb_width", "rgb_height") + (
+            ("depth_width", "depth_height") if self.has_depth else ()
+        )
+        for name in sizes:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")
-        if not (0 < self.rgb_fps <= 240 and 0 < self.depth_fps <= 120):
+        if not 0 < self.rgb_fps <= 240 or (self.has_depth and not 0 < self.depth_fps <= 120):
             raise ValueError(f"unsupported frame rates {self.rgb_fps}/{self.depth_fps} fps")
 
 

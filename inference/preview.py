@@ -215,6 +215,8 @@ class PreviewServer:
             "head_pose": live_frame.head_pose.tolist(),
             "video_ok": live_frame.video_ok,
             "audio_ok": live_frame.audio_ok,
+            "modalities": live_frame.modalities,
+            "confidence": round(live_frame.confidence, 4),
             "face_box": live_frame.face_box,
             "audio_level_db": None if audio_level_db is None else float(audio_level_db),
             "stats": dict(stats) if stats is not None else {},

@@ -1,4 +1,4 @@
-"""List what avrig can capture from: OAK cameras on USB, audio inputs, and the simulator.
+"""List what avrig can capture from: OAK cameras on USB, webcams, audio inputs, the simulator.
 
 Discovery is passive: OAK cameras are found by their USB vendor id (libusb), never by
 depthai's discovery, which broadcasts on the network. Audio inputs come from PortAudio.
@@ -94,20 +94,42 @@ def audio_entries(
     return entries, []
 
 
+def webcam_entries(sysfs: Any = None) -> list[dict[str, Any]]:
+    """V4L2 webcams from sysfs (nothing is opened)."""
+    from pathlib import Path
+
+    from capture.webcam import list_webcams
+
+    found = list_webcams(Path(sysfs)) if sysfs is not None else list_webcams()
+    return [
+        {
+            "backend": "webcam",
+            "kind": "camera",
+            "name": d["name"],
+            "serial": d["device"],
+            "available": True,
+            "details": {"index": str(d["index"]), "device": d["device"]},
+        }
+        for d in found
+    ]
+
+
 def collect(
     *,
     usb_backend: Any = None,
     list_audio_inputs: Callable[[], list[Any]] | None = None,
+    video4linux: Any = None,
 ) -> dict[str, Any]:
     """Everything avrig can open, as plain data (what ``--json`` prints).
 
-    ``usb_backend`` (a pyusb backend) and ``list_audio_inputs`` replace the real libusb and
-    PortAudio listings, for tests.
+    ``usb_backend`` (a pyusb backend), ``list_audio_inputs`` and ``video4linux`` (a folder
+    laid out as /sys/class/video4linux) replace the real listings, for tests.
     """
     oaks, oak_problems = oak_entries(usb_backend)
     mics, audio_problems = audio_entries(list_audio_inputs)
+    webcams = webcam_entries(video4linux)
     return {
-        "devices": [*oaks, *mics, sim_entry()],
+        "devices": [*oaks, *webcams, *mics, sim_entry()],
         "problems": [*oak_problems, *audio_problems],
     }
 
@@ -136,6 +158,12 @@ def render(listing: dict[str, Any]) -> str:
             lines.append(f"    ! {USB2_HINT}")
     if not oaks:
         lines.append(NO_OAK_HINT)
+    lines.append("Webcams (V4L2; `--backend webcam --camera INDEX`):")
+    cams = [d for d in devices if d["backend"] == "webcam"]
+    for d in cams:
+        lines.append(f"  [{d['details']['index']:>2}] {d['name']:<40} {d['serial']}")
+    if not cams:
+        lines.append("  none found (a video file works too: `--camera clip.mp4`).")
     lines.append("Audio inputs (PortAudio):")
     for d in mics:
         det = d["details"]

@@ -75,7 +75,9 @@ def add_sink_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backend", choices=("oak", "sim"), required=True, help="the devices")
+    parser.add_argument(
+        "--backend", choices=("webcam", "oak", "sim"), required=True, help="the devices"
+    )
     add_output_arguments(parser)
     parser.add_argument(
         "--seconds", type=float, default=None, help="stop after N seconds (default: Ctrl-C)"

@@ -20,7 +20,7 @@ from avrig.pipelines import add_device_arguments
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--backend", choices=("oak", "sim"), required=True, help="what to record from"
+        "--backend", choices=("webcam", "oak", "sim"), required=True, help="what to record from"
     )
     parser.add_argument("--subject", required=True, help="subject name (a folder under --out)")
     parser.add_argument("--take", required=True, help="take name (the file name)")
@@ -72,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
     from avrig.pipelines import backend_from_args
     from sync.recorder import RecordConfig, Recorder
     from sync.router import RouterConfig
+    from sync.synchroniser import SyncConfig
 
     backend = backend_from_args(args)
     cfg = RecordConfig(
@@ -83,7 +84,10 @@ def run(args: argparse.Namespace) -> int:
         status_interval_s=args.status_interval,
         virtual_time=backend.virtual_time,
         session_extra=backend.session_extra or {},
-        router=RouterConfig(read_timeout_s=backend.read_timeout_s),
+        router=RouterConfig(
+            read_timeout_s=backend.read_timeout_s,
+            sync=SyncConfig(expect_depth=backend.expect_depth),
+        ),
     )
     printer = StatusPrinter()
     print(f"recording {cfg.path} from {backend.name}; Ctrl-C ends the take", file=sys.stderr)
