@@ -234,3 +234,56 @@ def test_a_microphone_far_ahead_of_the_camera_keeps_each_frames_window() -> None
         w = feats.window(first, stop)
         assert w is not None, (s, feats.n_frames, stop)
         np.testing.assert_allclose(w, offline[first:stop], atol=1e-5)
+
+
+def test_the_hand_over_keeps_the_newest_bundle_and_counts_every_drop() -> None:
+    from types import SimpleNamespace
+
+    from inference.live import BundleSlot
+
+    now = [0]
+    slot = BundleSlot(shed=True, max_age_ns=25_000_000, now_ns=lambda: now[0])
+    b = [SimpleNamespace(name=k) for k in range(5)]
+    for x in b[:3]:  # the worker is busy while three frames come
+        slot.put(x)  # type: ignore[arg-type]
+    assert slot.get() is b[2], "latest frame wins"
+    assert slot.shed == {"stale": 2, "late": 0}
+    slot.put(b[3])  # type: ignore[arg-type]
+    now[0] = 30_000_000  # it waited 30 ms in the slot: late, dropped when taken
+    slot.put(b[4])  # type: ignore[arg-type]
+    assert slot.shed["stale"] == 3
+    now[0] = 70_000_000
+    slot.put(None)  # the end: the one still held is delivered, not dropped as late
+    assert slot.get() is b[4] and slot.get() is None
+    assert slot.n_shed == 3
+    # late: a bundle that waited past max_age while more frames keep coming
+    slot2 = BundleSlot(shed=True, max_age_ns=25_000_000, now_ns=lambda: now[0])
+    now[0] = 0
+    slot2.put(b[0])  # type: ignore[arg-type]
+    now[0] = 40_000_000
+    import threading
+
+    got: list = []
+    th = threading.Thread(target=lambda: got.append(slot2.get()))
+    th.start()
+    th.join(0.2)
+    assert slot2.shed["late"] == 1 and not got, "the stale one is dropped; it waits for a fresh one"
+    slot2.put(b[1])  # type: ignore[arg-type]
+    th.join(2.0)
+    assert got == [b[1]]
+
+
+def test_without_a_real_clock_nothing_is_shed() -> None:
+    from types import SimpleNamespace
+
+    from inference.live import BundleSlot
+
+    slot = BundleSlot(shed=False, max_age_ns=1, now_ns=None)
+    items = [SimpleNamespace(k=k) for k in range(100)]
+    for x in items:
+        slot.put(x)  # type: ignore[arg-type]
+    slot.put(None)
+    out = []
+    while (x := slot.get()) is not None:
+        out.append(x)
+    assert out == items and slot.n_shed == 0

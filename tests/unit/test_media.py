@@ -94,6 +94,14 @@ def test_frames_before_the_sound_go_in_video_only(
     assert result.n_audio_missing == sum(not r["audio_ok"] for r in rows)
 
 
+class Keep:
+    def __init__(self) -> None:
+        self.frames: list = []
+
+    def send(self, f: object) -> None:
+        self.frames.append(f)
+
+
 def _speech(tmp: Path, tool: str) -> Path:
     text = "The quick brown fox jumps over the lazy dog, and then it says hello."
     out = tmp / f"{tool}.wav"
@@ -113,14 +121,9 @@ def test_a_sound_file_drives_the_audio_only_mode(tool: str, model: Path, tmp_pat
     ffmpeg("-f", "lavfi", "-i", "anullsrc=r=16000:cl=mono", "-t", "2", str(silence))
     results = {}
     for name, path in (("speech", wav), ("silence", silence)):
-        frames: list = []
-
-        class Keep:
-            def send(self, f: object) -> None:
-                frames.append(f)
-
-        r = animate(AnimateConfig(path, model, fps=30.0), [Keep()])
-        results[name] = (r, frames)
+        keep = Keep()
+        r = animate(AnimateConfig(path, model, fps=30.0), [keep])
+        results[name] = (r, keep.frames)
     r, frames = results["speech"]
     sound = read_sound(wav)
     assert sound is not None
