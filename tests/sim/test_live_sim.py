@@ -88,7 +88,11 @@ def test_every_frame_goes_out_with_latencies_vmc_and_csv(model: Path, tmp_path: 
     backend = _world(tmp_path, 2.0)
     rx = OscReceiver()
     try:
-        cfg = LiveConfig(model_path=model, read_timeout_s=backend.read_timeout_s)
+        # every frame, so the per-frame figures below hold on a busy machine too (shedding,
+        # the default, is tested by the video-only run below and in tests/unit/test_live.py)
+        cfg = LiveConfig(
+            model_path=model, read_timeout_s=backend.read_timeout_s, shed_stale_frames=False
+        )
         csv_path = tmp_path / "live.csv"
         with VmcSender(VmcConfig(port=rx.port)) as vmc, CsvWriter(CsvConfig(csv_path)) as w:
             stats = run_live(cfg, backend.camera, backend.microphone, [vmc, w])
@@ -101,11 +105,8 @@ def test_every_frame_goes_out_with_latencies_vmc_and_csv(model: Path, tmp_path: 
         rx.close()
     delivered = backend.counts()["rgb"].delivered
     assert stats.n_bundles == delivered > 80  # 2 s at 60 fps, minus the start
-    # Under a real clock a frame the worker had no time for is shed, never queued: every
-    # bundle is sent or counted as shed (on a quiet machine none is).
-    shed = sum(stats.shed.values())
-    assert stats.n_outputs + shed == stats.n_bundles and stats.dropped_frames == shed
-    assert stats.n_outputs > 0 and set(stats.shed) == {"stale", "late"}
+    assert stats.n_outputs == stats.n_bundles and stats.dropped_frames == 0
+    assert stats.shed == {"stale": 0, "late": 0}
     assert np.all(np.diff(stats.seq) > 0)
     # Latency fields: one per frame, positive, ordered as their definitions say.
     for arr in (stats.added_ns, stats.end_to_end_ns, stats.camera_ns):
@@ -136,7 +137,11 @@ def test_without_a_microphone_the_run_is_video_only(model: Path, tmp_path: Path)
     cfg = LiveConfig(model_path=model, read_timeout_s=backend.read_timeout_s)
     frames = []
     stats = run_live(cfg, backend.camera, None, on_frame=frames.append)
-    assert stats.n_outputs + sum(stats.shed.values()) == stats.n_bundles > 30
+    # Under a real clock a frame the worker had no time for is shed, never queued: every
+    # bundle is sent or counted as shed (on a quiet machine none is).
+    shed = sum(stats.shed.values())
+    assert stats.n_outputs + shed == stats.n_bundles > 30 and stats.dropped_frames == shed
+    assert stats.n_outputs > 0
     assert stats.n_audio_missing == stats.n_outputs
     assert all(not f.audio_ok for f in frames)
     assert sum(f.video_ok for f in frames) > 0.9 * len(frames)
