@@ -1,6 +1,18 @@
 """Live latency on the simulator at 60 fps, real-time pacing: avrig's share and end to end.
 
     python bench/bench_live.py --seconds 60 [--noncausal] [--model M.onnx] [--render]
+        [--size 1280x720] [--bare] [--busy 2] [--cores 0,1] [--no-shed]
+
+The honest path by default: every output on (VMC, Live Link Face, MetaHuman Live Link,
+CSV, JSON lines, to loopback and a temporary folder) and the preview page serving, at the
+OAK's 1280x720 colour size (``--size 640x480`` for a webcam's); ``--bare`` measures the
+pipeline alone, as the figures before issue #14 did. ``--busy N`` starts N processes that
+spin on the CPU for the whole run, and ``--cores`` pins this process and them to those
+cores (``0,1``: two cores shared by the pipeline and the load), so the run shows what
+contention does: with shedding (the default) stale frames are dropped and counted by
+reason; ``--no-shed`` queues every frame as before. The process's whole CPU time (the
+worker, the router, the background detector, the outputs, the preview's encoder) is
+reported per frame sent, next to the worker's own and the detector thread's.
 
 The simulated devices run on the host clock (``pacing = "realtime"``), so every message is
 handed over when its arrival time comes, with the camera's and the microphone's own latency
@@ -17,10 +29,12 @@ per frame, frames delivered vs sent (no frame may be dropped) and the load avera
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import os
 import sys
 import tempfile
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +55,41 @@ def _model(context: str, out: Path) -> Path:
     return export_onnx(AVNet(NetConfig(context=context)), NormStats.identity(), out)
 
 
+def _spin(cores: list[int] | None) -> None:
+    if cores:
+        os.sched_setaffinity(0, cores)
+    while True:
+        pass
+
+
+def _outputs(stack: ExitStack, tmp: Path, fps: int) -> tuple[list, object]:
+    """Every output avrig has, to loopback ports nobody reads and files in ``tmp``."""
+    from avrig.commands.live import preview_mesh
+    from inference.outputs import (
+        CsvConfig,
+        CsvWriter,
+        JsonlConfig,
+        JsonlWriter,
+        LiveLinkConfig,
+        LiveLinkSender,
+        MetaHumanLinkConfig,
+        MetaHumanLinkSender,
+        VmcConfig,
+        VmcSender,
+    )  # fmt: skip
+    from inference.preview import PreviewServer
+
+    outs = [
+        stack.enter_context(VmcSender(VmcConfig(port=39541))),
+        stack.enter_context(LiveLinkSender(LiveLinkConfig(port=11112, fps=fps))),
+        stack.enter_context(MetaHumanLinkSender(MetaHumanLinkConfig(port=11113, fps=fps))),
+        stack.enter_context(CsvWriter(CsvConfig(tmp / "live.csv", fps=fps))),
+        stack.enter_context(JsonlWriter(JsonlConfig(tmp / "live.jsonl"))),
+    ]
+    preview = stack.enter_context(PreviewServer(port=0, mesh=preview_mesh()))
+    return outs, preview
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--seconds", type=float, default=60.0)
@@ -49,7 +98,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1, help="ONNX Runtime threads")
     p.add_argument("--render", action="store_true", help="render every frame live")
     p.add_argument("--no-background-detection", action="store_true")
+    p.add_argument("--size", default="1280x720", help="colour size (webcam: 640x480)")
+    p.add_argument("--bare", action="store_true", help="no outputs, no preview")
+    p.add_argument("--busy", type=int, default=0, help="CPU-spinning processes during the run")
+    p.add_argument("--cores", default=None, help="pin to these cores, e.g. 0,1")
+    p.add_argument("--no-shed", action="store_true", help="queue every frame (as before)")
     args = p.parse_args(argv)
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    cores = [int(c) for c in args.cores.split(",")] if args.cores else None
+    if cores:
+        os.sched_setaffinity(0, cores)
 
     from inference.live import LiveConfig, run_live
     from sim.config import SimConfig
@@ -59,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_live_"))
     model = args.model or _model(context, tmp / f"{context}.onnx")
     cfg = SimConfig(pacing="realtime", duration_s=args.seconds + 0.5)
+    cfg = cfg.replace(**{"camera.width": width, "camera.height": height})
     # With the pre-rendered loop the camera must take its frames from ``_render`` (the render
     # threads' path): render worker processes would render every frame live instead, taking
     # the CPU the pipeline is measured on and holding their render-ahead in memory.
@@ -78,11 +137,26 @@ def main(argv: list[str] | None = None) -> int:
         threads=args.threads,
         read_timeout_s=15.0,
         background_detection=not args.no_background_detection,
+        shed_stale_frames=not args.no_shed,
     )
+    busy = [mp.Process(target=_spin, args=(cores,), daemon=True) for _ in range(args.busy)]
+    for b in busy:
+        b.start()
     load0 = os.getloadavg()
-    print(f"running {args.seconds:.0f} s of sim at 60 fps, {context} model, "
-          f"{os.cpu_count()} CPUs, load average {load0[0]:.1f}")  # fmt: skip
-    stats = run_live(live, world.camera, world.microphone, status=lambda s: print(s, flush=True))
+    print(f"running {args.seconds:.0f} s of sim at 60 fps, {width}x{height}, {context} model, "
+          f"{'bare' if args.bare else 'all outputs + preview'}, "
+          f"{'shedding' if not args.no_shed else 'queueing'}, {args.busy} busy processes, "
+          f"cores {cores or 'all'} of {os.cpu_count()}, load average {load0[0]:.1f}")  # fmt: skip
+    try:
+        with ExitStack() as stack:
+            outs, preview = ([], None) if args.bare else _outputs(stack, tmp, 60)
+            cpu0 = time.process_time()
+            stats = run_live(live, world.camera, world.microphone, outs, preview=preview,
+                             status=lambda s: print(s, flush=True))  # fmt: skip
+            cpu_s = time.process_time() - cpu0
+    finally:
+        for b in busy:
+            b.terminate()
     load1 = os.getloadavg()
     counts = world.counts()
     print()
@@ -97,6 +171,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"detections {stats.n_detections} ({stats.n_inline_detections} in line)")
     share = np.mean(stats.added_ns <= 8_000_000) * 100 if len(stats.added_ns) else float("nan")
     print(f"frames within 8 ms of their last input: {share:.2f} %")
+    two = 2 * 1e9 / 60
+    within = np.mean(stats.added_ns <= two) * 100 if len(stats.added_ns) else float("nan")
+    print(f"frames within 2 frame intervals (33.3 ms) of their last input: {within:.2f} %")
+    shed = sum(stats.shed.values())
+    print(f"accounting: bundled {stats.n_bundles} = sent {stats.n_outputs} + shed {shed} "
+          f"{stats.shed}: {'ok' if stats.n_bundles == stats.n_outputs + shed else 'MISMATCH'}")  # fmt: skip
+    n = max(stats.n_outputs, 1)
+    print(f"process CPU per frame sent (all threads): {cpu_s / n * 1e3:.2f} ms; detector thread "
+          f"{stats.detector_cpu_ns / n / 1e6:.2f} ms; {cpu_s:.1f} s CPU over {stats.wall_s:.1f} s")  # fmt: skip
     print(f"load average 1 min: {load0[0]:.1f} at start, {load1[0]:.1f} at end")
     print(
         "| figure | p50 ms | p99 ms |\n|---|---|---|\n"
@@ -113,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
             if lat[key]["p50"] is not None
         )
     )
-    return 0 if stats.dropped_frames == 0 else 1
+    return 0 if stats.n_bundles == stats.n_outputs + shed else 1
 
 
 if __name__ == "__main__":

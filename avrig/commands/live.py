@@ -69,7 +69,15 @@ def add_sink_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="HOST:PORT",
         help="send Live Link Face packets (UDP) to Unreal",
     )
+    parser.add_argument(
+        "--metahuman",
+        type=host_port,
+        default=None,
+        metavar="HOST:PORT",
+        help="send MetaHuman Live Link (UE 5.6+ LiveLinkFaceSource) packets (UDP)",
+    )
     parser.add_argument("--csv", type=Path, default=None, help="write a Live Link Face CSV")
+    parser.add_argument("--jsonl", type=Path, default=None, help="write one JSON line per frame")
     parser.add_argument("--threads", type=int, default=1, help="ONNX Runtime threads (default 1)")
     parser.add_argument("--no-smoothing", action="store_true", help="send the raw predictions")
 
@@ -105,8 +113,12 @@ class Outputs:
         from inference.outputs import (
             CsvConfig,
             CsvWriter,
+            JsonlConfig,
+            JsonlWriter,
             LiveLinkConfig,
             LiveLinkSender,
+            MetaHumanLinkConfig,
+            MetaHumanLinkSender,
             VmcConfig,
             VmcSender,
         )
@@ -131,6 +143,15 @@ class Outputs:
                         LiveLinkSender(LiveLinkConfig(host=host, port=port, fps=self.fps))
                     )
                 )
+            if getattr(a, "metahuman", None) is not None:
+                host, port = a.metahuman
+                self.senders.append(
+                    self._stack.enter_context(
+                        MetaHumanLinkSender(MetaHumanLinkConfig(host=host, port=port, fps=self.fps))
+                    )
+                )
+            if getattr(a, "jsonl", None) is not None:
+                self.senders.append(self._stack.enter_context(JsonlWriter(JsonlConfig(a.jsonl))))
             if a.csv is not None:
                 self.csv_path = a.csv
                 self.senders.append(
@@ -153,8 +174,12 @@ class Outputs:
             out.append(f"VMC (OSC/UDP) to {a.vmc[0]}:{a.vmc[1]}")
         if a.livelink is not None:
             out.append(f"Live Link Face (UDP) to {a.livelink[0]}:{a.livelink[1]}")
+        if getattr(a, "metahuman", None) is not None:
+            out.append(f"MetaHuman Live Link (UDP) to {a.metahuman[0]}:{a.metahuman[1]}")
         if a.csv is not None:
             out.append(f"CSV: {a.csv}")
+        if getattr(a, "jsonl", None) is not None:
+            out.append(f"JSON lines: {a.jsonl}")
         return out
 
 
@@ -206,7 +231,9 @@ def run_with_outputs(
     with Outputs(args) as outputs:
         if before is not None:
             before()
-        lines = outputs.describe() or ["no outputs given (see --preview, --vmc, --livelink, --csv)"]
+        lines = outputs.describe() or [
+            "no outputs given (see --preview, --vmc, --livelink, --metahuman, --csv, --jsonl)"
+        ]
         print(f"{what}; model {cfg.model_path} ({cfg.context}); Ctrl-C stops", file=sys.stderr)
         for line in lines:
             print(f"  {line}", file=sys.stderr)
