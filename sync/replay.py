@@ -171,13 +171,21 @@ class ReplayCamera(OpenCloseContext):
         if self._mode is None:
             rgb = self._replay.first_messages(TOPIC_RGB, 31)
             depth = self._replay.first_messages(TOPIC_DEPTH, 31)
-            if not rgb or not depth:
+            if not rgb:
                 raise SessionFormatError(
-                    f"{self._replay.path} has no RGB or no depth frames to replay",
+                    f"{self._replay.path} has no RGB frames to replay",
                     hint="Replay needs a take recorded with the camera.",
                 )
-            r0, d0 = rgb[0].message, depth[0].message
-            assert isinstance(r0, VideoFrame) and isinstance(d0, DepthFrame)
+            r0 = rgb[0].message
+            assert isinstance(r0, VideoFrame)
+            if not depth:  # a colour-only camera (a webcam take)
+                self._mode = CameraMode(
+                    rgb_width=r0.width, rgb_height=r0.height, rgb_fps=_rate_hz(rgb, default=30.0),
+                    depth_width=0, depth_height=0, depth_fps=0.0, has_depth=False,
+                )  # fmt: skip
+                return self._mode
+            d0 = depth[0].message
+            assert isinstance(d0, DepthFrame)
             self._mode = CameraMode(
                 rgb_width=r0.width,
                 rgb_height=r0.height,

@@ -185,6 +185,37 @@ def test_recording_a_webcam_take_keeps_rgb_and_says_how_it_was_timed(
     assert info.backend == "webcam"
 
 
+def test_a_webcam_take_replays_through_the_live_path(clip: Path, tmp_path: Path) -> None:
+    import torch
+
+    from inference.export import export_onnx
+    from inference.features import NormStats
+    from inference.live import LiveConfig, run_live
+    from inference.model import AVNet, NetConfig
+    from sync.recorder import RecordConfig, Recorder
+    from sync.replay import SessionReplay
+    from sync.router import RouterConfig
+    from sync.synchroniser import SyncConfig
+
+    cfg = RecordConfig(
+        out_dir=tmp_path, subject="me", take="cam", backend="webcam",
+        router=RouterConfig(read_timeout_s=3.0, sync=SyncConfig(expect_depth=False)),
+    )  # fmt: skip
+    take = Recorder(WebcamCamera(WebcamConfig(source=str(clip))), None, cfg).run().path
+    torch.manual_seed(0)
+    model = export_onnx(
+        AVNet(NetConfig(context="causal")), NormStats.identity(), tmp_path / "m.onnx"
+    )
+    frames = []
+    with SessionReplay(take, speed=None) as replay:
+        assert replay.camera.mode.has_depth is False
+        live = LiveConfig(model_path=model, virtual_time=True, read_timeout_s=5.0)
+        stats = run_live(live, replay.camera, None, on_frame=frames.append)
+    assert stats.n_outputs == stats.n_bundles == N and stats.dropped_frames == 0
+    assert [f.seq for f in frames] == list(range(N))
+    assert all(f.modalities in ("video", "none") for f in frames), "no microphone: no audio"
+
+
 def test_webcams_are_listed_from_sysfs_without_opening_them(tmp_path: Path) -> None:
     for node, name, index in (("video0", "Integrated Camera", "0"), ("video1", "Integrated Camera", "1"),
                               ("video2", "USB Cam", "0")):  # fmt: skip
