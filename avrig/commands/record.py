@@ -28,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seconds", type=float, default=None, help="stop after N seconds (default: until Ctrl-C)"
     )
     parser.add_argument("--out", type=Path, required=True, help="recordings folder")
+    parser.add_argument("--no-mic", action="store_true", help="colour only: no microphone")
     add_device_arguments(parser)
     parser.add_argument(
         "--status-interval", type=float, default=1.0, help="seconds between status updates"
@@ -92,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
     printer = StatusPrinter()
     print(f"recording {cfg.path} from {backend.name}; Ctrl-C ends the take", file=sys.stderr)
     try:
-        result = Recorder(backend.camera, backend.microphone, cfg, status=printer).run()
+        microphone = None if getattr(args, "no_mic", False) else backend.microphone
+        result = Recorder(backend.camera, microphone, cfg, status=printer).run()
     finally:
         printer.end()
     truth = None

@@ -178,8 +178,12 @@ def test_recording_a_webcam_take_keeps_rgb_and_says_how_it_was_timed(
         topics = set(r.topics())
         rgb = [m for m in r.messages() if m.topic == "/rgb"]
     assert "/rgb" in topics and "/depth" not in topics
-    assert len(rgb) == N
-    assert [bar_width(m.message.bgr()) for m in rgb] == [10 * (k + 1) for k in range(N)]
+    # frames the camera dropped before the recorder read it (oldest first, at most its
+    # queue of 4) are missing from the start; the rest are all there, in order
+    first = N - len(rgb)
+    assert 0 <= first <= 4
+    assert [m.message.stamp.seq for m in rgb] == list(range(first, N))
+    assert [bar_width(m.message.bgr()) for m in rgb] == [10 * (k + 1) for k in range(first, N)]
     cam = next(d for d in info.devices if d.get("backend") == "webcam")
     assert cam["details"]["time_source"] == "arrival_minus_latency"
     assert info.backend == "webcam"
@@ -195,6 +199,7 @@ def test_a_webcam_take_replays_through_the_live_path(clip: Path, tmp_path: Path)
     from sync.recorder import RecordConfig, Recorder
     from sync.replay import SessionReplay
     from sync.router import RouterConfig
+    from sync.session_reader import SessionReader
     from sync.synchroniser import SyncConfig
 
     cfg = RecordConfig(
@@ -211,8 +216,10 @@ def test_a_webcam_take_replays_through_the_live_path(clip: Path, tmp_path: Path)
         assert replay.camera.mode.has_depth is False
         live = LiveConfig(model_path=model, virtual_time=True, read_timeout_s=5.0)
         stats = run_live(live, replay.camera, None, on_frame=frames.append)
-    assert stats.n_outputs == stats.n_bundles == N and stats.dropped_frames == 0
-    assert [f.seq for f in frames] == list(range(N))
+    with SessionReader(take) as r:
+        recorded = [m.message.stamp.seq for m in r.messages() if m.topic == "/rgb"]
+    assert stats.n_outputs == stats.n_bundles == len(recorded) >= N - 4
+    assert stats.dropped_frames == 0 and [f.seq for f in frames] == recorded
     assert all(f.modalities in ("video", "none") for f in frames), "no microphone: no audio"
 
 
@@ -233,3 +240,25 @@ def test_webcams_are_listed_from_sysfs_without_opening_them(tmp_path: Path) -> N
     listing = collect(list_audio_inputs=list, video4linux=tmp_path)
     text = render(listing)
     assert "USB Cam" in text and "/dev/video2" in text
+
+
+def test_cli_records_from_a_webcam_stand_in_and_a_missing_camera_is_a_clear_error(
+    clip: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from avrig.cli import main
+    from sync.session_reader import SessionReader
+
+    code = main(["record", "--backend", "webcam", "--camera", str(clip), "--no-mic",
+                 "--subject", "me", "--take", "t1", "--out", str(tmp_path)])  # fmt: skip
+    assert code == 0
+    with SessionReader(tmp_path / "me" / "t1.mcap") as r:
+        seqs = [m.message.stamp.seq for m in r.messages() if m.topic == "/rgb"]
+        assert "/depth" not in r.topics()
+    # a camera drops its oldest frames while nobody reads it (before the recorder starts;
+    # at most its queue of 4): the rest are all there, in order
+    assert seqs == list(range(N - len(seqs), N)) and len(seqs) >= N - 4
+    capsys.readouterr()
+    code = main(["live", "--backend", "webcam", "--camera", str(tmp_path / "none.mp4"),
+                 "--no-mic", "--model", str(tmp_path / "none.onnx")])  # fmt: skip
+    assert code == 2
+    assert "No model file" in capsys.readouterr().err, "the model is checked first"
