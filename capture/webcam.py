@@ -349,6 +349,10 @@ class WebcamCamera(OpenCloseContext):
         th = threading.Thread(target=grab, name="webcam-open", daemon=True)
         th.start()
         th.join(self.config.open_timeout_s)
+        if th.is_alive():
+            # still inside grab(): releasing the capture under it could crash OpenCV, so
+            # this one is left to the helper thread (it ends when the driver gives up)
+            self._cap = None
         if not box:
             raise DeviceTimeout(
                 f"{self.config.label} delivered no frame within {self.config.open_timeout_s:g} s.",
@@ -403,9 +407,12 @@ class WebcamCamera(OpenCloseContext):
             depth_fps=0.0, has_depth=False,
         )  # fmt: skip
         self._stop.clear()
+        # the first frame is stamped here: the time source is known once open returns (the
+        # take's session record is written from ``info`` right after)
+        self._put(self._frame(img, self._stamper.stamp(pos0, t0)))
         self._thread = threading.Thread(
             target=self._read_loop,
-            args=(cv2, cap, kind, img, t0, pos0),
+            args=(cv2, cap, kind, t0 - round(pos0 * _MS)),
             name="webcam-read",
             daemon=True,
         )
@@ -422,39 +429,37 @@ class WebcamCamera(OpenCloseContext):
         )
         log.info("webcam %s (%s): %dx%d@%g fps granted", cfg.label, backend, w, h, fps)
 
-    def _read_loop(self, cv2: Any, cap: Any, kind: str, img: Any, t: int, pos: float) -> None:
+    def _read_loop(self, cv2: Any, cap: Any, kind: str, pace_t0: int | None) -> None:
+        """Grab, stamp and queue frames until ``close`` (a file: at its own times, from
+        ``pace_t0``, the host time of its zero)."""
         stamper = self._stamper
         assert stamper is not None
-        pace_t0: int | None = None
         try:
             while not self._stop.is_set():
-                if img is None:
-                    ok = cap.grab()
-                    pos = float(cap.get(cv2.CAP_PROP_POS_MSEC))
-                    if ok and kind == "file" and pace_t0 is not None:
-                        # deliver a file at its own presentation times, on the host clock
-                        wait = pace_t0 + round(pos * _MS) - time.monotonic_ns()
-                        if wait > 0:
-                            self._stop.wait(wait / 1e9)
-                    t = time.monotonic_ns()
-                    if not ok:
-                        if kind == "file" and self.config.loop:
-                            cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
-                            pace_t0 = None
-                            continue
-                        raise EndOfStream(f"{self.config.label} ended.")
-                    ok, img = cap.retrieve()
-                    if not ok or img is None:
-                        raise DeviceDisconnected(
-                            f"{self.config.label} stopped delivering frames.", hint=NOT_FOUND_HINT
-                        )
+                ok = cap.grab()
+                pos = float(cap.get(cv2.CAP_PROP_POS_MSEC))
+                if ok and kind == "file" and pace_t0 is not None:
+                    # deliver a file at its own presentation times, on the host clock
+                    wait = pace_t0 + round(pos * _MS) - time.monotonic_ns()
+                    if wait > 0:
+                        self._stop.wait(wait / 1e9)
+                t = time.monotonic_ns()
+                if not ok:
+                    if kind == "file" and self.config.loop:
+                        cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+                        pace_t0 = None
+                        continue
+                    raise EndOfStream(f"{self.config.label} ended.")
+                ok, img = cap.retrieve()
+                if not ok or img is None:
+                    raise DeviceDisconnected(
+                        f"{self.config.label} stopped delivering frames.", hint=NOT_FOUND_HINT
+                    )
                 if kind == "file" and pace_t0 is None:
                     pace_t0 = t - round(pos * _MS)
-                frame = self._frame(
-                    np.ascontiguousarray(img, dtype=np.uint8), stamper.stamp(pos, t)
+                self._put(
+                    self._frame(np.ascontiguousarray(img, dtype=np.uint8), stamper.stamp(pos, t))
                 )
-                img = None
-                self._put(frame)
         except BaseException as e:  # handed to read(): the reader's failure is the caller's
             self._put(
                 e
