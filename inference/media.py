@@ -230,7 +230,8 @@ class AnimateConfig:
         model_path: the exported ONNX model; its context must be ``context``.
         context: "causal" or "noncausal".
         fps: output rate for a sound file (a video keeps its own frames).
-        threads: ONNX Runtime threads.
+        threads: ONNX Runtime threads (1: a second one spin-waits for work on a busy
+            machine; measured 9.4 ms CPU per frame with 1 against 18.3 ms with 2).
         face, smoothing: as live.
 
     Raises:
@@ -241,7 +242,7 @@ class AnimateConfig:
     model_path: Path
     context: str = "causal"
     fps: float = 60.0
-    threads: int = 2
+    threads: int = 1
     face: FaceTrackConfig = field(default_factory=FaceTrackConfig)
     smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
 

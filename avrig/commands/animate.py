@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--render", type=Path, default=None, metavar="OUT.mp4",
                         help="the rig driven by the predictions beside the input, with the sound")  # fmt: skip
     parser.add_argument("--fps", type=float, default=60.0, help="output rate for a sound file")
-    parser.add_argument("--threads", type=int, default=2, help="ONNX Runtime threads")
+    parser.add_argument("--threads", type=int, default=1, help="ONNX Runtime threads (1)")
     parser.add_argument("--no-smoothing", action="store_true", help="the raw predictions")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
