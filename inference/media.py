@@ -256,7 +256,7 @@ class AnimateConfig:
         if not 0 < self.fps <= 240:
             raise ConfigError(f"fps {self.fps} is out of range", hint="Use 30 or 60.")
         if not 1 <= self.threads <= 64:
-            raise ConfigError(f"threads must be 1..64, got {self.threads}", hint="Use 2.")
+            raise ConfigError(f"threads must be 1..64, got {self.threads}", hint="Use 1.")
 
 
 @dataclass(frozen=True)
