@@ -20,7 +20,7 @@ from avrig.pipelines import add_device_arguments
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--backend", choices=("oak", "sim"), required=True, help="what to record from"
+        "--backend", choices=("webcam", "oak", "sim"), required=True, help="what to record from"
     )
     parser.add_argument("--subject", required=True, help="subject name (a folder under --out)")
     parser.add_argument("--take", required=True, help="take name (the file name)")
@@ -28,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seconds", type=float, default=None, help="stop after N seconds (default: until Ctrl-C)"
     )
     parser.add_argument("--out", type=Path, required=True, help="recordings folder")
+    parser.add_argument("--no-mic", action="store_true", help="colour only: no microphone")
     add_device_arguments(parser)
     parser.add_argument(
         "--status-interval", type=float, default=1.0, help="seconds between status updates"
@@ -101,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
     from avrig.pipelines import backend_from_args
     from sync.recorder import RecordConfig, Recorder
     from sync.router import RouterConfig
+    from sync.synchroniser import SyncConfig
 
     output_dir(args.out, "--out")
     backend = backend_from_args(args)
@@ -113,12 +115,16 @@ def run(args: argparse.Namespace) -> int:
         status_interval_s=args.status_interval,
         virtual_time=backend.virtual_time,
         session_extra=backend.session_extra or {},
-        router=RouterConfig(read_timeout_s=backend.read_timeout_s),
+        router=RouterConfig(
+            read_timeout_s=backend.read_timeout_s,
+            sync=SyncConfig(expect_depth=backend.expect_depth),
+        ),
     )
     printer = StatusPrinter()
     print(f"recording {cfg.path} from {backend.name}; Ctrl-C ends the take", file=sys.stderr)
     try:
-        result = Recorder(backend.camera, backend.microphone, cfg, status=printer).run()
+        microphone = None if getattr(args, "no_mic", False) else backend.microphone
+        result = Recorder(backend.camera, microphone, cfg, status=printer).run()
     finally:
         printer.end()
     truth = None
