@@ -627,8 +627,8 @@ class BundleSlot:
 
     ``put`` runs on the router's pump and never blocks. With ``shed`` a bundle still in the
     slot when the next comes is dropped as ``stale``; ``get`` drops a bundle that waited
-    longer than ``max_age_ns`` in the slot (by ``now_ns``, from its ``put``) as ``late`` and waits for a newer one. ``None``
-    marks the end: ``get`` returns the bundle still held first, then None.
+    longer than ``max_age_ns`` in the slot (by ``now_ns``, from its ``put``) as ``late``
+    and waits for a newer one. ``None`` marks the end: ``get`` returns the bundle still held first, then None.
 
     Attributes:
         shed: {"stale": n, "late": n}, bundles dropped by reason.
@@ -656,10 +656,16 @@ class BundleSlot:
                 self._items.append((bundle, self._now_ns() if self._now_ns is not None else 0))
             self._cond.notify()
 
-    def get(self) -> Bundle | None:
+    def get(self, timeout: float | None = None) -> Bundle | None:
+        """The next bundle (None at the end).
+
+        Raises:
+            queue.Empty: nothing came within ``timeout`` seconds (as ``queue.Queue.get``).
+        """
         with self._cond:
             while True:
-                self._cond.wait_for(lambda: bool(self._items) or self._ended)
+                if not self._cond.wait_for(lambda: bool(self._items) or self._ended, timeout):
+                    raise queue.Empty
                 if not self._items:
                     return None
                 b, t_put = self._items.popleft()

@@ -287,3 +287,22 @@ def test_without_a_real_clock_nothing_is_shed() -> None:
     while (x := slot.get()) is not None:
         out.append(x)
     assert out == items and slot.n_shed == 0
+
+
+def test_an_empty_slot_times_out_like_a_queue() -> None:
+    """The worker waits on the slot with a timeout (to go on from audio alone while the
+    camera is away): an empty slot raises queue.Empty after it, a put wakes it."""
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from inference.live import BundleSlot
+
+    slot = BundleSlot(shed=True, max_age_ns=10**12, now_ns=time.monotonic_ns)
+    with pytest.raises(queue.Empty):
+        slot.get(timeout=0.05)
+    b = SimpleNamespace(k=1)
+    threading.Timer(0.05, slot.put, args=(b,)).start()
+    assert slot.get(timeout=5.0) is b
+    slot.put(None)
+    assert slot.get(timeout=0.05) is None
