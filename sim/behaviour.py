@@ -411,3 +411,136 @@ def enrollment_head_pose(
     trans = np.zeros((len(t), 3))
     trans[:, 2] = distance_mm
     return np.concatenate([euler_to_rotvec(ypr), trans], axis=1)
+
+
+# --- expressions over speech, and silent mouth actions ----------------------------------------
+
+# Expressions a speaker wears while talking; the sound does not reveal them (the mouth's
+# speech shapes are added on top). Weights at full intensity.
+EMOTIONS: dict[str, dict[str, float]] = {
+    "happy": {**_pair("mouthSmile", 0.55), **_pair("cheekSquint", 0.35), **_pair("eyeSquint", 0.15),
+              **_pair("mouthDimple", 0.2)},
+    "sad": {**_pair("mouthFrown", 0.45), "browInnerUp": 0.45, "mouthShrugLower": 0.2},
+    "angry": {**_pair("browDown", 0.55), **_pair("noseSneer", 0.15), **_pair("mouthPress", 0.2),
+              **_pair("eyeSquint", 0.2)},
+    "surprised": {"browInnerUp": 0.5, **_pair("browOuterUp", 0.5), **_pair("eyeWide", 0.4)},
+    "disgusted": {**_pair("noseSneer", 0.45), **_pair("browDown", 0.25), "mouthShrugUpper": 0.25},
+}  # fmt: skip
+
+_MIN_ACTION_S, _MAX_ACTION_S = 0.4, 1.2
+# Things mouths do without a sound, in the pauses between utterances.
+MOUTH_ACTIONS: dict[str, dict[str, float]] = {
+    "lip_press": {**_pair("mouthPress", 0.7), "mouthRollLower": 0.2, "mouthRollUpper": 0.2},
+    "lip_bite": {"mouthRollLower": 0.7, **_pair("mouthUpperUp", 0.15), "jawOpen": 0.08},
+    "pout": {"mouthPucker": 0.6, "mouthShrugLower": 0.4, "mouthShrugUpper": 0.2},
+    "smile": {**_pair("mouthSmile", 0.5), **_pair("cheekSquint", 0.2)},
+    "jaw_drop": {"jawOpen": 0.3, **_pair("mouthLowerDown", 0.15)},
+    "swallow": {**_pair("mouthPress", 0.5), "mouthRollLower": 0.3, "mouthRollUpper": 0.3,
+                "mouthShrugLower": 0.3},
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class LayerEvent:
+    """One expression or mouth action: its kind, span (seconds, performance time), peak."""
+
+    kind: str
+    start_s: float
+    end_s: float
+    intensity: float
+    asymmetry: float  # [-1, 1]: more on the subject's left (+) or right (-)
+
+
+def _weights_vector(weights: dict[str, float], asymmetry: float) -> np.ndarray:
+    v = np.zeros(N_BLENDSHAPES)
+    for name, value in weights.items():
+        side = (
+            1.0 + asymmetry
+            if name.endswith("Left")
+            else 1.0 - asymmetry
+            if name.endswith("Right")
+            else 1.0
+        )
+        v[INDEX[name]] = value * side
+    return v
+
+
+class ExpressionLayer:
+    """Expressions and silent mouth actions of a take, added to the speech controls.
+
+    Built from the utterances' spans and the silences between them: each utterance wears an
+    emotion with probability ``emotion_p`` (intensity drawn in ``emotion_intensity``, ramping
+    in 0.2-0.5 s before the utterance and out 0.3-0.8 s after it); a pause with room for a
+    silent mouth action (0.4-1.2 s, clear of the sound before it by 0.15 s and of the next
+    onset's lead by 0.3 s) holds one with probability ``mouth_action_p``.
+    """
+
+    def __init__(
+        self,
+        seed: int,
+        utterance_spans_s: list[tuple[float, float]],
+        pauses_s: list[tuple[float, float]],
+        emotion_p: float,
+        emotion_intensity: tuple[float, float],
+        mouth_action_p: float,
+    ) -> None:
+        rng = np.random.default_rng([seed, 0xE40])
+        events: list[LayerEvent] = []
+        kinds = sorted(EMOTIONS)
+        for a, b in utterance_spans_s:
+            if rng.random() >= emotion_p:
+                continue
+            lo, hi = emotion_intensity
+            events.append(LayerEvent(
+                str(rng.choice(kinds)), a - float(rng.uniform(0.2, 0.5)),
+                b + float(rng.uniform(0.3, 0.8)), float(rng.uniform(lo, hi)),
+                float(rng.uniform(-0.3, 0.3)),
+            ))  # fmt: skip
+        actions = sorted(MOUTH_ACTIONS)
+        for a, b in pauses_s:
+            a, b = a + 0.15, b - 0.3  # after the sound dies; before the next onset's lead
+            if b - a < _MIN_ACTION_S or rng.random() >= mouth_action_p:
+                continue
+            dur = float(rng.uniform(_MIN_ACTION_S, min(_MAX_ACTION_S, b - a)))
+            t0 = float(rng.uniform(a, b - dur))
+            events.append(LayerEvent(str(rng.choice(actions)), t0, t0 + dur,
+                                     float(rng.uniform(0.5, 1.0)), float(rng.uniform(-0.4, 0.4))))  # fmt: skip
+        self.events = tuple(events)
+        self._vectors = np.array(
+            [_weights_vector({**EMOTIONS, **MOUTH_ACTIONS}[e.kind], e.asymmetry) * e.intensity
+             for e in events]
+        ).reshape(len(events), N_BLENDSHAPES)  # fmt: skip
+        span = np.array([e.end_s - e.start_s for e in events])
+        self._t0 = np.array([e.start_s for e in events])
+        self._rise = (
+            np.minimum(np.where(self._is_action(), 0.2, 0.4), 0.3 * span) if events else span
+        )
+        self._hold = span - 2 * self._rise
+
+    def _is_action(self) -> np.ndarray:
+        return np.array([e.kind in MOUTH_ACTIONS for e in self.events], dtype=bool)
+
+    def blendshapes(self, t_s: np.ndarray) -> np.ndarray:
+        """``(N, 52)`` float64: the sum of the events' weights, each under its envelope."""
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        out = np.zeros((len(t), N_BLENDSHAPES))
+        if not self.events:
+            return out
+        for lo in range(0, len(t), 4096):
+            tc = t[lo : lo + 4096]
+            near = np.nonzero(
+                (self._t0 < tc.max()) & (self._t0 + self._hold + 2 * self._rise > tc.min())
+            )[0]
+            if len(near) == 0:
+                continue
+            env = _bump(tc, self._t0[near], self._rise[near], self._hold[near], self._rise[near])
+            out[lo : lo + 4096] = env @ self._vectors[near]
+        return out
+
+    def truth(self) -> np.ndarray:
+        """The events as a structured array (kind, start_s, end_s, intensity, asymmetry)."""
+        return np.array(
+            [(e.kind, e.start_s, e.end_s, e.intensity, e.asymmetry) for e in self.events],
+            dtype=[("kind", "U12"), ("start_s", "f8"), ("end_s", "f8"), ("intensity", "f8"),
+                   ("asymmetry", "f8")],
+        )  # fmt: skip

@@ -12,10 +12,26 @@ Example (every key is optional; these are the defaults)::
     seed = 7                 # identity: face shape, skin tone, the subject's own blendshapes
 
     [speech]
-    voice = "kal"            # Festival voice: "kal" or "slt"
-    lead_ms = 80.0           # the lips lead the sound by this much
+    voice = "kal"            # a voice of sim.speech.VOICES ("kal", "slt", ...), or "any": one
+                             # drawn per take (seed) from every installed voice
+    lead_ms = 80.0           # the lips lead the sound by this much on average (mean over the
+                             # take's speech phones; each phone's lead depends on its context)
+    lead_jitter = 0.25       # std of the log of each phone's lead (seeded per phone)
     snr_db = 30.0            # speech to room noise at the microphone
     babble = false           # a second voice in the background
+    articulation_min = 0.75  # per-subject articulation gain on every speech target, drawn
+    articulation_max = 1.25  #   in [min, max] from subject.seed (hypo- to hyper-articulation)
+    jaw_gain_min = 0.5       # per-subject jaw range, drawn in [min, max] from subject.seed
+    jaw_gain_max = 1.5
+    asymmetry_max = 0.25     # per-subject left/right imbalance, drawn in [-max, max]
+    utterance_gain_sd = 0.12 # std of the log of each utterance's gain (and, apart, its jaw's)
+
+    [behaviour]
+    emotion_p = 0.5          # chance that an utterance wears an emotion (smile, frown, ...)
+    emotion_min = 0.3        # its intensity, drawn in [min, max]
+    emotion_max = 1.0
+    mouth_actions_per_min = 6.0  # silent lip presses, bites, pouts, smiles, jaw drops and
+                             # swallows in the pauses (per minute of pause)
 
     [camera]
     width = 640              # RGB and (registered) depth resolution
@@ -54,10 +70,10 @@ from typing import Any
 
 from capture.errors import ConfigError
 from capture.messages import exact_div
+from sim.speech import VOICES
 
 PACINGS = ("realtime", "virtual")
 KINDS = ("speech", "enrollment")
-VOICES = ("kal", "slt")
 CONDITIONS = ("clean", "noisy", "dark", "blur", "occluded")
 
 
@@ -77,13 +93,46 @@ class SubjectSection:
 class SpeechSection:
     voice: str = "kal"
     lead_ms: float = 80.0
+    lead_jitter: float = 0.25
     snr_db: float = 30.0
     babble: bool = False
+    articulation_min: float = 0.75
+    articulation_max: float = 1.25
+    jaw_gain_min: float = 0.5
+    jaw_gain_max: float = 1.5
+    asymmetry_max: float = 0.25
+    utterance_gain_sd: float = 0.12
 
     def __post_init__(self) -> None:
-        _check(self.voice in VOICES, "speech.voice", f"must be one of {VOICES}")
+        voices = (*VOICES, "any")
+        _check(self.voice in voices, "speech.voice", f"must be one of {voices}")
         _check(-50.0 <= self.lead_ms <= 300.0, "speech.lead_ms", "must be within -50..300 ms")
+        _in(self.lead_jitter, 0.0, 1.0, "speech.lead_jitter")
         _check(-10.0 <= self.snr_db <= 80.0, "speech.snr_db", "must be within -10..80 dB")
+        _check(0.2 <= self.articulation_min <= self.articulation_max <= 2.0,
+               "speech.articulation_min/max", "must satisfy 0.2 <= min <= max <= 2")  # fmt: skip
+        _check(0.2 <= self.jaw_gain_min <= self.jaw_gain_max <= 2.0,
+               "speech.jaw_gain_min/max", "must satisfy 0.2 <= min <= max <= 2")  # fmt: skip
+        _in(self.asymmetry_max, 0.0, 1.0, "speech.asymmetry_max")
+        _in(self.utterance_gain_sd, 0.0, 0.5, "speech.utterance_gain_sd")
+
+
+def _in(value: float, lo: float, hi: float, key: str) -> None:
+    _check(lo <= value <= hi, key, f"must be within {lo}..{hi}")
+
+
+@dataclass(frozen=True)
+class BehaviourSection:
+    emotion_p: float = 0.5
+    emotion_min: float = 0.3
+    emotion_max: float = 1.0
+    mouth_actions_per_min: float = 6.0
+
+    def __post_init__(self) -> None:
+        _in(self.emotion_p, 0.0, 1.0, "behaviour.emotion_p")
+        _check(0.0 <= self.emotion_min <= self.emotion_max <= 1.5, "behaviour.emotion_min/max",
+               "must satisfy 0 <= min <= max <= 1.5")  # fmt: skip
+        _in(self.mouth_actions_per_min, 0.0, 60.0, "behaviour.mouth_actions_per_min")
 
 
 @dataclass(frozen=True)
@@ -160,6 +209,7 @@ class SimConfig:
     kind: str = "speech"
     subject: SubjectSection = field(default_factory=SubjectSection)
     speech: SpeechSection = field(default_factory=SpeechSection)
+    behaviour: BehaviourSection = field(default_factory=BehaviourSection)
     camera: CameraSection = field(default_factory=CameraSection)
     mic: MicSection = field(default_factory=MicSection)
     video: VideoSection = field(default_factory=VideoSection)

@@ -389,15 +389,7 @@ class SimWorld:
                 from sim.performance import PerformanceConfig, build_performance
 
                 self._progress("synthesising speech (cached after the first run)")
-                pcfg = PerformanceConfig(
-                    seed=self.cfg.seed,
-                    duration_s=self.cfg.duration_s,
-                    voice=self.cfg.speech.voice,
-                    lead_ms=self.cfg.speech.lead_ms,
-                    snr_db=self.cfg.speech.snr_db,
-                    babble=self.cfg.speech.babble,
-                    kind=self.cfg.kind,
-                )
+                pcfg = PerformanceConfig.from_sim(self.cfg)
                 self._performance = build_performance(pcfg, cache_dir=self.cache_dir)
             return self._performance
 
@@ -636,6 +628,7 @@ class SimWorld:
             "phones": phones,
             "subject_seed": np.int64(self.cfg.subject.seed),
             "perf_t0_true_ns": np.int64(self.t0_ns),
+            **_speech_truth(perf, shift_s),
         }
 
     def write_truth(self, path: str | Path) -> Path:
@@ -1002,3 +995,42 @@ def _interpolate(
     )
     out = np.sum(values * kernel, axis=1)
     return np.clip(np.round(out), -32768, 32767).astype(np.int16)
+
+
+def _speech_truth(perf: Performance, shift_s: float) -> dict[str, Any]:
+    """What scores the performance's speech and behaviour, times from audio sample 0:
+    ``bilabial_release_s`` (each /p b/ release: the lip gap crossing
+    ``sim.visemes.LIPS_CLOSED_GAP``, which is also its burst onset in the audio),
+    ``phone_lead_s`` (per row of ``phones``: how far the lips led it), ``expressions``
+    (emotions over utterances and silent mouth actions: kind, start_s, end_s, intensity,
+    asymmetry), ``articulation`` (the speaker's gain, jaw gain, asymmetry) and, for an
+    enrollment take, ``enrollment`` (each prompt's performed span and hold)."""
+    n = len(perf.phones)
+    lead = (
+        perf.delivery.lead_s if perf.delivery is not None else np.full(n, perf.config.lead_ms / 1e3)
+    )
+    events = (
+        perf.layer.truth()
+        if perf.layer is not None
+        else np.zeros(
+            0,
+            dtype=[
+                ("kind", "U12"),
+                ("start_s", "f8"),
+                ("end_s", "f8"),
+                ("intensity", "f8"),
+                ("asymmetry", "f8"),
+            ],
+        )
+    )
+    events = events.copy()
+    events["start_s"] += shift_s
+    events["end_s"] += shift_s
+    st = perf.config.style
+    out: dict[str, Any] = {
+        "bilabial_release_s": perf.bilabial_release_s() + shift_s,
+        "phone_lead_s": np.asarray(lead, dtype=np.float64),
+        "expressions": events,
+        "articulation": np.array([st.gain, st.jaw_gain, st.asymmetry]),
+    }
+    return out

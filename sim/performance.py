@@ -25,12 +25,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from capture.errors import ConfigError
 from sim import audio_mix, behaviour, corpus, speech, visemes
 from sim.speech import RATE_HZ, SILENCE_LABEL, Phone
+
+if TYPE_CHECKING:
+    from sim.config import SimConfig
 
 _MEAN_SLOT_S = 3.0  # a corpus sentence plus its pause, for sizing the synthesis batch
 
@@ -52,6 +56,35 @@ class PerformanceConfig:
     max_syntheses: int = 40
     style: visemes.SpeechStyle = field(default_factory=visemes.SpeechStyle)
     behaviour: behaviour.BehaviourConfig = field(default_factory=behaviour.BehaviourConfig)
+    lead_jitter: float = 0.0
+    utterance_gain_sd: float = 0.0
+    emotion_p: float = 0.0
+    emotion_intensity: tuple[float, float] = (0.3, 1.0)
+    mouth_actions_per_min: float = 0.0
+
+    @classmethod
+    def from_sim(cls, sim: SimConfig) -> PerformanceConfig:
+        """The performance a sim config describes: its speech and behaviour sections, with
+        the speaker's articulation (gain, jaw range, asymmetry) drawn from ``subject.seed``."""
+        sp, bh = sim.speech, sim.behaviour
+        rng = np.random.default_rng([sim.subject.seed, 0xA27])
+        style = visemes.SpeechStyle(
+            gain=float(rng.uniform(sp.articulation_min, sp.articulation_max)),
+            jaw_gain=float(rng.uniform(sp.jaw_gain_min, sp.jaw_gain_max)),
+            asymmetry=float(rng.uniform(-sp.asymmetry_max, sp.asymmetry_max)),
+        )
+        voice = sp.voice
+        if voice == "any":
+            voice = sorted(speech.VOICES)[
+                int(np.random.default_rng([sim.seed, 0x701CE]).integers(len(speech.VOICES)))
+            ]
+        return cls(
+            seed=sim.seed, duration_s=sim.duration_s, voice=voice, lead_ms=sp.lead_ms,
+            snr_db=sp.snr_db, babble=sp.babble, kind=sim.kind, style=style,
+            lead_jitter=sp.lead_jitter, utterance_gain_sd=sp.utterance_gain_sd,
+            emotion_p=bh.emotion_p, emotion_intensity=(bh.emotion_min, bh.emotion_max),
+            mouth_actions_per_min=bh.mouth_actions_per_min,
+        )  # fmt: skip
 
     def __post_init__(self) -> None:
         if not 0.5 <= self.duration_s <= 4 * 3600:
@@ -96,6 +129,8 @@ class Performance:
     utterances: tuple[PlacedUtterance, ...]
     subject: behaviour.Behaviour
     enrollment: tuple[behaviour.EnrollmentSegment, ...] = ()
+    delivery: visemes.Delivery | None = None
+    layer: behaviour.ExpressionLayer | None = None
 
     @property
     def duration_s(self) -> float:
@@ -110,7 +145,11 @@ class Performance:
             for i in (0, 7):  # eyeBlinkLeft/Right: natural blinks over the held poses
                 held[:, i] = np.maximum(held[:, i], blink)
             return np.clip(held, 0.0, 1.0).astype(np.float32)
-        w = visemes.speech_controls(self.phones, t, self.config.lead_ms, self.config.style)
+        w = visemes.speech_controls(
+            self.phones, t, self.config.lead_ms, self.config.style, self.delivery
+        ).astype(np.float64)
+        if self.layer is not None:
+            w += self.layer.blendshapes(t)
         w = w + self.subject.blendshapes(t)
         return np.clip(w, 0.0, 1.0).astype(np.float32)
 
@@ -119,6 +158,14 @@ class Performance:
         if self.config.kind == "enrollment":
             return behaviour.enrollment_head_pose(self.config.seed, t_s)
         return self.subject.head_pose(t_s)
+
+    def bilabial_release_s(self) -> np.ndarray:
+        """True instants the lips part at each /p b/ with a burst (performance seconds, sorted):
+        the lip gap crosses ``visemes.LIPS_CLOSED_GAP`` at the audio's burst onset."""
+        if self.delivery is None:
+            return np.zeros(0)
+        r = self.delivery.release_s
+        return np.sort(r[~np.isnan(r)])
 
     def phone_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``start_s``, ``end_s`` (float64) and ``label`` (str) arrays, for the truth file."""
@@ -158,6 +205,8 @@ def build_performance(cfg: PerformanceConfig, cache_dir: Path | str | None = Non
     phones: list[Phone] = []
     placed: list[PlacedUtterance] = []
     emphasis: list[float] = []
+    bursts: dict[int, float] = {}
+    action_pauses: list[tuple[float, float]] = []
     t = float(rng.uniform(*cfg.pause_range_s))
     order: list[int] = []
     while t < cfg.duration_s:
@@ -168,18 +217,68 @@ def build_performance(cfg: PerformanceConfig, cache_dir: Path | str | None = Non
         b = min(a + len(u.samples), n_total)
         clean[a:b] = u.samples[: b - a]
         start_s = a / RATE_HZ
-        for p in u.phones:
+        for p, burst in zip(u.phones, speech.bilabial_bursts_s(u.samples, u.phones), strict=True):
             s, e = start_s + p.start_s, min(start_s + p.end_s, cfg.duration_s)
             if s < cfg.duration_s:
                 phones.append(Phone(s, e, p.label))
+                if not np.isnan(burst) and start_s + burst < cfg.duration_s:
+                    bursts[_phone_key(s)] = start_s + float(burst)
         placed.append(PlacedUtterance(u.text, u.voice, start_s, min(b / RATE_HZ, cfg.duration_s)))
         emphasis.append(start_s + _stressed_vowel_s(u.phones))
-        t = start_s + u.duration_s + float(rng.uniform(*cfg.pause_range_s))
+        pause = float(rng.uniform(*cfg.pause_range_s))
+        if rng.random() < _action_pause_p(cfg):  # a pause long enough for a silent action
+            pause += float(rng.uniform(1.0, 1.7))
+            action_pauses.append((start_s + u.duration_s, start_s + u.duration_s + pause))
+        t = start_s + u.duration_s + pause
     subject = behaviour.Behaviour(cfg.seed, cfg.duration_s, cfg.behaviour, np.array(emphasis))
     babble = _babble(cfg, rng, cache_dir) if cfg.babble else None
     mic = audio_mix.mix_microphone(clean, mix, cfg.seed, babble)
     tiled = _tile_with_silence(phones, cfg.duration_s)
-    return _frozen(Performance(cfg, clean, mic, RATE_HZ, tiled, tuple(placed), subject))
+    delivery = _delivery(cfg, tiled, placed, bursts)
+    spans = [(u.start_s, u.end_s) for u in placed]
+    layer = behaviour.ExpressionLayer(
+        cfg.seed, spans, action_pauses, cfg.emotion_p, cfg.emotion_intensity, 1.0
+    )
+    return _frozen(
+        Performance(cfg, clean, mic, RATE_HZ, tiled, tuple(placed), subject, (), delivery, layer)
+    )
+
+
+def _action_pause_p(cfg: PerformanceConfig) -> float:
+    """Chance that a pause is lengthened to hold a silent mouth action, so that about
+    ``mouth_actions_per_min`` of them happen per minute of take."""
+    return min(1.0, cfg.mouth_actions_per_min * _MEAN_SLOT_S / 60.0)
+
+
+def _phone_key(start_s: float) -> int:
+    return round(start_s * 1e7)
+
+
+def _delivery(
+    cfg: PerformanceConfig,
+    phones: tuple[Phone, ...],
+    placed: list[PlacedUtterance],
+    bursts: dict[int, float],
+) -> visemes.Delivery:
+    """Per-phone leads (context-dependent, mean ``lead_ms``), per-utterance gains (log-normal,
+    ``utterance_gain_sd``) and the /p b/ releases pinned to their bursts."""
+    n = len(phones)
+    lead = visemes.phone_leads_s(phones, cfg.lead_ms, cfg.seed, cfg.lead_jitter)
+    rng = np.random.default_rng([cfg.seed, 0x6A1])
+    u_gain = np.exp(cfg.utterance_gain_sd * rng.standard_normal((len(placed) + 1, 2)))
+    u_starts = np.array([u.start_s for u in placed])
+    starts = np.array([p.start_s for p in phones])
+    which = np.searchsorted(u_starts, starts + 1e-9, side="right") - 1  # -1: before the first
+    gain, jaw_gain = u_gain[which + 1, 0], u_gain[which + 1, 1]
+    # A release is pinned where the lips open into a following sound: not into another
+    # bilabial ("top bun": they stay closed) nor into a pause (an utterance-final /p/).
+    release = np.array([
+        bursts.get(_phone_key(p.start_s), np.nan)
+        if k + 1 < n and visemes.viseme_of(phones[k + 1].label) not in ("PBM", "SIL")
+        else np.nan
+        for k, p in enumerate(phones)
+    ])  # fmt: skip
+    return visemes.Delivery(lead, gain, jaw_gain, release) if n else visemes.Delivery.constant(0, 0)
 
 
 def _stressed_vowel_s(phones: tuple[Phone, ...]) -> float:

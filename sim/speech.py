@@ -5,8 +5,12 @@ utterance, saves the waveform (``utt.save.wave ... 'riff``) and the segment rela
 (``utt.save.segs``: one line per phone with its END time in seconds). One festival process
 serves a whole batch of sentences, because its start-up costs as much as a sentence.
 
-Voices (Debian packages): ``kal`` = ``voice_kal_diphone`` (festvox-kallpc16k, 16 kHz) and
-``slt`` = ``voice_cmu_us_slt_arctic_hts`` (festvox-us-slt-hts, which writes 32 kHz here).
+Voices (Debian packages; every American English Festival voice Debian ships that can be
+installed together): ``kal`` = ``voice_kal_diphone`` (festvox-kallpc16k, 16 kHz), ``ked`` =
+``voice_ked_diphone`` (festvox-kdlpc16k, 16 kHz) and ``slt`` = ``voice_cmu_us_slt_arctic_hts``
+(festvox-us-slt-hts, which writes 32 kHz here). The 8 kHz packages of kal and ked conflict
+with the 16 kHz ones (the same speakers at a narrower band; the mic colouring of
+:mod:`sim.audio_mix` covers narrow bands).
 Everything returned is 16 kHz mono int16: other rates are resampled (polyphase, scipy).
 
 Phone labels are Festival's US phone set (radio phones): ``pau`` for silence, then e.g.
@@ -40,10 +44,17 @@ from capture.errors import AvrigError, ConfigError, MissingBackend
 RATE_HZ = 16_000
 VOICES: dict[str, str] = {
     "kal": "voice_kal_diphone",
+    "ked": "voice_ked_diphone",
     "slt": "voice_cmu_us_slt_arctic_hts",
 }
-_VOICE_PACKAGES = {"kal": "festvox-kallpc16k", "slt": "festvox-us-slt-hts"}
-_INSTALL_HINT = "sudo apt-get install festival festvox-kallpc16k festvox-us-slt-hts"
+_VOICE_PACKAGES = {
+    "kal": "festvox-kallpc16k",
+    "ked": "festvox-kdlpc16k",
+    "slt": "festvox-us-slt-hts",
+}
+_INSTALL_HINT = (
+    "sudo apt-get install festival festvox-kallpc16k festvox-kdlpc16k festvox-us-slt-hts"
+)
 _CACHE_FORMAT = 1  # bump when the cached content changes meaning
 SILENCE_LABEL = "pau"
 
@@ -276,6 +287,54 @@ def _tile(
             phones.append(Phone(start, end, label))
             start = end
     return samples, tuple(phones)
+
+
+# A /p b/ burst: the steepest rise of the high-band (> 2 kHz) energy in 2 ms, searched from 30%
+# into the stop's segment to 25 ms past its end (voiced /b/ releases can fall just after it).
+_BURST_BAND_HZ = 2000.0
+_BURST_HOP_S = 0.00025
+_BURST_RISE_S = 0.002
+_BURST_MIN_RISE_DB = 10.0
+BURST_PHONES = frozenset({"p", "b"})
+
+
+def bilabial_bursts_s(
+    samples: np.ndarray, phones: Sequence[Phone], rate_hz: int = RATE_HZ
+) -> np.ndarray:
+    """The release burst of each /p b/ in the audio (seconds from sample 0), NaN elsewhere.
+
+    The burst is the onset of the transient when the lips part: the instant of the steepest
+    rise of the energy above 2 kHz (2 ms windows on a 0.25 ms grid) within the stop's segment
+    (from 30% into it) or the first 25 ms after it. A rise under 10 dB is no burst (an
+    unreleased or fully voiced stop): NaN.
+    """
+    from scipy.signal import butter, sosfiltfilt
+
+    out = np.full(len(phones), np.nan)
+    wanted = [k for k, p in enumerate(phones) if p.label in BURST_PHONES]
+    if not wanted or len(samples) < 64:
+        return out
+    sos = butter(4, _BURST_BAND_HZ, "highpass", fs=rate_hz, output="sos")
+    y = sosfiltfilt(sos, np.asarray(samples, dtype=np.float64))
+    hop = max(1, round(_BURST_HOP_S * rate_hz))
+    win = max(1, round(_BURST_RISE_S * rate_hz))
+    # energy of the 2 ms window starting at each grid point, in dB
+    c = np.concatenate([[0.0], np.cumsum(y * y)])
+    starts = np.arange(0, len(y) - win, hop)
+    level_db = 10.0 * np.log10((c[starts + win] - c[starts]) / win + 1.0)
+    lag = win // hop  # compare each window with the one just before it
+    for k in wanted:
+        p = phones[k]
+        a = int((p.start_s + 0.3 * (p.end_s - p.start_s)) * rate_hz / hop)
+        b = min(int((p.end_s + 0.025) * rate_hz / hop), len(level_db) - 1)
+        a = max(a, lag)
+        if b - a < 4:
+            continue
+        rise = level_db[a:b] - level_db[a - lag : b - lag]
+        i = int(np.argmax(rise))
+        if rise[i] >= _BURST_MIN_RISE_DB:
+            out[k] = (starts[a + i]) / rate_hz  # the window that starts the rise
+    return out
 
 
 def _store(path: Path, utt: Utterance) -> None:

@@ -2,8 +2,13 @@
 
 Pipeline, per evaluation time ``t`` (seconds from the phones' sample 0):
 
-1. **Lead.** Lips move before the sound they shape: the mouth shape of a phone appears
-   ``lead_ms`` before the phone in the audio. So the model is evaluated at ``t + lead``.
+1. **Lead.** Lips move before the sound they shape. Without a :class:`Delivery` every phone's
+   mouth shape appears ``lead_ms`` before the phone in the audio (one constant shift). With
+   one (what a performance uses), each phone has its own lead (:func:`phone_leads_s`):
+   anticipatory onsets after a pause and consonants lead most (the mouth starts moving about
+   150-200 ms before the sound), steady vowels hardly at all, with seeded per-phone jitter; the mean
+   over the take's speech phones is ``lead_ms``. A phone's visual span is its audio span
+   moved earlier by its lead.
 2. **Visemes.** Each Festival phone maps to one viseme class (:data:`PHONE_TO_VISEME`); each
    class has a target on every speech control and a dominance per control.
 3. **Coarticulation** (Cohen & Massaro 1993, generalised): phone ``i`` exerts on control
@@ -17,6 +22,12 @@ Pipeline, per evaluation time ``t`` (seconds from the phones' sample 0):
    signal is 1 over each bilabial's core and ramps over ``closure_ramp_ms`` outside it
    (raised cosine); it sets ``mouthClose = closure * jawOpen`` and scales the lip-parting
    controls (lower lip down, upper lip up, funnel, tongue) by ``1 - closure``.
+5. **Release** (the physics, not a fitted lead). A /p b/ whose burst was found in the audio
+   (:func:`sim.speech.bilabial_bursts_s`) has its closure pinned: the lips close early (its
+   lead) and part exactly at the burst. The opening ramp is placed so that the lip gap
+   ``jawOpen - mouthClose`` crosses :data:`LIPS_CLOSED_GAP` at the burst instant: that
+   crossing is the **release** (:attr:`Delivery.release_s`, the truth's
+   ``bilabial_release_s``).
 
 The closure rule (the rig author's convention: ``mouthClose`` closes the lips over an open
 jaw, and ``mouthClose == jawOpen`` means the lips touch): **lips are closed when
@@ -245,6 +256,104 @@ def viseme_of(label: str) -> str:
     return PHONE_TO_VISEME.get(label, FALLBACK_VISEME)
 
 
+@dataclass(frozen=True, eq=False)
+class Delivery:
+    """How a take's phones are articulated beyond their labels, one entry per phone.
+
+    ``lead_s``: how long the phone's mouth shape precedes its sound; ``gain`` and
+    ``jaw_gain`` scale its targets (per-utterance variation of the articulation);
+    ``release_s``: for a /p b/ with a burst in the audio, the instant its lips part (the gap
+    crosses :data:`LIPS_CLOSED_GAP`), else NaN.
+    """
+
+    lead_s: np.ndarray
+    gain: np.ndarray
+    jaw_gain: np.ndarray
+    release_s: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.lead_s)
+        if any(len(a) != n for a in (self.gain, self.jaw_gain, self.release_s)):
+            raise ConfigError(
+                "Delivery arrays differ in length.", hint="Give one entry per phone in each."
+            )
+        if n and (np.min(self.gain) <= 0 or np.min(self.jaw_gain) <= 0):
+            raise ConfigError("Delivery gains must be positive.", hint="Use gains near 1.")
+
+    @classmethod
+    def constant(cls, n_phones: int, lead_ms: float) -> Delivery:
+        """Every phone led by ``lead_ms``, unit gains, no pinned release (the plain model)."""
+        return cls(
+            np.full(n_phones, lead_ms / 1000.0), np.ones(n_phones), np.ones(n_phones),
+            np.full(n_phones, np.nan),
+        )  # fmt: skip
+
+
+# Lead of a phone relative to the take's mean lead, by its role (see phone_leads_s).
+_LEAD_ONSET = 1.0  # first phone after a pause: the mouth sets up before the voice starts
+_LEAD_ROUNDING = 1.4  # a consonant before a rounded vowel: rounding starts early
+_LEAD_CONSONANT = 1.2
+_LEAD_SHORT_VOWEL = 0.35  # a vowel under 70 ms is mostly transition
+_LEAD_STEADY_VOWEL = 0.08  # a long vowel's steady part is in step with its sound
+_MAX_LEAD_S = 0.15
+_VOWEL_SHARE = 0.1
+_ONSET_PAUSE_S = 0.15
+_ROUNDED = frozenset({"uw", "uh", "ow", "oy", "w", "r", "er", "axr", "ao", "aw"})
+_VOWELS = frozenset("aa ae ah ao aw ax axr ay eh el em en er ey ih ix iy ow oy uh uw".split())
+
+
+def phone_leads_s(
+    phones: Sequence[tuple[float, float, str]], lead_ms: float, seed: int, jitter: float = 0.25
+) -> np.ndarray:
+    """Per-phone lip lead (seconds): phone- and context-dependent, mean ``lead_ms``.
+
+    Each speech phone gets a factor by its role (onset after a pause 1.0, consonant before a
+    rounded vowel 1.4, other consonants 1.2, short vowels 0.35, steady vowels 0.08) times a
+    log-normal jitter of standard deviation ``jitter`` (seeded), and the factors are scaled
+    so their mean over the speech phones is ``lead_ms`` with each lead capped at 150 ms (the
+    gesture then starts moving about 150-200 ms before the sound, with the dominance's tail),
+    and a phone after a vowel capped at 10% of that vowel's duration (a steady vowel holds its shape;
+    where the caps leave the mean short of ``lead_ms``, the mean is what the caps allow).
+    Silences get 0: the face relaxes when the sound stops.
+    """
+    labels = [str(p[2]) for p in phones]
+    dur = np.array([float(p[1]) - float(p[0]) for p in phones])
+    silent = np.array([viseme_of(lab) == "SIL" for lab in labels], dtype=bool)
+    factor = np.zeros(len(labels))
+    for i, lab in enumerate(labels):
+        if silent[i]:
+            continue
+        after_pause = i == 0 or (silent[i - 1] and dur[i - 1] >= _ONSET_PAUSE_S)
+        if after_pause:
+            factor[i] = _LEAD_ONSET
+        elif lab in _VOWELS:
+            factor[i] = _LEAD_STEADY_VOWEL if dur[i] >= 0.07 else _LEAD_SHORT_VOWEL
+        elif any(lab2 in _ROUNDED for lab2 in labels[i + 1 : i + 3]):
+            factor[i] = _LEAD_ROUNDING
+        else:
+            factor[i] = _LEAD_CONSONANT
+    rng = np.random.default_rng([seed, 0x1EAD])
+    factor *= np.exp(jitter * rng.standard_normal(len(labels)))
+    speaking = ~silent
+    if not np.any(speaking) or lead_ms <= 0:
+        return np.zeros(len(labels))
+    # A steady vowel holds its shape against the next phone's anticipation: a phone after a
+    # vowel leads by at most 40% of that vowel (the rest is the vowel's own time).
+    cap = np.full(len(labels), _MAX_LEAD_S)
+    after_vowel = np.array([i > 0 and labels[i - 1] in _VOWELS for i in range(len(labels))])
+    cap[after_vowel] = np.minimum(_MAX_LEAD_S, _VOWEL_SHARE * dur[np.nonzero(after_vowel)[0] - 1])
+    target_s = lead_ms / 1000.0
+
+    def leads(scale: float) -> np.ndarray:
+        return np.minimum(factor * scale, cap) * speaking
+
+    lo, hi = 0.0, 10.0 * target_s / max(float(np.mean(factor[speaking])), 1e-6)
+    for _ in range(40):  # the mean is monotone in the scale: bisect for the target mean
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if np.mean(leads(mid)[speaking]) < target_s else (lo, mid)
+    return leads(0.5 * (lo + hi))
+
+
 @dataclass(frozen=True)
 class SpeechStyle:
     """How one speaker articulates: scales and biases on the viseme targets.
@@ -319,26 +428,121 @@ def _raised_cosine_ramp(x: np.ndarray) -> np.ndarray:
     return 0.5 - 0.5 * np.cos(np.pi * np.clip(x, 0.0, 1.0))
 
 
+def _visual_spans(
+    starts: np.ndarray, ends: np.ndarray, d: Delivery
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where each phone's mouth shape sits: its audio span moved earlier by its lead; a
+    pinned /p b/ keeps its early closure but ends at its release."""
+    vstart = starts - d.lead_s
+    pinned = ~np.isnan(d.release_s)
+    vend = np.where(pinned, np.maximum(np.nan_to_num(d.release_s), vstart), ends - d.lead_s)
+    return vstart, vend
+
+
+def _after_releases(
+    vstart: np.ndarray, vend: np.ndarray, vis: np.ndarray, d: Delivery, ramp_s: float
+) -> None:
+    """A release is physical: the next bilabial (a close /m/ in "bam") starts to close only
+    once the lips have parted, however far its lead would take it (in place)."""
+    closes = _tables()[4]
+    for k in np.nonzero(~np.isnan(d.release_s))[0]:
+        for j in range(k + 1, min(k + 4, len(vstart))):
+            if closes[vis[j]]:
+                vstart[j] = max(vstart[j], d.release_s[k] + ramp_s)
+                vend[j] = max(vend[j], vstart[j])
+
+
+def _closure(
+    t: np.ndarray, vstart: np.ndarray, vend: np.ndarray, vis: np.ndarray, d: Delivery,
+    ramp_s: float, jaw_at_release: np.ndarray,
+) -> np.ndarray:  # fmt: skip
+    _, _, _, plateau, closes, _ = _tables()
+    out = np.zeros(t.shape)
+    for k in np.nonzero(closes[vis])[0]:
+        centre, half = 0.5 * (vstart[k] + vend[k]), 0.5 * (vend[k] - vstart[k]) * plateau[vis[k]]
+        lo, hi = centre - half, centre + half
+        r = d.release_s[k]
+        if not np.isnan(r):
+            # Open so that the gap jaw * (1 - closure) reaches LIPS_CLOSED_GAP exactly at r:
+            # 1 - closure(r) = q with the raised-cosine ramp started eps before r.
+            q = min(LIPS_CLOSED_GAP / max(float(jaw_at_release[k]), 1e-9), 1.0)
+            hi = r - ramp_s * float(np.arccos(1.0 - 2.0 * q)) / np.pi
+            lo = min(vstart[k] + (1.0 - plateau[vis[k]]) * 0.5 * (vend[k] - vstart[k]), hi)
+        near = (t > lo - ramp_s) & (t < hi + ramp_s)
+        if np.any(near):
+            tn = t[near]
+            d_out = np.where(tn < lo, lo - tn, np.where(tn > hi, tn - hi, 0.0))
+            out[near] = np.maximum(out[near], 1.0 - _raised_cosine_ramp(d_out / ramp_s))
+    return out
+
+
+def _coarticulated(
+    t: np.ndarray, vstart: np.ndarray, vend: np.ndarray, vis: np.ndarray, d: Delivery,
+    style: SpeechStyle,
+) -> np.ndarray:  # fmt: skip
+    """Dominance-weighted targets (before closure) at times ``t``, with the speaker's style."""
+    targets, dominance, spread, plateau, _, _ = _tables()
+    order = np.argsort(0.5 * (vstart + vend), kind="stable")
+    vs, ve, vv = vstart[order], vend[order], vis[order]
+    tgt = targets[vv] * d.gain[order][:, None]
+    tgt[:, INDEX["jawOpen"]] *= d.jaw_gain[order]
+    centres = 0.5 * (vs + ve)
+    cores = 0.5 * (ve - vs) * plateau[vv]
+    widths = spread[vv] * style.spread_scale
+    offsets = np.arange(-_NEIGHBOURS, _NEIGHBOURS + 1)
+    out = np.zeros((len(t), N_BLENDSHAPES), dtype=np.float64)
+    for lo in range(0, len(t), _CHUNK):
+        tc = t[lo : lo + _CHUNK]
+        here = np.searchsorted(centres, tc, side="right") - 1
+        j = here[:, None] + offsets[None, :]
+        valid = (j >= 0) & (j < len(centres))
+        j = np.clip(j, 0, len(centres) - 1)
+        dist = np.maximum(np.abs(tc[:, None] - centres[j]) - cores[j], 0.0)
+        fall = np.exp(-((dist / widths[j]) ** 2)) * valid  # (n, K)
+        dom = fall[:, :, None] * dominance[vv[j]]  # (n, K, 52)
+        num = np.einsum("nkc,nkc->nc", dom, tgt[j])
+        out[lo : lo + _CHUNK] = num / (dom.sum(axis=1) + _REST_DOMINANCE)
+    return _apply_style(out, style)
+
+
 def closure_signal(
     phones: Sequence[tuple[float, float, str]],
     t_s: np.ndarray,
     lead_ms: float = 80.0,
     style: SpeechStyle | None = None,
+    delivery: Delivery | None = None,
 ) -> np.ndarray:
-    """Lip closure in [0, 1] at ``t_s``: 1 over every bilabial's core (shifted by the lead)."""
+    """Lip closure in [0, 1] at ``t_s``: 1 over every bilabial's core (at its visual span)."""
     style = style or SpeechStyle()
-    _, _, _, plateau, closes, _ = _tables()
     starts, ends, vis = _phone_arrays(phones)
-    t = np.asarray(t_s, dtype=np.float64) + lead_ms / 1000.0
-    out = np.zeros(t.shape)
-    ramp_s = style.closure_ramp_ms / 1000.0
-    for s, e, v in zip(starts[closes[vis]], ends[closes[vis]], vis[closes[vis]], strict=True):
-        centre, half = 0.5 * (s + e), 0.5 * (e - s) * plateau[v]
-        near = np.abs(t - centre) < half + ramp_s
-        if np.any(near):
-            d = np.abs(t[near] - centre) - half
-            out[near] = np.maximum(out[near], 1.0 - _raised_cosine_ramp(d / ramp_s))
-    return out
+    d = delivery or Delivery.constant(len(starts), lead_ms)
+    _check_delivery(d, len(starts))
+    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+    if len(starts) == 0:
+        return np.zeros(t.shape)
+    vstart, vend = _visual_spans(starts, ends, d)
+    _after_releases(vstart, vend, vis, d, style.closure_ramp_ms / 1000.0)
+    jaw_r = _jaw_at_release(vstart, vend, vis, d, style)
+    return _closure(t, vstart, vend, vis, d, style.closure_ramp_ms / 1000.0, jaw_r)
+
+
+def _jaw_at_release(
+    vstart: np.ndarray, vend: np.ndarray, vis: np.ndarray, d: Delivery, style: SpeechStyle
+) -> np.ndarray:
+    jaw = np.zeros(len(vstart))
+    pinned = np.nonzero(~np.isnan(d.release_s))[0]
+    if len(pinned):
+        w = _coarticulated(d.release_s[pinned], vstart, vend, vis, d, style)
+        jaw[pinned] = np.clip(w[:, INDEX["jawOpen"]], 0.0, 1.0)
+    return jaw
+
+
+def _check_delivery(d: Delivery, n_phones: int) -> None:
+    if len(d.lead_s) != n_phones:
+        raise ConfigError(
+            f"Delivery has {len(d.lead_s)} entries for {n_phones} phones.",
+            hint="Build the Delivery from the same phones.",
+        )
 
 
 def speech_controls(
@@ -346,46 +550,36 @@ def speech_controls(
     t_s: np.ndarray,
     lead_ms: float = 80.0,
     style: SpeechStyle | None = None,
+    delivery: Delivery | None = None,
 ) -> np.ndarray:
     """Speech-related ARKit controls at times ``t_s`` (seconds, the phones' clock).
 
     Args:
         phones: ``(start_s, end_s, label)`` in time order (e.g. :class:`sim.speech.Phone`).
         t_s: evaluation times, any shape ``(N,)``; need not be sorted or uniform.
-        lead_ms: how long the mouth shape precedes its sound.
+        lead_ms: how long the mouth shape precedes its sound (used without ``delivery``).
         style: the speaker's articulation (default neutral).
+        delivery: per-phone leads, gains and pinned releases (default: every phone led by
+            ``lead_ms``, unit gains, nothing pinned).
 
     Returns:
         ``(N, 52)`` float32 in [0, 1]; zero outside ``fitting.arkit.SPEECH_INDICES``.
 
     Raises:
-        ConfigError: phones out of order.
+        ConfigError: phones out of order, or a delivery of another length.
     """
     style = style or SpeechStyle()
-    targets, dominance, spread, plateau, _, _ = _tables()
     starts, ends, vis = _phone_arrays(phones)
     t_flat = np.asarray(t_s, dtype=np.float64).reshape(-1)
-    out = np.zeros((len(t_flat), N_BLENDSHAPES), dtype=np.float64)
     if len(starts) == 0:
-        return out.astype(np.float32)
-    t_model = t_flat + lead_ms / 1000.0
-    centres = 0.5 * (starts + ends)
-    cores = 0.5 * (ends - starts) * plateau[vis]
-    widths = spread[vis] * style.spread_scale
-    offsets = np.arange(-_NEIGHBOURS, _NEIGHBOURS + 1)
-    for lo in range(0, len(t_flat), _CHUNK):
-        t = t_model[lo : lo + _CHUNK]
-        here = np.searchsorted(starts, t, side="right") - 1
-        j = here[:, None] + offsets[None, :]
-        valid = (j >= 0) & (j < len(starts))
-        j = np.clip(j, 0, len(starts) - 1)
-        d = np.maximum(np.abs(t[:, None] - centres[j]) - cores[j], 0.0)
-        fall = np.exp(-((d / widths[j]) ** 2)) * valid  # (n, K)
-        dom = fall[:, :, None] * dominance[vis[j]]  # (n, K, 52)
-        num = np.einsum("nkc,nkc->nc", dom, targets[vis[j]])
-        out[lo : lo + _CHUNK] = num / (dom.sum(axis=1) + _REST_DOMINANCE)
-    out = _apply_style(out, style)
-    closure = closure_signal(phones, t_flat, lead_ms, style)
+        return np.zeros((len(t_flat), N_BLENDSHAPES), dtype=np.float32)
+    d = delivery or Delivery.constant(len(starts), lead_ms)
+    _check_delivery(d, len(starts))
+    vstart, vend = _visual_spans(starts, ends, d)
+    _after_releases(vstart, vend, vis, d, style.closure_ramp_ms / 1000.0)
+    out = _coarticulated(t_flat, vstart, vend, vis, d, style)
+    jaw_r = _jaw_at_release(vstart, vend, vis, d, style)
+    closure = _closure(t_flat, vstart, vend, vis, d, style.closure_ramp_ms / 1000.0, jaw_r)
     for name in _LIP_PARTING:
         out[:, INDEX[name]] *= 1.0 - closure
     jaw = INDEX["jawOpen"]
