@@ -193,7 +193,7 @@ def _enroll(cfg: DemoConfig) -> set[str]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    from sim.behaviour import enrollment_script
+    from fitting.enrollment import enrollment_script
 
     takes_dir = cfg.out_dir / "takes"
     conf_dir = cfg.out_dir / "sim_configs"
@@ -220,7 +220,7 @@ def _enroll(cfg: DemoConfig) -> set[str]:
         jobs[s] = (argv, sdir / "enroll.log")
     if not jobs:
         return set()
-    n_prompts = len(enrollment_script(0))
+    n_prompts = len(enrollment_script(0))  # the holds and the spoken calibration
     workers = min(cfg.workers, len(jobs))
     _say("1/6 enroll", f"{', '.join(jobs)}: the scripted enrollment ({n_prompts} held expressions "
          f"while the head turns, rendered at {cfg.enroll_fps:g} fps), then the personalised rig "

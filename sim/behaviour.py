@@ -10,20 +10,23 @@ stay 0. Head pose follows the architecture's contract: ``rx ry rz`` axis-angle r
 ``tx ty tz`` millimetres of the head in the RGB camera frame (x right, y down, z forward).
 The rig's head frame has the face pointing to -z, so the identity rotation faces the camera.
 
-The enrollment script (:func:`enrollment_script`) is the personalisation capture: held
-prototypical expressions with ramps while the head turns slowly, so depth sees the face
-from several sides.
+An enrollment take performs a script it is given (``SimConfig.enrollment``, set from the
+production protocol in ``fitting.enrollment`` by the CLI wiring; the sim never reads the
+protocol itself): held expressions while the head turns slowly, performed as a person does
+(:func:`perform_enrollment`: a late start, under- and overshoot, co-activation, drift and
+tremor).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import ClassVar
 
 import numpy as np
 
 from capture.errors import ConfigError
 from fitting.arkit import INDEX, N_BLENDSHAPES
+from sim.config import ScriptStep
 
 _DEG = np.pi / 180.0
 _SACCADE_S = 0.045  # a 10-20 degree saccade lasts about 40-50 ms
@@ -279,112 +282,167 @@ def euler_to_rotvec(yaw_pitch_roll_deg: np.ndarray) -> np.ndarray:
 # --- enrollment ----------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class EnrollmentSegment:
-    """One held expression of the enrollment script, with the operator's prompt.
-
-    The weights ramp from 0 over ``ramp_s`` from ``start_s``, hold, and ramp back to 0 by
-    ``end_s``; ``hold_start_s``/``hold_end_s`` bound the part at full strength.
-    """
-
-    name: str
-    prompt: str
-    weights: dict[str, float]
-    start_s: float
-    end_s: float
-    ramp_s: float
-
-    @property
-    def hold_start_s(self) -> float:
-        return self.start_s + self.ramp_s
-
-    @property
-    def hold_end_s(self) -> float:
-        return self.end_s - self.ramp_s
-
-
 def _pair(stem: str, value: float) -> dict[str, float]:
     return {f"{stem}Left": value, f"{stem}Right": value}
 
 
-class EnrollmentExpressions:
-    """The prototypical expressions (after example-based facial rigging's training poses)."""
+@dataclass(frozen=True)
+class EnrollmentBehaviour:
+    """How the synthetic subject performs a prompted hold, as a person does.
 
-    TABLE: ClassVar[tuple[tuple[str, str, dict[str, float]], ...]] = (
-        ("neutral", "Relax your face and look at the camera.", {}),
-        ("jaw_open", "Open your jaw wide.", {"jawOpen": 0.9, **_pair("mouthLowerDown", 0.3)}),
-        ("smile", "Smile broadly, showing your teeth.",
-         {**_pair("mouthSmile", 0.9), **_pair("cheekSquint", 0.5), **_pair("eyeSquint", 0.3)}),
-        ("pucker", "Pucker your lips as if for a kiss.", {"mouthPucker": 0.9}),
-        ("funnel", "Round your lips into an 'oo', lips apart.",
-         {"mouthFunnel": 0.85, "jawOpen": 0.2}),
-        ("brows_up", "Raise your eyebrows as high as you can.",
-         {"browInnerUp": 0.9, **_pair("browOuterUp", 0.9), **_pair("eyeWide", 0.4)}),
-        ("frown", "Frown: pull your eyebrows down and together.",
-         {**_pair("browDown", 0.9), **_pair("eyeSquint", 0.3)}),
-        ("eyes_closed", "Close your eyes gently.", _pair("eyeBlink", 1.0)),
-        ("mouth_stretch", "Stretch your lips wide, as in 'eee'.",
-         {**_pair("mouthStretch", 0.8), "jawOpen": 0.1}),
-        ("cheek_puff", "Puff out your cheeks with air.", {"cheekPuff": 0.9, "mouthClose": 0.05,
-                                                          "jawOpen": 0.05}),
-        ("lips_pressed", "Press your lips together firmly.", _pair("mouthPress", 0.9)),
-        ("lips_rolled", "Roll both lips in over your teeth.",
-         {"mouthRollLower": 0.8, "mouthRollUpper": 0.8}),
-        ("mouth_frown", "Pull the corners of your mouth down.",
-         {**_pair("mouthFrown", 0.85), "mouthShrugLower": 0.3}),
-        ("jaw_left", "Slide your jaw to the left.", {"jawLeft": 0.8}),
-        ("jaw_right", "Slide your jaw to the right.", {"jawRight": 0.8}),
-        ("jaw_forward", "Push your jaw forward.", {"jawForward": 0.8}),
-        ("sneer", "Wrinkle your nose.", {**_pair("noseSneer", 0.8), **_pair("mouthUpperUp", 0.3)}),
-        ("tongue_out", "Stick out your tongue.", {"tongueOut": 0.9, "jawOpen": 0.35}),
-    )  # fmt: skip
-
-
-def enrollment_script(
-    seed: int, hold_s: tuple[float, float] = (2.0, 3.0), ramp_s: float = 0.4, gap_s: float = 0.6
-) -> list[EnrollmentSegment]:
-    """The enrollment take's segments: each expression ramps in, holds 2-3 s, ramps out.
-
-    Hold lengths are drawn from ``seed``; the order is fixed (neutral first) so an operator
-    always reads the same script. The head motion of the take is :func:`enrollment_head_pose`.
-
-    Raises:
-        ConfigError: a non-positive ramp, or a hold range outside (0, 10] s.
+    ``reaction_s``: the late start after the prompt (drawn per hold); ``gain_sd``: under- and
+    overshoot, the std of the log of the hold's overall intensity (each control also
+    varies by ``gain_sd / 2``); ``coactivation`` scales the muscles that come along
+    (:data:`COACTIVATION`: a wide smile lifts the cheeks); ``drift`` is the std of the
+    intensity's change over a hold (relative); ``tremor`` the amplitude (weight units) of a
+    4-9 Hz tremor on the held controls.
     """
-    if ramp_s <= 0 or gap_s < 0 or not 0 < hold_s[0] <= hold_s[1] <= 10:
-        raise ConfigError(
-            f"enrollment timing ramp_s={ramp_s}, gap_s={gap_s}, hold_s={hold_s}.",
-            hint="Use ramp_s=0.4, gap_s=0.6, hold_s=(2, 3).",
-        )
-    rng = np.random.default_rng([seed, 0xE2011])
-    segments = []
-    t = gap_s
-    for name, prompt, weights in EnrollmentExpressions.TABLE:
-        hold = float(rng.uniform(*hold_s))
-        end = t + 2 * ramp_s + hold
-        segments.append(EnrollmentSegment(name, prompt, dict(weights), t, end, ramp_s))
-        t = end + gap_s
-    return segments
+
+    reaction_s: tuple[float, float] = (0.25, 0.7)
+    gain_sd: float = 0.15
+    coactivation: float = 1.0
+    drift: float = 0.1
+    tremor: float = 0.02
+
+    def __post_init__(self) -> None:
+        lo, hi = self.reaction_s
+        ok = (0.0 <= lo <= hi <= 2.0 and 0 <= self.gain_sd <= 0.5 and 0 <= self.coactivation <= 2
+              and 0 <= self.drift <= 0.5 and 0 <= self.tremor <= 0.1)  # fmt: skip
+        if not ok:
+            raise ConfigError(
+                f"EnrollmentBehaviour {self}.",
+                hint="Use reaction 0..2 s, gain_sd 0..0.5, coactivation 0..2, drift 0..0.5, "
+                "tremor 0..0.1.",
+            )
 
 
-def enrollment_duration_s(segments: list[EnrollmentSegment], gap_s: float = 0.6) -> float:
-    return segments[-1].end_s + gap_s if segments else 0.0
+# A prompted control brings others with it (fraction of the prompted weight).
+COACTIVATION: dict[str, dict[str, float]] = {
+    "mouthSmile": {"cheekSquint": 0.4, "eyeSquint": 0.2, "mouthDimple": 0.2},
+    "jawOpen": {"mouthLowerDown": 0.2, "browInnerUp": 0.08},
+    "mouthPucker": {"mouthFunnel": 0.25, "jawForward": 0.1},
+    "mouthFunnel": {"mouthPucker": 0.2},
+    "browInnerUp": {"eyeWide": 0.3},
+    "browOuterUp": {"eyeWide": 0.2},
+    "browDown": {"eyeSquint": 0.3, "noseSneer": 0.15},
+    "mouthStretch": {"mouthSmile": 0.15, "mouthLowerDown": 0.1},
+    "eyeBlink": {"cheekSquint": 0.1},
+    "cheekPuff": {"mouthPress": 0.2},
+    "mouthPress": {"mouthRollLower": 0.15, "mouthRollUpper": 0.15},
+    "mouthFrown": {"mouthShrugLower": 0.3, "browInnerUp": 0.1},
+    "noseSneer": {"mouthUpperUp": 0.3, "browDown": 0.2, "cheekSquint": 0.2},
+    "jawLeft": {"mouthLeft": 0.3},
+    "jawRight": {"mouthRight": 0.3},
+    "tongueOut": {"jawOpen": 0.1},
+}
 
 
-def enrollment_blendshapes(segments: list[EnrollmentSegment], t_s: np.ndarray) -> np.ndarray:
-    """``(N, 52)`` float32: the held expressions with raised-cosine onset and offset ramps."""
+def _stem(name: str) -> tuple[str, str]:
+    for side in ("Left", "Right"):
+        if name.endswith(side):
+            return name[: -len(side)], side
+    return name, ""
+
+
+def _with_coactivation(weights: dict[str, float], scale: float) -> dict[str, float]:
+    out = dict(weights)
+    for name, value in weights.items():
+        stem, side = _stem(name)
+        for other, frac in COACTIVATION.get(stem, {}).items():
+            names = [other + side] if other + side in INDEX else (
+                [other] if other in INDEX else [other + "Left", other + "Right"])  # fmt: skip
+            for o in names:
+                if o not in weights:  # what was prompted stays the subject's own effort
+                    out[o] = max(out.get(o, 0.0), scale * frac * value)
+    return out
+
+
+@dataclass(frozen=True)
+class PerformedHold:
+    """One prompted hold as performed: the face's actual weights and timing (performance s).
+
+    It ramps in from ``start_s`` over ``ramp_in_s``, holds until ``release_s`` (its intensity
+    drifting linearly by ``drift`` over the hold, with a tremor), ramps out over
+    ``ramp_out_s``. ``weights`` include under/overshoot and co-activation.
+    """
+
+    name: str
+    prompted: dict[str, float]
+    weights: dict[str, float]
+    start_s: float
+    ramp_in_s: float
+    release_s: float
+    ramp_out_s: float
+    drift: float
+    tremor_hz: tuple[float, float]
+    tremor_phase: tuple[float, float]
+    tremor: float
+
+    @property
+    def end_s(self) -> float:
+        return self.release_s + self.ramp_out_s
+
+
+def perform_enrollment(
+    steps: Sequence[ScriptStep], seed: int, how: EnrollmentBehaviour | None = None
+) -> tuple[PerformedHold, ...]:
+    """The holds of an enrollment script as the subject performs them (``say`` steps, spoken
+    prompts, are the speech's; they are left out here)."""
+    how = how or EnrollmentBehaviour()
+    rng = np.random.default_rng([seed, 0xE2012])
+    holds = []
+    for st in steps:
+        if st.say:
+            continue
+        prompted = dict(st.weights)
+        gain = float(np.exp(how.gain_sd * rng.standard_normal()))
+        w = _with_coactivation(prompted, how.coactivation)
+        w = {k: float(np.clip(v * gain * np.exp(0.5 * how.gain_sd * rng.standard_normal()), 0, 1))
+             for k, v in w.items()}  # fmt: skip
+        start = st.start_s + float(rng.uniform(*how.reaction_s))
+        ramp_in = st.ramp_s * float(rng.uniform(0.7, 1.6))
+        release = max(st.end_s - st.ramp_s + float(rng.uniform(0.0, 0.3)), start + ramp_in)
+        holds.append(PerformedHold(
+            st.name, prompted, w, start, ramp_in, release, st.ramp_s * float(rng.uniform(0.7, 1.3)),
+            float(how.drift * rng.standard_normal()),
+            (float(rng.uniform(4, 9)), float(rng.uniform(4, 9))),
+            (float(rng.uniform(0, 2 * np.pi)), float(rng.uniform(0, 2 * np.pi))), how.tremor,
+        ))  # fmt: skip
+    return tuple(holds)
+
+
+def enrollment_blendshapes(holds: Sequence[PerformedHold], t_s: np.ndarray) -> np.ndarray:
+    """``(N, 52)`` float32: the performed holds with raised-cosine ramps, drift and tremor."""
     t = np.asarray(t_s, dtype=np.float64).reshape(-1)
     out = np.zeros((len(t), N_BLENDSHAPES))
-    for seg in segments:
-        if not seg.weights:
+    for h in holds:
+        if not h.weights:
             continue
-        env = _bump(
-            t, np.array([seg.start_s]), np.array([seg.ramp_s]),
-            np.array([seg.end_s - seg.start_s - 2 * seg.ramp_s]), np.array([seg.ramp_s]),
-        )[:, 0]  # fmt: skip
-        for name, value in seg.weights.items():
-            out[:, INDEX[name]] = np.maximum(out[:, INDEX[name]], value * env)
+        hold_s = h.release_s - h.start_s - h.ramp_in_s
+        env = _bump(t, np.array([h.start_s]), np.array([h.ramp_in_s]), np.array([hold_s]),
+                    np.array([h.ramp_out_s]))[:, 0]  # fmt: skip
+        u = np.clip((t - h.start_s - h.ramp_in_s) / max(hold_s, 1e-6), 0.0, 1.0)
+        level = env * (1.0 + h.drift * (u - 0.5))
+        shake = h.tremor * env * sum(
+            np.sin(2 * np.pi * f * t + ph) for f, ph in zip(h.tremor_hz, h.tremor_phase, strict=True)
+        ) / 2.0  # fmt: skip
+        for name, value in h.weights.items():
+            i = INDEX[name]
+            out[:, i] = np.maximum(out[:, i], value * level + shake * (value > 0.05))
     return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def enrollment_truth(holds: Sequence[PerformedHold]) -> np.ndarray:
+    """What was really performed, per hold: name, start_s, hold_start_s, release_s, end_s,
+    and the weights (52) at the hold's middle, before tremor."""
+    rows = []
+    for h in holds:
+        w = np.zeros(N_BLENDSHAPES)
+        for name, value in h.weights.items():
+            w[INDEX[name]] = value
+        rows.append((h.name, h.start_s, h.start_s + h.ramp_in_s, h.release_s, h.end_s, w))
+    return np.array(rows, dtype=[("name", "U16"), ("start_s", "f8"), ("hold_start_s", "f8"),
+                                 ("release_s", "f8"), ("end_s", "f8"), ("weights", "f4", (N_BLENDSHAPES,))])  # fmt: skip
 
 
 def enrollment_head_pose(

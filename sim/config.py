@@ -31,7 +31,13 @@ Example (every key is optional; these are the defaults)::
     emotion_min = 0.3        # its intensity, drawn in [min, max]
     emotion_max = 1.0
     mouth_actions_per_min = 6.0  # silent lip presses, bites, pouts, smiles, jaw drops and
-                             # swallows in the pauses (per minute of pause)
+                             # swallows, in pauses lengthened to hold them (per minute of take)
+    enroll_reaction_min_s = 0.25 # enrollment: the subject starts each hold late after its
+    enroll_reaction_max_s = 0.7  #   prompt, by a reaction drawn in [min, max]
+    enroll_gain_sd = 0.15    # under/overshoot: std of the log of each hold's intensity
+    enroll_coactivation = 1.0  # scale of the muscles that come along (a smile lifts the cheeks)
+    enroll_drift = 0.1       # std of the intensity's relative drift over a hold
+    enroll_tremor = 0.02     # amplitude of a 4-9 Hz tremor on the held controls
 
     [camera]
     width = 640              # RGB and (registered) depth resolution
@@ -127,12 +133,24 @@ class BehaviourSection:
     emotion_min: float = 0.3
     emotion_max: float = 1.0
     mouth_actions_per_min: float = 6.0
+    enroll_reaction_min_s: float = 0.25
+    enroll_reaction_max_s: float = 0.7
+    enroll_gain_sd: float = 0.15
+    enroll_coactivation: float = 1.0
+    enroll_drift: float = 0.1
+    enroll_tremor: float = 0.02
 
     def __post_init__(self) -> None:
         _in(self.emotion_p, 0.0, 1.0, "behaviour.emotion_p")
         _check(0.0 <= self.emotion_min <= self.emotion_max <= 1.5, "behaviour.emotion_min/max",
                "must satisfy 0 <= min <= max <= 1.5")  # fmt: skip
         _in(self.mouth_actions_per_min, 0.0, 60.0, "behaviour.mouth_actions_per_min")
+        _check(0.0 <= self.enroll_reaction_min_s <= self.enroll_reaction_max_s <= 2.0,
+               "behaviour.enroll_reaction_min_s/max_s", "must satisfy 0 <= min <= max <= 2")  # fmt: skip
+        _in(self.enroll_gain_sd, 0.0, 0.5, "behaviour.enroll_gain_sd")
+        _in(self.enroll_coactivation, 0.0, 2.0, "behaviour.enroll_coactivation")
+        _in(self.enroll_drift, 0.0, 0.5, "behaviour.enroll_drift")
+        _in(self.enroll_tremor, 0.0, 0.1, "behaviour.enroll_tremor")
 
 
 @dataclass(frozen=True)
@@ -202,6 +220,24 @@ class VideoSection:
 
 
 @dataclass(frozen=True)
+class ScriptStep:
+    """One prompt of an enrollment script, as the sim performs it (set by the CLI wiring from
+    the production protocol; not a TOML key). ``weights`` are the prompted controls as
+    ``(name, value)`` pairs; ``say`` is text to speak (a calibration prompt) or empty."""
+
+    name: str
+    weights: tuple[tuple[str, float], ...]
+    start_s: float
+    end_s: float
+    ramp_s: float
+    say: str = ""
+
+    def __post_init__(self) -> None:
+        _check(0.0 <= self.start_s < self.end_s and self.ramp_s > 0,
+               f"enrollment step {self.name!r}", "needs 0 <= start_s < end_s and ramp_s > 0")  # fmt: skip
+
+
+@dataclass(frozen=True)
 class SimConfig:
     seed: int = 0
     pacing: str = "virtual"
@@ -213,6 +249,9 @@ class SimConfig:
     camera: CameraSection = field(default_factory=CameraSection)
     mic: MicSection = field(default_factory=MicSection)
     video: VideoSection = field(default_factory=VideoSection)
+    # The script an enrollment take performs (kind = "enrollment"): passed in by the wiring
+    # that records it (avrig enroll), never read from TOML. Empty: a neutral face.
+    enrollment: tuple[ScriptStep, ...] = ()
 
     def __post_init__(self) -> None:
         _check(self.pacing in PACINGS, "pacing", f"must be one of {PACINGS}")
@@ -248,6 +287,11 @@ def _build(cls: type, data: dict[str, Any], where: str = "") -> Any:
         )
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
+        if cls is SimConfig and name == "enrollment":
+            raise ConfigError(
+                "sim config: enrollment is not a file key.",
+                hint="The enrollment script comes from `avrig enroll`; drop it from the file.",
+            )
         default = getattr(defaults, name)
         if dataclasses.is_dataclass(default):
             if not isinstance(value, dict):

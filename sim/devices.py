@@ -1033,4 +1033,11 @@ def _speech_truth(perf: Performance, shift_s: float) -> dict[str, Any]:
         "expressions": events,
         "articulation": np.array([st.gain, st.jaw_gain, st.asymmetry]),
     }
+    if perf.enrollment:
+        from sim.behaviour import enrollment_truth
+
+        held = enrollment_truth(perf.enrollment)
+        for key in ("start_s", "hold_start_s", "release_s", "end_s"):
+            held[key] += shift_s
+        out["enrollment"] = held
     return out

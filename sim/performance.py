@@ -14,11 +14,11 @@ order with new pauses. Looping keeps synthesis bounded and the cache small; the 
 invisible to a model of lips from sound, since each repetition gets its own pauses and its
 own blinks, gaze and head motion.
 
-An enrollment take (``kind="enrollment"``) is the script of held expressions from
-:func:`sim.behaviour.enrollment_script` with the head turning; its clean audio is silence and
-the microphone hears only the room. The script lasts about 70 s
-(:func:`sim.behaviour.enrollment_duration_s`); a shorter ``duration_s`` cuts it, a longer
-one ends in neutral.
+An enrollment take (``kind="enrollment"``) performs the script it is given
+(``PerformanceConfig.enrollment``: held expressions and a spoken "pa-ba-pa", from the
+production protocol via the CLI wiring) as a person does (:func:`sim.behaviour.perform_enrollment`),
+with the head turning; its clean audio is silence but for the spoken prompt. A shorter
+``duration_s`` cuts the script, a longer one ends in neutral.
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ import numpy as np
 
 from capture.errors import ConfigError
 from sim import audio_mix, behaviour, corpus, speech, visemes
+from sim.behaviour import EnrollmentBehaviour
+from sim.config import ScriptStep
 from sim.speech import RATE_HZ, SILENCE_LABEL, Phone
 
 if TYPE_CHECKING:
@@ -61,6 +63,8 @@ class PerformanceConfig:
     emotion_p: float = 0.0
     emotion_intensity: tuple[float, float] = (0.3, 1.0)
     mouth_actions_per_min: float = 0.0
+    enrollment: tuple[ScriptStep, ...] = ()
+    enroll: EnrollmentBehaviour = field(default_factory=EnrollmentBehaviour)
 
     @classmethod
     def from_sim(cls, sim: SimConfig) -> PerformanceConfig:
@@ -83,7 +87,12 @@ class PerformanceConfig:
             snr_db=sp.snr_db, babble=sp.babble, kind=sim.kind, style=style,
             lead_jitter=sp.lead_jitter, utterance_gain_sd=sp.utterance_gain_sd,
             emotion_p=bh.emotion_p, emotion_intensity=(bh.emotion_min, bh.emotion_max),
-            mouth_actions_per_min=bh.mouth_actions_per_min,
+            mouth_actions_per_min=bh.mouth_actions_per_min, enrollment=sim.enrollment,
+            enroll=EnrollmentBehaviour(
+                reaction_s=(bh.enroll_reaction_min_s, bh.enroll_reaction_max_s),
+                gain_sd=bh.enroll_gain_sd, coactivation=bh.enroll_coactivation,
+                drift=bh.enroll_drift, tremor=bh.enroll_tremor,
+            ),
         )  # fmt: skip
 
     def __post_init__(self) -> None:
@@ -128,7 +137,7 @@ class Performance:
     phones: tuple[Phone, ...]
     utterances: tuple[PlacedUtterance, ...]
     subject: behaviour.Behaviour
-    enrollment: tuple[behaviour.EnrollmentSegment, ...] = ()
+    enrollment: tuple[behaviour.PerformedHold, ...] = ()
     delivery: visemes.Delivery | None = None
     layer: behaviour.ExpressionLayer | None = None
 
@@ -140,10 +149,14 @@ class Performance:
         """``(N, 52)`` float32 in [0, 1]: speech controls plus behaviour at times ``t_s``."""
         t = np.asarray(t_s, dtype=np.float64).reshape(-1)
         if self.config.kind == "enrollment":
-            held = behaviour.enrollment_blendshapes(list(self.enrollment), t)
+            held = behaviour.enrollment_blendshapes(self.enrollment, t).astype(np.float64)
             blink = self.subject.blink(t)
             for i in (0, 7):  # eyeBlinkLeft/Right: natural blinks over the held poses
                 held[:, i] = np.maximum(held[:, i], blink)
+            if self.utterances:  # the spoken calibration prompt
+                held += visemes.speech_controls(
+                    self.phones, t, self.config.lead_ms, self.config.style, self.delivery
+                )
             return np.clip(held, 0.0, 1.0).astype(np.float32)
         w = visemes.speech_controls(
             self.phones, t, self.config.lead_ms, self.config.style, self.delivery
@@ -190,12 +203,7 @@ def build_performance(cfg: PerformanceConfig, cache_dir: Path | str | None = Non
     n_total = round(cfg.duration_s * RATE_HZ)
     mix = audio_mix.MixConfig(snr_db=cfg.snr_db, babble_db=cfg.babble_db if cfg.babble else None)
     if cfg.kind == "enrollment":
-        segments = tuple(behaviour.enrollment_script(cfg.seed))
-        clean = np.zeros(n_total, np.int16)
-        subject = behaviour.Behaviour(cfg.seed, cfg.duration_s, cfg.behaviour)
-        mic = audio_mix.mix_microphone(clean, audio_mix.MixConfig(snr_db=cfg.snr_db), cfg.seed)
-        phones = (Phone(0.0, cfg.duration_s, SILENCE_LABEL),)
-        return _frozen(Performance(cfg, clean, mic, RATE_HZ, phones, (), subject, segments))
+        return _frozen(_enrollment(cfg, cache_dir))
 
     rng = np.random.default_rng([cfg.seed, 0x5EEC])
     k = min(cfg.max_syntheses, int(np.ceil(cfg.duration_s / _MEAN_SLOT_S)) + 1)
@@ -213,17 +221,9 @@ def build_performance(cfg: PerformanceConfig, cache_dir: Path | str | None = Non
         if not order:
             order = list(rng.permutation(len(utts)))
         u = utts[order.pop(0)]
-        a = round(t * RATE_HZ)
-        b = min(a + len(u.samples), n_total)
-        clean[a:b] = u.samples[: b - a]
-        start_s = a / RATE_HZ
-        for p, burst in zip(u.phones, speech.bilabial_bursts_s(u.samples, u.phones), strict=True):
-            s, e = start_s + p.start_s, min(start_s + p.end_s, cfg.duration_s)
-            if s < cfg.duration_s:
-                phones.append(Phone(s, e, p.label))
-                if not np.isnan(burst) and start_s + burst < cfg.duration_s:
-                    bursts[_phone_key(s)] = start_s + float(burst)
-        placed.append(PlacedUtterance(u.text, u.voice, start_s, min(b / RATE_HZ, cfg.duration_s)))
+        start_s = _place(u, t, clean, phones, bursts, cfg.duration_s)
+        placed.append(PlacedUtterance(u.text, u.voice, start_s,
+                                      min(start_s + u.duration_s, cfg.duration_s)))  # fmt: skip
         emphasis.append(start_s + _stressed_vowel_s(u.phones))
         pause = float(rng.uniform(*cfg.pause_range_s))
         if rng.random() < _action_pause_p(cfg):  # a pause long enough for a silent action
@@ -242,6 +242,49 @@ def build_performance(cfg: PerformanceConfig, cache_dir: Path | str | None = Non
     return _frozen(
         Performance(cfg, clean, mic, RATE_HZ, tiled, tuple(placed), subject, (), delivery, layer)
     )
+
+
+def _place(
+    u: speech.Utterance, t_s: float, clean: np.ndarray, phones: list[Phone],
+    bursts: dict[int, float], duration_s: float,
+) -> float:  # fmt: skip
+    """Write an utterance into the clean track at ``t_s`` (whole samples), append its phones
+    and its /p b/ bursts (take seconds); returns where it starts."""
+    a = round(t_s * RATE_HZ)
+    b = min(a + len(u.samples), len(clean))
+    clean[a:b] = u.samples[: b - a]
+    start_s = a / RATE_HZ
+    for p, burst in zip(u.phones, speech.bilabial_bursts_s(u.samples, u.phones), strict=True):
+        s, e = start_s + p.start_s, min(start_s + p.end_s, duration_s)
+        if s < duration_s:
+            phones.append(Phone(s, e, p.label))
+            if not np.isnan(burst) and start_s + burst < duration_s:
+                bursts[_phone_key(s)] = start_s + float(burst)
+    return start_s
+
+
+def _enrollment(cfg: PerformanceConfig, cache_dir: Path | str | None) -> Performance:
+    """The given script performed: holds as a person holds them, spoken prompts (the
+    "pa-ba-pa" calibration) synthesised and said after a reaction delay."""
+    n_total = round(cfg.duration_s * RATE_HZ)
+    holds = behaviour.perform_enrollment(cfg.enrollment, cfg.seed, cfg.enroll)
+    subject = behaviour.Behaviour(cfg.seed, cfg.duration_s, cfg.behaviour)
+    clean = np.zeros(n_total, np.int16)
+    phones: list[Phone] = []
+    placed: list[PlacedUtterance] = []
+    bursts: dict[int, float] = {}
+    rng = np.random.default_rng([cfg.seed, 0x5A1D])
+    for st in (s for s in cfg.enrollment if s.say):
+        u = speech.synthesize(st.say, cfg.voice, cache_dir)
+        t = st.start_s + float(rng.uniform(*cfg.enroll.reaction_s))
+        if t + u.duration_s > cfg.duration_s:
+            continue
+        start_s = _place(u, t, clean, phones, bursts, cfg.duration_s)
+        placed.append(PlacedUtterance(u.text, u.voice, start_s, start_s + u.duration_s))
+    mic = audio_mix.mix_microphone(clean, audio_mix.MixConfig(snr_db=cfg.snr_db), cfg.seed)
+    tiled = _tile_with_silence(phones, cfg.duration_s)
+    delivery = _delivery(cfg, tiled, placed, bursts)
+    return Performance(cfg, clean, mic, RATE_HZ, tiled, tuple(placed), subject, holds, delivery)
 
 
 def _action_pause_p(cfg: PerformanceConfig) -> float:

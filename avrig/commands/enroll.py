@@ -1,8 +1,11 @@
 """Enroll a subject: record the enrollment take and build the subject's rig DIR/S/rig.npz.
 
 The subject is guided through a neutral face and a set of prototypical expressions (open
-jaw, smile, pucker, ...) while turning the head; each prompt is announced with a countdown
-and shown while it is held. From the simulator the synthetic subject follows the script.
+jaw, smile, pucker, ...) while turning the head, then says "pa-ba-pa" (the session's A/V
+calibration); each prompt is announced with a countdown and shown while it is held. The
+protocol is ``fitting.enrollment``'s; prompts and hold windows are both timed from the take's
+own timeline (its first written message), on every backend. From the simulator the synthetic
+subject performs the script as a person does (late, inexact, drifting).
 Then the generic rig is fitted to the neutral holds (identity), its blendshapes are carried
 over (deformation transfer) and refined from the expression holds. See docs/labeller.md.
 """
@@ -13,6 +16,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -37,15 +41,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 class Prompter:
     """Prints each prompt on time: a 3-2-1 countdown before it, then the prompt while held.
 
-    Called with the recorder's status (``elapsed_s`` of recorded host time)."""
+    Called with the recorder's status. Take time counts from the take's first written
+    message, the zero of :func:`fitting.enrollment.take_t0_ns` that the holds are read on:
+    in real time ``take_clock`` gives it from the host clock (the status's ``elapsed_s``, the
+    newest written message, lags while the synchroniser waits for a late stream); in virtual
+    time (the sim) ``elapsed_s`` is it."""
 
-    def __init__(self, segments: list[Any], stream: Any = None) -> None:
+    def __init__(
+        self,
+        segments: list[Any],
+        stream: Any = None,
+        take_clock: Callable[[], float | None] | None = None,
+    ) -> None:
         self.segments = segments
         self.stream = stream or sys.stdout
+        self.take_clock = take_clock
         self._said: set[tuple[int, str]] = set()
 
     def __call__(self, status: Any) -> None:
-        t = float(status.elapsed_s)
+        now = self.take_clock() if self.take_clock is not None else None
+        t = float(status.elapsed_s) if now is None else now
         for i, seg in enumerate(self.segments):
             for k in (3, 2, 1):
                 if seg.start_s - k <= t < seg.start_s - k + 1 and (i, f"c{k}") not in self._said:
@@ -53,8 +68,10 @@ class Prompter:
                     self._say(f"  next: {seg.prompt}  in {k}...")
             if seg.start_s <= t < seg.end_s and (i, "go") not in self._said:
                 self._said.add((i, "go"))
-                hold = seg.end_s - seg.start_s
-                self._say(f"[{i + 1}/{len(self.segments)}] {seg.prompt} (hold {hold:.0f} s)")
+                how = (
+                    "now" if seg.kind == "calibration" else f"hold {seg.end_s - seg.start_s:.0f} s"
+                )
+                self._say(f"[{i + 1}/{len(self.segments)}] {seg.prompt} ({how})")
             if t >= seg.end_s and (i, "end") not in self._said:
                 self._said.add((i, "end"))
                 self._say("  relax.")
@@ -64,19 +81,37 @@ class Prompter:
         self.stream.flush()
 
 
+def prompted_recorder(
+    camera: Any, microphone: Any, rc: Any, segments: list[Any], stream: Any = None
+) -> Any:
+    """A recorder whose status drives a :class:`Prompter` on the take's own timeline."""
+    from sync.recorder import Recorder
+
+    prompter = Prompter(segments, stream)
+    recorder = Recorder(camera, microphone, rc, status=prompter)
+    if not rc.virtual_time:
+
+        def take_clock() -> float | None:
+            first = recorder.sink.first_ns if recorder.sink is not None else None
+            return None if first is None else (time.monotonic_ns() - first) / 1e9
+
+        prompter.take_clock = take_clock
+    return recorder
+
+
 def hold_frames(
     take: Path, segments: list[Any], t0_ns: int, per_hold: int, neutral_frames: int = 8
 ) -> list[Any]:
-    """The enrollment frames: depth frames inside each hold (margin 0.2 s), evenly spread."""
+    """The enrollment frames: depth frames inside each hold's fit window (``t0_ns`` is the
+    take's time zero, :func:`fitting.enrollment.take_t0_ns`), evenly spread."""
     import numpy as np
 
     from capture.messages import DepthFrame
+    from fitting.enrollment import fit_window_s
     from fitting.personalize import EnrollFrame, locked_for
     from sync.session_reader import SessionReader
 
-    wanted: list[tuple[float, float, Any]] = [
-        (seg.hold_start_s + 0.2, seg.hold_end_s - 0.2, seg) for seg in segments
-    ]
+    wanted = [(*w, seg) for seg in segments if (w := fit_window_s(seg)) is not None]
     times: list[int] = []
     with SessionReader(take) as reader:
         for _s, _c, msg in reader.raw_messages(["/depth"]):
@@ -101,24 +136,35 @@ def hold_frames(
     return frames
 
 
+def sim_script(segments: list[Any]) -> tuple[Any, ...]:
+    """The protocol's prompts as the sim's script data (the sim never imports the protocol)."""
+    from sim.config import ScriptStep
+
+    return tuple(
+        ScriptStep(s.name, tuple(sorted(s.weights.items())), s.start_s, s.end_s, s.ramp_s, s.say)
+        for s in segments
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     from avrig import __version__
     from capture.errors import ConfigError
+    from fitting.enrollment import enrollment_duration_s, enrollment_script, take_t0_ns
     from fitting.personalize import personalize
     from fitting.rig import generic_rig
-    from sim.behaviour import enrollment_duration_s, enrollment_script
-    from sync.recorder import RecordConfig, Recorder
+    from sync.recorder import RecordConfig
     from sync.router import RouterConfig
 
     take_path = args.out / args.subject / f"{args.take}.mcap"
     script_file = take_path.with_name(f"{args.take}.enroll.json")
+    segments = enrollment_script(0)
     if args.backend == "sim":
         from avrig.pipelines import sim_backend
         from sim.config import load_sim_config
 
         base = load_sim_config(args.sim_config)
-        segments = enrollment_script(base.seed)
-        cfg = base.replace(kind="enrollment", duration_s=enrollment_duration_s(segments))
+        cfg = base.replace(kind="enrollment", duration_s=enrollment_duration_s(segments),
+                           enrollment=sim_script(segments))  # fmt: skip
         backend = sim_backend(cfg, cache_dir=args.cache, config_label=str(args.sim_config or "(defaults)"),
                               progress=lambda m: print(f"  {m}", file=sys.stderr))  # fmt: skip
         seconds = cfg.duration_s
@@ -127,10 +173,8 @@ def run(args: argparse.Namespace) -> int:
 
         if args.sim_config is not None:
             raise ConfigError("--sim-config is for the sim backend", hint="Drop it.")
-        segments = enrollment_script(0)
         seconds = enrollment_duration_s(segments)
         backend = open_backend("oak", None, mic_device=args.mic, oak_device=args.device)
-    t0_ns = 0
     if not (args.reuse_take and take_path.exists()):
         rc = RecordConfig(
             out_dir=args.out, subject=args.subject, take=args.take, seconds=seconds,
@@ -138,26 +182,18 @@ def run(args: argparse.Namespace) -> int:
             session_extra={**(backend.session_extra or {}), "enrollment": "1"},
             router=RouterConfig(read_timeout_s=backend.read_timeout_s),
         )  # fmt: skip
-        print(f"enrollment: {len(segments)} expressions, {seconds:.0f} s. Follow the prompts;"
-              " keep turning your head slowly left and right.")  # fmt: skip
-        t_wall0 = time.monotonic_ns()
-        result = Recorder(backend.camera, backend.microphone, rc, status=Prompter(segments)).run()
+        n_holds = sum(1 for s in segments if s.kind == "hold")
+        print(f"enrollment: {n_holds} expressions and a 'pa-ba-pa', {seconds:.0f} s. Follow the"
+              " prompts; keep turning your head slowly left and right.")  # fmt: skip
+        result = prompted_recorder(backend.camera, backend.microphone, rc, segments).run()
         if result.error is not None:
             raise result.error
         if backend.world is not None:
             backend.write_truth(take_path.with_name(f"{args.take}.truth.npz"))
-            t0_ns = int(backend.world.t0_ns)  # the script's time zero on the sim host clock
-        else:
-            t0_ns = t_wall0
-        script_file.write_text(json.dumps({"script_t0_host_ns": t0_ns}))
-    else:
-        try:
-            t0_ns = int(json.loads(script_file.read_text())["script_t0_host_ns"])
-        except (OSError, ValueError, KeyError):
-            raise ConfigError(
-                f"{script_file} is missing: the prompts' times of {take_path} are unknown",
-                hint="Record the enrollment again (without --reuse-take).",
-            ) from None
+    # The take's own timeline: the prompter counted from its first written message; so do the holds.
+    t0_ns = take_t0_ns(take_path)
+    script_file.write_text(json.dumps({"script_t0_host_ns": t0_ns,
+                                       "prompts": [s.name for s in segments]}))  # fmt: skip
     print("building the rig (identity, deformation transfer, expressions) ...")
     frames = hold_frames(take_path, segments, t0_ns, args.frames_per_hold)
     rig, report = personalize(

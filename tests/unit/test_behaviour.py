@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
 
@@ -12,9 +10,7 @@ from fitting.arkit import INDEX, OTHER_INDICES, SPEECH_MASK
 from sim.behaviour import (
     Behaviour,
     BehaviourConfig,
-    enrollment_blendshapes,
     enrollment_head_pose,
-    enrollment_script,
 )
 
 TEN_MIN_S = 600.0
@@ -116,30 +112,17 @@ def test_brow_raises_follow_speech_emphasis():
     assert np.all(up > 0.2) and np.all(between == 0.0)
 
 
-def test_enrollment_holds_each_expression_while_the_head_turns():
-    script = enrollment_script(seed=3)
-    names = {s.name for s in script}
-    assert len(script) >= 12 and script[0].name == "neutral"
-    assert {"jaw_open", "smile", "pucker", "funnel", "brows_up", "frown", "eyes_closed",
-            "cheek_puff", "lips_pressed", "mouth_stretch"} <= names  # fmt: skip
-    for a, b in itertools.pairwise(script):
-        assert b.start_s >= a.end_s  # no overlap
-    for seg in script:
-        assert seg.prompt and 2.0 <= seg.hold_end_s - seg.hold_start_s <= 3.0
-        t = np.linspace(seg.hold_start_s, seg.hold_end_s, 50)
-        w = enrollment_blendshapes(script, t)
-        for name, value in seg.weights.items():
-            assert np.allclose(w[:, INDEX[name]], value, atol=1e-6), (seg.name, name)
-        yaw_deg = np.degrees(enrollment_head_pose(3, t)[:, 1])
-        assert np.ptp(yaw_deg) > 5.0, seg.name  # the head turns during every hold
-    t_all = np.arange(0.0, script[-1].end_s, 0.05)
+def test_enrollment_head_turns_within_its_bounds():
+    t_all = np.arange(0.0, 70.0, 0.05)
     pose = enrollment_head_pose(3, t_all)
     yaw, pitch = np.degrees(pose[:, 1]), np.degrees(pose[:, 0])
     assert yaw.max() > 18 and yaw.min() < -18 and pitch.max() > 8 and pitch.min() < -8
     assert np.degrees(np.linalg.norm(pose[:, :3], axis=1)).max() <= 22.5
-    # ramps: zero between segments
-    gaps = np.array([0.5 * (a.end_s + b.start_s) for a, b in itertools.pairwise(script)])
-    assert np.all(enrollment_blendshapes(script, gaps) == 0.0)
+    from fitting.enrollment import enrollment_script
+
+    for seg in enrollment_script():  # every hold of the protocol sees the head turn
+        t = np.linspace(seg.hold_start_s, seg.hold_end_s, 50)
+        assert np.ptp(np.degrees(enrollment_head_pose(3, t)[:, 1])) > 5.0, seg.name
 
 
 def test_bad_behaviour_config_is_a_config_error():

@@ -113,16 +113,6 @@ def test_mix_is_clip_safe_by_gain_not_by_wrapping():
     assert np.corrcoef(mic, loud)[0, 1] > 0.6  # a wrapped int16 would decorrelate
 
 
-def test_enrollment_take_is_silent_speech_with_held_expressions(cache):
-    perf = build_performance(PerformanceConfig(seed=2, duration_s=80.0, kind="enrollment"), cache)
-    assert np.all(perf.audio == 0) and perf.mic_audio.std() > 0
-    seg = next(s for s in perf.enrollment if s.name == "jaw_open")
-    w = perf.blendshapes(np.array([0.5 * (seg.hold_start_s + seg.hold_end_s)]))
-    assert w[0, INDEX["jawOpen"]] == pytest.approx(0.9, abs=1e-6)
-    yaw = np.degrees(perf.head_pose(np.arange(0.0, 80.0, 0.1))[:, 1])
-    assert yaw.max() > 15 and yaw.min() < -15
-
-
 def test_bad_performance_config_is_a_config_error():
     with pytest.raises(ConfigError, match="voice"):
         PerformanceConfig(seed=0, duration_s=10.0, voice="robot")
