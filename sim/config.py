@@ -12,8 +12,10 @@ Example (every key is optional; these are the defaults)::
     seed = 7                 # identity: face shape, skin tone, the subject's own blendshapes
 
     [speech]
-    voice = "kal"            # a voice of sim.speech.VOICES ("kal", "slt", ...), or "any": one
-                             # drawn per take (seed) from every installed voice
+    voice = "kal"            # Festival "kal", "ked" or "slt"; an espeak-ng voice with its variant,
+                             # "espeak:en-us+f3" (`espeak-ng --voices=en`, variants in its !v);
+                             # or "any": per take (seed), Festival or espeak-ng at even odds,
+                             # then any of its voices
     lead_ms = 80.0           # the lips lead the sound by this much on average (mean over the
                              # take's speech phones; each phone's lead depends on its context)
     lead_jitter = 0.25       # std of the log of each phone's lead (seeded per phone)
@@ -25,6 +27,13 @@ Example (every key is optional; these are the defaults)::
     jaw_gain_max = 1.5
     asymmetry_max = 0.25     # per-subject left/right imbalance, drawn in [-max, max]
     utterance_gain_sd = 0.12 # std of the log of each utterance's gain (and, apart, its jaw's)
+    pitch_sd_st = 1.5        # per take: the voice's pitch shift, std in semitones
+    formant_sd = 0.05        # per take: vocal-tract (formant) ratio, std of its log
+    tempo_sd = 0.06          # per take: speaking rate, std of its log (phone times follow)
+    rt60_max_s = 0.5         # per take: room reverberation time drawn in [0, max] (0: dry)
+    drr_min_db = 3.0         # per take: direct-to-reverberant ratio drawn in [min, max]
+    drr_max_db = 15.0
+    mic_colour = true        # per take: a microphone response (low cut, roll-off, presence)
 
     [behaviour]
     emotion_p = 0.5          # chance that an utterance wears an emotion (smile, frown, ...)
@@ -76,7 +85,7 @@ from typing import Any
 
 from capture.errors import ConfigError
 from capture.messages import exact_div
-from sim.speech import VOICES
+from sim.speech import VOICES, is_voice
 
 PACINGS = ("realtime", "virtual")
 KINDS = ("speech", "enrollment")
@@ -108,10 +117,17 @@ class SpeechSection:
     jaw_gain_max: float = 1.5
     asymmetry_max: float = 0.25
     utterance_gain_sd: float = 0.12
+    pitch_sd_st: float = 1.5
+    formant_sd: float = 0.05
+    tempo_sd: float = 0.06
+    rt60_max_s: float = 0.5
+    drr_min_db: float = 3.0
+    drr_max_db: float = 15.0
+    mic_colour: bool = True
 
     def __post_init__(self) -> None:
-        voices = (*VOICES, "any")
-        _check(self.voice in voices, "speech.voice", f"must be one of {voices}")
+        _check(is_voice(self.voice) or self.voice == "any", "speech.voice",
+               f"must be one of {(*VOICES, 'any')} or an espeak-ng voice like 'espeak:en-us+f3'")  # fmt: skip
         _check(-50.0 <= self.lead_ms <= 300.0, "speech.lead_ms", "must be within -50..300 ms")
         _in(self.lead_jitter, 0.0, 1.0, "speech.lead_jitter")
         _check(-10.0 <= self.snr_db <= 80.0, "speech.snr_db", "must be within -10..80 dB")
@@ -121,6 +137,12 @@ class SpeechSection:
                "speech.jaw_gain_min/max", "must satisfy 0.2 <= min <= max <= 2")  # fmt: skip
         _in(self.asymmetry_max, 0.0, 1.0, "speech.asymmetry_max")
         _in(self.utterance_gain_sd, 0.0, 0.5, "speech.utterance_gain_sd")
+        _in(self.pitch_sd_st, 0.0, 4.0, "speech.pitch_sd_st")
+        _in(self.formant_sd, 0.0, 0.1, "speech.formant_sd")
+        _in(self.tempo_sd, 0.0, 0.15, "speech.tempo_sd")
+        _in(self.rt60_max_s, 0.0, 1.5, "speech.rt60_max_s")
+        _check(-10.0 <= self.drr_min_db <= self.drr_max_db <= 30.0, "speech.drr_min_db/max_db",
+               "must satisfy -10 <= min <= max <= 30")  # fmt: skip
 
 
 def _in(value: float, lo: float, hi: float, key: str) -> None:

@@ -63,6 +63,10 @@ class PerformanceConfig:
     emotion_p: float = 0.0
     emotion_intensity: tuple[float, float] = (0.3, 1.0)
     mouth_actions_per_min: float = 0.0
+    voice_shift: speech.VoiceShift = field(default_factory=speech.VoiceShift)
+    rt60_s: float = 0.0
+    drr_db: float = 6.0
+    mic_colour: bool = False
     enrollment: tuple[ScriptStep, ...] = ()
     enroll: EnrollmentBehaviour = field(default_factory=EnrollmentBehaviour)
 
@@ -77,17 +81,27 @@ class PerformanceConfig:
             jaw_gain=float(rng.uniform(sp.jaw_gain_min, sp.jaw_gain_max)),
             asymmetry=float(rng.uniform(-sp.asymmetry_max, sp.asymmetry_max)),
         )
+        take = np.random.default_rng([sim.seed, 0x7A4E])
+        pitch, formant, tempo = take.standard_normal(3)
+        shift = speech.VoiceShift(
+            pitch_st=float(np.clip(sp.pitch_sd_st * pitch, -12, 12)),
+            formant_ratio=float(np.clip(np.exp(sp.formant_sd * formant), 0.7, 1.4)),
+            tempo=float(np.clip(np.exp(sp.tempo_sd * tempo), 0.6, 1.6)),
+        )
+        rt60 = float(take.uniform(0.0, sp.rt60_max_s))
+        drr = float(take.uniform(sp.drr_min_db, sp.drr_max_db))
         voice = sp.voice
-        if voice == "any":
-            voice = sorted(speech.VOICES)[
-                int(np.random.default_rng([sim.seed, 0x701CE]).integers(len(speech.VOICES)))
-            ]
+        if voice == "any":  # Festival or espeak-ng with equal odds, then any voice of it
+            pick = np.random.default_rng([sim.seed, 0x701CE])
+            pool = sorted(speech.VOICES) if pick.random() < 0.5 else speech.espeak_voices()
+            voice = str(pool[int(pick.integers(len(pool)))])
         return cls(
             seed=sim.seed, duration_s=sim.duration_s, voice=voice, lead_ms=sp.lead_ms,
             snr_db=sp.snr_db, babble=sp.babble, kind=sim.kind, style=style,
             lead_jitter=sp.lead_jitter, utterance_gain_sd=sp.utterance_gain_sd,
             emotion_p=bh.emotion_p, emotion_intensity=(bh.emotion_min, bh.emotion_max),
             mouth_actions_per_min=bh.mouth_actions_per_min, enrollment=sim.enrollment,
+            voice_shift=shift, rt60_s=rt60, drr_db=drr, mic_colour=sp.mic_colour,
             enroll=EnrollmentBehaviour(
                 reaction_s=(bh.enroll_reaction_min_s, bh.enroll_reaction_max_s),
                 gain_sd=bh.enroll_gain_sd, coactivation=bh.enroll_coactivation,
@@ -98,8 +112,11 @@ class PerformanceConfig:
     def __post_init__(self) -> None:
         if not 0.5 <= self.duration_s <= 4 * 3600:
             raise ConfigError(f"duration_s={self.duration_s}.", hint="Use 0.5 s to 4 h.")
-        if self.voice not in speech.VOICES:
-            raise ConfigError(f"voice={self.voice!r}.", hint=f"Use one of {sorted(speech.VOICES)}.")
+        if not speech.is_voice(self.voice):
+            raise ConfigError(
+                f"voice={self.voice!r}.",
+                hint=f"Use one of {sorted(speech.VOICES)} or an espeak-ng voice 'espeak:en-us+f3'.",
+            )
         if not 0.0 <= self.lead_ms <= 300.0:
             raise ConfigError(f"lead_ms={self.lead_ms}.", hint="Use 0-300 ms (default 80).")
         lo, hi = self.pause_range_s
@@ -113,7 +130,7 @@ class PerformanceConfig:
                 hint=f"Use 1..{len(corpus.sentences())} (the corpus size).",
             )
         # Checked here so a bad level fails when the config is built, not mid-synthesis.
-        audio_mix.MixConfig(snr_db=self.snr_db, babble_db=self.babble_db if self.babble else None)
+        _mix(self, self.babble_db if self.babble else None)
 
 
 @dataclass(frozen=True)
@@ -201,7 +218,7 @@ def build_performance(cfg: PerformanceConfig, cache_dir: Path | str | None = Non
         ConfigError: an invalid config.
     """
     n_total = round(cfg.duration_s * RATE_HZ)
-    mix = audio_mix.MixConfig(snr_db=cfg.snr_db, babble_db=cfg.babble_db if cfg.babble else None)
+    mix = _mix(cfg, cfg.babble_db if cfg.babble else None)
     if cfg.kind == "enrollment":
         return _frozen(_enrollment(cfg, cache_dir))
 
@@ -209,6 +226,7 @@ def build_performance(cfg: PerformanceConfig, cache_dir: Path | str | None = Non
     k = min(cfg.max_syntheses, int(np.ceil(cfg.duration_s / _MEAN_SLOT_S)) + 1)
     texts = corpus.draw(int(rng.integers(2**31)), k)
     utts = speech.synthesize_many(list(texts), cfg.voice, cache_dir)
+    utts = [speech.shift_voice(u, cfg.voice_shift, cache_dir) for u in utts]
     clean = np.zeros(n_total, np.int16)
     phones: list[Phone] = []
     placed: list[PlacedUtterance] = []
@@ -275,16 +293,23 @@ def _enrollment(cfg: PerformanceConfig, cache_dir: Path | str | None) -> Perform
     bursts: dict[int, float] = {}
     rng = np.random.default_rng([cfg.seed, 0x5A1D])
     for st in (s for s in cfg.enrollment if s.say):
-        u = speech.synthesize(st.say, cfg.voice, cache_dir)
+        u = speech.shift_voice(
+            speech.synthesize(st.say, cfg.voice, cache_dir), cfg.voice_shift, cache_dir
+        )
         t = st.start_s + float(rng.uniform(*cfg.enroll.reaction_s))
         if t + u.duration_s > cfg.duration_s:
             continue
         start_s = _place(u, t, clean, phones, bursts, cfg.duration_s)
         placed.append(PlacedUtterance(u.text, u.voice, start_s, start_s + u.duration_s))
-    mic = audio_mix.mix_microphone(clean, audio_mix.MixConfig(snr_db=cfg.snr_db), cfg.seed)
+    mic = audio_mix.mix_microphone(clean, _mix(cfg, None), cfg.seed)
     tiled = _tile_with_silence(phones, cfg.duration_s)
     delivery = _delivery(cfg, tiled, placed, bursts)
     return Performance(cfg, clean, mic, RATE_HZ, tiled, tuple(placed), subject, holds, delivery)
+
+
+def _mix(cfg: PerformanceConfig, babble_db: float | None) -> audio_mix.MixConfig:
+    return audio_mix.MixConfig(snr_db=cfg.snr_db, babble_db=babble_db, rt60_s=cfg.rt60_s,
+                               drr_db=cfg.drr_db, mic_colour=cfg.mic_colour)  # fmt: skip
 
 
 def _action_pause_p(cfg: PerformanceConfig) -> float:

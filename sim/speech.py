@@ -17,7 +17,16 @@ Phone labels are Festival's US phone set (radio phones): ``pau`` for silence, th
 ``p b m f v th dh t d n s z sh zh ch jh k g ng hh l r w y`` and the vowels
 ``aa ae ah ao aw ax axr ay eh el em en er ey ih iy ow oy uh uw``.
 
-Results are cached on disk, keyed by (text, voice, festival version), so CI and the demo
+espeak-ng (Debian's ``espeak-ng``) adds every English voice it has with each of its voice
+variants, named ``espeak:<language>+<variant>`` (e.g. ``espeak:en-us+f3``;
+:func:`espeak_voices` lists them). Its phone timing comes from the synthesiser itself:
+libespeak-ng, driven in-process through ctypes with phoneme events on, reports each phoneme's
+first sample as it synthesises it (``espeak_EVENT.sample``), so phone boundaries are where
+espeak-ng put its phonemes, not an alignment after the fact. Its phoneme names are mapped to
+Festival's US phone set (:data:`ESPEAK_TO_RADIO`); espeak writes 22.05 kHz, resampled to
+16 kHz like Festival's 32 kHz voices.
+
+Results are cached on disk, keyed by (text, voice, synthesiser version), so CI and the demo
 synthesise each sentence once. A cache file is written to a temporary name and renamed, so
 concurrent runs never read a half-written entry.
 """
@@ -96,6 +105,170 @@ def default_cache_dir() -> Path:
     return Path(root) / "speech" if root else Path.home() / ".cache" / "avrig" / "speech"
 
 
+ESPEAK_PREFIX = "espeak:"
+_ESPEAK_HINT = "sudo apt-get install espeak-ng"
+_ESPEAK_PAD_S = 0.05
+# espeak-ng's English phonemes (its phsource/ph_english names) -> Festival's US radio phones.
+ESPEAK_TO_RADIO: dict[str, str] = {
+    "p": "p", "b": "b", "t": "t", "d": "d", "k": "k", "g": "g", "f": "f", "v": "v",
+    "T": "th", "D": "dh", "s": "s", "z": "z", "S": "sh", "Z": "zh", "tS": "ch", "dZ": "jh",
+    "h": "hh", "m": "m", "n": "n", "N": "ng", "l": "l", "r": "r", "w": "w", "j": "y",
+    "t#": "dx", "t[": "t", "d#": "dx", "?": "t", "x": "k", "C": "hh", "r-": "r", "l/": "l",
+    "n-": "en", "m-": "em", "l-": "el", "z/": "z", "s2": "s", "W": "w",
+    "a": "ae", "aa": "aa", "A:": "aa", "A@": "aa", "A": "aa", "a#": "ax", "aI": "ay",
+    "aI@": "ay", "aI3": "ay", "aU": "aw", "aU@": "aw", "E": "eh", "e@": "eh", "eI": "ey",
+    "e": "eh", "I": "ih", "I2": "ih", "I#": "ih", "i": "iy", "i:": "iy", "i@": "ih",
+    "i@3": "ih", "0": "aa", "O:": "ao", "O": "ao", "O@": "ao", "o@": "ao", "OI": "oy",
+    "oU": "ow", "o": "ow", "u:": "uw", "u": "uw", "U": "uh", "U@": "uh", "V": "ah",
+    "@": "ax", "@2": "ax", "@5": "ax", "@-": "ax", "3": "er", "3:": "er", "@L": "el",
+}  # fmt: skip
+
+
+def is_voice(name: str) -> bool:
+    """Whether ``name`` names a voice here (a Festival key or an ``espeak:`` name)."""
+    return name in VOICES or (name.startswith(ESPEAK_PREFIX) and len(name) > len(ESPEAK_PREFIX))
+
+
+def radio_phone(espeak_phoneme: str) -> str:
+    """An espeak-ng phoneme name as a Festival phone (``pau`` for its pauses)."""
+    name = espeak_phoneme.strip("',%=")
+    if not name or name.startswith("_"):
+        return SILENCE_LABEL
+    if name in ESPEAK_TO_RADIO:
+        return ESPEAK_TO_RADIO[name]
+    base = name.rstrip("#:-/;!2345")
+    return ESPEAK_TO_RADIO.get(base, "ax" if base[:1] in "aeiouAEIOU03@V" else base.lower())
+
+
+@lru_cache(maxsize=1)
+def _espeak_data_dir() -> Path:
+    for d in (Path("/usr/lib/x86_64-linux-gnu/espeak-ng-data"), Path("/usr/share/espeak-ng-data"),
+              *Path("/usr/lib").glob("*/espeak-ng-data")):  # fmt: skip
+        if (d / "voices").is_dir():
+            return d
+    raise MissingBackend("espeak-ng", hint=_ESPEAK_HINT)
+
+
+@lru_cache(maxsize=1)
+def espeak_voices() -> tuple[str, ...]:
+    """Every English espeak-ng voice with every variant (``espeak:<lang>+<variant>``), and
+    each language's own voice (``espeak:<lang>``).
+
+    Raises:
+        MissingBackend: espeak-ng is not installed.
+    """
+    exe = shutil.which("espeak-ng")
+    if exe is None:
+        raise MissingBackend("espeak-ng", hint=_ESPEAK_HINT)
+    out = subprocess.run([exe, "--voices=en"], capture_output=True, text=True, timeout=30,
+                         check=False).stdout  # fmt: skip
+    langs = sorted({ln.split()[1] for ln in out.splitlines()[1:]
+                    if len(ln.split()) >= 5 and ln.split()[4].startswith("gmw/")})  # fmt: skip
+    variants = sorted(
+        p.name for p in (_espeak_data_dir() / "voices" / "!v").iterdir() if p.is_file()
+    )
+    return tuple(
+        f"{ESPEAK_PREFIX}{lang}{'+' + v if v else ''}" for lang in langs for v in ("", *variants)
+    )
+
+
+class _Espeak:
+    """libespeak-ng in this process: synchronous synthesis with phoneme events (one at a time)."""
+
+    _lock = __import__("threading").Lock()
+    _lib: object = None
+
+    @classmethod
+    def synth(cls, text: str, voice: str) -> tuple[np.ndarray, int, list[tuple[int, str]]]:
+        import ctypes
+
+        class _Id(ctypes.Union):
+            _fields_ = [("number", ctypes.c_int), ("name", ctypes.c_char_p),
+                        ("string", ctypes.c_char * 8)]  # fmt: skip
+
+        class _Event(ctypes.Structure):
+            _fields_ = [("type", ctypes.c_int), ("unique_identifier", ctypes.c_uint),
+                        ("text_position", ctypes.c_int), ("length", ctypes.c_int),
+                        ("audio_position", ctypes.c_int), ("sample", ctypes.c_int),
+                        ("user_data", ctypes.c_void_p), ("id", _Id)]  # fmt: skip
+
+        callback_t = ctypes.CFUNCTYPE(
+            ctypes.c_int, ctypes.POINTER(ctypes.c_short), ctypes.c_int, ctypes.POINTER(_Event)
+        )
+        chunks: list[np.ndarray] = []
+        events: list[tuple[int, str]] = []
+
+        def on_audio(wav, n, ev) -> int:  # type: ignore[no-untyped-def]
+            if n > 0:
+                chunks.append(np.ctypeslib.as_array(wav, (n,)).copy())
+            i = 0
+            while ev[i].type != 0:  # espeakEVENT_LIST_TERMINATED
+                if ev[i].type == 7:  # espeakEVENT_PHONEME: id.string, from sample .sample
+                    events.append((int(ev[i].sample), ev[i].id.string.decode("ascii", "replace")))
+                i += 1
+            return 0
+
+        with cls._lock:
+            if cls._lib is None:
+                try:
+                    lib = ctypes.CDLL("libespeak-ng.so.1")
+                except OSError:
+                    raise MissingBackend("espeak-ng", hint=_ESPEAK_HINT) from None
+                # AUDIO_OUTPUT_SYNCHRONOUS; PHONEME_EVENTS | DONT_EXIT
+                cls.rate_hz = int(lib.espeak_Initialize(2, 0, None, 0x8001))
+                lib.espeak_Info.restype = ctypes.c_char_p
+                cls.version = lib.espeak_Info(None).decode()
+                cls._lib = lib
+            lib = cls._lib
+            keep = callback_t(on_audio)
+            lib.espeak_SetSynthCallback(keep)  # type: ignore[attr-defined]
+            lang = voice[len(ESPEAK_PREFIX) :]
+            if lib.espeak_SetVoiceByName(lang.encode()) != 0:  # type: ignore[attr-defined]
+                raise ConfigError(f"espeak-ng has no voice {lang!r}.",
+                                  hint="Pick one of sim.speech.espeak_voices().")  # fmt: skip
+            data = text.encode("utf-8")
+            lib.espeak_Synth(data, len(data) + 1, 0, 1, 0, 1, None, None)  # type: ignore[attr-defined]
+            lib.espeak_Synchronize()  # type: ignore[attr-defined]
+        x = np.concatenate(chunks) if chunks else np.zeros(0, np.int16)
+        return x.astype(np.int16), cls.rate_hz, events
+
+    @classmethod
+    def version_string(cls) -> str:
+        if cls._lib is None:
+            cls.synth(".", f"{ESPEAK_PREFIX}en-us")
+        return str(cls.version)
+
+
+def _run_espeak(texts: list[str], voice: str, version: str) -> list[Utterance]:
+    out = []
+    for text in texts:
+        x, rate, events = _Espeak.synth(text, voice)
+        if len(x) == 0 or not events:
+            raise AvrigError(f"espeak-ng wrote no audio for {text!r} in {voice}.",
+                             hint="Try it with `espeak-ng -v LANG+VARIANT` by hand.")  # fmt: skip
+        # 50 ms of silence either side, so an utterance starts and ends in a pause as
+        # Festival's do (espeak-ng may start its first phoneme at sample 0)
+        pad = round(_ESPEAK_PAD_S * RATE_HZ)
+        samples = np.concatenate([np.zeros(pad, np.int16), _resample(x, rate, RATE_HZ),
+                                  np.zeros(pad, np.int16)])  # fmt: skip
+        starts = [(0.0, SILENCE_LABEL)] + [
+            (_ESPEAK_PAD_S + k / rate, radio_phone(name)) for k, name in events
+        ]
+        ends = [(starts[i + 1][0], lab) for i, (_, lab) in enumerate(starts[:-1])]
+        ends.append((len(samples) / RATE_HZ - _ESPEAK_PAD_S, starts[-1][1]))
+        ends.append((len(samples) / RATE_HZ, SILENCE_LABEL))
+        merged: list[tuple[float, str]] = []
+        for end, lab in ends:  # adjacent pauses are one pause
+            if merged and lab == SILENCE_LABEL and merged[-1][1] == SILENCE_LABEL:
+                merged[-1] = (end, lab)
+            else:
+                merged.append((end, lab))
+        samples, phones = _tile(samples, merged)
+        out.append(Utterance(text, voice, samples, phones, source_rate_hz=rate,
+                             festival_version=version))  # fmt: skip
+    return out
+
+
 def _festival_binary() -> str:
     path = shutil.which("festival")
     if path is None:
@@ -139,7 +312,7 @@ def synthesize_many(
 
     Args:
         texts: sentences in plain English; Festival normalises numbers and punctuation.
-        voice: ``"kal"`` or ``"slt"`` (see :data:`VOICES`).
+        voice: a key of :data:`VOICES` or an espeak-ng voice (:func:`espeak_voices`).
         cache_dir: where entries live; default :func:`default_cache_dir`.
 
     Raises:
@@ -147,13 +320,17 @@ def synthesize_many(
         ConfigError: unknown voice or an empty sentence.
         AvrigError: festival ran but wrote no output (its stderr is in the message).
     """
-    if voice not in VOICES:
-        raise ConfigError(f"unknown voice {voice!r}.", hint=f"Use one of {sorted(VOICES)}.")
+    if not is_voice(voice):
+        raise ConfigError(
+            f"unknown voice {voice!r}.",
+            hint=f"Use one of {sorted(VOICES)} or an espeak-ng voice (sim.speech.espeak_voices()).",
+        )
     for text in texts:
         if not text.strip():
             raise ConfigError("cannot synthesise an empty sentence.", hint="Pass some words.")
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    version = festival_version()
+    espeak = voice.startswith(ESPEAK_PREFIX)
+    version = _Espeak.version_string() if espeak else festival_version()
     results: dict[int, Utterance] = {}
     missing: list[int] = []
     for i, text in enumerate(texts):
@@ -164,7 +341,8 @@ def synthesize_many(
             missing.append(i)
     if missing:
         unique = list(dict.fromkeys(texts[i] for i in missing))
-        fresh = dict(zip(unique, _run_festival(unique, voice, version), strict=True))
+        run = _run_espeak if espeak else _run_festival
+        fresh = dict(zip(unique, run(unique, voice, version), strict=True))
         cache.mkdir(parents=True, exist_ok=True)
         for text, utt in fresh.items():
             _store(cache / f"{cache_key(text, voice, version)}.npz", utt)
@@ -335,6 +513,73 @@ def bilabial_bursts_s(
         if rise[i] >= _BURST_MIN_RISE_DB:
             out[k] = (starts[a + i]) / rate_hz  # the window that starts the rise
     return out
+
+
+@dataclass(frozen=True)
+class VoiceShift:
+    """A take's change of the voice: pitch (semitones, on the median), vocal-tract length
+    (formant ratio, > 1 = shorter tract, higher formants) and tempo (> 1 = faster)."""
+
+    pitch_st: float = 0.0
+    formant_ratio: float = 1.0
+    tempo: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (-12 <= self.pitch_st <= 12 and 0.7 <= self.formant_ratio <= 1.4
+                and 0.6 <= self.tempo <= 1.6):  # fmt: skip
+            raise ConfigError(
+                f"VoiceShift {self}.",
+                hint="Use pitch -12..12 st, formants 0.7..1.4, tempo 0.6..1.6.",
+            )
+
+    @property
+    def identity(self) -> bool:
+        return self.pitch_st == 0.0 and self.formant_ratio == 1.0 and self.tempo == 1.0
+
+
+def shift_voice(
+    utt: Utterance, shift: VoiceShift, cache_dir: Path | str | None = None
+) -> Utterance:
+    """The utterance in a shifted voice (cached), by Praat's "Change gender" (PSOLA with a
+    formant shift, through parselmouth): every time scales by ``1 / tempo`` exactly (a
+    constant duration factor), so the phones are the original ones scaled.
+
+    Raises:
+        MissingBackend: parselmouth is not installed.
+    """
+    if shift.identity:
+        return utt
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    key = cache_key(f"{utt.text}\x1e{shift.pitch_st:.4f} {shift.formant_ratio:.4f} {shift.tempo:.4f}",
+                    utt.voice, utt.festival_version)  # fmt: skip
+    entry = cache / f"shift-{key}.npz"
+    if entry.is_file():
+        return _load(entry, utt.text, utt.voice, utt.festival_version)
+    try:
+        import parselmouth
+        from parselmouth.praat import call
+    except ImportError:
+        raise MissingBackend("parselmouth", hint="pip install praat-parselmouth") from None
+    snd = parselmouth.Sound(utt.samples.astype(np.float64) / 32768.0, float(utt.rate_hz))
+    pitch = call(snd, "To Pitch", 0.0, 75.0, 600.0)
+    median = call(pitch, "Get quantile", 0.0, 0.0, 0.5, "Hertz")
+    new_median = 0.0 if not np.isfinite(median) else median * 2 ** (shift.pitch_st / 12)
+    out = call(snd, "Change gender", 75.0, 600.0, shift.formant_ratio, new_median, 1.0,
+               1.0 / shift.tempo)  # fmt: skip
+    y = np.asarray(out.values[0], dtype=np.float64) * 32768.0
+    if float(out.sampling_frequency) != utt.rate_hz:
+        y = _resample(np.clip(np.round(y), -32768, 32767).astype(np.int16),
+                      round(out.sampling_frequency), utt.rate_hz).astype(np.float64)  # fmt: skip
+    peak = float(np.max(np.abs(y))) if len(y) else 0.0
+    if peak > 32767:
+        y *= 32767 / peak
+    ends = [(p.end_s / shift.tempo, p.label) for p in utt.phones]
+    samples, phones = _tile(np.round(y).astype(np.int16), ends)
+    res = Utterance(utt.text, utt.voice, samples, phones, source_rate_hz=utt.source_rate_hz,
+                    festival_version=utt.festival_version)  # fmt: skip
+    cache.mkdir(parents=True, exist_ok=True)
+    _store(entry, res)
+    return res
 
 
 def _store(path: Path, utt: Utterance) -> None:

@@ -118,3 +118,36 @@ def test_bad_performance_config_is_a_config_error():
         PerformanceConfig(seed=0, duration_s=10.0, voice="robot")
     with pytest.raises(ConfigError, match="pause_range_s"):
         PerformanceConfig(seed=0, duration_s=10.0, pause_range_s=(2.0, 1.0))
+
+
+def test_room_reverberates_for_its_rt60_and_keeps_the_direct_sound_first():
+    from sim.audio_mix import room_impulse_response
+
+    for rt60 in (0.2, 0.6):
+        h = room_impulse_response(rt60, drr_db=6.0, seed=3)
+        assert np.argmax(np.abs(h)) == 0  # the direct sound, undelayed, is the loudest
+        edc = np.cumsum(h[::-1] ** 2)[::-1]  # Schroeder's backward integral
+        edc_db = 10 * np.log10(edc / edc[0])
+        t = np.arange(len(h)) / 16000
+        fit = (edc_db < -5) & (edc_db > -25)  # T20, extrapolated to 60 dB
+        slope = np.polyfit(t[fit], edc_db[fit], 1)[0]
+        measured = -60.0 / slope
+        print(f"rt60 {rt60} s: measured {measured:.2f} s")
+        assert measured == pytest.approx(rt60, rel=0.2)
+
+
+def test_the_mic_colours_the_spectrum_but_not_the_timing():
+    from sim.audio_mix import mic_response
+
+    rng = np.random.default_rng(0)
+    x = np.zeros(16000)
+    x[8000:8040] = rng.standard_normal(40) * 10000  # a 2.5 ms burst
+    y = mic_response(x, seed=4)
+    onset = lambda s: int(np.argmax(np.abs(s) > 0.1 * np.abs(s).max()))  # noqa: E731
+    assert abs(onset(y) - onset(x)) <= 16  # within 1 ms
+    noise = rng.standard_normal(1 << 16)
+    spec = np.abs(np.fft.rfft(mic_response(noise, seed=4))) / np.abs(np.fft.rfft(noise))
+    f = np.fft.rfftfreq(1 << 16, 1 / 16000)
+    band = lambda lo, hi: 20 * np.log10(np.median(spec[(f > lo) & (f < hi)]))  # noqa: E731
+    assert band(20, 50) < band(1000, 1500) - 10  # the low cut
+    assert band(7800, 7990) < band(1000, 1500) - 3  # the roll-off

@@ -25,7 +25,16 @@ def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp("speech-cache")
 
 
-@pytest.fixture(scope="module", params=["kal", "slt"])
+needs_espeak = pytest.mark.skipif(
+    shutil.which("espeak-ng") is None, reason="needs espeak-ng: sudo apt-get install espeak-ng"
+)
+ESPEAK_VOICES = ["espeak:en-us+f3", "espeak:en-gb-x-rp+m3"]
+
+
+@pytest.fixture(
+    scope="module",
+    params=["kal", "ked", "slt", *(pytest.param(v, marks=needs_espeak) for v in ESPEAK_VOICES)],
+)
 def utterances(request: pytest.FixtureRequest, cache: Path) -> list[speech.Utterance]:
     return speech.synthesize_many(TEXTS, request.param, cache_dir=cache)
 
@@ -112,3 +121,61 @@ def test_corpus_is_rich_in_labials_and_splits_deterministically():
     assert a == b and corpus.split(8) != a
     parts = set(a.train) | set(a.val) | set(a.test)
     assert len(parts) == len(sentences) and not set(a.train) & set(a.test)
+
+
+def test_phones_sit_on_their_sounds(utterances):
+    """Phone timing against the audio itself: fricatives /s sh z/ carry most of their
+    energy above 4 kHz, vowels below; a pause inside the sentence is quiet."""
+    from scipy.signal import butter, sosfiltfilt
+
+    u_all = utterances
+    hf_ratio = {"fric": [], "vowel": []}
+    for u in u_all:
+        x = u.samples.astype(np.float64)
+        hi = sosfiltfilt(butter(4, 4000, "highpass", fs=u.rate_hz, output="sos"), x)
+        for p in u.phones:
+            kind = "fric" if p.label in ("s", "sh", "z") else "vowel" if p.label in (
+                "aa", "ae", "ah", "ao", "eh", "iy", "ih", "ow", "uw") else None  # fmt: skip
+            if kind is None or p.end_s - p.start_s < 0.04:
+                continue
+            a, b = int(p.start_s * u.rate_hz), int(p.end_s * u.rate_hz)
+            hf_ratio[kind].append(np.sum(hi[a:b] ** 2) / (np.sum(x[a:b] ** 2) + 1.0))
+    fric, vowel = np.median(hf_ratio["fric"]), np.median(hf_ratio["vowel"])
+    print(f"{u_all[0].voice}: high-band share fricatives {fric:.2f}, vowels {vowel:.3f}")
+    assert len(hf_ratio["fric"]) >= 5 and fric > 10 * vowel
+
+
+def test_every_espeak_language_and_variant_is_a_voice():
+    if shutil.which("espeak-ng") is None:
+        pytest.skip("needs espeak-ng")
+    voices = speech.espeak_voices()
+    assert "espeak:en-us" in voices and "espeak:en-us+f3" in voices and len(voices) > 100
+    assert speech.radio_phone("tS") == "ch" and speech.radio_phone("_:") == "pau"
+    assert speech.radio_phone("aI@") == "ay"
+
+
+def test_shifted_voice_keeps_its_timing_and_changes_pitch(utterances, cache):
+    import parselmouth
+    from parselmouth.praat import call
+
+    u = utterances[0]
+    shift = speech.VoiceShift(pitch_st=3.0, formant_ratio=1.08, tempo=1.12)
+    v = speech.shift_voice(u, shift, cache)
+    assert v.duration_s == pytest.approx(u.duration_s / shift.tempo, abs=0.01)
+    ends_u = np.array([p.end_s for p in u.phones]) / shift.tempo
+    assert np.allclose([p.end_s for p in v.phones][:-1], ends_u[:-1], atol=1e-6)
+
+    def median_f0(x: np.ndarray) -> float:
+        snd = parselmouth.Sound(x.astype(np.float64) / 32768, 16000.0)
+        return call(call(snd, "To Pitch", 0.0, 75.0, 600.0), "Get quantile", 0, 0, 0.5, "Hertz")
+
+    ratio = median_f0(v.samples) / median_f0(u.samples)
+    print(f"{u.voice}: pitch ratio {ratio:.3f} for +3 st (expected {2**0.25:.3f})")
+    assert ratio == pytest.approx(2 ** (3 / 12), rel=0.04)
+    # the bursts of the shifted audio are the original ones, scaled (median within 3 ms: PSOLA
+    # moves a transient by up to about a pitch period's fraction)
+    b_u = speech.bilabial_bursts_s(u.samples, u.phones) / shift.tempo
+    b_v = speech.bilabial_bursts_s(v.samples, v.phones)
+    both = ~np.isnan(b_u) & ~np.isnan(b_v)
+    if both.sum() >= 3:
+        assert abs(np.median(b_v[both] - b_u[both])) < 0.003
