@@ -163,10 +163,10 @@ def mix_microphone(
     n = len(x)
     p_speech = active_power(x, config.rate_hz)
     if config.rt60_s > 0 and n:
-        from scipy.signal import fftconvolve
+        from scipy.signal import oaconvolve
 
         rir = room_impulse_response(config.rt60_s, config.drr_db, seed, config.rate_hz)
-        x = fftconvolve(x, rir)[:n]
+        x = oaconvolve(x, rir)[:n]
     if p_speech == 0.0:  # a silent take (enrollment): noise at a quiet room's level
         p_speech = (0.05 * _FULL_SCALE) ** 2
     p_noise = p_speech * 10 ** (-config.snr_db / 10)

@@ -86,3 +86,54 @@ def test_bad_values_name_the_key(tmp_path: Path, text: str, names: str) -> None:
 def test_missing_file_says_which(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="does not exist"):
         load_sim_config(tmp_path / "nope.toml")
+
+
+def test_speech_and_behaviour_keys_are_read_and_checked(tmp_path: Path) -> None:
+    f = tmp_path / "sim.toml"
+    f.write_text(
+        """
+[speech]
+voice = "espeak:en-gb-x-rp+f2"
+lead_jitter = 0.1
+jaw_gain_min = 0.6
+jaw_gain_max = 1.4
+utterance_gain_sd = 0.05
+pitch_sd_st = 0
+rt60_max_s = 0.8
+mic_colour = false
+[behaviour]
+emotion_p = 1.0
+mouth_actions_per_min = 12
+enroll_reaction_max_s = 1.0
+enroll_tremor = 0.0
+"""
+    )
+    cfg = load_sim_config(f)
+    assert cfg.speech.voice == "espeak:en-gb-x-rp+f2" and cfg.speech.jaw_gain_max == 1.4
+    assert cfg.speech.rt60_max_s == 0.8 and cfg.speech.mic_colour is False
+    assert cfg.behaviour.emotion_p == 1.0 and cfg.behaviour.mouth_actions_per_min == 12.0
+    assert cfg.behaviour.enroll_reaction_max_s == 1.0 and cfg.behaviour.enroll_tremor == 0.0
+    for text, key in (
+        ("[speech]\njaw_gain_min = 1.6\njaw_gain_max = 1.2\n", "speech.jaw_gain"),
+        ("[speech]\nvoice = \"robot\"\n", "speech.voice"),
+        ("[behaviour]\nemotion_p = 2.0\n", "behaviour.emotion_p"),
+        ("[behaviour]\nenroll_reaction_min_s = 0.9\nenroll_reaction_max_s = 0.5\n",
+         "behaviour.enroll_reaction"),
+        ("enrollment = []\n", "enrollment"),
+    ):  # fmt: skip
+        f.write_text(text)
+        with pytest.raises(ConfigError, match=key):
+            load_sim_config(f)
+
+
+def test_the_documented_defaults_are_the_defaults() -> None:
+    import tomllib
+
+    import sim.config
+
+    doc = sim.config.__doc__ or ""
+    body = "\n".join(line.split("  #")[0].rstrip() for line in doc[doc.index("seed = 0"):].splitlines()
+                     if line.strip() and not line.strip().startswith("#"))  # fmt: skip
+    parsed = tomllib.loads(body)
+    assert "jaw_gain_max" in parsed["speech"] and "enroll_tremor" in parsed["behaviour"]
+    assert load_sim_config(None) == sim.config._build(SimConfig, parsed)
