@@ -410,7 +410,24 @@ def _tables() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarra
     return targets, dominance, spread, plateau, closes, ids
 
 
+_ARRAYS_CACHE: dict[int, tuple[object, tuple[np.ndarray, ...]]] = {}
+
+
 def _phone_arrays(phones: Sequence[tuple[float, float, str]]) -> tuple[np.ndarray, ...]:
+    """Start, end and viseme arrays of ``phones`` (kept for the last few phone tuples: a take
+    evaluates the same phones for every block of frames)."""
+    hit = _ARRAYS_CACHE.get(id(phones))
+    if hit is not None and hit[0] is phones:
+        return hit[1]
+    arrays = _phone_arrays_of(phones)
+    if isinstance(phones, tuple):
+        if len(_ARRAYS_CACHE) >= 8:
+            _ARRAYS_CACHE.pop(next(iter(_ARRAYS_CACHE)))
+        _ARRAYS_CACHE[id(phones)] = (phones, arrays)
+    return arrays
+
+
+def _phone_arrays_of(phones: Sequence[tuple[float, float, str]]) -> tuple[np.ndarray, ...]:
     _, _, _, _, _, ids = _tables()
     starts = np.array([float(p[0]) for p in phones], dtype=np.float64)
     ends = np.array([float(p[1]) for p in phones], dtype=np.float64)
@@ -458,21 +475,26 @@ def _closure(
 ) -> np.ndarray:  # fmt: skip
     _, _, _, plateau, closes, _ = _tables()
     out = np.zeros(t.shape)
-    for k in np.nonzero(closes[vis])[0]:
-        centre, half = 0.5 * (vstart[k] + vend[k]), 0.5 * (vend[k] - vstart[k]) * plateau[vis[k]]
-        lo, hi = centre - half, centre + half
-        r = d.release_s[k]
-        if not np.isnan(r):
-            # Open so that the gap jaw * (1 - closure) reaches LIPS_CLOSED_GAP exactly at r:
-            # 1 - closure(r) = q with the raised-cosine ramp started eps before r.
-            q = min(LIPS_CLOSED_GAP / max(float(jaw_at_release[k]), 1e-9), 1.0)
-            hi = r - ramp_s * float(np.arccos(1.0 - 2.0 * q)) / np.pi
-            lo = min(vstart[k] + (1.0 - plateau[vis[k]]) * 0.5 * (vend[k] - vstart[k]), hi)
-        near = (t > lo - ramp_s) & (t < hi + ramp_s)
-        if np.any(near):
-            tn = t[near]
-            d_out = np.where(tn < lo, lo - tn, np.where(tn > hi, tn - hi, 0.0))
-            out[near] = np.maximum(out[near], 1.0 - _raised_cosine_ramp(d_out / ramp_s))
+    ks = np.nonzero(closes[vis])[0]
+    if len(ks) == 0 or len(t) == 0:
+        return out
+    span = vend[ks] - vstart[ks]
+    centre, half = vstart[ks] + 0.5 * span, 0.5 * span * plateau[vis[ks]]
+    lo, hi = centre - half, centre + half
+    r = d.release_s[ks]
+    pinned = ~np.isnan(r)
+    # Open so that the gap jaw * (1 - closure) reaches LIPS_CLOSED_GAP exactly at r:
+    # 1 - closure(r) = q with the raised-cosine ramp started eps before r.
+    q = np.minimum(LIPS_CLOSED_GAP / np.maximum(jaw_at_release[ks], 1e-9), 1.0)
+    hi = np.where(pinned, np.nan_to_num(r) - ramp_s * np.arccos(1.0 - 2.0 * q) / np.pi, hi)
+    lo = np.where(pinned, np.minimum(vstart[ks] + (1.0 - plateau[vis[ks]]) * 0.5 * span, hi), lo)
+    for a, b in zip(lo, hi, strict=True):
+        if a - ramp_s >= t.max() or b + ramp_s <= t.min():
+            continue
+        near = (t > a - ramp_s) & (t < b + ramp_s)
+        tn = t[near]
+        dist = np.where(tn < a, a - tn, np.where(tn > b, tn - b, 0.0))
+        out[near] = np.maximum(out[near], 1.0 - _raised_cosine_ramp(dist / ramp_s))
     return out
 
 
@@ -527,6 +549,17 @@ def closure_signal(
 
 
 def _jaw_at_release(
+    vstart: np.ndarray, vend: np.ndarray, vis: np.ndarray, d: Delivery, style: SpeechStyle
+) -> np.ndarray:
+    """The jaw at each pinned release (0 elsewhere); kept on the delivery per style."""
+    cache: dict[SpeechStyle, np.ndarray] = d.__dict__.setdefault("_jaw_cache", {})
+    if style in cache and len(cache[style]) == len(vstart):
+        return cache[style]
+    cache[style] = jaw = _jaw_at_release_of(vstart, vend, vis, d, style)
+    return jaw
+
+
+def _jaw_at_release_of(
     vstart: np.ndarray, vend: np.ndarray, vis: np.ndarray, d: Delivery, style: SpeechStyle
 ) -> np.ndarray:
     jaw = np.zeros(len(vstart))
