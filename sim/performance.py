@@ -1,8 +1,14 @@
 """A performance: a take's timeline of speech, face controls and head pose, from a seed.
 
-``build_performance`` draws sentences from the corpus, synthesises them with Festival
-(cached), lays them out with seeded pauses, and combines the speech controls
-(:mod:`sim.visemes`) with the non-speech behaviour (:mod:`sim.behaviour`). The result is
+``build_performance`` draws sentences from the corpus, synthesises them with Festival or
+espeak-ng (cached), changes the take's voice (pitch, formants, tempo), lays them out with
+seeded pauses (some lengthened to hold a silent mouth action), finds each /p b/ burst in the
+audio, and combines the speech controls (:mod:`sim.visemes`, with a per-phone lead, per-
+utterance gains and the releases pinned to the bursts: a :class:`~sim.visemes.Delivery`),
+the expressions over utterances and the mouth actions in pauses
+(:class:`~sim.behaviour.ExpressionLayer`) and the non-speech behaviour
+(:mod:`sim.behaviour`). The microphone hears the track through a room and a microphone
+response (:mod:`sim.audio_mix`). The result is
 a set of arrays (audio, phones) plus vectorised functions of time (blendshapes, head pose)
 that the renderer and the sim microphone sample at their own clocks' times.
 
@@ -43,8 +49,11 @@ _MEAN_SLOT_S = 3.0  # a corpus sentence plus its pause, for sizing the synthesis
 
 @dataclass(frozen=True)
 class PerformanceConfig:
-    """What to perform. ``voice`` is a key of :data:`sim.speech.VOICES`; the babble (when
-    on) is the other voice at ``babble_db`` below the talker."""
+    """What to perform. ``voice`` is a key of :data:`sim.speech.VOICES` or an espeak-ng
+    voice; the babble (when on) is another Festival voice at ``babble_db`` below the talker.
+    The fields after ``behaviour`` default to the plain model (no lead jitter, no variation,
+    no expressions or mouth actions, the voice as synthesised, a dry room, a flat mic); a
+    sim config's defaults turn them on (:meth:`from_sim`)."""
 
     seed: int
     duration_s: float

@@ -27,7 +27,15 @@ needs_festival = pytest.mark.skipif(
 LEAD_MS = 80.0
 
 
-@pytest.fixture(scope="module", params=["kal", "slt"])
+needs_espeak = pytest.mark.skipif(
+    shutil.which("espeak-ng") is None, reason="needs espeak-ng: sudo apt-get install espeak-ng"
+)
+
+
+@pytest.fixture(
+    scope="module",
+    params=["kal", "ked", "slt", pytest.param("espeak:en-us+m3", marks=needs_espeak)],
+)
 def utterances(request, tmp_path_factory) -> list[speech.Utterance]:
     cache: Path = tmp_path_factory.mktemp(f"visemes-{request.param}")
     return speech.synthesize_many(list(corpus.sentences()[:10]), request.param, cache_dir=cache)
@@ -67,7 +75,12 @@ def test_labiodentals_tuck_the_lower_lip(utterances):
 
 @needs_festival
 def test_mouth_opening_leads_the_audio_envelope(utterances):
-    """Pooled over sentences, the envelope best matches the aperture shifted by the lead."""
+    """Pooled over sentences, the envelope best matches the aperture shifted by the lead.
+
+    At lead 0 the best match is within 30 ms of 0: a voice's labelling convention moves it
+    (Festival's kal puts a vowel-to-fricative boundary 22 ms before the sound changes,
+    espeak-ng's events sit on it: measured -0.5 ms), and each lead moves it by the lead."""
+    peaks = {}
     for lead_ms in (0.0, LEAD_MS, 150.0):
         hop_s = 0.005
         lags = np.arange(-60, 61)  # +-300 ms in 5 ms steps
@@ -85,7 +98,10 @@ def test_mouth_opening_leads_the_audio_envelope(utterances):
             ]
         peak_ms = lags[int(np.argmax(cc))] * hop_s * 1000
         print(f"lead {lead_ms:.0f} ms: envelope lags the mouth by {peak_ms:.0f} ms")
-        assert abs(peak_ms - lead_ms) <= 20.0
+        peaks[lead_ms] = peak_ms
+    assert abs(peaks[0.0]) <= 30.0
+    for lead_ms in (LEAD_MS, 150.0):
+        assert abs(peaks[lead_ms] - peaks[0.0] - lead_ms) <= 20.0
 
 
 def test_silence_relaxes_to_neutral_mid_pause():
