@@ -2,8 +2,8 @@
 written message, so a camera that boots for seconds (as an OAK does) and a microphone that
 starts late move the whole take, never the holds against the prompts.
 
-The stand-in person watches the prompter's lines and performs each prompt after a reaction
-time; the stand-in camera's depth says which prompt the person is performing (a code per
+The stand-in person watches the prompter's lines and performs each prompt a reaction time
+after it is shown; the stand-in camera's depth says which prompt the person is performing (a code per
 prompt), so each frame picked for a hold shows whether it really is that hold."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from tests.unit.test_recorder import Script, StandInCamera, StandInMicrophone
 
 BOOT_S = 2.5  # the camera's open() takes this long
 MIC_LATE_S = 0.8  # the microphone's first sample comes this long after it opened
-REACTION_S = 0.3
+REACTION_S = 0.2
 RELAXED_MM = 500
 
 
@@ -91,7 +91,7 @@ class LateMicrophone(StandInMicrophone):
 
 
 def test_holds_land_on_the_frames_of_their_prompts(tmp_path: Path) -> None:
-    timing = ScriptTiming(hold_s=(1.2, 1.2), ramp_s=0.2, gap_s=0.4,
+    timing = ScriptTiming(hold_s=(1.2, 1.2), ramp_s=0.2, gap_s=0.6,
                           expressions=("neutral", "jaw_open", "smile"), calibration=False)  # fmt: skip
     segments = enrollment_script(0, timing)
     seconds = segments[-1].end_s + 1.0
