@@ -38,13 +38,14 @@ import os
 import shutil
 import subprocess
 import tempfile
+import threading
 import wave
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from math import gcd
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -175,8 +176,10 @@ def espeak_voices() -> tuple[str, ...]:
 class _Espeak:
     """libespeak-ng in this process: synchronous synthesis with phoneme events (one at a time)."""
 
-    _lock = __import__("threading").Lock()
-    _lib: object = None
+    _lock = threading.Lock()
+    _lib: Any = None
+    rate_hz: int = 22_050
+    version: str = ""
 
     @classmethod
     def synth(cls, text: str, voice: str) -> tuple[np.ndarray, int, list[tuple[int, str]]]:
@@ -220,15 +223,16 @@ class _Espeak:
                 cls.version = lib.espeak_Info(None).decode()
                 cls._lib = lib
             lib = cls._lib
-            keep = callback_t(on_audio)
-            lib.espeak_SetSynthCallback(keep)  # type: ignore[attr-defined]
+            keep = callback_t(on_audio)  # referenced until synthesis ends
+            lib.espeak_SetSynthCallback(keep)
             lang = voice[len(ESPEAK_PREFIX) :]
-            if lib.espeak_SetVoiceByName(lang.encode()) != 0:  # type: ignore[attr-defined]
+            if lib.espeak_SetVoiceByName(lang.encode()) != 0:
                 raise ConfigError(f"espeak-ng has no voice {lang!r}.",
                                   hint="Pick one of sim.speech.espeak_voices().")  # fmt: skip
             data = text.encode("utf-8")
-            lib.espeak_Synth(data, len(data) + 1, 0, 1, 0, 1, None, None)  # type: ignore[attr-defined]
-            lib.espeak_Synchronize()  # type: ignore[attr-defined]
+            # POS_CHARACTER from 0, espeakCHARS_UTF8; synchronous: returns when all is written
+            lib.espeak_Synth(data, len(data) + 1, 0, 1, 0, 1, None, None)
+            lib.espeak_Synchronize()
         x = np.concatenate(chunks) if chunks else np.zeros(0, np.int16)
         return x.astype(np.int16), cls.rate_hz, events
 
