@@ -76,9 +76,16 @@ def test_quick_demo_completes_and_leaves_its_outputs(tmp_path: Path, capsys) -> 
         rows = list(csv.reader(f))
     held = out / "takes" / "sim01" / "take0.mcap"
     assert held.is_file()
-    # One CSV row per replayed frame: the 3 s held-out take at 30 fps, every frame sent.
-    assert 80 <= len(rows) - 1 <= 91
-    assert "frames sent" in text and "dropped by avrig 0" in text
+    # One CSV row per frame sent of the 3 s held-out take at 30 fps; a frame the live path
+    # shed (stale or late under load, the real-time rule) is accounted, never lost silently.
+    sent = re.search(r"(\d+)/(\d+) frames sent", text)
+    dropped = re.search(r"dropped by avrig (\d+) \(shed stale (\d+), late (\d+); "
+                        r"router queue full (\d+)\)", text)  # fmt: skip
+    assert sent is not None and dropped is not None
+    n_sent, n_bundles = int(sent.group(1)), int(sent.group(2))
+    d, stale, late, full = (int(g) for g in dropped.groups())
+    assert len(rows) - 1 == n_sent and 80 <= n_bundles <= 91
+    assert full == 0 and d == stale + late == n_bundles - n_sent
     assert str(out / "demo_live.csv") in text
     # A second run reuses the rig, the takes, the labels, the dataset and the model.
     assert main(["demo", "--quick", "--no-preview", "--no-progress", "--out", str(out)]) == 0
