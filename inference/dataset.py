@@ -26,12 +26,16 @@ Per RGB frame of a take, in data-flow order:
    :func:`truth_to_labels` (source ``"sim-truth"``), written into the dataset folder: for
    tests and for experiments that must not depend on the labeller's accuracy.
 
-Beside the shards the builder writes ``DS/dataset.json`` (the build config, the subject split,
-per take its condition, lead, counts of frames kept and dropped by reason) and
-``DS/frames.npz``, one entry per shard row in row order: ``t_host_ns``, ``audio_sample``
-(fractional, on the take's audio timeline), ``audio_s`` (seconds from audio sample 0 in host time,
-through the fitted rate: the time base of the truth's phones) and ``bilabial`` (the frame lies in a
-/p b m/ phone shifted by the lead, see :func:`bilabial_frames`; false without phones).
+Each take becomes one part of the dataset (``shards.PartWriter``: its own WebDataset tar
+shards, written to a temporary folder and renamed when complete), so takes build in parallel:
+one Ray task per take with ``ray`` set (``avrig dataset build --ray``, see docs/cluster.md),
+else one after the other here. The index is merged at the end (``shards.merge_parts``).
+Per row it also holds, beside the shards' fields, ``t_host_ns``, ``audio_sample``
+(fractional, on the take's audio timeline), ``audio_s`` (seconds from audio sample 0 in host
+time, through the fitted rate: the time base of the truth's phones) and ``bilabial`` (the frame
+lies in a /p b m/ phone shifted by the lead, see :func:`bilabial_frames`; false without phones).
+``DS/dataset.json`` holds the build config, the subject split and per take its condition,
+lead, counts of frames kept and dropped by reason, and the node and version that built it.
 Utterances (the shards' ``utterance`` field) come from the phones too: runs of phones between
 pauses longer than ``UTTERANCE_PAUSE_S``; -1 outside speech or without phones.
 
@@ -41,11 +45,13 @@ holds out a deterministic fraction. ``avrig train`` reads the split from ``datas
 
 from __future__ import annotations
 
+import functools
 import json
 import math
+import os
 import shutil
 import tomllib
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -66,10 +72,18 @@ from inference.features import (
     log_mel,
     window_bounds,
 )
-from inference.shards import CROP_PX, N_LANDMARKS, ShardWriter, split_subjects
+from inference.shards import (
+    CROP_PX,
+    N_LANDMARKS,
+    PartWriter,
+    made_by,
+    merge_parts,
+    part_name,
+    split_subjects,
+)
 
 DATASET_FORMAT = "avrig.dataset"
-DATASET_VERSION = 1
+DATASET_VERSION = 2
 CONTEXTS = ("both", "causal")
 TARGETS = ("labels", "truth")
 BILABIALS = ("p", "b", "m")
@@ -100,6 +114,9 @@ class DatasetConfig:
         face: the tracker config (keep the live default unless live inference uses another).
         frames_per_shard: rows per shard file.
         progress: a tqdm bar over frames.
+        ray: None builds here, take after take; else the address of a Ray cluster
+            ("auto": the one ``ray start`` made on this machine, or ``RAY_ADDRESS``): one task
+            per take. ``out_dir`` must then be a folder every node sees.
 
     Raises:
         ConfigError: for an unknown context/targets, no takes, or a fraction out of range.
@@ -116,6 +133,7 @@ class DatasetConfig:
     face: FaceTrackConfig = field(default_factory=FaceTrackConfig)
     frames_per_shard: int = 4096
     progress: bool = True
+    ray: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "takes", tuple(Path(t) for t in self.takes))
@@ -151,6 +169,7 @@ class TakeStats:
     audio_missing: int
     clips: int
     utterances: int
+    made_by: dict[str, str] = field(default_factory=dict)
 
     @property
     def face_found_frac(self) -> float:
@@ -380,13 +399,41 @@ class _Rows:
         return out
 
 
-def _build_take(
-    path: Path,
-    cfg: DatasetConfig,
-    writer: ShardWriter,
-    extra: dict[str, list[npt.NDArray[Any]]],
-    tick: Callable[[int], None],
+def _take_key(path: Path) -> str:
+    """``SUBJECT/TAKE`` of a take file, as the session metadata names it."""
+    from sync.session_reader import SessionReader
+
+    with SessionReader(path) as reader:
+        info = reader.info
+        return f"{info.subject or path.parent.name}/{info.take or path.name.removesuffix('.mcap')}"
+
+
+def build_take_part(
+    path: Path, cfg: DatasetConfig, tick: Callable[[int, int], None] | None = None
 ) -> TakeStats:
+    """Build one take's part of the dataset (``out_dir/parts/NAME``); safe to retry.
+
+    ``tick(done, total)`` reports RGB frames read. A part finished by an earlier attempt is
+    rebuilt (a retried task may not know whether its predecessor got that far).
+
+    Raises:
+        DatasetError: see :func:`build_dataset`.
+    """
+    from sync.session_reader import SessionReader
+
+    with SessionReader(path) as reader:
+        total = sum(1 for _ in reader.raw_messages(["/rgb"]))
+    done = [0]
+
+    def step(n: int) -> None:
+        done[0] += n
+        if tick is not None:
+            tick(done[0], total)
+
+    return _build_take(path, cfg, step)
+
+
+def _build_take(path: Path, cfg: DatasetConfig, tick: Callable[[int], None]) -> TakeStats:
     from fitting.labels import labels_path, read_labels
     from inference.face_track import FaceTracker
     from sync.clock import ClockModel, audio_sample_index
@@ -450,14 +497,13 @@ def _build_take(
                      audio_outside=0, audio_missing=0, clips=0)  # fmt: skip
         rows = _Rows()
         prev_seq: int | None = None
+        writer = PartWriter(cfg.out_dir / "parts", subject, take_key, cfg.frames_per_shard)
 
         def flush() -> None:
             if len(rows) == 0:
                 return
             r = rows.take()
             writer.append_clip(
-                subject,
-                take_key,
                 crop=r["crop"],
                 logmel=r["logmel"],
                 blendshapes=r["blendshapes"],
@@ -466,108 +512,122 @@ def _build_take(
                 valid=r["valid"],
                 frame=r["frame"],
                 utterance=r["utterance"],
+                t_host_ns=r["t_host_ns"],
+                audio_sample=r["audio_sample"],
+                audio_s=r["audio_s"],
+                bilabial=r["bilabial"],
             )
-            for k in ("t_host_ns", "audio_sample", "audio_s", "bilabial"):
-                extra[k].append(r[k])
             stats["clips"] += 1
 
-        with FaceTracker(cfg.face) as tracker:
-            from capture.messages import VideoFrame
+        try:
+            with FaceTracker(cfg.face) as tracker:
+                from capture.messages import VideoFrame
 
-            for rec in reader.messages(["/rgb"]):
-                frame = rec.message
-                assert isinstance(frame, VideoFrame)
-                stats["rgb_frames"] += 1
-                tick(1)
-                seq = frame.stamp.seq
-                # The tracker sees every frame, kept or not, as it would live.
-                track = tracker.update(frame.bgr(), rec.t_host_ns)
-                if prev_seq is not None and seq != prev_seq + 1:
-                    flush()
-                prev_seq = seq
-                reason = None
-                li = by_seq.get(seq)
-                s = audio_sample_index(clock, rec.t_host_ns)
-                first, stop = window_bounds(s, need)
-                if not track.found or track.crop is None or track.box is None:
-                    reason = "no_face"
-                elif li is None:
-                    reason = "no_label"
-                elif first < 0 or stop > logmel.shape[0]:
-                    reason = "audio_outside"
-                elif gap_cum[stop] - gap_cum[first] > 0:
-                    reason = "audio_missing"
-                if reason is not None:
-                    stats[reason] += 1
-                    flush()
-                    continue
-                assert li is not None and track.box is not None
-                window = np.full((CONTEXT_FRAMES["noncausal"], N_MELS), math.log(LOG_FLOOR))
-                have = logmel[first : min(first + CONTEXT_FRAMES["noncausal"], logmel.shape[0])]
-                window[: have.shape[0]] = have
-                x0, y0, x1, _ = track.box
-                side = x1 - x0
-                lm = (labels.landmarks_px[li] - np.array([x0, y0])) / side
-                trusted = bool(labels.trusted[li])
-                stats["untrusted"] += int(not trusted)
-                t_s = s / host_rate_hz
-                rows.add(
-                    crop=track.crop,
-                    logmel=window.astype(np.float16),
-                    blendshapes=labels.blendshapes[li],
-                    head_pose=labels.head_pose[li].astype(np.float32),
-                    landmarks=lm.astype(np.float32),
-                    valid=np.uint8(7 if trusted else 0),
-                    frame=seq,
-                    utterance=int(utterance_of([t_s], spans)[0]),
-                    t_host_ns=rec.t_host_ns,
-                    audio_sample=s,
-                    audio_s=t_s,
-                    bilabial=bool(bilabial_frames([t_s], phones, lead_ms)[0]) if phones else False,
+                for rec in reader.messages(["/rgb"]):
+                    frame = rec.message
+                    assert isinstance(frame, VideoFrame)
+                    stats["rgb_frames"] += 1
+                    tick(1)
+                    seq = frame.stamp.seq
+                    # The tracker sees every frame, kept or not, as it would live.
+                    track = tracker.update(frame.bgr(), rec.t_host_ns)
+                    if prev_seq is not None and seq != prev_seq + 1:
+                        flush()
+                    prev_seq = seq
+                    reason = None
+                    li = by_seq.get(seq)
+                    s = audio_sample_index(clock, rec.t_host_ns)
+                    first, stop = window_bounds(s, need)
+                    if not track.found or track.crop is None or track.box is None:
+                        reason = "no_face"
+                    elif li is None:
+                        reason = "no_label"
+                    elif first < 0 or stop > logmel.shape[0]:
+                        reason = "audio_outside"
+                    elif gap_cum[stop] - gap_cum[first] > 0:
+                        reason = "audio_missing"
+                    if reason is not None:
+                        stats[reason] += 1
+                        flush()
+                        continue
+                    assert li is not None and track.box is not None
+                    window = np.full((CONTEXT_FRAMES["noncausal"], N_MELS), math.log(LOG_FLOOR))
+                    have = logmel[first : min(first + CONTEXT_FRAMES["noncausal"], logmel.shape[0])]
+                    window[: have.shape[0]] = have
+                    x0, y0, x1, _ = track.box
+                    side = x1 - x0
+                    lm = (labels.landmarks_px[li] - np.array([x0, y0])) / side
+                    trusted = bool(labels.trusted[li])
+                    stats["untrusted"] += int(not trusted)
+                    t_s = s / host_rate_hz
+                    rows.add(
+                        crop=track.crop,
+                        logmel=window.astype(np.float16),
+                        blendshapes=labels.blendshapes[li],
+                        head_pose=labels.head_pose[li].astype(np.float32),
+                        landmarks=lm.astype(np.float32),
+                        valid=np.uint8(7 if trusted else 0),
+                        frame=seq,
+                        utterance=int(utterance_of([t_s], spans)[0]),
+                        t_host_ns=rec.t_host_ns,
+                        audio_sample=s,
+                        audio_s=t_s,
+                        bilabial=bool(bilabial_frames([t_s], phones, lead_ms)[0])
+                        if phones
+                        else False,
+                    )
+                    stats["kept"] += 1
+                flush()
+            if stats["rgb_frames"] == 0:
+                raise DatasetError(f"{path} has no RGB frames.", hint="Check `avrig inspect TAKE`.")
+            if stats["no_face"] == stats["rgb_frames"]:
+                raise DatasetError(
+                    f"No face found in any of the {stats['rgb_frames']} frames of {path}.",
+                    hint="Check the framing (`avrig export TAKE` to look at it): the face should "
+                    "be frontal, lit and at least ~120 px tall.",
                 )
-                stats["kept"] += 1
-            flush()
-    if stats["rgb_frames"] == 0:
-        raise DatasetError(f"{path} has no RGB frames.", hint="Check `avrig inspect TAKE`.")
-    if stats["no_face"] == stats["rgb_frames"]:
-        raise DatasetError(
-            f"No face found in any of the {stats['rgb_frames']} frames of {path}.",
-            hint="Check the framing (`avrig export TAKE` to look at it): the face should be "
-            "frontal, lit and at least ~120 px tall.",
-        )
-    return TakeStats(
-        path=str(path),
-        subject=subject,
-        take=take_key,
-        condition=_condition(info),
-        lead_ms=lead_ms,
-        utterances=len(spans),
-        **stats,
-    )
+            result = TakeStats(
+                path=str(path),
+                subject=subject,
+                take=take_key,
+                condition=_condition(info),
+                lead_ms=lead_ms,
+                utterances=len(spans),
+                made_by=made_by(),
+                **stats,
+            )
+            writer.info["stats"] = dict(vars(result))
+        except BaseException:
+            writer.abort()
+            raise
+        writer.close()
+    return result
 
 
-def _count_rgb(paths: Iterable[Path]) -> int:
-    from sync.session_reader import SessionReader
+def _for_workers(cfg: DatasetConfig) -> DatasetConfig:
+    """The config as a task sees it: absolute paths (workers start in other folders)."""
+    import dataclasses
 
-    total = 0
-    for p in paths:
-        if not p.is_file():
-            continue
-        with SessionReader(p) as r:
-            total += sum(1 for _ in r.raw_messages(["/rgb"]))
-    return total
+    return dataclasses.replace(
+        cfg, takes=tuple(p.resolve() for p in cfg.takes), out_dir=cfg.out_dir.resolve(),
+        progress=False,
+    )  # fmt: skip
+
+
+def _build_task(path: Path, progress: Callable[[int, int], None], cfg: DatasetConfig) -> TakeStats:
+    return build_take_part(path, cfg, progress)
 
 
 def build_dataset(cfg: DatasetConfig) -> DatasetSummary:
-    """Build the shards, ``dataset.json`` and ``frames.npz`` for ``cfg.takes``.
+    """Build one part per take (here, or one Ray task each), merge the index, ``dataset.json``.
 
     Raises:
         DatasetError: a take without audio, labels, RGB frames or any face found.
         ConfigError: an output folder that already holds shards; held-out subjects not in
-            the takes.
+            the takes; no Ray cluster at ``cfg.ray``.
+        MissingBackend: ``cfg.ray`` set without Ray installed.
     """
-    from tqdm import tqdm
-
+    from fitting.cluster import ClusterConfig, Task, run_tasks
     from fitting.labels import labels_path
 
     out = cfg.out_dir
@@ -584,26 +644,28 @@ def build_dataset(cfg: DatasetConfig) -> DatasetSummary:
             )
         if cfg.targets == "truth":
             load_truth(truth_path(p))  # raises the explanatory error when it is missing
+    names = [part_name(_take_key(p)) for p in cfg.takes]
+    if len(set(names)) != len(names):
+        raise ConfigError("a take is given twice", hint="Pass each take once.")
     created = not out.exists()
-    extra: dict[str, list[npt.NDArray[Any]]] = {
-        k: [] for k in ("t_host_ns", "audio_sample", "audio_s", "bilabial")
-    }
-    bar = tqdm(total=_count_rgb(cfg.takes), disable=not cfg.progress, desc="dataset", unit="frame")
-    stats: list[TakeStats] = []
+    out.mkdir(parents=True, exist_ok=True)
+    # One task per take: the tracker runs single-threaded, the take's audio and log-mel
+    # are held whole (about 10x the file's audio share; the file size bounds it).
+    tasks = [Task(p.resolve(), num_cpus=1.0, memory_bytes=800_000_000 + 4 * p.stat().st_size)
+             for p in cfg.takes]  # fmt: skip
+    cluster = ClusterConfig(address=cfg.ray, desc="dataset", unit="frame", progress=cfg.progress)
     try:
-        with ShardWriter(out, cfg.frames_per_shard) as writer:
-            for p in cfg.takes:
-                bar.set_postfix_str(p.name)
-                stats.append(_build_take(p, cfg, writer, extra, bar.update))
+        stats: list[TakeStats] = run_tasks(
+            functools.partial(_build_task, cfg=_for_workers(cfg)), tasks, cluster
+        )
+        merge_parts(out, names)
     except BaseException:
-        # Leave nothing that looks like a dataset (the writer indexes what it had on exit).
+        # Leave nothing that looks like a dataset.
         if created:
             shutil.rmtree(out, ignore_errors=True)
         else:
             (out / "index.json").unlink(missing_ok=True)
         raise
-    finally:
-        bar.close()
     subjects = sorted({s.subject for s in stats})
     if cfg.holdout:
         unknown = sorted(set(cfg.holdout) - set(subjects))
@@ -616,14 +678,6 @@ def build_dataset(cfg: DatasetConfig) -> DatasetSummary:
         train_s = [s for s in subjects if s not in held]
     else:
         train_s, held = split_subjects(subjects, cfg.holdout_fraction, cfg.split_seed)
-    cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in extra.items()}
-    np.savez(
-        out / "frames.npz",
-        t_host_ns=cat["t_host_ns"].astype(np.int64),
-        audio_sample=cat["audio_sample"].astype(np.float64),
-        audio_s=cat["audio_s"].astype(np.float64),
-        bilabial=cat["bilabial"].astype(bool),
-    )
     n = sum(s.kept for s in stats)
     meta = {
         "format": DATASET_FORMAT,
@@ -645,8 +699,12 @@ def build_dataset(cfg: DatasetConfig) -> DatasetSummary:
         },
         "n_frames": n,
         "takes": [dict(vars(s)) for s in stats],
+        "built_with": "ray" if cfg.ray else "local",
+        "merged_by": made_by(),
     }
-    (out / "dataset.json").write_text(json.dumps(meta, indent=1))
+    tmp = out / "dataset.json.tmp"
+    tmp.write_text(json.dumps(meta, indent=1))
+    os.replace(tmp, out / "dataset.json")
     return DatasetSummary(out, n, tuple(train_s), tuple(held), tuple(stats))
 
 

@@ -151,7 +151,9 @@ def load_eval_data(data_dir: Path | str, subjects: Sequence[str]) -> EvalData:
         raise ConfigError(
             f"no labelled frames of {list(subjects)} in {data_dir}", hint="Check the split."
         )
-    frames = np.load(data_dir / "frames.npz")
+    # datasets keep the per-frame extras in their index; a frames.npz beside it overrides
+    legacy = data_dir / "frames.npz"
+    bilabial = np.load(legacy)["bilabial"] if legacy.is_file() else shards.column("bilabial")
     take = shards.column("take")[rows]
     utt = shards.column("utterance")[rows].copy()
     if (utt < 0).all():
@@ -167,7 +169,7 @@ def load_eval_data(data_dir: Path | str, subjects: Sequence[str]) -> EvalData:
         blendshapes=shards.gather("blendshapes", rows),
         take=take,
         utterance=utt,
-        bilabial=np.asarray(frames["bilabial"], bool)[rows],
+        bilabial=np.asarray(bilabial, bool)[rows],
         condition=tuple(cond_of.get(shards.takes[int(t)], "unknown") for t in take),
         take_names=tuple(shards.takes),
     )

@@ -10,7 +10,9 @@ objective counterparts, on held-out synthetic subjects whose ground truth is kno
    sentences), each with one clean take and one challenging take (``video.condition`` noisy,
    dark, blur or occluded, in turn), ``take_seconds`` long, recorded with virtual pacing.
    Recording is injected (``record_take``): production code does not import ``sim/``; the
-   CLI (``avrig experiment paper``) wires the simulator in.
+   CLI (``avrig experiment paper``) wires the simulator in. With ``ray`` set, each take is a
+   Ray task (``fitting.cluster``) recorded into a temporary folder and moved into place when
+   complete, so a task retried after a lost worker never leaves half a take.
 2. **Dataset** (``inference.dataset``) with ``targets="truth"``: the targets are the sim's
    ground truth turned into a labels file (source "sim-truth"), so the experiment does not
    depend on the labeller's accuracy; the held-out subjects are named explicitly.
@@ -29,6 +31,7 @@ reused (a run resumes from its newest checkpoint).
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -118,6 +121,9 @@ class ExperimentConfig:
         seed: the training seed (same for every system).
         cache_dir: festival speech cache (None: ``out_dir/cache``).
         progress: progress bars.
+        ray: None records and builds here; else the Ray cluster address for the corpus
+            recording and the dataset build (one task per take; ``out_dir`` shared by all
+            nodes).
 
     Raises:
         ConfigError: for sizes out of range or unknown systems.
@@ -139,6 +145,7 @@ class ExperimentConfig:
     seed: int = 0
     cache_dir: Path | None = None
     progress: bool = True
+    ray: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "out_dir", Path(self.out_dir))
@@ -200,24 +207,73 @@ def _log(msg: str) -> None:
     print(f"[experiment] {msg}", flush=True)
 
 
+# What recording one take holds in memory besides the frames it streams to disk (the scene,
+# the speech, the truth arrays per frame).
+RECORD_BASE_BYTES = 1_000_000_000
+RECORD_BYTES_PER_S = 20_000_000
+
+
 def record_corpus(cfg: ExperimentConfig, record_take: RecordTake) -> list[Path]:
-    """Record the takes that are not in ``OUT/takes`` yet; returns every take's path."""
+    """Record the takes that are not in ``OUT/takes`` yet; returns every take's path.
+
+    ``record_take`` must be a module-level function when ``cfg.ray`` is set (Ray ships it to
+    the workers by reference).
+    """
+    from fitting.cluster import ClusterConfig, Task, run_tasks
+
     takes_dir = cfg.out_dir / "takes"
     conf_dir = cfg.out_dir / "sim_configs"
     cache = cfg.cache_dir or cfg.out_dir / "cache"
     conf_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
+    paths, missing = [], []
     for spec in cfg.takes():
         path = takes_dir / spec.subject / f"{spec.take}.mcap"
         truth = path.with_name(f"{spec.take}.truth.npz")
         if not (path.is_file() and truth.is_file()):
             conf = conf_dir / f"{spec.subject}_{spec.take}.toml"
             conf.write_text(spec.sim_config_toml())
-            t0 = time.perf_counter()
-            path = record_take(spec, conf, takes_dir, cache)
-            _log(f"recorded {path} in {time.perf_counter() - t0:.0f} s")
+            missing.append(
+                Task((spec, conf.resolve()), num_cpus=1.0,
+                     memory_bytes=int(RECORD_BASE_BYTES + RECORD_BYTES_PER_S * spec.seconds))
+            )  # fmt: skip
         paths.append(path)
+    if missing:
+        fn = functools.partial(_record_one, record_take=record_take,
+                               takes_dir=takes_dir.resolve(), cache=Path(cache).resolve())  # fmt: skip
+        cluster = ClusterConfig(address=cfg.ray, desc="corpus", unit="take", progress=cfg.progress)
+        run_tasks(fn, missing, cluster)
     return paths
+
+
+def _record_one(
+    item: tuple[TakeSpec, Path],
+    progress: Callable[[int, int], None],
+    *,
+    record_take: RecordTake,
+    takes_dir: Path,
+    cache: Path,
+) -> Path:
+    """Record one take into a fresh temporary folder, then move truth and take into place."""
+    import uuid
+
+    spec, conf = item
+    progress(0, 1)
+    tmp = takes_dir / f".tmp-{spec.subject}-{spec.take}-{uuid.uuid4().hex[:8]}"
+    t0 = time.perf_counter()
+    try:
+        made = record_take(spec, conf, tmp, cache)
+        final = takes_dir / spec.subject / f"{spec.take}.mcap"
+        final.parent.mkdir(parents=True, exist_ok=True)
+        # the truth first: a take counts as recorded when both are there
+        os.replace(
+            made.with_name(f"{spec.take}.truth.npz"), final.with_name(f"{spec.take}.truth.npz")
+        )
+        os.replace(made, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    _log(f"recorded {final} in {time.perf_counter() - t0:.0f} s")
+    progress(1, 1)
+    return final
 
 
 def _system(name: str) -> System:
@@ -531,6 +587,7 @@ def run_experiment(
                 targets="truth",
                 holdout=tuple(held),
                 progress=cfg.progress,
+                ray=cfg.ray,
             )
         )
         _log(f"dataset: {summary.n_frames} frames, held out {', '.join(held)}")

@@ -1,29 +1,51 @@
-"""Training samples on disk: memory-mapped numpy shards, the subject split, synthetic data.
+"""Training samples on disk: WebDataset tar shards built per take, one merged index.
 
 Layout of a data directory::
 
-    DATA/index.json            format, version, shapes, subjects, takes, shards
-    DATA/shard-00000/crop.npy  one .npy per field, rows = RGB frames
-    DATA/shard-00000/...
+    DATA/index.json                    format, version, fields, subjects, takes, parts, shards
+    DATA/index/<column>.npy            one row per frame, all parts concatenated (memory-mapped)
+    DATA/parts/<part>/shard-00000.tar  WebDataset shards of one take (or of one build task)
+    DATA/parts/<part>/rows.npz         that part's rows (where each frame lies in its tars)
+    DATA/parts/<part>/part.json        subject, take, shard list, node and avrig version
+
+Each part is written on its own (a Ray task per take builds one, see ``inference.dataset``),
+into a hidden temporary folder renamed into place when complete, so a retried task never
+leaves half a part. :func:`merge_parts` then writes the index: the parts' rows in the order
+given, subject/take ids, global clip numbers. ``index.json`` lands last: a folder without it
+is not a dataset.
+
+A tar shard is a plain WebDataset shard: per frame, two members sharing the key
+``<part>_<frame:09d>``: ``.crop.png`` (the 128 x 128 grey crop, lossless PNG) and
+``.row.npy`` (one record of ``RECORD_DTYPE``: log-mel window, targets and the per-frame
+scalars). So ``webdataset.WebDataset(urls)`` streams a dataset as it is, split by node and by
+worker. Training reads the same bytes by random access instead (the merged index holds each
+member's byte offset), because its order is one global permutation of samples per epoch that
+must not depend on the number of nodes and workers (see ``inference.train``).
 
 Fields, one row per labelled RGB frame (``FIELDS``):
 
-===============  ============  =============  ==================================================
-field            dtype         per frame      meaning
-===============  ============  =============  ==================================================
-``crop``         uint8         128 x 128      grey face crop
-``logmel``       float16       21 x 40        raw (un-normalised) log-mel window, non-causal;
-                                              the causal window is rows 0..10 of it
-``blendshapes``  float32       52             ARKit order, in [0, 1]
-``head_pose``    float32       6              rx ry rz (rad, axis-angle), tx ty tz (mm)
-``landmarks``    float32       68 x 2         normalised crop coordinates (x right, y down)
-``valid``        uint8                        bits: 1 blendshapes, 2 head pose, 4 landmarks
-``subject``      int32                        index into ``index.json["subjects"]``
-``take``         int32                        index into ``index.json["takes"]``
-``utterance``    int32                        utterance number within the take, -1 if none
-``frame``        int64                        the RGB frame's sequence number in its take
-``clip``         int64                        run of consecutive frames (unique per data dir)
-===============  ============  =============  ==================================================
+================  ============  =============  =================================================
+field             dtype         per frame      meaning
+================  ============  =============  =================================================
+``crop``          uint8         128 x 128      grey face crop (PNG in the tar)
+``logmel``        float16       21 x 40        raw (un-normalised) log-mel window, non-causal;
+                                               the causal window is rows 0..10 of it
+``blendshapes``   float32       52             ARKit order, in [0, 1]
+``head_pose``     float32       6              rx ry rz (rad, axis-angle), tx ty tz (mm)
+``landmarks``     float32       68 x 2         normalised crop coordinates (x right, y down)
+``valid``         uint8                        bits: 1 blendshapes, 2 head pose, 4 landmarks
+``subject``       int32                        index into ``index.json["subjects"]``
+``take``          int32                        index into ``index.json["takes"]``
+``utterance``     int32                        utterance number within the take, -1 if none
+``frame``         int64                        the RGB frame's sequence number in its take
+``clip``          int64                        run of consecutive frames (unique per data dir)
+``t_host_ns``     int64                        the frame's host time (MCAP log time), 0 if none
+``audio_sample``  float64                      fractional sample index on the take's audio
+                                               timeline (NaN if none)
+``audio_s``       float64                      seconds from audio sample 0 in host time
+``bilabial``      bool                         the frame shows a /p b m/ (phones shifted by
+                                               the lips' lead); false without phones
+================  ============  =============  =================================================
 
 Rows of one clip are consecutive video frames, in order, inside one shard; a training sample
 is ``T`` consecutive rows of one clip (``T = 2``: the pair the temporal loss needs). The writer
@@ -33,8 +55,15 @@ unlabelled.
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import math
+import os
+import re
+import shutil
+import tarfile
+import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,13 +74,16 @@ import numpy.typing as npt
 
 from capture.errors import ConfigError
 from fitting.arkit import INDEX, N_BLENDSHAPES
+from fitting.cluster import made_by
 from inference.features import CONTEXT_FRAMES, N_MELS, context_frames
 
 SHARD_FORMAT = "avrig.shards"
-SHARD_VERSION = 1
+SHARD_VERSION = 2
 CROP_PX = 128
 N_LANDMARKS = 68
 LOGMEL_FRAMES = CONTEXT_FRAMES["noncausal"]
+PNG_LEVEL = 3  # zlib level: 1..9 change the size by a few per cent, the write time by 3x
+TAR_BLOCK = 512
 
 FIELDS: dict[str, tuple[np.dtype[Any], tuple[int, ...]]] = {
     "crop": (np.dtype(np.uint8), (CROP_PX, CROP_PX)),
@@ -65,20 +97,309 @@ FIELDS: dict[str, tuple[np.dtype[Any], tuple[int, ...]]] = {
     "utterance": (np.dtype(np.int32), ()),
     "frame": (np.dtype(np.int64), ()),
     "clip": (np.dtype(np.int64), ()),
+    "t_host_ns": (np.dtype(np.int64), ()),
+    "audio_sample": (np.dtype(np.float64), ()),
+    "audio_s": (np.dtype(np.float64), ()),
+    "bilabial": (np.dtype(np.bool_), ()),
 }
 # The fields a clip carries per frame (the rest the writer fills in).
 FRAME_FIELDS = ("crop", "logmel", "blendshapes", "head_pose", "landmarks", "valid", "frame")
+# Per-frame extras a clip may carry (defaults when absent: 0, NaN, NaN, False).
+EXTRA_FIELDS = ("t_host_ns", "audio_sample", "audio_s", "bilabial")
+_EXTRA_DEFAULTS = {"t_host_ns": 0, "audio_sample": np.nan, "audio_s": np.nan, "bilabial": False}
+# Fields read from the tar's .row.npy record (the others live in the index columns).
+RECORD_FIELDS = ("logmel", "blendshapes", "head_pose", "landmarks")
+_SCALARS = ("valid", "utterance", "frame", "t_host_ns", "audio_sample", "audio_s", "bilabial")
+RECORD_DTYPE = np.dtype(
+    [(k, FIELDS[k][0], FIELDS[k][1]) for k in RECORD_FIELDS]
+    + [(k, FIELDS[k][0]) for k in _SCALARS]
+    + [("clip_in_part", np.int64)]
+)
+# Index columns: where each row lies, plus every scalar field.
+_LOCATION = {"shard": np.int32, "crop_offset": np.int64, "crop_size": np.int32,
+             "row_offset": np.int64}  # fmt: skip
+INDEX_FIELDS = ("valid", "subject", "take", "utterance", "frame", "clip", *EXTRA_FIELDS)
+# A part's rows.npz: everything but subject and take (the merge numbers those).
+_PART_COLUMNS = {
+    **_LOCATION,
+    **{k: FIELDS[k][0] for k in INDEX_FIELDS if k not in ("subject", "take")},
+}
 VALID_ALL = 1 | 2 | 4
 
 
-class ShardWriter:
-    """Writes clips into shards of about ``frames_per_shard`` rows; ``index.json`` on close.
+def _npy_header_bytes() -> int:
+    buf = io.BytesIO()
+    np.save(buf, np.zeros((), RECORD_DTYPE))
+    return buf.tell() - RECORD_DTYPE.itemsize
 
-    Use as a context manager. A clip is never split across shards (a shard closes after the
-    clip that fills it).
+
+_ROW_HEADER = _npy_header_bytes()  # every .row.npy has the same header: skip it when reading
+
+
+def part_name(take_key: str) -> str:
+    """A folder and WebDataset key prefix for a take: readable, no dots, unique per take key."""
+    slug = re.sub(r"[^A-Za-z0-9_-]+", "-", take_key).strip("-")[:60] or "take"
+    return f"{slug}-{hashlib.sha1(take_key.encode()).hexdigest()[:8]}"
+
+
+def _check_clip(arrays: dict[str, Any]) -> dict[str, npt.NDArray[Any]]:
+    n = int(np.shape(arrays["frame"])[0])
+    rows: dict[str, npt.NDArray[Any]] = {}
+    for name, a in arrays.items():
+        dtype, shape = FIELDS[name]
+        arr = np.asarray(a)
+        if arr.shape != (n, *shape):
+            raise ConfigError(f"clip field {name!r} has shape {arr.shape}, need {(n, *shape)}")
+        rows[name] = arr.astype(dtype, copy=False)
+    if n > 1 and not np.all(np.diff(rows["frame"]) == 1):
+        raise ConfigError("a clip's frame numbers must be consecutive (step 1)")
+    return rows
+
+
+class _TarShard:
+    """One open tar shard; members written with fixed metadata so a rebuild is byte-equal."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._tar = tarfile.open(path, "w", format=tarfile.GNU_FORMAT)
+        self.n_frames = 0
+
+    def add(self, name: str, data: bytes) -> int:
+        """Append a member; returns the byte offset of its data in the file."""
+        info = tarfile.TarInfo(name)
+        info.size, info.mtime, info.mode = len(data), 0, 0o644
+        self._tar.addfile(info, io.BytesIO(data))
+        blocks = -(-len(data) // TAR_BLOCK)
+        return self._tar.offset - blocks * TAR_BLOCK
+
+    def close(self) -> None:
+        self._tar.close()
+
+
+class PartWriter:
+    """Writes the clips of one take (one part) as tar shards of about ``frames_per_shard``.
+
+    Everything goes to a hidden folder beside the final one; :meth:`close` renames it into
+    place (replacing what an earlier, failed attempt left), :meth:`abort` removes it. A clip is
+    never split across shards (a shard closes after the clip that fills it).
+    """
+
+    def __init__(
+        self,
+        parts_dir: Path | str,
+        subject: str,
+        take: str,
+        frames_per_shard: int = 4096,
+        info: dict[str, Any] | None = None,
+    ) -> None:
+        if frames_per_shard < 1:
+            raise ConfigError(f"frames_per_shard must be >= 1, got {frames_per_shard}")
+        self.parts_dir = Path(parts_dir)
+        self.name = part_name(take)
+        self.subject, self.take = subject, take
+        self.frames_per_shard = frames_per_shard
+        self.info = dict(info or {})
+        self.final = self.parts_dir / self.name
+        self.tmp = self.parts_dir / f".{self.name}.tmp-{uuid.uuid4().hex[:12]}"
+        self.tmp.mkdir(parents=True)
+        self._shard: _TarShard | None = None
+        self._shards: list[dict[str, Any]] = []
+        self._rows: dict[str, list[npt.NDArray[Any]]] = {}
+        self._clips = 0
+        self.n_frames = 0
+
+    def __enter__(self) -> PartWriter:
+        return self
+
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+    def append_clip(self, utterance: npt.ArrayLike | None = None, **arrays: Any) -> int:
+        """Append ``n`` consecutive frames as one clip (``FRAME_FIELDS``, optionally
+        ``EXTRA_FIELDS`` and ``utterance``); returns the clip's number within the part.
+
+        Raises:
+            ConfigError: for a missing or unknown field, an array of the wrong shape, or frame
+                numbers that do not step by 1.
+        """
+        unknown = set(arrays) - set(FRAME_FIELDS) - set(EXTRA_FIELDS)
+        missing = set(FRAME_FIELDS) - set(arrays)
+        if unknown or missing:
+            raise ConfigError(f"clip fields: unknown {sorted(unknown)}, missing {sorted(missing)}")
+        n = int(np.shape(arrays["frame"])[0])
+        for k in EXTRA_FIELDS:
+            if arrays.get(k) is None:
+                arrays[k] = np.full(n, _EXTRA_DEFAULTS[k])
+        arrays["utterance"] = np.full(n, -1) if utterance is None else utterance
+        rows = _check_clip(arrays)
+        if self._shard is None:
+            self._shard = _TarShard(self.tmp / f"shard-{len(self._shards):05d}.tar")
+        rec = np.zeros(n, RECORD_DTYPE)
+        for k in (*RECORD_FIELDS, *_SCALARS):
+            rec[k] = rows[k]
+        rec["clip_in_part"] = self._clips
+        loc = {k: np.zeros(n, t) for k, t in _LOCATION.items()}
+        shard = self._shard
+        for i in range(n):
+            key = f"{self.name}_{int(rows['frame'][i]):09d}"
+            png = _encode_png(rows["crop"][i])
+            loc["crop_offset"][i] = shard.add(f"{key}.crop.png", png)
+            loc["crop_size"][i] = len(png)
+            buf = io.BytesIO()
+            np.save(buf, rec[i])
+            loc["row_offset"][i] = shard.add(f"{key}.row.npy", buf.getvalue()) + _ROW_HEADER
+        loc["shard"][:] = len(self._shards)
+        shard.n_frames += n
+        for k, v in loc.items():
+            self._rows.setdefault(k, []).append(v)
+        for k in ("valid", "utterance", "frame", *EXTRA_FIELDS):
+            self._rows.setdefault(k, []).append(rows[k])
+        self._rows.setdefault("clip", []).append(np.full(n, self._clips, np.int64))
+        self._clips += 1
+        self.n_frames += n
+        if shard.n_frames >= self.frames_per_shard:
+            self._close_shard()
+        return self._clips - 1
+
+    def _close_shard(self) -> None:
+        if self._shard is None:
+            return
+        self._shard.close()
+        self._shards.append({"file": self._shard.path.name, "n_frames": self._shard.n_frames})
+        self._shard = None
+
+    def close(self) -> Path:
+        """Finish the part and move it into place; returns its folder."""
+        self._close_shard()
+        cols = {
+            k: np.concatenate(self._rows[k]) if k in self._rows else np.zeros(0, t)
+            for k, t in _PART_COLUMNS.items()
+        }
+        np.savez(self.tmp / "rows.npz", **cols)
+        meta = {
+            "format": SHARD_FORMAT, "version": SHARD_VERSION, "name": self.name,
+            "subject": self.subject, "take": self.take, "n_frames": self.n_frames,
+            "clips": self._clips, "shards": self._shards, "made_by": made_by(), **self.info,
+        }  # fmt: skip
+        (self.tmp / "part.json").write_text(json.dumps(meta, indent=1))
+        if self.final.exists():  # an earlier attempt finished after all, or is a leftover
+            shutil.rmtree(self.final)
+        os.replace(self.tmp, self.final)
+        return self.final
+
+    def abort(self) -> None:
+        if self._shard is not None:
+            self._shard.close()
+            self._shard = None
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def _encode_png(crop: npt.NDArray[np.uint8]) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", crop, [cv2.IMWRITE_PNG_COMPRESSION, PNG_LEVEL])
+    if not ok:
+        raise ConfigError("PNG encoding of a crop failed", hint="Check the crop is 2-D uint8.")
+    return bytes(buf.tobytes())
+
+
+def read_part(part_dir: Path | str) -> dict[str, Any]:
+    """A finished part's ``part.json``.
 
     Raises:
-        ConfigError: if ``out_dir`` already holds an index (no silent overwrite).
+        ConfigError: if the part is missing or unfinished.
+    """
+    p = Path(part_dir) / "part.json"
+    if not p.is_file():
+        raise ConfigError(
+            f"{Path(part_dir)} is not a finished part (no part.json).",
+            hint="Rebuild that take (its build task failed or is still running).",
+        )
+    meta: dict[str, Any] = json.loads(p.read_text())
+    return meta
+
+
+def merge_parts(
+    out_dir: Path | str, names: Sequence[str], info: dict[str, Any] | None = None
+) -> Path:
+    """Write the index of ``out_dir`` from its finished parts ``names``, in that order.
+
+    Subjects and takes are numbered in order of first appearance; clips get global numbers.
+
+    Raises:
+        ConfigError: an unfinished part, or a take given twice.
+    """
+    out = Path(out_dir)
+    subjects: list[str] = []
+    takes: list[str] = []
+    shards: list[dict[str, Any]] = []
+    parts: list[dict[str, Any]] = []
+    cols: dict[str, list[npt.NDArray[Any]]] = {}
+    next_clip = 0
+    for name in names:
+        meta = read_part(out / "parts" / name)
+        if meta["take"] in takes:
+            raise ConfigError(f"take {meta['take']!r} is in two parts", hint="Pass each take once.")
+        if meta["subject"] not in subjects:
+            subjects.append(meta["subject"])
+        takes.append(meta["take"])
+        with np.load(out / "parts" / name / "rows.npz", allow_pickle=False) as z:
+            rows = {k: z[k] for k in z.files}
+        n = int(meta["n_frames"])
+        rows["shard"] = rows["shard"].astype(np.int32) + len(shards)
+        rows["clip"] = rows["clip"].astype(np.int64) + next_clip
+        rows["subject"] = np.full(n, subjects.index(meta["subject"]), np.int32)
+        rows["take"] = np.full(n, len(takes) - 1, np.int32)
+        next_clip += int(meta["clips"])
+        shards += [{"file": f"parts/{name}/{s['file']}", "n_frames": s["n_frames"]}
+                   for s in meta["shards"]]  # fmt: skip
+        parts.append({"name": name, "take": meta["take"], "n_frames": n,
+                      "made_by": meta.get("made_by", {})})  # fmt: skip
+        for k, v in rows.items():
+            cols.setdefault(k, []).append(v)
+    tmp = out / f".index.tmp-{uuid.uuid4().hex[:12]}"
+    tmp.mkdir(parents=True)
+    dtypes = {**{k: FIELDS[k][0] for k in INDEX_FIELDS}, **_LOCATION}
+    for k, t in dtypes.items():
+        arr = np.concatenate(cols[k]) if k in cols else np.zeros(0)
+        np.save(tmp / f"{k}.npy", arr.astype(t))
+    if (out / "index").exists():
+        shutil.rmtree(out / "index")
+    os.replace(tmp, out / "index")
+    index = {
+        "format": SHARD_FORMAT,
+        "version": SHARD_VERSION,
+        "fields": _fields_json(),
+        "crop_codec": "png",
+        "record_dtype": RECORD_DTYPE.descr,
+        "subjects": subjects,
+        "takes": takes,
+        "parts": parts,
+        "shards": shards,
+        "n_frames": int(sum(p["n_frames"] for p in parts)),
+        "merged_by": made_by(),
+        **(info or {}),
+    }
+    tmp_json = out / "index.json.tmp"
+    tmp_json.write_text(json.dumps(index, indent=1))
+    os.replace(tmp_json, out / "index.json")
+    return out
+
+
+def _fields_json() -> dict[str, Any]:
+    return {k: {"dtype": d.str, "shape": list(s)} for k, (d, s) in FIELDS.items()}
+
+
+class ShardWriter:
+    """Writes clips of any number of takes, one part per take; the merged index on close.
+
+    The serial writer (tests, synthetic data): the dataset builder writes a
+    :class:`PartWriter` per take itself so takes can be built in parallel. Use as a context
+    manager. Raises ``ConfigError`` if ``out_dir`` already holds an index (no silent
+    overwrite).
     """
 
     def __init__(self, out_dir: Path | str, frames_per_shard: int = 4096) -> None:
@@ -91,104 +412,45 @@ class ShardWriter:
             raise ConfigError(f"frames_per_shard must be >= 1, got {frames_per_shard}")
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.frames_per_shard = frames_per_shard
-        self.subjects: list[str] = []
-        self.takes: list[str] = []
-        self.shards: list[dict[str, Any]] = []
-        self._buf: dict[str, list[npt.NDArray[Any]]] = {k: [] for k in FIELDS}
-        self._buffered = 0
-        self._next_clip = 0
+        self._parts: dict[str, PartWriter] = {}
+        self._clips = 0
 
     def __enter__(self) -> ShardWriter:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            for p in self._parts.values():
+                p.abort()
 
-    def _id(self, table: list[str], name: str) -> int:
-        if name not in table:
-            table.append(name)
-        return table.index(name)
-
-    def append_clip(
-        self,
-        subject: str,
-        take: str,
-        *,
-        crop: npt.ArrayLike,
-        logmel: npt.ArrayLike,
-        blendshapes: npt.ArrayLike,
-        head_pose: npt.ArrayLike,
-        landmarks: npt.ArrayLike,
-        valid: npt.ArrayLike,
-        frame: npt.ArrayLike,
-        utterance: npt.ArrayLike | None = None,
-    ) -> int:
-        """Append ``n`` consecutive frames of one take as one clip; returns the clip id.
+    def append_clip(self, subject: str, take: str, **arrays: Any) -> int:
+        """Append ``n`` consecutive frames of one take as one clip; returns the global clip id.
 
         Raises:
             ConfigError: for an array of the wrong shape or frame numbers that do not step by 1.
         """
-        arrays = dict(
-            crop=crop,
-            logmel=logmel,
-            blendshapes=blendshapes,
-            head_pose=head_pose,
-            landmarks=landmarks,
-            valid=valid,
-            frame=frame,
-        )
-        n = int(np.shape(frame)[0])
-        rows: dict[str, npt.NDArray[Any]] = {}
-        for name, a in arrays.items():
-            dtype, shape = FIELDS[name]
-            arr = np.asarray(a)
-            if arr.shape != (n, *shape):
-                raise ConfigError(f"clip field {name!r} has shape {arr.shape}, need {(n, *shape)}")
-            rows[name] = arr.astype(dtype, copy=False)
-        if n > 1 and not np.all(np.diff(rows["frame"]) == 1):
-            raise ConfigError("a clip's frame numbers must be consecutive (step 1)")
-        rows["utterance"] = (
-            np.full(n, -1, np.int32) if utterance is None else np.asarray(utterance, np.int32)
-        )
-        rows["subject"] = np.full(n, self._id(self.subjects, subject), np.int32)
-        rows["take"] = np.full(n, self._id(self.takes, take), np.int32)
-        clip = self._next_clip
-        self._next_clip += 1
-        rows["clip"] = np.full(n, clip, np.int64)
-        for name, arr in rows.items():
-            self._buf[name].append(arr)
-        self._buffered += n
-        if self._buffered >= self.frames_per_shard:
-            self._flush()
-        return clip
-
-    def _flush(self) -> None:
-        if self._buffered == 0:
-            return
-        name = f"shard-{len(self.shards):05d}"
-        shard_dir = self.out_dir / name
-        shard_dir.mkdir(exist_ok=True)
-        for field, parts in self._buf.items():
-            np.save(shard_dir / f"{field}.npy", np.concatenate(parts))
-            parts.clear()
-        self.shards.append({"name": name, "n_frames": self._buffered})
-        self._buffered = 0
+        part = self._parts.get(take)
+        if part is None:
+            part = PartWriter(self.out_dir / "parts", subject, take, self.frames_per_shard)
+            self._parts[take] = part
+        part.append_clip(**arrays)
+        self._clips += 1
+        return self._clips - 1
 
     def close(self) -> None:
-        self._flush()
-        index = {
-            "format": SHARD_FORMAT,
-            "version": SHARD_VERSION,
-            "fields": {k: {"dtype": d.str, "shape": list(s)} for k, (d, s) in FIELDS.items()},
-            "subjects": self.subjects,
-            "takes": self.takes,
-            "shards": self.shards,
-        }
-        (self.out_dir / "index.json").write_text(json.dumps(index, indent=1))
+        for p in self._parts.values():
+            p.close()
+        merge_parts(self.out_dir, [p.name for p in self._parts.values()])
 
 
 class ShardSet:
-    """All shards of a data directory, memory-mapped (read-only).
+    """A data directory: the merged index memory-mapped, the tar shards read by offset.
+
+    Reads use ``os.pread`` on file descriptors opened on first use, so one ShardSet may be
+    used from forked DataLoader workers (no shared file position). Few files stay open: the
+    index columns and the shards actually read.
 
     Raises:
         ConfigError: if there is no index, or it is of another format/version or field layout.
@@ -208,27 +470,55 @@ class ShardSet:
                 f"{index_path} is not {SHARD_FORMAT} v{SHARD_VERSION}.",
                 hint="Rebuild the dataset with this version of avrig.",
             )
-        want = {k: {"dtype": d.str, "shape": list(s)} for k, (d, s) in FIELDS.items()}
-        if index.get("fields") != want:
+        if index.get("fields") != _fields_json():
             raise ConfigError(
                 f"{index_path} has another field layout.", hint="Rebuild the dataset."
             )
+        self.index = index
         self.subjects: list[str] = index["subjects"]
         self.takes: list[str] = index["takes"]
-        self.fields: list[dict[str, npt.NDArray[Any]]] = []
-        for shard in index["shards"]:
-            d = self.data_dir / shard["name"]
-            self.fields.append({k: np.load(d / f"{k}.npy", mmap_mode="r") for k in FIELDS})
-        counts = [int(f["frame"].shape[0]) for f in self.fields]
-        self.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.shard_files: list[Path] = [self.data_dir / s["file"] for s in index["shards"]]
+        self._cols = {
+            k: np.load(self.data_dir / "index" / f"{k}.npy", mmap_mode="r")
+            for k in (*INDEX_FIELDS, *_LOCATION)
+        }
+        self._fds: dict[int, int] = {}
+        self._pid = os.getpid()
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_fds"] = {}
+        return state
+
+    def __del__(self) -> None:
+        for fd in getattr(self, "_fds", {}).values():
+            if getattr(self, "_pid", None) == os.getpid():
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
 
     @property
     def n_frames(self) -> int:
-        return int(self.offsets[-1])
+        return int(self._cols["frame"].shape[0])
+
+    @property
+    def n_shards(self) -> int:
+        return len(self.shard_files)
+
+    def _fd(self, shard: int) -> int:
+        if self._pid != os.getpid():  # forked: the parent's descriptors are not ours to reuse
+            self._fds, self._pid = {}, os.getpid()
+        fd = self._fds.get(shard)
+        if fd is None:
+            fd = self._fds[shard] = os.open(self.shard_files[shard], os.O_RDONLY)
+        return fd
 
     def column(self, field: str) -> npt.NDArray[Any]:
-        """A whole small field (subject, clip, ...) as one in-memory array."""
-        return np.concatenate([np.asarray(f[field]) for f in self.fields])
+        """A whole field as one in-memory array (index columns directly; others read)."""
+        if field in self._cols and field in FIELDS:
+            return np.asarray(self._cols[field])
+        return self.gather(field, np.arange(self.n_frames))
 
     def sample_starts(
         self, clip_len: int = 2, subjects: Sequence[str] | None = None
@@ -239,7 +529,7 @@ class ShardSet:
         """
         clip = self.column("clip")
         subject = self.column("subject")
-        shard_of = np.repeat(np.arange(len(self.fields)), np.diff(self.offsets))
+        shard_of = np.asarray(self._cols["shard"])
         n = clip.size - clip_len + 1
         if n <= 0:
             return np.zeros(0, np.int64)
@@ -251,19 +541,57 @@ class ShardSet:
             ok &= np.isin(subject[:n], ids)
         return np.flatnonzero(ok).astype(np.int64)
 
-    def gather(self, field: str, rows: npt.NDArray[np.int64]) -> npt.NDArray[Any]:
-        """``field`` at global ``rows`` (any shape), copied out of the memory maps."""
+    def read(self, fields: Sequence[str], rows: npt.ArrayLike) -> dict[str, npt.NDArray[Any]]:
+        """Several fields at global ``rows`` (any shape), each record read once."""
         rows = np.asarray(rows, np.int64)
         flat = rows.reshape(-1)
-        shard = np.searchsorted(self.offsets, flat, side="right") - 1
-        dtype, shape = FIELDS[field]
-        out = np.empty((flat.size, *shape), dtype)
-        for s in np.unique(shard):
-            sel = shard == s
-            local = flat[sel] - self.offsets[s]
-            order = np.argsort(local)  # sorted reads are kinder to the page cache
-            out[np.flatnonzero(sel)[order]] = self.fields[s][field][local[order]]
-        return out.reshape(*rows.shape, *shape)
+        out: dict[str, npt.NDArray[Any]] = {}
+        rec_fields = [f for f in fields if f in RECORD_FIELDS]
+        if rec_fields:
+            recs = self._records(flat)
+            for f in rec_fields:
+                out[f] = np.ascontiguousarray(recs[f])  # a field of a record array is strided
+        if "crop" in fields:
+            out["crop"] = self._crops(flat)
+        for f in fields:
+            if f in out:
+                continue
+            if f not in FIELDS:
+                raise ConfigError(f"unknown field {f!r}", hint=f"Fields: {sorted(FIELDS)}.")
+            out[f] = np.asarray(self._cols[f][flat])
+        return {f: out[f].reshape(*rows.shape, *FIELDS[f][1]) for f in fields}
+
+    def gather(self, field: str, rows: npt.ArrayLike) -> npt.NDArray[Any]:
+        """``field`` at global ``rows`` (any shape)."""
+        return self.read([field], rows)[field]
+
+    def _order(self, flat: npt.NDArray[np.int64], offset: str) -> npt.NDArray[np.int64]:
+        # reads in file order are kinder to the page cache and to network file systems
+        return np.lexsort(
+            (np.asarray(self._cols[offset][flat]), np.asarray(self._cols["shard"][flat]))
+        )
+
+    def _records(self, flat: npt.NDArray[np.int64]) -> npt.NDArray[Any]:
+        out = np.empty(flat.size, RECORD_DTYPE)
+        size = RECORD_DTYPE.itemsize
+        shard, off = self._cols["shard"], self._cols["row_offset"]
+        for i in self._order(flat, "row_offset"):
+            r = int(flat[i])
+            out[i] = np.frombuffer(
+                os.pread(self._fd(int(shard[r])), size, int(off[r])), RECORD_DTYPE
+            )[0]
+        return out
+
+    def _crops(self, flat: npt.NDArray[np.int64]) -> npt.NDArray[np.uint8]:
+        import cv2
+
+        out = np.empty((flat.size, CROP_PX, CROP_PX), np.uint8)
+        shard, off, size = self._cols["shard"], self._cols["crop_offset"], self._cols["crop_size"]
+        for i in self._order(flat, "crop_offset"):
+            r = int(flat[i])
+            data = os.pread(self._fd(int(shard[r])), int(size[r]), int(off[r]))
+            out[i] = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        return out
 
 
 @dataclass(frozen=True)
@@ -282,6 +610,9 @@ class ClipBatch:
     landmarks: npt.NDArray[np.float32]
     valid: npt.NDArray[np.uint8]
     start: npt.NDArray[np.int64]
+
+
+BATCH_FIELDS = ("crop", "logmel", "blendshapes", "head_pose", "landmarks", "valid")
 
 
 class ClipDataset:
@@ -315,14 +646,14 @@ class ClipDataset:
     def batch(self, sample_ids: Sequence[int] | npt.NDArray[np.int64]) -> ClipBatch:
         start = self.starts[np.asarray(sample_ids, np.int64)]
         rows = start[:, None] + np.arange(self.clip_len)[None, :]
-        g = self.shards.gather
+        g = self.shards.read(BATCH_FIELDS, rows)
         return ClipBatch(
-            crop=g("crop", rows),
-            logmel=g("logmel", rows)[:, :, : self.audio_frames].astype(np.float32),
-            blendshapes=g("blendshapes", rows),
-            head_pose=g("head_pose", rows),
-            landmarks=g("landmarks", rows),
-            valid=g("valid", rows),
+            crop=g["crop"],
+            logmel=g["logmel"][:, :, : self.audio_frames].astype(np.float32),
+            blendshapes=g["blendshapes"],
+            head_pose=g["head_pose"],
+            landmarks=g["landmarks"],
+            valid=g["valid"],
             start=start,
         )
 

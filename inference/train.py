@@ -19,11 +19,23 @@ per sample id). So a run resumed from a checkpoint (weights + Adam state + step)
 exactly as the uninterrupted one, and a DDP run with ``W`` ranks of batch ``B`` sees the same
 samples, with the same dropout, as one process with batch ``W * B``.
 
-DDP: start with ``torchrun --nnodes N --nproc-per-node P -m inference.train ...`` (or any
-launcher that sets ``RANK``, ``WORLD_SIZE``, ``MASTER_ADDR``, ``MASTER_PORT``); ``train`` joins
-the process group (gloo on CPU, nccl when CUDA is there). ``batch_size`` is per process. Rank 0
-writes checkpoints and the plot into ``out_dir``, which all ranks must see (a shared file
-system) to resume.
+DDP: start with ``torchrun --nnodes N --nproc-per-node G --rdzv-backend c10d --rdzv-endpoint
+HOST:PORT --max-restarts R -m avrig train ...`` (or ``-m inference.train``, or any launcher that
+sets ``RANK``, ``LOCAL_RANK``, ``WORLD_SIZE``, ``MASTER_ADDR``, ``MASTER_PORT``); ``train``
+joins the process group: NCCL when the run is on CUDA, gloo on the CPU. ``batch_size`` is per
+process. Rank 0 writes checkpoints and the plot into ``out_dir``, which all ranks must see (a
+shared folder), so that after a lost node torchrun's restart resumes every rank from the same
+checkpoint (docs/cluster.md).
+
+Devices. ``device="auto"`` puts a process on ``cuda:LOCAL_RANK`` when CUDA is there, else on
+the CPU. On CUDA the forward pass and the losses run under bf16 autocast (``amp="auto"``);
+the CPU path stays fp32, bit for bit what it was.
+
+Data. The batches of the steps to come are read by a ``DataLoader`` (``loader_workers``
+processes, ``prefetch`` batches each) from the tar shards by offset. A step's samples depend
+only on ``(seed, epoch, rank, world size)`` and the step number, never on the workers, so the
+loader changes the speed, not the result, and a resume at step ``k`` starts the loader at
+``k``: exact mid-epoch resume on any number of nodes and workers.
 """
 
 from __future__ import annotations
@@ -76,6 +88,8 @@ _RESUME_KEYS = (
 )
 # A checkpoint written before a key existed was trained with this value of it.
 _RESUME_DEFAULTS: dict[str, Any] = {"jitter_shift": 0.0, "jitter_scale": 0.0}
+DEVICES = ("auto", "cpu", "cuda")
+AMP_MODES = ("auto", "bf16", "off")
 
 
 @dataclass(frozen=True)
@@ -101,8 +115,13 @@ class TrainConfig:
             ``[1 - jitter_scale, 1 + jitter_scale]``, as ``face_track.jitter_box`` draws a
             box; 0 and 0 train on the tracker's framing as stored.
         channels_last: run the convolutions in NHWC memory layout (faster with oneDNN).
-        fused_adam: Adam's fused CPU kernel.
+        fused_adam: Adam's fused kernel.
         progress: show a tqdm bar (rank 0).
+        device: "auto" (``cuda:LOCAL_RANK`` when CUDA is there, else the CPU), "cpu" or
+            "cuda".
+        amp: "auto" (bf16 autocast on CUDA, none on the CPU), "bf16" or "off".
+        loader_workers: DataLoader processes reading batches ahead (0: in this process).
+        prefetch: batches each loader worker reads ahead.
 
     Raises:
         ConfigError: for values out of range.
@@ -128,6 +147,10 @@ class TrainConfig:
     channels_last: bool = True
     fused_adam: bool = True
     progress: bool = True
+    device: str = "auto"
+    amp: str = "auto"
+    loader_workers: int = 0
+    prefetch: int = 2
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data_dir", Path(self.data_dir))
@@ -153,6 +176,15 @@ class TrainConfig:
             raise ConfigError("clip_len must be >= 2 (the temporal loss needs pairs)")
         if not self.lr > 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if self.device not in DEVICES:
+            raise ConfigError(f"device must be one of {DEVICES}, got {self.device!r}")
+        if self.amp not in AMP_MODES:
+            raise ConfigError(f"amp must be one of {AMP_MODES}, got {self.amp!r}")
+        if self.loader_workers < 0 or self.prefetch < 1:
+            raise ConfigError(
+                f"loader_workers must be >= 0 and prefetch >= 1, got {self.loader_workers}, "
+                f"{self.prefetch}"
+            )
         if not (0.0 <= self.jitter_shift <= 0.25 and 0.0 <= self.jitter_scale <= 0.25):
             raise ConfigError(
                 f"jitter_shift and jitter_scale must be in [0, 0.25], got "
@@ -233,9 +265,9 @@ def jitter_crops(
     import torch.nn.functional as F
 
     b, t, h, w = crop.shape
-    theta = torch.zeros(b, 2, 3, dtype=crop.dtype)
-    f = torch.as_tensor(factors, dtype=crop.dtype)
-    sh = torch.as_tensor(shifts, dtype=crop.dtype)
+    theta = torch.zeros(b, 2, 3, dtype=crop.dtype, device=crop.device)
+    f = torch.as_tensor(factors, dtype=crop.dtype, device=crop.device)
+    sh = torch.as_tensor(shifts, dtype=crop.dtype, device=crop.device)
     theta[:, 0, 0] = f
     theta[:, 1, 1] = f
     theta[:, :, 2] = 2.0 * sh  # grid coordinates span 2 per side
@@ -284,6 +316,58 @@ def pose_stats(dataset: ClipDataset) -> tuple[npt.NDArray[np.float64], npt.NDArr
 
 def _dist_env() -> tuple[int, int]:
     return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def pick_device(name: str = "auto") -> torch.device:
+    """``cuda:LOCAL_RANK`` for "auto" when CUDA is there (or for "cuda"), else the CPU.
+
+    Raises:
+        ConfigError: "cuda" asked for without a CUDA build or GPU.
+    """
+    if name == "cpu" or (name == "auto" and not torch.cuda.is_available()):
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        raise ConfigError(
+            "device 'cuda' asked for, but torch sees no CUDA GPU.",
+            hint="Install a CUDA build of torch on GPU machines, or use --device cpu.",
+        )
+    local = int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count()
+    torch.cuda.set_device(local)
+    return torch.device("cuda", local)
+
+
+class StepBatches:
+    """The batches of steps ``k``, as a map-style dataset for a ``DataLoader``.
+
+    Item ``k`` is ``(k, sample ids, ClipBatch)``: this rank's ``batch_size`` samples of step
+    ``k``, taken from the ``DistributedSampler`` order of its epoch. The order is a function
+    of the sampler's seed, rank, world size and epoch only, so any number of loader workers
+    (each holding a copy) give the same batches.
+    """
+
+    def __init__(self, dataset: ClipDataset, sampler: Any, batch_size: int) -> None:
+        self.dataset, self.sampler, self.batch_size = dataset, sampler, batch_size
+        self.steps_per_epoch = len(sampler) // batch_size
+        self._epoch: tuple[int, list[int]] | None = None
+
+    def sample_ids(self, step: int) -> npt.NDArray[np.int64]:
+        epoch, k = divmod(step, self.steps_per_epoch)
+        if self._epoch is None or self._epoch[0] != epoch:
+            self.sampler.set_epoch(epoch)
+            self._epoch = (epoch, list(self.sampler))
+        b = self.batch_size
+        return np.asarray(self._epoch[1][k * b : (k + 1) * b], np.int64)
+
+    def __getitem__(self, step: int) -> tuple[int, npt.NDArray[np.int64], ClipBatch]:
+        ids = self.sample_ids(step)
+        return step, ids, self.dataset.batch(ids)
+
+    def __len__(self) -> int:  # a DataLoader asks; the steps are unbounded (epochs repeat)
+        return 2**62
+
+
+def _as_is(item: Any) -> Any:
+    return item
 
 
 # ---- checkpoints ---------------------------------------------------------------------------
@@ -419,6 +503,8 @@ class Trainer:
         from torch.utils.data import DistributedSampler
 
         self.cfg, self.rank, self.world_size = cfg, rank, world_size
+        self.device = pick_device(cfg.device)
+        self.amp = cfg.amp == "bf16" or (cfg.amp == "auto" and self.device.type == "cuda")
         torch.set_num_threads(cfg.num_threads)
         torch.manual_seed(cfg.seed)
         shards = ShardSet(cfg.data_dir)
@@ -443,34 +529,40 @@ class Trainer:
                 f"{len(self.dataset)} clips cannot fill one batch of {cfg.batch_size} x {world_size} ranks.",
                 hint="Use a smaller batch_size or more data.",
             )
+        self.batches = StepBatches(self.dataset, self.sampler, cfg.batch_size)
         self.net = AVNet(cfg.net_config)
-        if cfg.channels_last:
-            self.net = self.net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-        # fused: one kernel per parameter instead of ~10 elementwise passes (about 20 % of an
-        # eager CPU step went to Adam's sqrt/addcmul/lerp before).
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, fused=cfg.fused_adam)
         self.step = 0
         self.history: list[dict[str, float]] = []
         self.resumed_from = 0
         ckpt = latest_checkpoint(cfg.out_dir)
+        optimizer_state = None
         if ckpt is not None:
-            self._resume(ckpt)
+            optimizer_state = self._resume(ckpt)
         else:
             self.norm = NormStats.from_frames(self.dataset.field_sample("logmel"))
             self.net.set_pose_stats(*pose_stats(self.dataset))
             self.net.set_crop_stats(*crop_stats(self.dataset))
             self.net.init_output_biases(*target_means(self.dataset))
+        self.net = self.net.to(self.device)
+        if cfg.channels_last:
+            self.net = self.net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        # fused: one kernel per parameter instead of ~10 elementwise passes (about 20 % of an
+        # eager CPU step went to Adam's sqrt/addcmul/lerp before).
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, fused=cfg.fused_adam)
+        if optimizer_state is not None:
+            self.optimizer.load_state_dict(optimizer_state)
         self.model: torch.nn.Module = self.net
         if world_size > 1:
             from torch.nn.parallel import DistributedDataParallel
 
-            self.model = DistributedDataParallel(self.net)
-        self._norm_mean = torch.tensor(self.norm.mean, dtype=torch.float32)
-        self._norm_std = torch.tensor(self.norm.std, dtype=torch.float32)
-        self._epoch_order: tuple[int, list[int]] | None = None
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.model = DistributedDataParallel(self.net, device_ids=ids)
+        self._norm_mean = torch.tensor(self.norm.mean, dtype=torch.float32, device=self.device)
+        self._norm_std = torch.tensor(self.norm.std, dtype=torch.float32, device=self.device)
         self._pending: list[dict[str, float]] = []
 
-    def _resume(self, ckpt: Path) -> None:
+    def _resume(self, ckpt: Path) -> dict[str, Any]:
+        """Weights, step, history and statistics from ``ckpt``; returns the optimiser state."""
         tensors, meta = read_checkpoint(ckpt)
         saved = meta["train_config"]
         now = self.cfg.to_json_dict()
@@ -485,19 +577,15 @@ class Trainer:
                 hint="Use the same settings to resume, or a new out_dir for a new run.",
             )
         load_weights(self.net, tensors["model"])
-        self.optimizer.load_state_dict(tensors["optimizer"])
         self.step = self.resumed_from = int(meta["step"])
         self.history = list(meta["history"])
         self.norm = NormStats.from_json(json.dumps(meta["norm_stats"]))
         log.info("resumed from %s at step %d", ckpt, self.step)
+        state: dict[str, Any] = tensors["optimizer"]
+        return state
 
     def _sample_ids(self, step: int) -> npt.NDArray[np.int64]:
-        epoch, k = divmod(step, self.steps_per_epoch)
-        if self._epoch_order is None or self._epoch_order[0] != epoch:
-            self.sampler.set_epoch(epoch)
-            self._epoch_order = (epoch, list(self.sampler))
-        b = self.cfg.batch_size
-        return np.asarray(self._epoch_order[1][k * b : (k + 1) * b], np.int64)
+        return self.batches.sample_ids(step)
 
     def _inputs(
         self,
@@ -509,16 +597,18 @@ class Trainer:
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(crop, normalised log-mel, landmark targets) with dropout and framing jitter."""
         cfg = self.cfg
+        dev = self.device
         b, t = batch.crop.shape[:2]
-        crop = torch.from_numpy(batch.crop).to(torch.float32).mul_(1.0 / 255.0)
+        crop = _to(batch.crop, dev).to(torch.float32).mul_(1.0 / 255.0)
+        landmarks = landmarks.to(dev)
         if cfg.jitter_shift > 0 or cfg.jitter_scale > 0:
             shifts, factors = draw_jitter(
                 cfg.seed, self.step, ids, cfg.jitter_shift, cfg.jitter_scale
             )
             crop, landmarks = jitter_crops(crop, landmarks, shifts, factors)
-        crop = crop * torch.from_numpy(video_present.astype(np.float32)).view(b, 1, 1, 1)
-        logmel = (torch.from_numpy(batch.logmel) - self._norm_mean) / self._norm_std
-        logmel = logmel * torch.from_numpy(audio_present.astype(np.float32)).view(b, 1, 1, 1)
+        crop = crop * _to(video_present.astype(np.float32), dev).view(b, 1, 1, 1)
+        logmel = (_to(batch.logmel, dev) - self._norm_mean) / self._norm_std
+        logmel = logmel * _to(audio_present.astype(np.float32), dev).view(b, 1, 1, 1)
         crop = crop.reshape(b * t, 1, *crop.shape[2:])
         logmel = logmel.reshape(b * t, 1, *logmel.shape[2:])
         if self.cfg.channels_last:
@@ -526,30 +616,38 @@ class Trainer:
             logmel = logmel.contiguous(memory_format=torch.channels_last)
         return crop, logmel, landmarks
 
-    def train_step(self) -> dict[str, float]:
-        """One optimiser step; returns the total loss and the terms (unweighted) as floats."""
+    def train_step(
+        self, loaded: tuple[int, npt.NDArray[np.int64], ClipBatch] | None = None
+    ) -> dict[str, float]:
+        """One optimiser step; returns the total loss and the terms (unweighted) as floats.
+
+        ``loaded``: this step's item from the loader (:class:`StepBatches`); None reads it here.
+        """
         cfg = self.cfg
-        ids = self._sample_ids(self.step)
-        batch = self.dataset.batch(ids)
+        if loaded is None:
+            loaded = self.batches[self.step]
+        step, ids, batch = loaded
+        if step != self.step:
+            raise RuntimeError(f"the loader is at step {step}, the trainer at {self.step}")
         audio_present, video_present = draw_dropout(
             cfg.seed, self.step, ids, cfg.audio_drop, cfg.video_drop
         )
         crop, logmel, landmarks = self._inputs(
             batch, audio_present, video_present, torch.from_numpy(batch.landmarks), ids
         )
+        dev = self.device
         self.model.train()
-        out = self.model(crop, logmel)
-        b, t = batch.crop.shape[:2]
-        pred = {k: v.reshape(b, t, *v.shape[1:]) for k, v in out.items()}
-        target = {
-            "blendshapes": torch.from_numpy(batch.blendshapes),
-            "head_pose": torch.from_numpy(batch.head_pose),
-            "landmarks": landmarks,
-        }
-        terms = loss_terms(
-            pred, target, torch.from_numpy(batch.valid), torch.from_numpy(video_present)
-        )
-        loss = total_loss(terms)
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.amp):
+            out = self.model(crop, logmel)
+            b, t = batch.crop.shape[:2]
+            pred = {k: v.float().reshape(b, t, *v.shape[1:]) for k, v in out.items()}
+            target = {
+                "blendshapes": _to(batch.blendshapes, dev),
+                "head_pose": _to(batch.head_pose, dev),
+                "landmarks": landmarks,
+            }
+            terms = loss_terms(pred, target, _to(batch.valid, dev), _to(video_present, dev))
+            loss = total_loss(terms)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
@@ -581,14 +679,28 @@ class Trainer:
                 "loss_weights": LOSS_WEIGHTS,
                 "history": self.history,
                 "world_size": self.world_size,
+                "device": str(self.device),
+                "amp": "bf16" if self.amp else "off",
                 "torch_version": torch.__version__,
             }
-            save_checkpoint(
-                path,
-                {"model": self.net.state_dict(), "optimizer": self.optimizer.state_dict()},
-                meta,
-            )
+            cpu = {k: v.detach().cpu() for k, v in self.net.state_dict().items()}
+            save_checkpoint(path, {"model": cpu, "optimizer": self.optimizer.state_dict()}, meta)
         return path
+
+    def loader(self) -> Any:
+        """The steps from here to ``cfg.steps`` as a DataLoader (workers, prefetch, pinning)."""
+        from torch.utils.data import DataLoader
+
+        cfg = self.cfg
+        return DataLoader(
+            self.batches,  # type: ignore[arg-type]
+            batch_size=None,
+            sampler=range(self.step, cfg.steps),
+            num_workers=cfg.loader_workers,
+            prefetch_factor=cfg.prefetch if cfg.loader_workers > 0 else None,
+            collate_fn=_as_is,
+            pin_memory=False,
+        )
 
     def run(self) -> RunResult:
         from tqdm import tqdm
@@ -604,8 +716,8 @@ class Trainer:
         ckpt: Path | None = latest_checkpoint(cfg.out_dir)
         frames = 0
         t0 = time.perf_counter()
-        while self.step < cfg.steps:
-            row = self.train_step()
+        for loaded in self.loader():
+            row = self.train_step(loaded)
             frames += cfg.batch_size * cfg.clip_len * self.world_size
             self._pending.append(row)
             bar.update(1)
@@ -631,6 +743,11 @@ class Trainer:
         )
 
 
+def _to(a: npt.NDArray[Any], device: torch.device) -> torch.Tensor:
+    t = torch.from_numpy(a)
+    return t if device.type == "cpu" else t.to(device, non_blocking=True)
+
+
 def train(cfg: TrainConfig) -> RunResult:
     """Train (or resume) to ``cfg.steps``; joins a DDP process group when ``WORLD_SIZE > 1``.
 
@@ -645,7 +762,8 @@ def train(cfg: TrainConfig) -> RunResult:
 
     own_group = not dist.is_initialized()
     if own_group:
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        on_gpu = pick_device(cfg.device).type == "cuda"
+        dist.init_process_group("nccl" if on_gpu else "gloo")
     try:
         return Trainer(cfg, rank=rank, world_size=world_size).run()
     finally:

@@ -3,8 +3,9 @@
 Per RGB frame: the live face tracker's 128 x 128 grey crop, the 21 x 40 log-mel window around
 the frame's time on the audio timeline (through the take's fitted audio clock model), and the
 targets from ``<take>.labels.mcap`` (``--targets truth``: a sim take's ground truth instead).
-Writes memory-mapped shards (docs/network.md), ``dataset.json`` (the subject split, per-take
-counts) and ``frames.npz``. See docs/experiments.md.
+Writes one part of WebDataset tar shards per take and one merged index (docs/network.md),
+and ``dataset.json`` (the subject split, per-take counts). ``--ray [ADDRESS]`` builds the
+takes as Ray tasks across a cluster (docs/cluster.md). See docs/experiments.md.
 """
 
 from __future__ import annotations
@@ -44,6 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--lead-ms", type=float, default=None, help="lips-lead-sound shift for /p b m/ frames"
     )
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument(
+        "--ray", nargs="?", const="auto", default=None, metavar="ADDRESS",
+        help="one Ray task per take on the cluster at ADDRESS (default: auto); --out must be "
+        "a folder every node sees (docs/cluster.md)",
+    )  # fmt: skip
 
 
 def expand_takes(paths: list[Path]) -> list[Path]:
@@ -70,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
         split_seed=args.split_seed,
         lead_ms=args.lead_ms,
         progress=not args.no_progress,
+        ray=args.ray,
     )
     s = build_dataset(cfg)
     for t in s.takes:

@@ -38,6 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", type=Path, default=None, help="festival speech cache folder")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--ray", nargs="?", const="auto", default=None, metavar="ADDRESS",
+        help="record the corpus and build the dataset as Ray tasks (docs/cluster.md)",
+    )  # fmt: skip
 
 
 def record_sim_take(spec: Any, sim_config: Path, takes_dir: Path, cache_dir: Path) -> Path:
@@ -89,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
         cache_dir=args.cache,
         threads=args.threads,
         progress=not args.no_progress,
+        ray=args.ray,
         **kw,
     )
     command = "avrig " + " ".join(shlex.quote(a) for a in sys.argv[1:])

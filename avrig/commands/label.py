@@ -3,7 +3,8 @@
 Each take is fitted with its subject's rig (``rig.npz`` beside the take, from ``avrig
 enroll``, or ``--rig``). A complete labels file is kept unless ``--force``; an interrupted
 run continues where it stopped. ``--workers N`` labels N takes at once in separate
-processes. Each take's A/V offset is checked from the lips and the sound. See
+processes; ``--ray [ADDRESS]`` labels one take per Ray task across a cluster
+(docs/cluster.md). Each take's A/V offset is checked from the lips and the sound. See
 docs/labeller.md.
 """
 
@@ -23,6 +24,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--workers", type=int, default=1, help="takes labelled in parallel")
     parser.add_argument("--force", action="store_true", help="relabel complete takes")
+    parser.add_argument(
+        "--ray", nargs="?", const="auto", default=None, metavar="ADDRESS",
+        help="one Ray task per take on the cluster at ADDRESS (default: auto); needs "
+        "avrig[cluster] and a folder every node sees (docs/cluster.md)",
+    )  # fmt: skip
     parser.add_argument(
         "--landmarks", choices=("auto", "mediapipe", "none"), default="auto",
         help="landmark source (auto: MediaPipe when installed and its model is found)",
@@ -100,7 +106,10 @@ def run(args: argparse.Namespace) -> int:
         jobs.append((str(take), str(rig), {"landmarks": args.landmarks,
                                            "lead_ms": args.av_lead_ms}, args.force))  # fmt: skip
     results: list[dict[str, Any]] = []
-    bar = tqdm(total=0, unit="frame", desc="labelling", file=sys.stderr)
+    # with --ray the cluster runner draws this same bar itself
+    bar = tqdm(
+        total=0, unit="frame", desc="labelling", file=sys.stderr, disable=args.ray is not None
+    )
     totals: dict[int, int] = {}
     dones: dict[int, int] = {}
 
@@ -112,7 +121,15 @@ def run(args: argparse.Namespace) -> int:
         bar.refresh()
 
     try:
-        if args.workers == 1:
+        if args.ray is not None:
+            from fitting.label_cluster import LabelJob, label_takes
+
+            results = label_takes(
+                [LabelJob(take, rig, o["landmarks"], o["lead_ms"], force)
+                 for take, rig, o, force in jobs],
+                args.ray,
+            )  # fmt: skip
+        elif args.workers == 1:
             _init_worker()
             for i, j in enumerate(jobs):
 

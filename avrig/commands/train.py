@@ -5,11 +5,16 @@ dropout per clip (``--audio-drop``, ``--video-drop``), the paper's video-only ba
 (``--video-only``), causal or non-causal audio context. Resumes when RUN already has a
 checkpoint (same settings required). Held-out subjects come from the dataset's split
 (``dataset.json``) unless ``--holdout`` names them. Exports ``RUN/model.onnx`` at the end.
+
+Across processes, GPUs and machines: ``torchrun --nnodes N --nproc-per-node G --rdzv-backend
+c10d --rdzv-endpoint HOST:PORT --max-restarts 3 -m avrig train ...`` (docs/cluster.md);
+``--batch`` is then per process, rank 0 writes the checkpoints and the model.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 
@@ -42,6 +47,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--checkpoint-every", type=int, default=500, help="steps")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--device", choices=("auto", "cpu", "cuda"), default="auto",
+        help="auto: cuda:LOCAL_RANK when CUDA is there, else the CPU",
+    )  # fmt: skip
+    parser.add_argument(
+        "--amp", choices=("auto", "bf16", "off"), default="auto",
+        help="mixed precision (auto: bf16 autocast on CUDA, none on the CPU)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--loader-workers", type=int, default=0, help="DataLoader processes reading ahead"
+    )
+    parser.add_argument("--prefetch", type=int, default=2, help="batches per loader worker")
 
 
 def held_out_of(data: Path, holdout: str | None) -> tuple[str, ...]:
@@ -76,8 +93,14 @@ def run(args: argparse.Namespace) -> int:
         jitter_scale=args.jitter_scale,
         held_out_subjects=held_out_of(args.data, args.holdout),
         progress=not args.no_progress,
+        device=args.device,
+        amp=args.amp,
+        loader_workers=args.loader_workers,
+        prefetch=args.prefetch,
     )
     result = train(cfg)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return 0  # under torchrun: rank 0 reports and exports
     if result.resumed_from:
         print(f"resumed from step {result.resumed_from}")
     print(

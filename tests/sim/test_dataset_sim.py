@@ -81,7 +81,7 @@ def test_lip_closures_line_up_with_the_audio_at_the_sims_lead(data: Path, take: 
     (audio time) are shifted by the sim's 80 ms lead: the windows and the phone times share
     the audio timeline through the clock model."""
     s = ShardSet(data)
-    frames = np.load(data / "frames.npz")
+    frames = {k: s.column(k) for k in ("audio_s", "bilabial")}
     bs = s.column("blendshapes")
     closed = (bs[:, INDEX["jawOpen"]] - bs[:, INDEX["mouthClose"]]) <= 0.02
     truth = load_truth(truth_path(take))

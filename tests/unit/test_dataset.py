@@ -161,11 +161,11 @@ def test_audio_windows_are_placed_by_the_clock_model(built: Path) -> None:
         assert energy[row, 10] > energy[row, [0, 5, 15, 20]].max() + 5.0
     quiet = [int(np.flatnonzero(frame == f)[0]) for f in (8, 23, 38)]
     assert (energy[quiet].max(axis=1) < energy[row, 10] - 5.0).all()
-    frames = np.load(built / "frames.npz")
+    audio_sample = s.column("audio_sample")
     clock = _clock()
     for f in (10, 30, 50):
         r = int(np.flatnonzero(frame == f)[0])
-        assert frames["audio_sample"][r] == pytest.approx(clock.to_tick(T0_NS + f * FRAME_NS))
+        assert audio_sample[r] == pytest.approx(clock.to_tick(T0_NS + f * FRAME_NS))
 
 
 def test_untrusted_frames_are_invalid_and_unlabelled_frames_break_clips(built: Path) -> None:

@@ -73,7 +73,7 @@ def test_shards_round_trip_every_field(tmp_path):
         w.append_clip("alice", "alice/t0", **clip, utterance=np.arange(5))
         w.append_clip("bob", "bob/t0", **{k: v[:3] for k, v in clip.items()})
     s = ShardSet(tmp_path / "d")
-    assert s.n_frames == 8 and len(s.fields) == 2  # the first clip filled shard 0 on its own
+    assert s.n_frames == 8 and s.n_shards == 2  # the first clip filled shard 0 on its own
     assert s.subjects == ["alice", "bob"]
     for name in ("crop", "logmel", "blendshapes", "head_pose", "landmarks", "valid", "frame"):
         assert np.array_equal(s.gather(name, np.arange(5)), clip[name]), name
