@@ -19,7 +19,7 @@ per sample id). So a run resumed from a checkpoint (weights + Adam state + step)
 exactly as the uninterrupted one, and a DDP run with ``W`` ranks of batch ``B`` sees the same
 samples, with the same dropout, as one process with batch ``W * B``.
 
-DDP: start with ``torchrun --nnodes N --nproc-per-node G --rdzv-backend c10d --rdzv-endpoint
+DDP: start with ``TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1 torchrun --nnodes N --nproc-per-node G --rdzv-backend c10d --rdzv-endpoint
 HOST:PORT --max-restarts R -m avrig train ...`` (or ``-m inference.train``, or any launcher that
 sets ``RANK``, ``LOCAL_RANK``, ``WORLD_SIZE``, ``MASTER_ADDR``, ``MASTER_PORT``); ``train``
 joins the process group: NCCL when the run is on CUDA, gloo on the CPU. ``batch_size`` is per

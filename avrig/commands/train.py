@@ -6,8 +6,9 @@ dropout per clip (``--audio-drop``, ``--video-drop``), the paper's video-only ba
 checkpoint (same settings required). Held-out subjects come from the dataset's split
 (``dataset.json``) unless ``--holdout`` names them. Exports ``RUN/model.onnx`` at the end.
 
-Across processes, GPUs and machines: ``torchrun --nnodes N --nproc-per-node G --rdzv-backend
-c10d --rdzv-endpoint HOST:PORT --max-restarts 3 -m avrig train ...`` (docs/cluster.md);
+Across processes, GPUs and machines: ``TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1 torchrun --nnodes N
+--nproc-per-node G --rdzv-backend c10d --rdzv-endpoint HOST:PORT --max-restarts 3 -m avrig
+train ...`` (docs/cluster.md);
 ``--batch`` is then per process, rank 0 writes the checkpoints and the model.
 """
 
