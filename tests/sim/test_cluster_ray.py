@@ -61,8 +61,12 @@ def _same_labels(a: Path, b: Path) -> None:
     assert len(la) == len(lb) > 0
     for k in ("t_host_ns", "rgb_seq", "trusted"):
         assert np.array_equal(getattr(la, k), getattr(lb, k)), k
-    for k in ("blendshapes", "head_pose", "landmarks_px", "icp_fitness", "icp_rmse_mm"):
+    for k in ("blendshapes", "icp_fitness", "icp_rmse_mm"):  # float32: bit for bit
         np.testing.assert_array_equal(getattr(la, k), getattr(lb, k), err_msg=k)
+    # float64 pose and landmarks: equal to rounding (seen: 5e-15), as BLAS sums in another
+    # order with one thread per Ray worker than with this process's threads
+    for k in ("head_pose", "landmarks_px"):
+        np.testing.assert_allclose(getattr(la, k), getattr(lb, k), rtol=1e-10, atol=1e-9, err_msg=k)
     assert la.source == lb.source
 
 
