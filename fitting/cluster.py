@@ -95,6 +95,13 @@ class ClusterConfig:
             raise ConfigError(
                 "an empty Ray address", hint="Pass --ray alone for 'auto', or HOST:PORT."
             )
+        if self.address is not None and (
+            self.address.endswith(".mcap") or os.path.exists(self.address)
+        ):
+            raise ConfigError(
+                f"--ray took {self.address!r} as the cluster's address.",
+                hint="Write --ray after the takes, or give the address: --ray HOST:6379.",
+            )
 
 
 class _Bar:
