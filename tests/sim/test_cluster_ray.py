@@ -122,3 +122,27 @@ def test_dataset_build_on_ray_equals_a_local_build(
         assert np.array_equal(a.gather(field, rows), b.gather(field, rows)), field
     made = [p["made_by"] for p in b.index["parts"]]
     assert all("ray_node_id" in m for m in made)
+
+
+def fake_record_take(spec, sim_config: Path, takes_dir: Path, cache_dir: Path) -> Path:
+    """A stand-in recorder (module level, so Ray ships it by reference): writes the two files."""
+    d = takes_dir / spec.subject
+    d.mkdir(parents=True, exist_ok=True)
+    (d / f"{spec.take}.truth.npz").write_text(f"truth {spec.seed}")
+    path = d / f"{spec.take}.mcap"
+    path.write_text(f"take {spec.seed} {sim_config.name}")
+    return path
+
+
+def test_corpus_recording_on_ray_moves_each_take_into_place(cluster: str, tmp_path: Path) -> None:
+    from inference.experiment import ExperimentConfig, record_corpus
+
+    cfg = ExperimentConfig(tmp_path / "exp", n_train=1, n_held_out=1, take_seconds=2.0,
+                           ray=cluster, progress=False)  # fmt: skip
+    paths = record_corpus(cfg, fake_record_take)
+    specs = cfg.takes()
+    assert len(paths) == len(specs) == 4
+    for p, spec in zip(paths, specs, strict=True):
+        assert p.read_text() == f"take {spec.seed} {spec.subject}_{spec.take}.toml"
+        assert p.with_name(f"{spec.take}.truth.npz").read_text() == f"truth {spec.seed}"
+    assert not list((tmp_path / "exp" / "takes").glob(".tmp-*"))  # no attempt's folder left
