@@ -55,6 +55,7 @@ import numpy.typing as npt
 import torch
 
 from capture.errors import ConfigError
+from fitting.cluster import made_by
 from inference.features import NormStats
 from inference.losses import (
     LOSS_WEIGHTS,
@@ -682,6 +683,7 @@ class Trainer:
                 "device": str(self.device),
                 "amp": "bf16" if self.amp else "off",
                 "torch_version": torch.__version__,
+                "made_by": made_by(),
             }
             cpu = {k: v.detach().cpu() for k, v in self.net.state_dict().items()}
             save_checkpoint(path, {"model": cpu, "optimizer": self.optimizer.state_dict()}, meta)

@@ -182,6 +182,7 @@ def test_checkpoint_carries_its_config_and_loads_without_pickle(data, tmp_path):
     assert latest_checkpoint(tmp_path) == r.checkpoint
     meta = json.loads(r.checkpoint.with_suffix(".json").read_text())
     assert meta["train_config"]["context"] == "causal" and meta["step"] == 2
+    assert meta["device"] == "cpu" and meta["made_by"]["host"] and meta["amp"] == "off"
     assert len(meta["norm_stats"]["mean"]) == 40
     torch.load(r.checkpoint, weights_only=True)  # plain tensors and containers only
     net, _, _ = load_model(r.checkpoint)
