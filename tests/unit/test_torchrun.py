@@ -1,8 +1,10 @@
 """`torchrun -m avrig train` across two "nodes": two torchrun agents on 127.0.0.1 (gloo, CPU).
 
-The two-node run with batch 2 per process ends at the weights of one process with batch 4,
-and a run whose second node's training process is killed mid-way restarts on both nodes
-(``--max-restarts``), resumes from rank 0's last checkpoint and still ends there.
+The two-node run with batch 2 per process ends near the weights of one process with batch 4.
+A run whose second node's training process is killed mid-way restarts on both nodes
+(``--max-restarts``), and a run whose second node is lost whole (agent and trainer) goes on
+when a replacement node joins; both resume from rank 0's last checkpoint and end at the
+uninterrupted two-node run's weights.
 """
 
 from __future__ import annotations
@@ -198,3 +200,28 @@ def _trainers() -> set[int]:
             if b"avrig" in cmd and b"train" in cmd and b"torch.distributed.run" not in cmd:
                 out.add(int(d.name))
     return out
+
+
+def test_a_lost_node_is_replaced_and_the_run_resumes(
+    data: Path, two_nodes: dict[str, torch.Tensor], tmp_path: Path
+) -> None:
+    port = free_port()
+    run = tmp_path / "run"
+    logs = [tmp_path / "a.log", tmp_path / "b.log", tmp_path / "c.log"]
+    a = _node(data, run, port, STEPS, logs[0], restarts=2)
+    time.sleep(2.0)  # a hosts the rendezvous store: the node we lose must not be it
+    b = _node(data, run, port, STEPS, logs[1], restarts=2)
+    deadline = time.monotonic() + RUN_TIMEOUT_S
+    while not (run / "checkpoints" / "step-0000002.json").exists():
+        assert a.poll() is None and b.poll() is None, _errors(logs[0])
+        assert time.monotonic() < deadline, "no checkpoint at step 2"
+        time.sleep(0.2)
+    _kill_tree(b.pid)  # node b is gone: its agent and its trainer
+    b.wait()
+    c = _node(data, run, port, STEPS, logs[2], restarts=2)  # the replacement machine
+    _wait([a, c], [logs[0], logs[2]])
+    text = logs[0].read_text() + logs[2].read_text()
+    assert "resumed from step" in text, _errors(logs[0]) + _errors(logs[2])
+    resumed = _final_weights(run, STEPS)
+    for k, v in two_nodes.items():
+        assert torch.allclose(resumed[k], v, atol=1e-7, rtol=1e-6), k
