@@ -73,7 +73,7 @@ def test_shards_round_trip_every_field(tmp_path):
         w.append_clip("alice", "alice/t0", **clip, utterance=np.arange(5))
         w.append_clip("bob", "bob/t0", **{k: v[:3] for k, v in clip.items()})
     s = ShardSet(tmp_path / "d")
-    assert s.n_frames == 8 and len(s.fields) == 2  # the first clip filled shard 0 on its own
+    assert s.n_frames == 8 and s.n_shards == 2  # the first clip filled shard 0 on its own
     assert s.subjects == ["alice", "bob"]
     for name in ("crop", "logmel", "blendshapes", "head_pose", "landmarks", "valid", "frame"):
         assert np.array_equal(s.gather(name, np.arange(5)), clip[name]), name
@@ -182,6 +182,7 @@ def test_checkpoint_carries_its_config_and_loads_without_pickle(data, tmp_path):
     assert latest_checkpoint(tmp_path) == r.checkpoint
     meta = json.loads(r.checkpoint.with_suffix(".json").read_text())
     assert meta["train_config"]["context"] == "causal" and meta["step"] == 2
+    assert meta["device"] == "cpu" and meta["made_by"]["host"] and meta["amp"] == "off"
     assert len(meta["norm_stats"]["mean"]) == 40
     torch.load(r.checkpoint, weights_only=True)  # plain tensors and containers only
     net, _, _ = load_model(r.checkpoint)
