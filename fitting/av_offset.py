@@ -1,57 +1,165 @@
-"""The A/V offset check of a take: how late the sound is against the lips.
+"""The A/V offset of a take, measured from physics: how late the sound is against the lips.
 
-The lips' opening (``jawOpen - mouthClose`` of the labels, at each RGB frame's host time)
-and the speech envelope (RMS of 10 ms hops of the audio, each hop placed on the host
-timeline through the take's fitted audio clock model, never by block arrival; taken in log
-units, floored 60 dB under its peak, so that every syllable counts and not only the
-loudest vowels) are both resampled to 100 Hz on host time, high-passed (1 s moving mean
-removed) and normalised; the lag maximising their cross-correlation is refined by a
-parabola through the peak and its neighbours (sub-frame, sub-hop resolution). The lips'
-frame rate does not move it: the same lips at 30 and 60 fps read within 0.5 ms.
+Every /p/ and /b/ is a clapperboard. The lips seal, air pressure builds behind them, and at
+the instant they part the pressure is released as a burst: a sharp, broadband onset right
+after the silence of the closure. The sound of that burst reaches a microphone d metres away
+d / 343 m/s later (1.2 ms at 40 cm), and nothing else stands between the two events. So the
+offset is read from pairs of events, with no lip-lead constant anywhere:
 
-Lips lead their sound: a mouth opens about 50-100 ms before the vowel it makes is heard,
-so even a perfectly synchronised take shows the envelope *after* the mouth. The check
-subtracts a calibrated constant ``expected_lead_ms`` (default :data:`SIM_LIP_LEAD_MS` = 92
-ms: the median raw lag of the sim's *true* lips against the envelope over 25 sim takes,
-30 and 60 fps, 4-12 s, voices kal and slt, latency taken off; the sim's
-``speech.lead_ms`` is 80, the envelope's own rise adds the rest, and the content moves it
-from take to take, std 3.7 ms, 83-98 ms; for real speech the literature puts the lead at
-50-100 ms, so calibrate it on a take with a known-good sync and pass it with
-``--av-lead-ms``). What is reported is ``audio_late_ms``: positive when the sound comes
-later than it should (e.g. microphone latency), negative when early. The production
-budget (EBU R37 / ITU-R BT.1359): audio at most 5 ms early and 15 ms late.
+1. **Lip releases** (:func:`lip_releases`), from the labels: the lip gap ``jawOpen -
+   mouthClose`` at each labelled RGB frame's host time; the lips are closed at a gap of at
+   most ``closed_gap`` (0.02, the rig's convention: ``mouthClose`` closes the lips over an
+   open jaw, and they touch when it equals ``jawOpen``). A release is a closed frame followed
+   by an open one, after a closure (closed frames covering ``min_closed_ms``: a stop's
+   closure lasts 50-150 ms, a brush of the lips less) and when the gap goes on to open
+   properly (``open_gap`` within ``open_within_ms``). Its instant lies between those two
+   frames.
+2. **Burst onsets** (:func:`burst_onsets`), from the audio: high-passed energy (causal
+   Butterworth: a zero-phase filter rings ahead of an onset) in 1 ms hops; a silence of at
+   least ``min_silence_ms`` near the take's noise floor (its 5th percentile), left by energy
+   at least ``rise_db`` over the floor within ``rise_ms``, whose mean power there is within
+   ``sharp_db`` of the mean over ``sharp_window_ms`` (a burst is loudest at once; a vowel's
+   onset grows for tens of ms, and a nasal's release has no silence before it); the onset is where a 1 ms trailing
+   mean of the sample power first leaves the silence's level. Host time from the take's audio
+   clock model, sample by sample.
+3. **Pairing** (:func:`pair_offset`): each release and each burst up to ``max_late_ms`` later
+   (or ``max_early_ms`` earlier) give an interval of offsets consistent with the pair,
+   ``[burst - first open frame, burst - last closed frame]``, one frame wide. The offset is
+   the one the most releases agree on (intervals widened by ``tolerance_ms`` for the labels'
+   own jitter); spurious pairs (a /t k/ burst near a release, a release from rest before a
+   vowel, an /m/ with no burst) scatter and do not agree. Each release then keeps the burst
+   nearest that offset, and the pairs within tolerance are the ones used.
+
+**Why intervals, not interpolated crossings.** A frame is 16.7 ms at 60 fps and 33 ms at 30
+fps, and an opening of the lips takes about as long. Linearly interpolating each release's
+crossing of ``closed_gap`` between its two frames is biased early by the ramp's curvature:
+on raised-cosine openings of 20-60 ms, simulated at random frame phases, the median
+per-release error was -4 ms at 60 fps and -11 ms at 30 fps. But the frames fall at a random
+phase against each release, so the intervals of many releases overlap only around the true
+offset: their common part narrows like one frame over the number of pairs, unbiased (the
+same simulation: bias under 0.2 ms, std 1.3 ms for 10 pairs at 60 fps, 2.1 ms at 30 fps).
+That is the sub-frame timing. The uncertainty reported is the std of the estimate over a
+bootstrap of the pairs; the spread is the robust std of the pairs' own interval midpoints
+(about frame / sqrt(12) for perfectly consistent pairs).
+
+What is reported is ``audio_late_ms``: positive when the sound comes later than the lips
+(e.g. microphone or ADC latency), negative when early. The production budget (EBU R37 /
+ITU-R BT.1359): audio at most 5 ms early and 15 ms late.
+
+A second, labelled estimate stays: the cross-correlation of the lip opening with the log
+speech envelope (:func:`envelope_lag`). It measures the lips' natural lead over their sound
+plus the latency, which cannot be told apart without knowing the speaker's lead, so it is
+reported as a lag (``envelope_lag_ms``), never as the offset.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 F64 = npt.NDArray[np.float64]
 
-SIM_LIP_LEAD_MS = 92.0  # the simulator's lips-to-envelope lag at zero latency (see above)
 BUDGET_EARLY_MS = 5.0
 BUDGET_LATE_MS = 15.0
-GRID_HZ = 100.0
+SPEED_OF_SOUND_M_S = 343.0
+METHOD = "bilabial releases (lips parting in the labels vs burst onsets in the audio)"
+GRID_HZ = 100.0  # the cross-correlation's common grid
 ENVELOPE_FLOOR = 1e-3  # of the envelope's peak (-60 dB): the log envelope's floor
 
 
 @dataclass(frozen=True)
-class AvOffset:
-    """Result of the check (times in ms)."""
+class AvOffsetConfig:
+    """How releases, bursts and their pairing are found (see the module docstring).
 
-    audio_late_ms: float  # measured lag minus the expected lead; + = sound late
-    raw_lag_ms: float  # lag of the envelope behind the lips, as measured
-    expected_lead_ms: float
-    correlation: float  # peak normalised cross-correlation (below ~0.2: not trustworthy)
+    ``mic_distance_m``: the microphone's distance from the mouth; its sound travel time is
+    taken off, so the reading is the recording chain's own lateness (0: report it with the
+    travel time in, 1.2 ms at 40 cm).
+    """
+
+    closed_gap: float = 0.02
+    open_gap: float = 0.06
+    open_within_ms: float = 120.0
+    min_closed_ms: float = 30.0
+    highpass_hz: float = 1000.0
+    min_silence_ms: float = 20.0
+    silence_above_floor_db: float = 10.0
+    rise_db: float = 15.0
+    rise_ms: float = 3.0
+    sharp_db: float = 6.0
+    sharp_window_ms: float = 20.0
+    max_late_ms: float = 300.0
+    max_early_ms: float = 100.0
+    tolerance_ms: float = 2.0
+    min_pairs: int = 4
+    max_uncertainty_ms: float = 4.0
+    bootstrap: int = 200
+    mic_distance_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.closed_gap < self.open_gap:
+            raise ValueError("need 0 <= closed_gap < open_gap")
+        if min(self.highpass_hz, self.min_silence_ms, self.rise_ms, self.sharp_db) <= 0:
+            raise ValueError("highpass_hz, min_silence_ms, rise_ms and sharp_db must be positive")
+        if self.sharp_window_ms <= self.rise_ms:
+            raise ValueError("sharp_window_ms must be longer than rise_ms")
+        if self.max_late_ms <= 0 or self.max_early_ms < 0 or self.tolerance_ms < 0:
+            raise ValueError("max_late_ms must be positive, max_early_ms, tolerance_ms >= 0")
+        if self.min_pairs < 1 or self.bootstrap < 10:
+            raise ValueError("min_pairs must be >= 1 and bootstrap >= 10")
+        if not 0.0 <= self.mic_distance_m <= 10.0:
+            raise ValueError("mic_distance_m must be within 0..10 m")
+
+
+@dataclass(frozen=True)
+class Releases:
+    """Lip releases: each lies after ``after_ns`` (last closed frame) and by ``by_ns``
+    (first open frame), host ns."""
+
+    after_ns: F64
+    by_ns: F64
+
+    def __len__(self) -> int:
+        return len(self.after_ns)
+
+
+@dataclass(frozen=True)
+class AvOffset:
+    """Result of the check (times in ms). ``audio_late_ms`` is NaN when not measurable."""
+
+    audio_late_ms: float  # + = sound late against the lips
+    uncertainty_ms: float  # std of the estimate (bootstrap over the pairs)
+    spread_ms: float  # robust std of the pairs' own interval midpoints
+    n_pairs: int  # releases paired with a burst at the estimate
+    n_releases: int
+    n_bursts: int
     within_budget: bool
     reliable: bool
+    method: str = METHOD
+    envelope_lag_ms: float = float("nan")  # second estimate: lip lead + latency (xcorr)
+    envelope_correlation: float = 0.0
     note: str = ""
+    pairs: tuple[tuple[int, int, int], ...] = field(default=())  # (after, by, burst) host ns
 
-    def as_dict(self) -> dict[str, float | bool | str]:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+    def as_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d["pairs"] = [list(p) for p in self.pairs]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> AvOffset:
+        """From :meth:`as_dict` (the labels metadata); unknown keys ignored.
+
+        Raises:
+            ValueError: ``d`` is not an A/V offset record (e.g. from an older avrig).
+        """
+        if "n_pairs" not in d or "audio_late_ms" not in d:
+            raise ValueError("not an A/V offset record of this avrig (relabel with --force)")
+        kw = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        kw["pairs"] = tuple(tuple(int(x) for x in p) for p in d.get("pairs", ()))
+        return cls(**kw)
 
     def warning(self) -> str | None:
         """A line for the operator when the take is outside the budget or unmeasurable."""
@@ -65,27 +173,243 @@ class AvOffset:
             f"(-{BUDGET_EARLY_MS:.0f}/+{BUDGET_LATE_MS:.0f} ms, EBU R37)"
         )
 
+    def summary(self) -> str:
+        """One line: the reading, its uncertainty and what it rests on."""
+        if not np.isfinite(self.audio_late_ms):
+            return f"A/V: not measured ({self.note})"
+        lag = (f", envelope lag {self.envelope_lag_ms:.0f} ms" if np.isfinite(self.envelope_lag_ms)
+               else "")  # fmt: skip
+        return (f"A/V: audio {self.audio_late_ms:+.1f} +- {self.uncertainty_ms:.1f} ms late "
+                f"({self.n_pairs} of {self.n_releases} lip releases paired with a burst, "
+                f"spread {self.spread_ms:.1f} ms{lag})")  # fmt: skip
+
+
+# ---- 1. lip releases (labels) ---------------------------------------------------------------
+
+
+def lip_gap(blendshapes: npt.ArrayLike) -> F64:
+    """``jawOpen - mouthClose`` per row of ``(N, 52)`` ARKit weights: 0 when the lips touch."""
+    from fitting.arkit import INDEX
+
+    w = np.asarray(blendshapes, dtype=np.float64)
+    return w[:, INDEX["jawOpen"]] - w[:, INDEX["mouthClose"]]
+
+
+def lip_releases(t_ns: npt.ArrayLike, gap: npt.ArrayLike, cfg: AvOffsetConfig) -> Releases:
+    """Where the lips part: closed frames (gap at most ``closed_gap``) covering at least
+    ``min_closed_ms``, then one above it, the gap reaching ``open_gap`` within
+    ``open_within_ms``. Frames must be in time order; a
+    step longer than 1.6 frame periods (a dropped or untrusted frame) is not a pair."""
+    t = np.asarray(t_ns, dtype=np.float64)
+    g = np.asarray(gap, dtype=np.float64)
+    if len(t) < 3:
+        return Releases(np.zeros(0), np.zeros(0))
+    period = float(np.median(np.diff(t)))
+    closed = g <= cfg.closed_gap
+    cand = np.nonzero(closed[:-1] & ~closed[1:] & (np.diff(t) < 1.6 * period))[0]
+    steps_ok = np.concatenate([np.diff(t) < 1.6 * period, [False]])
+    after, by = [], []
+    for i in cand:
+        first = i  # a closure, not a touch: closed frames covering min_closed_ms
+        while first > 0 and closed[first - 1] and steps_ok[first - 1]:
+            first -= 1
+        if t[i] - t[first] + period < cfg.min_closed_ms * 1e6:
+            continue
+        k = i + 1  # the opening must go on, frame after frame, to open_gap
+        horizon = t[i + 1] + cfg.open_within_ms * 1e6
+        while g[k] < cfg.open_gap and steps_ok[k] and t[k + 1] <= horizon:
+            k += 1
+        if g[k] >= cfg.open_gap:
+            after.append(t[i])
+            by.append(t[i + 1])
+    return Releases(np.array(after), np.array(by))
+
+
+# ---- 2. burst onsets (audio) ----------------------------------------------------------------
+
+
+def _highpass(x: F64, rate_hz: float, cutoff_hz: float) -> F64:
+    from scipy.signal import butter, sosfilt
+
+    sos = butter(4, min(cutoff_hz, 0.45 * rate_hz), btype="highpass", fs=rate_hz, output="sos")
+    # causal: a zero-phase (forward-backward) filter rings before an onset and reads it early
+    return np.asarray(sosfilt(sos, x), dtype=np.float64)
+
+
+def burst_onsets(
+    samples: npt.ArrayLike, rate_hz: float, cfg: AvOffsetConfig
+) -> npt.NDArray[np.int64]:
+    """Sample indices of sharp broadband onsets after a silence (see the module docstring)."""
+    x = np.asarray(samples, dtype=np.float64)
+    hop = max(1, round(rate_hz / 1000.0))  # 1 ms
+    n = len(x) // hop
+    if n < 50:
+        return np.zeros(0, dtype=np.int64)
+    y = _highpass(x, rate_hz, cfg.highpass_hz)
+    p = y * y
+    pw = p[: n * hop].reshape(n, hop).mean(axis=1) + 1e-12
+    e_db = 10.0 * np.log10(pw)
+    floor_db = float(np.percentile(e_db, 5))
+    quiet = e_db < floor_db + cfg.silence_above_floor_db
+    min_sil = max(1, round(cfg.min_silence_ms))
+    rise = max(1, round(cfg.rise_ms))
+    window = max(rise + 1, round(cfg.sharp_window_ms))
+    # hops that leave a silence of at least min_sil hops
+    runs = np.convolve(quiet.astype(np.int64), np.ones(min_sil, dtype=np.int64), "full")[:n]
+    leaving = np.nonzero(~quiet[1:] & (runs[:-1] >= min_sil))[0] + 1
+    # 1 ms trailing mean: it rises at the first loud sample (a centred one, 0.5 ms early)
+    smooth = np.convolve(p, np.ones(hop) / hop, "full")[: len(p)]
+    level = 10.0 ** ((floor_db + cfg.silence_above_floor_db) / 10.0)
+    out = []
+    for k in leaving:
+        if k + window > n:
+            continue
+        # loud at once, and its first ms as loud as what follows: a vowel's onset grows for
+        # tens of ms (its glottal pulses get louder), a burst is loudest at its start
+        first = pw[k : k + rise].mean()
+        if e_db[k : k + rise].max() < floor_db + cfg.rise_db:
+            continue
+        if 10.0 * np.log10(first / pw[k : k + window].mean()) < -cfg.sharp_db:
+            continue
+        # the onset: where the sample-level power first leaves the silence's level
+        lo = (k - 1) * hop
+        above = np.nonzero(smooth[lo : (k + rise) * hop] >= level)[0]
+        out.append(lo + (int(above[0]) if len(above) else hop))
+    return np.array(out, dtype=np.int64)
+
+
+# ---- 3. pairing -----------------------------------------------------------------------------
+
+
+def _most_agreed(lo_ms: F64, hi_ms: F64, owner: npt.NDArray[np.int64], step_ms: float) -> float:
+    """The offset inside the most owners' intervals (each owner counted once); the middle of
+    the widest such run. NaN without intervals."""
+    if len(lo_ms) == 0:
+        return float("nan")
+    grid = np.arange(lo_ms.min(), hi_ms.max() + step_ms, step_ms)
+    inside = (grid[None, :] >= lo_ms[:, None]) & (grid[None, :] <= hi_ms[:, None])
+    per_owner = np.zeros((int(owner.max()) + 1, len(grid)), dtype=bool)
+    np.logical_or.at(per_owner, owner, inside)
+    count = per_owner.sum(axis=0)
+    best = count == count.max()
+    edges = np.diff(np.concatenate([[0], best.astype(np.int8), [0]]))
+    starts, stops = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+    w = int(np.argmax(stops - starts))
+    return float(0.5 * (grid[starts[w]] + grid[stops[w] - 1]))
+
+
+def pair_offset(
+    releases: Releases, bursts_ns: npt.ArrayLike, cfg: AvOffsetConfig, seed: int = 0
+) -> AvOffset:
+    """Pair lip releases with burst onsets and read the offset (see the module docstring)."""
+    b = np.sort(np.asarray(bursts_ns, dtype=np.float64))
+    nr, nb = len(releases), len(b)
+
+    def unmeasured(note: str) -> AvOffset:
+        return AvOffset(float("nan"), float("nan"), float("nan"), 0, nr, nb, False, False,
+                        note=note)  # fmt: skip
+
+    if nr == 0:
+        return unmeasured("no lip release in the labels (no /p b/, or lips not seen)")
+    if nb == 0:
+        return unmeasured("no burst onset in the audio (no /p b/, or too noisy)")
+    travel_ms = cfg.mic_distance_m / SPEED_OF_SOUND_M_S * 1e3
+    # candidate intervals: offset = burst - release, in [burst - by, burst - after]
+    lo = (b[None, :] - releases.by_ns[:, None]) / 1e6 - travel_ms
+    hi = (b[None, :] - releases.after_ns[:, None]) / 1e6 - travel_ms
+    keep = (hi >= -cfg.max_early_ms) & (lo <= cfg.max_late_ms)
+    r_idx, b_idx = np.nonzero(keep)
+    if len(r_idx) == 0:
+        return unmeasured(f"no burst within -{cfg.max_early_ms:.0f}..+{cfg.max_late_ms:.0f} ms "
+                          "of a lip release")  # fmt: skip
+    tol = cfg.tolerance_ms
+    lo_c, hi_c = lo[r_idx, b_idx] - tol, hi[r_idx, b_idx] + tol
+    coarse = _most_agreed(lo_c, hi_c, r_idx, 0.25)
+    # each release keeps the burst whose interval lies nearest the agreed offset
+    dist = np.maximum(np.maximum(lo_c - coarse, coarse - hi_c), 0.0)
+    chosen: dict[int, int] = {}
+    for k in np.argsort(dist, kind="stable"):
+        if dist[k] == 0.0 and int(r_idx[k]) not in chosen:
+            chosen[int(r_idx[k])] = int(k)
+    ks = np.array(sorted(chosen.values()), dtype=np.int64)
+    n = len(ks)
+    own = np.arange(n)
+    est = _most_agreed(lo_c[ks], hi_c[ks], own, 0.05)
+    rng = np.random.default_rng(seed)
+    boots = []
+    for _ in range(cfg.bootstrap):
+        pick = rng.integers(0, n, n)
+        boots.append(_most_agreed(lo_c[ks][pick], hi_c[ks][pick], np.arange(n), 0.1))
+    unc = float(np.std(boots))
+    mids = 0.5 * (lo[r_idx[ks], b_idx[ks]] + hi[r_idx[ks], b_idx[ks]])
+    spread = float(1.4826 * np.median(np.abs(mids - np.median(mids))))
+    pairs = tuple(
+        (int(releases.after_ns[r_idx[k]]), int(releases.by_ns[r_idx[k]]), int(b[b_idx[k]]))
+        for k in ks
+    )
+    reliable = n >= cfg.min_pairs and unc <= cfg.max_uncertainty_ms
+    note = "" if reliable else (
+        f"only {n} release/burst pairs agree (need {cfg.min_pairs})" if n < cfg.min_pairs
+        else f"pairs disagree: uncertainty {unc:.1f} ms > {cfg.max_uncertainty_ms:.0f} ms"
+    )  # fmt: skip
+    within = bool(-BUDGET_EARLY_MS <= est <= BUDGET_LATE_MS)
+    return AvOffset(est, unc, spread, n, nr, nb, within, bool(reliable), note=note, pairs=pairs)
+
+
+def estimate_av_offset(
+    frame_t_ns: npt.ArrayLike,
+    gap: npt.ArrayLike,
+    samples: npt.ArrayLike,
+    sample_t_ns: npt.ArrayLike,
+    rate_hz: float,
+    cfg: AvOffsetConfig | None = None,
+) -> AvOffset:
+    """The take's A/V offset from its labelled lip gap and its audio.
+
+    Args:
+        frame_t_ns, gap: host ns of the trusted labelled frames (in order) and their
+            :func:`lip_gap`.
+        samples, sample_t_ns: the take's audio (int16) on its sample timeline and the host
+            ns of every sample (from the fitted audio clock model, gaps honoured).
+        rate_hz: the audio's nominal rate (sets the 1 ms hop and the high-pass).
+    """
+    cfg = cfg or AvOffsetConfig()
+    st = np.asarray(sample_t_ns, dtype=np.float64)
+    rel = lip_releases(frame_t_ns, gap, cfg)
+    onsets = burst_onsets(samples, rate_hz, cfg)
+    res = pair_offset(rel, st[onsets] if len(onsets) else np.zeros(0), cfg)
+    mouth = np.maximum(np.asarray(gap, dtype=np.float64), 0.0)
+    env_t, env = speech_envelope(np.asarray(samples), st, rate_hz)
+    lag, corr = envelope_lag(np.asarray(frame_t_ns, dtype=np.float64), mouth, env_t, env)
+    return _with_lag(res, lag, corr)
+
+
+def _with_lag(res: AvOffset, lag: float, corr: float) -> AvOffset:
+    from dataclasses import replace
+
+    return replace(res, envelope_lag_ms=lag, envelope_correlation=corr)
+
+
+# ---- the second estimate: cross-correlation with the speech envelope -------------------------
+
 
 def speech_envelope(
-    samples: npt.NDArray[np.int16], first_sample_t_ns: F64, rate_hz: float
+    samples: npt.ArrayLike, first_sample_t_ns: F64, rate_hz: float
 ) -> tuple[F64, F64]:
     """RMS of 10 ms hops: (host ns of each hop's centre, RMS). ``first_sample_t_ns`` is the
     host time of every sample (from the clock model), so gaps and drift are honoured."""
     hop = max(1, round(rate_hz / 100.0))
-    n = len(samples) // hop
-    x = samples[: n * hop].astype(np.float64).reshape(n, hop)
+    s = np.asarray(samples)
+    n = len(s) // hop
+    x = s[: n * hop].astype(np.float64).reshape(n, hop)
     rms = np.sqrt((x * x).mean(axis=1))
-    t = first_sample_t_ns[: n * hop].reshape(n, hop).mean(axis=1)
+    t = np.asarray(first_sample_t_ns, dtype=np.float64)[: n * hop].reshape(n, hop).mean(axis=1)
     return t, rms
 
 
 def _log_envelope(envelope: F64) -> F64:
-    """The envelope in log units (natural log of RMS), floored 60 dB under its peak.
-
-    Why: on the linear RMS the loudest vowels dominate the correlation, and with them the
-    content: the lag read from the sim's own true lips spread over 80-107 ms across 25
-    takes (std 6.6 ms); on the log envelope every syllable counts alike (83-98 ms, std
-    3.7 ms). The floor keeps digital silence finite."""
+    """The envelope in log units, floored 60 dB under its peak: on the linear RMS the loudest
+    vowels dominate the correlation; on the log every syllable counts alike."""
     env = np.asarray(envelope, dtype=np.float64)
     peak = float(env.max()) if env.size else 0.0
     return np.log(env + max(peak, 1e-12) * ENVELOPE_FLOOR)
@@ -94,36 +418,24 @@ def _log_envelope(envelope: F64) -> F64:
 def _prep(t_ns: F64, y: F64, grid_ns: F64) -> F64:
     g = np.interp(grid_ns, t_ns, y)
     k = int(GRID_HZ)  # 1 s moving mean removed: only the syllable rhythm is left
-    trend = np.convolve(g, np.ones(k) / k, mode="same")
-    g = g - trend
+    g = g - np.convolve(g, np.ones(k) / k, mode="same")
     sd = g.std()
     return g / sd if sd > 0 else g
 
 
-def estimate_av_offset(
-    mouth_t_ns: F64,
-    mouth_open: F64,
-    env_t_ns: F64,
-    envelope: F64,
-    *,
-    expected_lead_ms: float = SIM_LIP_LEAD_MS,
-    max_lag_ms: float = 400.0,
-) -> AvOffset:
-    """Cross-correlate the lip opening with the speech envelope (see the module docstring).
-
-    Args:
-        mouth_t_ns, mouth_open: the labels' host times and ``jawOpen - mouthClose``.
-        env_t_ns, envelope: :func:`speech_envelope` of the take's audio.
-    """
+def envelope_lag(
+    mouth_t_ns: F64, mouth_open: F64, env_t_ns: F64, envelope: F64, max_lag_ms: float = 400.0
+) -> tuple[float, float]:
+    """Lag (ms) of the log speech envelope behind the lip opening at their cross-correlation
+    peak (parabola-refined on a 100 Hz grid), and the peak correlation. The lag is the lips'
+    natural lead plus the latency: a second look, not the offset. (NaN, 0) when under 3 s
+    overlap or no clear peak."""
     if len(mouth_t_ns) < 50 or len(env_t_ns) < 50:
-        return AvOffset(np.nan, np.nan, expected_lead_ms, 0.0, False, False, "take too short")
-    t0 = max(mouth_t_ns[0], env_t_ns[0])
-    t1 = min(mouth_t_ns[-1], env_t_ns[-1])
+        return float("nan"), 0.0
+    t0, t1 = max(mouth_t_ns[0], env_t_ns[0]), min(mouth_t_ns[-1], env_t_ns[-1])
     if t1 - t0 < 3e9:
-        return AvOffset(np.nan, np.nan, expected_lead_ms, 0.0, False, False,
-                        "less than 3 s of overlap")  # fmt: skip
-    step_ns = 1e9 / GRID_HZ
-    grid = np.arange(t0, t1, step_ns)
+        return float("nan"), 0.0
+    grid = np.arange(t0, t1, 1e9 / GRID_HZ)
     a = _prep(mouth_t_ns, mouth_open, grid)
     b = _prep(env_t_ns, _log_envelope(envelope), grid)
     max_lag = int(max_lag_ms / 1000.0 * GRID_HZ)
@@ -131,21 +443,11 @@ def estimate_av_offset(
     n = len(grid)
     cc = np.empty(len(lags))
     for i, lag in enumerate(lags):  # envelope shifted: b[t + lag] against a[t]
-        if lag >= 0:
-            x, y = a[: n - lag], b[lag:]
-        else:
-            x, y = a[-lag:], b[: n + lag]
+        x, y = (a[: n - lag], b[lag:]) if lag >= 0 else (a[-lag:], b[: n + lag])
         cc[i] = float(np.dot(x, y) / max(len(x), 1))
     k = int(np.argmax(cc))
-    frac = 0.0
-    if 0 < k < len(cc) - 1:
-        den = cc[k - 1] - 2 * cc[k] + cc[k + 1]
-        if den < 0:
-            frac = float(np.clip(0.5 * (cc[k - 1] - cc[k + 1]) / den, -0.5, 0.5))
-    raw_ms = (lags[k] + frac) * 1000.0 / GRID_HZ
-    late = raw_ms - expected_lead_ms
-    reliable = bool(cc[k] > 0.15) and 0 < k < len(cc) - 1
-    note = "" if reliable else f"weak correlation {cc[k]:.2f} (no speech, or lips not seen)"
-    within = -BUDGET_EARLY_MS <= late <= BUDGET_LATE_MS
-    return AvOffset(float(late), float(raw_ms), expected_lead_ms, float(cc[k]), bool(within),
-                    reliable, note)  # fmt: skip
+    if not 0 < k < len(cc) - 1 or cc[k] <= 0.15:
+        return float("nan"), float(cc[k])
+    den = cc[k - 1] - 2 * cc[k] + cc[k + 1]
+    frac = float(np.clip(0.5 * (cc[k - 1] - cc[k + 1]) / den, -0.5, 0.5)) if den < 0 else 0.0
+    return float((lags[k] + frac) * 1000.0 / GRID_HZ), float(cc[k])

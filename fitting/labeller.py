@@ -33,7 +33,7 @@ import numpy.typing as npt
 
 from capture.errors import AvrigError
 from fitting.arkit import INDEX, N_BLENDSHAPES
-from fitting.av_offset import SIM_LIP_LEAD_MS
+from fitting.av_offset import AvOffsetConfig
 from fitting.frame_fit import FitConfig, FitResult, FrameFitter
 from fitting.geometry import axis_angle_to_matrix, project
 from fitting.labels import FrameLabel, LabelsWriter, labels_path
@@ -54,8 +54,8 @@ class LabelConfig:
 
     ``landmarks``: ``auto`` uses MediaPipe's Face Landmarker when it is installed and its
     model is found, else none; ``mediapipe`` requires it; ``none`` labels from depth (and
-    the colour image for gaze) alone. ``expected_lead_ms``: the lips' natural lead over
-    the sound, subtracted by the A/V check (see :mod:`fitting.av_offset`).
+    the colour image for gaze) alone. ``av``: the A/V offset check from bilabial releases
+    (see :mod:`fitting.av_offset`).
     """
 
     fit: FitConfig = field(default_factory=FitConfig)
@@ -63,7 +63,7 @@ class LabelConfig:
     landmark_model: str | None = None
     chunk_frames: int = 300
     av_check: bool = True
-    expected_lead_ms: float = SIM_LIP_LEAD_MS
+    av: AvOffsetConfig = field(default_factory=AvOffsetConfig)
     interp_prior_weight: float = 1.0
 
     def __post_init__(self) -> None:
@@ -228,7 +228,7 @@ def label_take(
                 lm_src.close()
         av = None
         if cfg.av_check and "/audio" in topics:
-            av = _av_check(reader, info, rgb_t_a, W, trusted, cfg.expected_lead_ms)
+            av = _av_check(reader, info, rgb_t_a, W, trusted, cfg.av)
     meta = {
         "take": str(take.name),
         "rig": rig.name,
@@ -502,10 +502,12 @@ def _save_progress(prog: Path, n: int, nxt: int, W, P, LM, Q, trusted, done, sou
     os.replace(tmp, prog)
 
 
-def _av_check(reader: Any, info: Any, rgb_t, W, trusted, lead_ms: float) -> dict[str, Any] | None:
+def _av_check(
+    reader: Any, info: Any, rgb_t, W, trusted, cfg: AvOffsetConfig
+) -> dict[str, Any] | None:
     """The A/V offset of the take from its labels and audio (see fitting.av_offset)."""
     from capture.messages import AudioBlock
-    from fitting.av_offset import estimate_av_offset, speech_envelope
+    from fitting.av_offset import estimate_av_offset, lip_gap
     from sync.clock import ClockModel, audio_sample_time
 
     clock = info.clocks.get("audio")
@@ -528,11 +530,9 @@ def _av_check(reader: Any, info: Any, rgb_t, W, trusted, lead_ms: float) -> dict
         t_ns = np.asarray(audio_sample_time(model, first), dtype=np.float64)
     else:  # no fitted model: each block's log time (host time of its first sample)
         t_ns = np.concatenate([t + np.arange(len(b.samples)) * 1e9 / rate for t, b in blocks])
-    env_t, env = speech_envelope(samples, t_ns, rate)
     ok = trusted & np.isfinite(W).all(axis=1)
-    mouth = (W[:, INDEX["jawOpen"]] - W[:, INDEX["mouthClose"]]).astype(np.float64)
-    res = estimate_av_offset(rgb_t[ok].astype(np.float64), mouth[ok], env_t, env,
-                             expected_lead_ms=lead_ms)  # fmt: skip
+    res = estimate_av_offset(rgb_t[ok].astype(np.float64), lip_gap(W[ok]), samples, t_ns, rate,
+                             cfg)  # fmt: skip
     d = res.as_dict()
     d["source"] = "audio clock model" if model is not None else "block log times"
     w = res.warning()

@@ -111,6 +111,9 @@ def run(args: argparse.Namespace) -> int:
     labels = labels_summary(args.take)
     if labels is not None:
         report["labels"] = labels
+        # the take's A/V offset (measured when it was labelled), at the top: what a studio
+        # script checks
+        report["av_offset"] = labels["av_offset"]
     if args.json:
         print(json.dumps(_json_safe(report), indent=2, sort_keys=True))
     else:
@@ -142,8 +145,10 @@ def labels_summary(take: Any) -> dict[str, Any] | None:
 
 
 def format_labels(s: dict[str, Any]) -> str:
-    """The labels section of ``avrig inspect``: counts, and the A/V offset with a warning
-    beyond the production budget (audio 5 ms early .. 15 ms late, EBU R37)."""
+    """The labels section of ``avrig inspect``: counts, and the A/V offset (from bilabial
+    releases: reading, uncertainty, pairs) with a warning beyond the production budget (audio
+    5 ms early .. 15 ms late, EBU R37). ``--json`` gives ``labels.av_offset`` in full:
+    ``audio_late_ms``, ``uncertainty_ms``, ``n_pairs``, ``pairs``, ``method``, ..."""
     lines = [
         f"labels: {s['path']}",
         f"  {s['frames']} frames, {s['trusted']} trusted; rig {s['rig']}, "
@@ -153,11 +158,13 @@ def format_labels(s: dict[str, Any]) -> str:
     if av:
         from fitting.av_offset import AvOffset
 
-        off = AvOffset(**{k: v for k, v in av.items() if k in AvOffset.__dataclass_fields__})
-        lines.append(f"  A/V offset: audio {off.audio_late_ms:+.1f} ms late "
-                     f"(lag {off.raw_lag_ms:.1f} ms - lip lead {off.expected_lead_ms:.0f} ms, "
-                     f"r={off.correlation:.2f})")  # fmt: skip
-        warn = off.warning()
-        if warn:
-            lines.append(f"  WARNING: {warn}")
+        try:
+            off = AvOffset.from_dict(av)
+        except ValueError as e:
+            lines.append(f"  A/V offset: {e}")
+        else:
+            lines.append(f"  {off.summary()}")
+            warn = off.warning()
+            if warn:
+                lines.append(f"  WARNING: {warn}")
     return "\n".join(lines)

@@ -3,7 +3,9 @@
 Each take is fitted with its subject's rig (``rig.npz`` beside the take, from ``avrig
 enroll``, or ``--rig``). A complete labels file is kept unless ``--force``; an interrupted
 run continues where it stopped. ``--workers N`` labels N takes at once in separate
-processes. Each take's A/V offset is checked from the lips and the sound. See
+processes. Each take's A/V offset is measured from its bilabial releases (lips parting in
+the labels against the bursts in the audio); a take outside the budget (audio 5 ms early ..
+15 ms late) makes the command exit with status 3, unless ``--accept-av-offset``. See
 docs/labeller.md.
 """
 
@@ -14,6 +16,8 @@ import os
 import sys
 from pathlib import Path
 from typing import Any
+
+EXIT_AV_OUTSIDE_BUDGET = 3  # a take's audio is outside the A/V budget (labels written)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,8 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="landmark source (auto: MediaPipe when installed and its model is found)",
     )  # fmt: skip
     parser.add_argument(
-        "--av-lead-ms", type=float, default=92.0,  # fitting.av_offset.SIM_LIP_LEAD_MS (tested)
-        help="the lips' natural lead over the sound, subtracted by the A/V check",
+        "--accept-av-offset", action="store_true",
+        help="exit 0 even when a take's A/V offset is outside the budget (it is stored with "
+        "the labels; `avrig dataset build --apply-av-offset` corrects it)",
     )  # fmt: skip
 
 
@@ -63,7 +68,7 @@ def _label_one(job: tuple[str, str, dict[str, Any], bool, int, Any]) -> dict[str
     from fitting.rig import FaceRig, generic_rig
 
     rig = generic_rig() if rig_ref == "generic" else FaceRig.load(rig_ref)
-    cfg = LabelConfig(landmarks=opts["landmarks"], expected_lead_ms=opts["lead_ms"])
+    cfg = LabelConfig(landmarks=opts["landmarks"])
 
     def progress(done: int, total: int) -> None:
         if queue is not None:
@@ -97,8 +102,7 @@ def run(args: argparse.Namespace) -> int:
         if not take.exists():
             raise ConfigError(f"{take} does not exist", hint="Pass recorded .mcap takes.")
         rig = resolve_rig(take, args.rig)
-        jobs.append((str(take), str(rig), {"landmarks": args.landmarks,
-                                           "lead_ms": args.av_lead_ms}, args.force))  # fmt: skip
+        jobs.append((str(take), str(rig), {"landmarks": args.landmarks}, args.force))
     results: list[dict[str, Any]] = []
     bar = tqdm(total=0, unit="frame", desc="labelling", file=sys.stderr)
     totals: dict[int, int] = {}
@@ -141,21 +145,49 @@ def run(args: argparse.Namespace) -> int:
                     results = [f.result() for f in futs]
     finally:
         bar.close()
-    worst = 0
     for r in results:
         kept = " (kept: complete; --force relabels)" if r["skipped"] else ""
         print(f"{r['path']}: {r['frames']} frames ({r['depth_frames']} with depth), "
               f"{r['trusted']} trusted, landmarks: {r['landmarks']}{kept}")  # fmt: skip
         if r["av"] is not None:
-            av = AvOffset(
-                **{k: v for k, v in r["av"].items() if k in AvOffset.__dataclass_fields__}
-            )
-            line = av.warning()
-            print(f"  A/V: audio {av.audio_late_ms:+.1f} ms late (lag {av.raw_lag_ms:.1f} ms "
-                  f"- lead {av.expected_lead_ms:.0f} ms, r={av.correlation:.2f})"
-                  + (f"  WARNING: {line}" if line else ""))  # fmt: skip
-            if line:
-                worst = max(worst, 1)
+            try:
+                av = AvOffset.from_dict(r["av"])
+                line = av.warning()
+                print(f"  {av.summary()}" + (f"  WARNING: {line}" if line else ""))
+            except ValueError as e:
+                print(f"  A/V: {e}")
         if r["frames"] and r["trusted"] < 0.5 * r["frames"]:
             print(f"  WARNING: only {r['trusted']} of {r['frames']} frames passed the quality gate")
-    return 0
+    code, message = av_exit_status([(r["path"], r["av"]) for r in results],
+                                   args.accept_av_offset)  # fmt: skip
+    if message:
+        print(message, file=sys.stderr)
+    return code
+
+
+def av_exit_status(
+    takes: list[tuple[str, dict[str, Any] | None]], accept: bool
+) -> tuple[int, str | None]:
+    """The exit status of ``avrig label`` from each take's A/V record, and what to say.
+
+    A take whose reliable reading is outside the budget fails the run unless ``accept``; an
+    unmeasurable one is only warned about (a take without /p b/ cannot be checked)."""
+    from fitting.av_offset import AvOffset
+
+    outside = []
+    for path, rec in takes:
+        try:
+            av = AvOffset.from_dict(rec) if rec is not None else None
+        except ValueError:
+            continue
+        if av is not None and av.reliable and not av.within_budget:
+            outside.append(f"{path} {av.audio_late_ms:+.1f} ms")
+    if not outside:
+        return 0, None
+    what = f"{len(outside)} take(s) outside the A/V budget (-5/+15 ms): {', '.join(outside)}"
+    if accept:
+        return 0, what + " (accepted: --accept-av-offset)"
+    return EXIT_AV_OUTSIDE_BUDGET, (
+        what + ". The labels are written. Fix the microphone's latency and re-record, or "
+        "accept with --accept-av-offset and build with `avrig dataset build --apply-av-offset`."
+    )

@@ -1,84 +1,256 @@
-"""The A/V offset estimate: cross-correlation with sub-frame interpolation, the lead taken
-off, the EBU R37 budget."""
+"""The A/V offset from bilabial releases, on signals built here (independent of the sim):
+speech-like audio with stop bursts after closure silences, nasals without, vowels after
+pauses; a lip gap with closures whose releases fall at random sub-frame instants, sampled at
+30 and 60 fps. The true offset is known; no lip-lead constant exists to subtract."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+import pytest
 
-from fitting.av_offset import estimate_av_offset, speech_envelope
+from fitting.av_offset import (
+    AvOffset,
+    AvOffsetConfig,
+    burst_onsets,
+    estimate_av_offset,
+    lip_releases,
+    pair_offset,
+)
+
+RATE = 16_000
+CLOSED = AvOffsetConfig().closed_gap
 
 
-def _syllables(t_s: np.ndarray, seed: int = 0) -> np.ndarray:
-    """A mouth-opening-like signal: random syllables of 120-250 ms."""
+def _rc(x: np.ndarray) -> np.ndarray:
+    return 0.5 - 0.5 * np.cos(np.pi * np.clip(x, 0.0, 1.0))
+
+
+@dataclass
+class Take:
+    frame_t_ns: np.ndarray
+    gap: np.ndarray
+    samples: np.ndarray
+    sample_t_ns: np.ndarray
+    releases_s: list[float]  # true instants the lips cross open at a /p b/ (host s)
+    bursts_s: list[float]  # true burst onsets in the audio (host s): p, b, t, k
+    nasal_releases_s: list[float]
+    vowel_onsets_s: list[float]  # onsets after a pause (not sharp)
+
+
+def _take(
+    late_ms: float, fps: float, seconds: float = 10.0, seed: int = 0, lead_ms: float = 90.0,
+    release_jitter_ms: float = 0.7,
+) -> Take:  # fmt: skip
+    """A take: syllables /pa ta ma ka ba/ in random order with pauses; audio recorded
+    ``late_ms`` late. The lips lead the vowels by ``lead_ms`` (which the check must not need),
+    but a bilabial's burst is heard at its release."""
     rng = np.random.default_rng(seed)
-    y = np.zeros_like(t_s)
-    t = 0.2
-    while t < t_s[-1]:
-        d = rng.uniform(0.12, 0.25)
-        y += rng.uniform(0.3, 1.0) * np.exp(-0.5 * ((t_s - t - d / 2) / (d / 4)) ** 2)
-        t += d + rng.uniform(0.0, 0.15)
-    return y
+    fine_t = np.arange(0.0, seconds, 1e-4)  # the lips' true gap on a 0.1 ms grid
+    gap = np.zeros_like(fine_t)
+    n = int(seconds * RATE)
+    audio = rng.normal(0.0, 30.0, n)  # room noise, about 40 dB under the vowels
+    audio_t = np.arange(n) / RATE + 0.0123  # host s of each sample's sound (before latency)
+    rel, bursts, nasal, vowels = [], [], [], []
+    t = 0.4
+    while t < seconds - 1.0:
+        kind = rng.choice(["p", "b", "t", "k", "m", "pause"], p=[0.25, 0.2, 0.15, 0.1, 0.15, 0.15])
+        jaw = rng.uniform(0.12, 0.5)
+        vowel_s = rng.uniform(0.12, 0.22)
+        ramp = rng.uniform(0.02, 0.05)
+        if kind in ("p", "b", "m"):
+            close_s = rng.uniform(0.06, 0.11)
+            c0 = t + close_s  # the lips start to part
+            gap[(fine_t >= t) & (fine_t < c0)] = 0.0
+            k = fine_t >= c0
+            gap[k] = jaw * _rc((fine_t[k] - c0) / ramp)
+            cross = c0 + ramp * np.arccos(1.0 - 2.0 * CLOSED / jaw) / np.pi  # gap crosses 0.02
+            if kind == "m":
+                nasal.append(cross)
+                voiced_from = cross  # the murmur goes on through the closure, low only
+            else:
+                rel.append(cross)
+                bursts.append(cross + rng.normal(0.0, release_jitter_ms / 1000.0))
+                voiced_from = bursts[-1]
+        elif kind in ("t", "k"):
+            close_s = rng.uniform(0.05, 0.09)
+            c0 = t + close_s
+            k = fine_t >= t
+            gap[k] = np.maximum(0.1, jaw * 0.6)  # the tongue closes, the lips stay apart
+            bursts.append(c0)
+            voiced_from = c0
+        else:  # a pause, lips at rest closed, then a vowel; the lips open before the sound
+            close_s = rng.uniform(0.3, 0.5)
+            v0 = t + close_s
+            gap[(fine_t >= t) & (fine_t < v0 - lead_ms / 1000.0)] = 0.0
+            k = fine_t >= v0 - lead_ms / 1000.0
+            gap[k] = jaw * _rc((fine_t[k] - v0 + lead_ms / 1000.0) / 0.06)
+            vowels.append(v0)
+            voiced_from = v0
+        # audio of this syllable
+        if kind in ("p", "b", "t", "k"):
+            b0 = voiced_from
+            i0 = round((b0 - audio_t[0]) * RATE)
+            m = int(0.012 * RATE)
+            burst = rng.normal(0.0, 3000.0, m) * np.exp(-np.arange(m) / (0.004 * RATE))
+            audio[i0 : i0 + m] += burst
+            v_start = b0 + 0.01
+        elif kind == "m":
+            i0, i1 = int((t - audio_t[0]) * RATE), int((cross - audio_t[0]) * RATE)
+            tt = np.arange(i1 - i0) / RATE
+            audio[i0:i1] += 800.0 * np.sin(2 * np.pi * 120.0 * tt)
+            v_start = cross  # the mouth's sound, high frequencies and all, when the lips part
+        else:
+            v_start = voiced_from
+        i0 = round((v_start - audio_t[0]) * RATE)
+        i1 = i0 + int(vowel_s * RATE)
+        tt = np.arange(i1 - i0) / RATE
+        env = np.minimum(1.0, tt / 0.025) * np.minimum(1.0, (tt[-1] - tt) / 0.03)  # soft onset
+        f0 = rng.uniform(100.0, 220.0)
+        # a glottal source falls 12 dB per octave
+        vowel = sum(np.sin(2 * np.pi * f0 * h * tt) / h**2 for h in range(1, 40) if f0 * h < 7000)
+        audio[i0:i1] += 4000.0 * env * vowel
+        # lips close towards the next syllable at its start
+        t = v_start + vowel_s + rng.uniform(0.0, 0.05)
+        k = (fine_t >= t - 0.04) & (fine_t < t)
+        gap[k] = gap[k] * (1.0 - _rc((fine_t[k] - t + 0.04) / 0.04))
+    phase = rng.uniform(0.0, 1.0 / fps)
+    frame_t = np.arange(phase, seconds, 1.0 / fps)
+    g = np.interp(frame_t, fine_t, gap) + rng.normal(0.0, 0.003, frame_t.size)
+    samples = np.clip(audio, -32768, 32767).astype(np.int16)
+    # the sound is recorded late: sample k carries what happened at audio_t[k] - late
+    sample_t_ns = (audio_t + late_ms / 1000.0) * 1e9
+    shift = lambda xs: [x + late_ms / 1000.0 for x in xs]  # noqa: E731
+    return Take(frame_t * 1e9, g, samples, sample_t_ns, rel, shift(bursts), nasal, shift(vowels))
 
 
-def _case(
-    late_ms: float, lead_ms: float = 80.0, fps: float = 60.0, seed: int = 0, seconds: float = 8.0
-) -> tuple:
-    t_video = np.arange(0, seconds, 1 / fps) + 0.0041  # not on the audio grid
-    mouth = _syllables(t_video, seed)
-    rate = 16_000
-    t_audio = np.arange(int(seconds * rate)) / rate
-    # the sound follows the mouth by the lead plus the latency (the mouth itself, not its
-    # samples: a 30 fps camera sees the same mouth less often)
-    t_fine = np.arange(0, seconds, 1e-3) + 0.0041
-    env = np.interp(t_audio - (lead_ms + late_ms) / 1000.0, t_fine, _syllables(t_fine, seed),
-                    left=0, right=0)  # fmt: skip
-    rng = np.random.default_rng(1)
-    samples = (3000 * env * rng.normal(size=t_audio.size)).astype(np.int16)
-    et, ev = speech_envelope(samples, t_audio * 1e9, rate)
-    return t_video * 1e9, mouth, et, ev
+def test_every_burst_is_found_within_a_millisecond() -> None:
+    cfg = AvOffsetConfig()
+    for seed in range(3):
+        tk = _take(0.0, 60.0, seed=seed)
+        on = tk.sample_t_ns[burst_onsets(tk.samples, RATE, cfg)] / 1e9
+        for b in tk.bursts_s:  # every stop burst (p b t k), within 1 ms
+            assert np.min(np.abs(on - b)) < 1e-3, (seed, b)
+        # a vowel rising out of a pause is not a burst at its onset
+        for v in tk.vowel_onsets_s:
+            assert np.min(np.abs(on - v)) > 5e-3, (seed, v)
+        # anything else found is a nasal's release (the mouth's high frequencies start as the
+        # lips part; its murmur is low only) or one loud glottal pulse early in a vowel out of
+        # a pause (its lips opened long before: the pairing leaves it out)
+        soft = np.array(tk.nasal_releases_s + tk.vowel_onsets_s)
+        for o in on:
+            d = o - soft
+            assert np.min(np.abs(o - np.array(tk.bursts_s))) < 1e-3 or np.any(
+                (d > -3e-3) & (d < 0.025)
+            )
 
 
-def test_a_known_latency_is_found_within_2_ms() -> None:
-    for late in (0.0, 12.5, 40.0, -7.0):
-        res = estimate_av_offset(*_case(late), expected_lead_ms=80.0)
-        assert res.reliable
-        assert abs(res.audio_late_ms - late) < 2.0, (late, res)
+@pytest.mark.parametrize("fps", [30.0, 60.0])
+def test_every_release_lies_between_its_two_frames(fps: float) -> None:
+    cfg = AvOffsetConfig()
+    # (the labels' noise, 0.003 here, can move a crossing by a frame: all within one frame,
+    # nearly all exactly)
+    exact, total = 0, 0
+    for seed in range(3):
+        tk = _take(0.0, fps, seed=seed)
+        rel = lip_releases(tk.frame_t_ns, tk.gap, cfg)
+        f = 1e9 / fps
+        for r in np.array(tk.releases_s + tk.nasal_releases_s) * 1e9:
+            assert np.any((rel.after_ns - f <= r) & (r <= rel.by_ns + f)), r
+            exact += int(np.any((rel.after_ns <= r) & (r <= rel.by_ns)))
+            total += 1
+        assert np.all(rel.by_ns - rel.after_ns < 1.6 * f)  # one frame apart
+    assert exact >= 0.9 * total, (exact, total)
 
 
-def test_30_fps_lips_read_as_60_fps_lips() -> None:
-    # the demo's takes are 30 fps colour: the lag must not depend on how often the lips
-    # were sampled (linear interpolation to the 100 Hz grid, the parabola through the peak)
+@pytest.mark.parametrize("fps", [30.0, 60.0])
+def test_injected_latency_read_within_3_ms_at_any_lip_lead(fps: float) -> None:
+    # the sim's bound is 5 ms; here, with no labeller between, 3 ms (about 1.5 std of the
+    # estimate for 15 pairs at 30 fps). The lips' lead over the vowels changes from 30 to
+    # 150 ms: the reading must not move with it.
+    for late in (0.0, 20.0, 40.0, 80.0, -8.0):
+        for seed, lead in ((1, 30.0), (2, 90.0), (4, 150.0)):
+            tk = _take(late, fps, seed=seed, lead_ms=lead)
+            res = estimate_av_offset(tk.frame_t_ns, tk.gap, tk.samples, tk.sample_t_ns, RATE)
+            assert res.reliable, res.note
+            assert abs(res.audio_late_ms - late) < 3.0, (fps, late, lead, res.summary())
+            assert res.n_pairs >= 0.8 * len(tk.releases_s), res.summary()
+            assert res.uncertainty_ms < 2.5
+
+
+def test_naive_interpolation_would_be_biased_and_intervals_are_not() -> None:
+    # why the pairs' intervals and not each release's interpolated crossing: at 30 fps the
+    # per-release linear interpolation of the 0.02 crossing reads the lips early
+    cfg = AvOffsetConfig()
+    naive, ours = [], []
     for seed in range(4):
-        for late in (0.0, 40.0):
-            r60 = estimate_av_offset(*_case(late, fps=60.0, seed=seed, seconds=12.0),
-                                     expected_lead_ms=80.0)  # fmt: skip
-            r30 = estimate_av_offset(*_case(late, fps=30.0, seed=seed, seconds=12.0),
-                                     expected_lead_ms=80.0)  # fmt: skip
-            assert r30.reliable and r60.reliable
-            assert abs(r30.audio_late_ms - late) < 3.0, (seed, late, r30)
-            assert abs(r30.raw_lag_ms - r60.raw_lag_ms) < 1.0, (seed, late, r30, r60)
+        tk = _take(40.0, 30.0, seed=10 + seed)
+        res = estimate_av_offset(tk.frame_t_ns, tk.gap, tk.samples, tk.sample_t_ns, RATE, cfg)
+        ours.append(res.audio_late_ms - 40.0)
+        for after, by, burst in res.pairs:
+            i = int(np.searchsorted(tk.frame_t_ns, after))
+            ga, gb = tk.gap[i], tk.gap[i + 1]
+            cross = after + (CLOSED - ga) / (gb - ga) * (by - after)
+            naive.append((burst - cross) / 1e6 - 40.0)
+    assert np.median(naive) > 3.0  # the crossing interpolated early: audio reads late
+    assert abs(np.mean(ours)) < 1.5 and max(abs(e) for e in ours) < 5.0
+
+
+def test_mic_distance_is_taken_off() -> None:
+    tk = _take(20.0, 60.0, seed=5)
+    near = estimate_av_offset(tk.frame_t_ns, tk.gap, tk.samples, tk.sample_t_ns, RATE)
+    far = estimate_av_offset(tk.frame_t_ns, tk.gap, tk.samples, tk.sample_t_ns, RATE,
+                             AvOffsetConfig(mic_distance_m=3.43))  # fmt: skip
+    assert abs((near.audio_late_ms - far.audio_late_ms) - 10.0) < 0.5
 
 
 def test_budget_is_5_ms_early_and_15_ms_late() -> None:
-    assert estimate_av_offset(*_case(10.0)).within_budget
-    assert not estimate_av_offset(*_case(40.0)).within_budget
-    assert "late" in (estimate_av_offset(*_case(40.0)).warning() or "")
-    early = estimate_av_offset(*_case(-12.0))
+    def read(late: float) -> AvOffset:
+        tk = _take(late, 60.0, seed=6)
+        return estimate_av_offset(tk.frame_t_ns, tk.gap, tk.samples, tk.sample_t_ns, RATE)
+
+    assert read(10.0).within_budget and read(10.0).warning() is None
+    late = read(30.0)
+    assert not late.within_budget and "late" in (late.warning() or "")
+    early = read(-12.0)
     assert not early.within_budget and "early" in (early.warning() or "")
 
 
-def test_no_speech_is_not_reliable() -> None:
-    t_video, mouth, et, _ = _case(0.0)
-    res = estimate_av_offset(t_video, mouth, et, np.zeros_like(et))
-    assert not res.reliable and res.warning() is not None
+def test_spurious_pairs_do_not_move_the_reading() -> None:
+    # releases from rest before a vowel (lips lead the sound) and /t k/ bursts near releases
+    # are paired by the candidate search but disagree with the bilabials
+    rng = np.random.default_rng(0)
+    rel_s = np.sort(rng.uniform(0.5, 9.5, 12))
+    after = (rel_s - rng.uniform(0, 1 / 30, 12)) * 1e9
+    from fitting.av_offset import Releases
+
+    releases = Releases(after, after + 1e9 / 30)
+    true = rel_s + 0.025
+    noise = rng.uniform(0.3, 9.8, 25)  # bursts of /t k/ and unrelated onsets
+    res = pair_offset(releases, np.concatenate([true, noise]) * 1e9, AvOffsetConfig())
+    assert res.reliable and abs(res.audio_late_ms - 25.0) < 2.5, res.summary()
+    assert res.n_pairs >= 10
 
 
-def test_avrig_label_subtracts_the_calibrated_lead_by_default():
-    import argparse
+def test_without_bilabials_or_speech_it_is_not_measurable() -> None:
+    tk = _take(0.0, 60.0, seed=7)
+    silent = np.zeros_like(tk.samples)
+    res = estimate_av_offset(tk.frame_t_ns, tk.gap, silent, tk.sample_t_ns, RATE)
+    assert not res.reliable and np.isnan(res.audio_late_ms)
+    assert "not measurable" in (res.warning() or "")
+    open_lips = np.full_like(tk.gap, 0.3)
+    res = estimate_av_offset(tk.frame_t_ns, open_lips, tk.samples, tk.sample_t_ns, RATE)
+    assert not res.reliable and res.n_releases == 0
 
-    from avrig.commands import label
-    from fitting.av_offset import SIM_LIP_LEAD_MS
 
-    parser = argparse.ArgumentParser()
-    label.add_arguments(parser)
-    assert parser.parse_args(["take.mcap"]).av_lead_ms == SIM_LIP_LEAD_MS
+def test_the_record_round_trips_through_the_labels_metadata() -> None:
+    import json
+
+    tk = _take(40.0, 60.0, seed=8)
+    res = estimate_av_offset(tk.frame_t_ns, tk.gap, tk.samples, tk.sample_t_ns, RATE)
+    back = AvOffset.from_dict(json.loads(json.dumps(res.as_dict())))
+    assert back == res
+    assert np.isfinite(back.envelope_lag_ms)  # the second estimate: lead + latency, labelled
+    with pytest.raises(ValueError, match="relabel"):
+        AvOffset.from_dict({"audio_late_ms": 3.0, "raw_lag_ms": 95.0})  # an older record
