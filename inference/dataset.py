@@ -97,6 +97,9 @@ class DatasetConfig:
         holdout_fraction, split_seed: the deterministic split when ``holdout`` is empty.
         lead_ms: lips-lead-sound shift for the /p b m/ frames; None: the take's sim config
             ``speech.lead_ms`` when it can be read, else ``DEFAULT_LEAD_MS``.
+        apply_av_offset: shift each take's audio by its measured A/V offset (``av_offset``
+            in the take's labels, from ``avrig label``), so a frame's window is the sound
+            its lips made; a take without a reliable measurement is an error.
         face: the tracker config (keep the live default unless live inference uses another).
         frames_per_shard: rows per shard file.
         progress: a tqdm bar over frames.
@@ -113,6 +116,7 @@ class DatasetConfig:
     holdout_fraction: float = 0.34
     split_seed: int = 0
     lead_ms: float | None = None
+    apply_av_offset: bool = False
     face: FaceTrackConfig = field(default_factory=FaceTrackConfig)
     frames_per_shard: int = 4096
     progress: bool = True
@@ -151,6 +155,7 @@ class TakeStats:
     audio_missing: int
     clips: int
     utterances: int
+    audio_shift_ms: float = 0.0  # the A/V offset applied (apply_av_offset)
 
     @property
     def face_found_frac(self) -> float:
@@ -361,6 +366,34 @@ def _take_lead_ms(info: Any, override: float | None) -> float:
     return DEFAULT_LEAD_MS
 
 
+def av_shift_ns(take: Path) -> int:
+    """The take's measured A/V offset (``av_offset.audio_late_ms`` in its labels' metadata)
+    in ns: how much later than its frame a frame's sound lies on the audio timeline.
+
+    Raises:
+        DatasetError: no labels, no measurement, or an unreliable one.
+    """
+    from fitting.av_offset import AvOffset
+    from fitting.labels import labels_path, read_labels
+
+    lp = labels_path(take)
+    if not lp.is_file():
+        raise DatasetError(f"{take} has no labels, so no measured A/V offset.",
+                           hint="Run `avrig label TAKE` first, or build without "
+                           "--apply-av-offset.")  # fmt: skip
+    rec = read_labels(lp).metadata.get("av_offset")
+    try:
+        av = AvOffset.from_dict(json.loads(rec)) if rec else None
+    except ValueError:
+        av = None
+    if av is None or not av.reliable:
+        why = av.note if av is not None else "no measurement in its labels"
+        raise DatasetError(f"{take}: no reliable A/V offset to apply ({why}).",
+                           hint="Relabel it (`avrig label --force TAKE`) or leave it out; "
+                           "--apply-av-offset needs takes with /p b/ in them.")  # fmt: skip
+    return round(av.audio_late_ms * 1e6)
+
+
 class _Rows:
     """Per-frame arrays of the clip being collected."""
 
@@ -430,6 +463,7 @@ def _build_take(
         labels = read_labels(lp)
         by_seq = {int(s): i for i, s in enumerate(labels.rgb_seq.tolist())}
         lead_ms = _take_lead_ms(info, cfg.lead_ms)
+        shift_ns = av_shift_ns(path) if cfg.apply_av_offset else 0
         phones = _phones_list(truth)
         spans = utterance_spans(phones)
 
@@ -487,7 +521,7 @@ def _build_take(
                 prev_seq = seq
                 reason = None
                 li = by_seq.get(seq)
-                s = audio_sample_index(clock, rec.t_host_ns)
+                s = audio_sample_index(clock, rec.t_host_ns + shift_ns)
                 first, stop = window_bounds(s, need)
                 if not track.found or track.crop is None or track.box is None:
                     reason = "no_face"
@@ -542,6 +576,7 @@ def _build_take(
         condition=_condition(info),
         lead_ms=lead_ms,
         utterances=len(spans),
+        audio_shift_ms=shift_ns / 1e6,
         **stats,
     )
 

@@ -43,6 +43,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument(
         "--lead-ms", type=float, default=None, help="lips-lead-sound shift for /p b m/ frames"
     )
+    b.add_argument(
+        "--apply-av-offset",
+        action="store_true",
+        help="shift each take's audio by the A/V offset `avrig label` measured and stored in its "
+        "labels (a studio whose microphone is late still trains on aligned data)",
+    )
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -69,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
         holdout_fraction=args.holdout_fraction,
         split_seed=args.split_seed,
         lead_ms=args.lead_ms,
+        apply_av_offset=args.apply_av_offset,
         progress=not args.no_progress,
     )
     s = build_dataset(cfg)

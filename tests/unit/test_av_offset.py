@@ -254,3 +254,83 @@ def test_the_record_round_trips_through_the_labels_metadata() -> None:
     assert np.isfinite(back.envelope_lag_ms)  # the second estimate: lead + latency, labelled
     with pytest.raises(ValueError, match="relabel"):
         AvOffset.from_dict({"audio_late_ms": 3.0, "raw_lag_ms": 95.0})  # an older record
+
+
+def test_avrig_label_fails_a_take_outside_the_budget_unless_accepted() -> None:
+    import argparse
+
+    from avrig.commands import label
+
+    good = _take(5.0, 60.0, seed=9)
+    late = _take(40.0, 60.0, seed=9)
+    recs = [
+        (name, estimate_av_offset(t.frame_t_ns, t.gap, t.samples, t.sample_t_ns, RATE).as_dict())
+        for name, t in (("good.mcap", good), ("late.mcap", late))
+    ]
+    code, msg = label.av_exit_status(recs, accept=False)
+    assert code == label.EXIT_AV_OUTSIDE_BUDGET and code != 0
+    assert msg is not None and "late.mcap +" in msg and "good.mcap" not in msg
+    assert "--accept-av-offset" in msg
+    code, msg = label.av_exit_status(recs, accept=True)
+    assert code == 0 and msg is not None and "accepted" in msg
+    assert label.av_exit_status(recs[:1], accept=False) == (0, None)
+    # an unmeasurable take is warned about by the report, not failed
+    silent = estimate_av_offset(good.frame_t_ns, good.gap, np.zeros_like(good.samples),
+                                good.sample_t_ns, RATE)  # fmt: skip
+    assert label.av_exit_status([("s.mcap", silent.as_dict())], accept=False) == (0, None)
+    # no lip-lead option is left to set
+    parser = argparse.ArgumentParser()
+    label.add_arguments(parser)
+    assert not any("lead" in a.dest for a in parser._actions)
+
+
+def test_dataset_build_applies_the_stored_offset_when_asked(tmp_path, face_image) -> None:
+    # a studio whose microphone is 30 ms late: the offset measured by `avrig label` is in the
+    # take's labels; `avrig dataset build --apply-av-offset` moves each frame's audio window
+    # 30 ms later on the audio timeline, to the sound its lips made
+    import json
+
+    from fitting.labels import labels_path, read_labels
+    from inference.dataset import DatasetConfig, DatasetError, build_dataset
+    from sync.session import take_path
+    from tests.unit import test_dataset as td
+
+    image, lms = face_image
+    take = td.write_take(take_path(tmp_path / "takes", "ann", "t1"), image)
+    td.write_labels(take, lms)
+    with pytest.raises(DatasetError, match="no reliable A/V offset"):
+        build_dataset(DatasetConfig(takes=(take,), out_dir=tmp_path / "no", progress=False,
+                                    apply_av_offset=True))  # fmt: skip
+    # the labels again, now with the measured offset in their metadata
+    lab = read_labels(labels_path(take))
+    measured = AvOffset(30.0, 0.6, 5.1, 12, 14, 20, False, True)
+    from fitting.labels import FrameLabel, LabelsWriter
+
+    w = LabelsWriter(
+        labels_path(take), {"source": "test", "av_offset": json.dumps(measured.as_dict())}
+    )
+    for i in range(len(lab)):
+        w.write(FrameLabel(t_host_ns=int(lab.t_host_ns[i]), rgb_seq=int(lab.rgb_seq[i]),
+                           blendshapes=lab.blendshapes[i], head_pose=lab.head_pose[i],
+                           landmarks_px=lab.landmarks_px[i], trusted=bool(lab.trusted[i])))  # fmt: skip
+    w.close()
+    plain = build_dataset(DatasetConfig(takes=(take,), out_dir=tmp_path / "a", progress=False))
+    moved = build_dataset(DatasetConfig(takes=(take,), out_dir=tmp_path / "b", progress=False,
+                                        apply_av_offset=True))  # fmt: skip
+    assert plain.takes[0].audio_shift_ms == 0.0 and moved.takes[0].audio_shift_ms == 30.0
+    fa, fb = np.load(tmp_path / "a" / "frames.npz"), np.load(tmp_path / "b" / "frames.npz")
+    clock = td._clock()
+    for f in (10, 30):
+        ra = int(np.flatnonzero(fa["t_host_ns"] == td.T0_NS + f * td.FRAME_NS)[0])
+        rb = int(np.flatnonzero(fb["t_host_ns"] == td.T0_NS + f * td.FRAME_NS)[0])
+        t = td.T0_NS + f * td.FRAME_NS
+        assert fa["audio_sample"][ra] == pytest.approx(clock.to_tick(t))
+        assert fb["audio_sample"][rb] == pytest.approx(clock.to_tick(t + 30_000_000))
+        assert fb["audio_sample"][rb] - fa["audio_sample"][ra] == pytest.approx(480, abs=0.5)
+
+
+@pytest.fixture(scope="module")
+def face_image():
+    from tests.unit.test_dataset import face
+
+    return face.__wrapped__()

@@ -1,0 +1,138 @@
+"""A/V offset benchmark: the bilabial-release reading on sim takes against injected latency.
+
+    python bench/bench_av_offset.py --out /tmp/avrig-bench-av [--seconds 8] [--fps 60 30]
+        [--latency 0 20 40 80] [--lead 30 90 150] [--seed 11] [--lips truth|labels]
+
+Records (once per setting; kept in OUT) a sim speech take per colour rate, microphone latency
+(``mic.latency_ms``) and mean lip lead (``speech.lead_ms``), then reads the A/V offset the way
+``avrig label`` does (``fitting.av_offset.estimate_av_offset``: the take's RGB host times,
+its audio through the fitted clock model). ``--lips truth`` takes the lip gap from the sim's
+true blendshapes at each recorded frame (the detector and pairing alone, seconds per take);
+``--lips labels`` labels the take with the subject's own rig first (``fitting.labeller``,
+minutes per take). Prints one row per take: the reading, its error against the injected
+latency, uncertainty, pairs; and, when the truth has ``bilabial_release_s``, how far the
+sim's true releases are from the bursts found. The bound (issue #12): within 5 ms of the
+injected latency on every take of at least 8 s, at 60 and 30 fps, lead anywhere in 30-150 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
+
+import numpy as np
+
+
+def record(out: Path, take: str, seconds: float, seed: int, fps: float, latency_ms: float,
+           lead_ms: float) -> Path:  # fmt: skip
+    cfg = out / f"{take}.toml"
+    cfg.write_text(
+        f"seed = {seed}\n[subject]\nseed = 3\n[speech]\nlead_ms = {lead_ms}\n"
+        f"[camera]\nrgb_fps = {fps}\n[mic]\nlatency_ms = {latency_ms}\n"
+    )
+    path = out / "s3" / f"{take}.mcap"
+    if not path.exists():
+        subprocess.run([sys.executable, "-m", "avrig", "record", "--backend", "sim", "--subject",
+                        "s3", "--take", take, "--seconds", str(seconds), "--out", str(out),
+                        "--sim-config", str(cfg)], check=True, capture_output=True)  # fmt: skip
+    return path
+
+
+def read_audio(reader) -> tuple[np.ndarray, np.ndarray, float]:
+    from capture.messages import AudioBlock
+    from sync.clock import ClockModel, audio_sample_time
+
+    blocks = [r.message for r in reader.messages(["/audio"]) if isinstance(r.message, AudioBlock)]
+    samples = np.concatenate([b.samples for b in blocks])
+    first = np.concatenate([b.first_sample + np.arange(len(b.samples)) for b in blocks])
+    model = ClockModel.from_dict(reader.info.clocks["audio"])
+    return samples, np.asarray(audio_sample_time(model, first), np.float64), blocks[0].rate_hz
+
+
+def lips_from_truth(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    from fitting.av_offset import lip_gap
+    from sync.session_reader import SessionReader
+
+    truth = np.load(path.with_name(path.name.replace(".mcap", ".truth.npz")))
+    with SessionReader(path) as r:
+        frames = [(m.log_time, m.sequence) for _s, _c, m in r.raw_messages(["/rgb"])]
+    t = np.array([f[0] for f in frames], np.float64)
+    seq = np.array([f[1] for f in frames])
+    row = np.searchsorted(truth["rgb_seq"], seq)
+    return t, lip_gap(truth["blendshapes"][row])
+
+
+def lips_from_labels(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    from fitting.av_offset import lip_gap
+    from fitting.labeller import LabelConfig, label_take
+    from fitting.labels import read_labels
+    from sim.subject import make_subject
+
+    res = label_take(path, make_subject(3).rig, LabelConfig(landmarks="none", av_check=False))
+    lab = read_labels(res.path)
+    ok = lab.trusted
+    return lab.t_host_ns[ok].astype(np.float64), lip_gap(lab.blendshapes[ok])
+
+
+def burst_vs_true_release_ms(path: Path, res, first_sample_ns: float, late_ms: float) -> str:
+    """Median over the pairs of (burst found - the sim's true release - injected latency), on
+    the audio's own timeline; '-' when the truth has no ``bilabial_release_s``."""
+    truth = np.load(path.with_name(path.name.replace(".mcap", ".truth.npz")))
+    if "bilabial_release_s" not in truth.files or not res.pairs:
+        return "-"
+    rel = np.asarray(truth["bilabial_release_s"], np.float64) + late_ms / 1000.0
+    bursts = (np.array([p[2] for p in res.pairs], np.float64) - first_sample_ns) / 1e9
+    d = [(x - rel[np.argmin(np.abs(rel - x))]) * 1e3 for x in bursts]
+    return f"{np.median(d):+.1f}"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--fps", type=float, nargs="+", default=[60.0, 30.0])
+    ap.add_argument("--latency", type=float, nargs="+", default=[0.0, 20.0, 40.0, 80.0])
+    ap.add_argument("--lead", type=float, nargs="+", default=[30.0, 90.0, 150.0])
+    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--lips", choices=("truth", "labels"), default="truth")
+    args = ap.parse_args()
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from fitting.av_offset import estimate_av_offset
+    from sync.session_reader import SessionReader
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    print(f"{args.seconds:.0f} s sim takes (subject 3, seed {args.seed}), lips from {args.lips}")
+    print(" fps  lead  latency   reading   error  +-unc  pairs/releases  bursts  "
+          "env.lag  burst-vs-true-release")  # fmt: skip
+    errors = []
+    for fps in args.fps:
+        for lead in args.lead:
+            for late in args.latency:
+                take = f"av_f{fps:.0f}_l{lead:.0f}_m{late:.0f}_s{args.seed}"
+                path = record(args.out, take, args.seconds, args.seed, fps, late, lead)
+                with SessionReader(path) as r:
+                    samples, st, rate = read_audio(r)
+                t, gap = (lips_from_truth if args.lips == "truth" else lips_from_labels)(path)
+                res = estimate_av_offset(t, gap, samples, st, rate)
+                err = res.audio_late_ms - late
+                errors.append(err)
+                print(f"{fps:4.0f} {lead:5.0f} {late:8.0f} {res.audio_late_ms:+9.1f} {err:+7.1f} "
+                      f"{res.uncertainty_ms:6.1f} {res.n_pairs:7d}/{res.n_releases:<7d} "
+                      f"{res.n_bursts:6d} {res.envelope_lag_ms:8.1f}  "
+                      f"{burst_vs_true_release_ms(path, res, st[0], late)}"
+                      + ("" if res.reliable else f"  ({res.note})"))  # fmt: skip
+    e = np.abs(np.array(errors))
+    print(f"max |error| {np.nanmax(e):.1f} ms, median {np.nanmedian(e):.1f} ms over {len(e)} takes; "
+          f"within 5 ms: {int((e <= 5).sum())}/{len(e)}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
