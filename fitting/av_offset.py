@@ -17,9 +17,7 @@ offset is read from pairs of events, with no lip-lead constant anywhere:
 2. **Burst onsets** (:func:`burst_onsets`), from the audio: high-passed energy (causal
    Butterworth: a zero-phase filter rings ahead of an onset) in 1 ms hops; a silence of at
    least ``min_silence_ms`` near the take's noise floor (its 5th percentile), left by energy
-   at least ``rise_db`` over the floor within ``rise_ms``, whose mean power there is within
-   ``sharp_db`` of the mean over ``sharp_window_ms`` (a burst is loudest at once; a vowel's
-   onset grows for tens of ms, and a nasal's release has no silence before it); the onset is where a 1 ms trailing
+   at least ``rise_db`` over the floor within ``rise_ms``; the onset is where a 1 ms trailing
    mean of the sample power first leaves the silence's level. Host time from the take's audio
    clock model, sample by sample.
 3. **Pairing** (:func:`pair_offset`): each release and each burst up to ``max_late_ms`` later
@@ -86,10 +84,8 @@ class AvOffsetConfig:
     highpass_hz: float = 1000.0
     min_silence_ms: float = 20.0
     silence_above_floor_db: float = 10.0
-    rise_db: float = 15.0
+    rise_db: float = 12.0
     rise_ms: float = 3.0
-    sharp_db: float = 6.0
-    sharp_window_ms: float = 20.0
     max_late_ms: float = 300.0
     max_early_ms: float = 100.0
     tolerance_ms: float = 2.0
@@ -101,10 +97,8 @@ class AvOffsetConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.closed_gap < self.open_gap:
             raise ValueError("need 0 <= closed_gap < open_gap")
-        if min(self.highpass_hz, self.min_silence_ms, self.rise_ms, self.sharp_db) <= 0:
-            raise ValueError("highpass_hz, min_silence_ms, rise_ms and sharp_db must be positive")
-        if self.sharp_window_ms <= self.rise_ms:
-            raise ValueError("sharp_window_ms must be longer than rise_ms")
+        if min(self.highpass_hz, self.min_silence_ms, self.rise_ms, self.rise_db) <= 0:
+            raise ValueError("highpass_hz, min_silence_ms, rise_ms and rise_db must be positive")
         if self.max_late_ms <= 0 or self.max_early_ms < 0 or self.tolerance_ms < 0:
             raise ValueError("max_late_ms must be positive, max_early_ms, tolerance_ms >= 0")
         if self.min_pairs < 1 or self.bootstrap < 10:
@@ -247,13 +241,11 @@ def burst_onsets(
         return np.zeros(0, dtype=np.int64)
     y = _highpass(x, rate_hz, cfg.highpass_hz)
     p = y * y
-    pw = p[: n * hop].reshape(n, hop).mean(axis=1) + 1e-12
-    e_db = 10.0 * np.log10(pw)
+    e_db = 10.0 * np.log10(p[: n * hop].reshape(n, hop).mean(axis=1) + 1e-12)
     floor_db = float(np.percentile(e_db, 5))
     quiet = e_db < floor_db + cfg.silence_above_floor_db
     min_sil = max(1, round(cfg.min_silence_ms))
     rise = max(1, round(cfg.rise_ms))
-    window = max(rise + 1, round(cfg.sharp_window_ms))
     # hops that leave a silence of at least min_sil hops
     runs = np.convolve(quiet.astype(np.int64), np.ones(min_sil, dtype=np.int64), "full")[:n]
     leaving = np.nonzero(~quiet[1:] & (runs[:-1] >= min_sil))[0] + 1
@@ -262,14 +254,7 @@ def burst_onsets(
     level = 10.0 ** ((floor_db + cfg.silence_above_floor_db) / 10.0)
     out = []
     for k in leaving:
-        if k + window > n:
-            continue
-        # loud at once, and its first ms as loud as what follows: a vowel's onset grows for
-        # tens of ms (its glottal pulses get louder), a burst is loudest at its start
-        first = pw[k : k + rise].mean()
-        if e_db[k : k + rise].max() < floor_db + cfg.rise_db:
-            continue
-        if 10.0 * np.log10(first / pw[k : k + window].mean()) < -cfg.sharp_db:
+        if k + rise > n or e_db[k : k + rise].max() < floor_db + cfg.rise_db:
             continue
         # the onset: where the sample-level power first leaves the silence's level
         lo = (k - 1) * hop
