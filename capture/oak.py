@@ -124,7 +124,9 @@ class OakConfig:
     """What :class:`OakCamera` asks of an OAK-D.
 
     Attributes:
-        rgb_width, rgb_height, rgb_fps: the colour stream from ``rgb_socket`` (CAM_A).
+        rgb_width, rgb_height, rgb_fps: the colour stream from ``rgb_socket`` (CAM_A), scaled
+            to this size by the device's ISP. A host too slow for 1280x720 (the live path
+            decodes and tracks every frame; bench/bench_oak_size.py) asks for 640x360.
         depth_width, depth_height, depth_fps: the stereo pair's resolution and rate; the depth
             output has this size and is registered to the RGB camera (``setDepthAlign``).
         rgb_socket: the board socket of the colour camera ("CAM_A").
@@ -1025,8 +1027,14 @@ class OakCamera(OpenCloseContext):
         rgb = pipeline.create(dai.node.Camera).build(
             getattr(dai.CameraBoardSocket, cfg.rgb_socket), sensorFps=cfg.rgb_fps
         )
+        # The ISP scales to the asked size on the device (640x360 is a quarter of 1280x720's
+        # pixels: bench/bench_oak_size.py). CROP (centre, to the asked aspect) is what
+        # calibration_from_handler's intrinsics assume; STRETCH or LETTERBOX would break them.
         rgb_out = rgb.requestOutput(
-            (cfg.rgb_width, cfg.rgb_height), type=dai.ImgFrame.Type.NV12, fps=cfg.rgb_fps
+            (cfg.rgb_width, cfg.rgb_height),
+            type=dai.ImgFrame.Type.NV12,
+            resizeMode=dai.ImgResizeMode.CROP,
+            fps=cfg.rgb_fps,
         )
         queues: dict[str, dai.MessageQueue] = {}
         if cfg.record_jpeg:
