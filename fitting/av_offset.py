@@ -17,26 +17,32 @@ offset is read from pairs of events, with no lip-lead constant anywhere:
 2. **Burst onsets** (:func:`burst_onsets`), from the audio: high-passed energy (causal
    Butterworth: a zero-phase filter rings ahead of an onset) in 1 ms hops; a silence of at
    least ``min_silence_ms`` near the take's noise floor (its 5th percentile), left by energy
-   at least ``rise_db`` over the floor within ``rise_ms``; the onset is where a 1 ms trailing
+   at least ``rise_db`` over the floor within ``rise_ms``, the silence also unvoiced (energy
+   under ``lowpass_hz`` at least ``-max_closure_voicing_db`` under the take's loud speech:
+   an /m/'s murmur goes on through its closure, and its release is not a pressure release;
+   a /b/'s voice bar is weaker); the onset is where a 1 ms trailing
    mean of the sample power first leaves the silence's level. Host time from the take's audio
    clock model, sample by sample.
 3. **Pairing** (:func:`pair_offset`): each release and each burst up to ``max_late_ms`` later
    (or ``max_early_ms`` earlier) give an interval of offsets consistent with the pair,
-   ``[burst - first open frame, burst - last closed frame]``, one frame wide. The offset is
-   the one the most releases agree on (intervals widened by ``tolerance_ms`` for the labels'
-   own jitter); spurious pairs (a /t k/ burst near a release, a release from rest before a
-   vowel, an /m/ with no burst) scatter and do not agree. Each release then keeps the burst
-   nearest that offset, and the pairs within tolerance are the ones used.
+   ``[burst - first open frame, burst - last closed frame]``, one frame wide. The offsets
+   the most releases agree on (intervals widened by ``tolerance_ms`` for the labels' own
+   jitter) are kept; spurious pairs (a /t k/ burst near a release, a release from rest
+   before a vowel) scatter and do not agree. Each release keeps the burst nearest them.
+4. **Sub-frame reading** (:func:`_pooled_crossing_ms`): the frames around every paired
+   release, placed on time since their own burst, are pooled; since the frames fall at a
+   different phase against each burst, together they sample one opening densely. An
+   increasing (isotonic) fit through them crosses ``closed_gap`` at minus the offset; the
+   reading is that, kept inside the agreed offsets of step 3.
 
-**Why intervals, not interpolated crossings.** A frame is 16.7 ms at 60 fps and 33 ms at 30
-fps, and an opening of the lips takes about as long. Linearly interpolating each release's
-crossing of ``closed_gap`` between its two frames is biased early by the ramp's curvature:
-on raised-cosine openings of 20-60 ms, simulated at random frame phases, the median
-per-release error was -4 ms at 60 fps and -11 ms at 30 fps. But the frames fall at a random
-phase against each release, so the intervals of many releases overlap only around the true
-offset: their common part narrows like one frame over the number of pairs, unbiased (the
-same simulation: bias under 0.2 ms, std 1.3 ms for 10 pairs at 60 fps, 2.1 ms at 30 fps).
-That is the sub-frame timing. The uncertainty reported is the std of the estimate over a
+**Why not each release's interpolated crossing.** A frame is 16.7 ms at 60 fps and 33 ms at
+30 fps, and an opening of the lips takes about as long. Linearly interpolating each release's
+crossing between its own two frames is biased early by the opening's curvature: on
+raised-cosine openings of 20-60 ms at random frame phases, the median per-release error was
+-4 ms at 60 fps and -11 ms at 30 fps. The agreed intervals alone are unbiased but coarse
+(std 1.7 ms at 60 fps, 2.5 ms at 30 fps on 24 synthetic 8 s takes of about 9 pairs); the
+pooled crossing inside them: mean +0.4 / +1.5 ms, std 0.7 / 1.9 ms, worst 2.3 / 6.0 ms (the
+unit tests' synthetic takes). The uncertainty reported is the std of the reading over a
 bootstrap of the pairs; the spread is the robust std of the pairs' own interval midpoints
 (about frame / sqrt(12) for perfectly consistent pairs).
 
@@ -86,6 +92,8 @@ class AvOffsetConfig:
     silence_above_floor_db: float = 10.0
     rise_db: float = 12.0
     rise_ms: float = 3.0
+    lowpass_hz: float = 400.0
+    max_closure_voicing_db: float = -12.0
     max_late_ms: float = 300.0
     max_early_ms: float = 100.0
     tolerance_ms: float = 2.0
@@ -109,11 +117,15 @@ class AvOffsetConfig:
 
 @dataclass(frozen=True)
 class Releases:
-    """Lip releases: each lies after ``after_ns`` (last closed frame) and by ``by_ns``
-    (first open frame), host ns."""
+    """Lip releases: each lies after ``after_ns`` (last closed frame, index ``after_index``
+    into the frames) and by ``by_ns`` (the first open frame), host ns; with the frames' own
+    times and gaps, for the pooled crossing."""
 
     after_ns: F64
     by_ns: F64
+    after_index: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    frame_t_ns: F64 = field(default_factory=lambda: np.zeros(0))
+    frame_gap: F64 = field(default_factory=lambda: np.zeros(0))
 
     def __len__(self) -> int:
         return len(self.after_ns)
@@ -202,7 +214,7 @@ def lip_releases(t_ns: npt.ArrayLike, gap: npt.ArrayLike, cfg: AvOffsetConfig) -
     closed = g <= cfg.closed_gap
     cand = np.nonzero(closed[:-1] & ~closed[1:] & (np.diff(t) < 1.6 * period))[0]
     steps_ok = np.concatenate([np.diff(t) < 1.6 * period, [False]])
-    after, by = [], []
+    after, by, index = [], [], []
     for i in cand:
         first = i  # a closure, not a touch: closed frames covering min_closed_ms
         while first > 0 and closed[first - 1] and steps_ok[first - 1]:
@@ -216,16 +228,17 @@ def lip_releases(t_ns: npt.ArrayLike, gap: npt.ArrayLike, cfg: AvOffsetConfig) -
         if g[k] >= cfg.open_gap:
             after.append(t[i])
             by.append(t[i + 1])
-    return Releases(np.array(after), np.array(by))
+            index.append(i)
+    return Releases(np.array(after), np.array(by), np.array(index, np.int64), t, g)
 
 
 # ---- 2. burst onsets (audio) ----------------------------------------------------------------
 
 
-def _highpass(x: F64, rate_hz: float, cutoff_hz: float) -> F64:
+def _filtered(x: F64, rate_hz: float, cutoff_hz: float, btype: str = "highpass") -> F64:
     from scipy.signal import butter, sosfilt
 
-    sos = butter(4, min(cutoff_hz, 0.45 * rate_hz), btype="highpass", fs=rate_hz, output="sos")
+    sos = butter(4, min(cutoff_hz, 0.45 * rate_hz), btype=btype, fs=rate_hz, output="sos")
     # causal: a zero-phase (forward-backward) filter rings before an onset and reads it early
     return np.asarray(sosfilt(sos, x), dtype=np.float64)
 
@@ -239,9 +252,13 @@ def burst_onsets(
     n = len(x) // hop
     if n < 50:
         return np.zeros(0, dtype=np.int64)
-    y = _highpass(x, rate_hz, cfg.highpass_hz)
+    y = _filtered(x, rate_hz, cfg.highpass_hz)
     p = y * y
     e_db = 10.0 * np.log10(p[: n * hop].reshape(n, hop).mean(axis=1) + 1e-12)
+    # voicing under 400 Hz: a nasal's murmur (or a vowel) goes on through its "silence"
+    lo = _filtered(x, rate_hz, cfg.lowpass_hz, "lowpass")
+    lo_pw = (lo[: n * hop] ** 2).reshape(n, hop).mean(axis=1) + 1e-12
+    voiced_db = float(10.0 * np.log10(np.percentile(lo_pw, 95))) + cfg.max_closure_voicing_db
     floor_db = float(np.percentile(e_db, 5))
     quiet = e_db < floor_db + cfg.silence_above_floor_db
     min_sil = max(1, round(cfg.min_silence_ms))
@@ -256,6 +273,8 @@ def burst_onsets(
     for k in leaving:
         if k + rise > n or e_db[k : k + rise].max() < floor_db + cfg.rise_db:
             continue
+        if 10.0 * np.log10(lo_pw[k - min_sil : k].mean()) > voiced_db:
+            continue
         # the onset: where the sample-level power first leaves the silence's level
         lo = (k - 1) * hop
         above = np.nonzero(smooth[lo : (k + rise) * hop] >= level)[0]
@@ -266,11 +285,11 @@ def burst_onsets(
 # ---- 3. pairing -----------------------------------------------------------------------------
 
 
-def _most_agreed(lo_ms: F64, hi_ms: F64, owner: npt.NDArray[np.int64], step_ms: float) -> float:
-    """The offset inside the most owners' intervals (each owner counted once); the middle of
-    the widest such run. NaN without intervals."""
-    if len(lo_ms) == 0:
-        return float("nan")
+def _agreed_run(
+    lo_ms: F64, hi_ms: F64, owner: npt.NDArray[np.int64], step_ms: float
+) -> tuple[float, float]:
+    """The offsets inside the most owners' intervals (each owner counted once): the widest
+    such run, (first, last)."""
     grid = np.arange(lo_ms.min(), hi_ms.max() + step_ms, step_ms)
     inside = (grid[None, :] >= lo_ms[:, None]) & (grid[None, :] <= hi_ms[:, None])
     per_owner = np.zeros((int(owner.max()) + 1, len(grid)), dtype=bool)
@@ -280,7 +299,24 @@ def _most_agreed(lo_ms: F64, hi_ms: F64, owner: npt.NDArray[np.int64], step_ms: 
     edges = np.diff(np.concatenate([[0], best.astype(np.int8), [0]]))
     starts, stops = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
     w = int(np.argmax(stops - starts))
-    return float(0.5 * (grid[starts[w]] + grid[stops[w] - 1]))
+    return float(grid[starts[w]]), float(grid[stops[w] - 1])
+
+
+def _pooled_crossing_ms(u_ms: F64, gap: F64, closed_gap: float) -> float:
+    """Where the pooled lip gap of all pairs, on time since each pair's burst (ms), crosses
+    ``closed_gap``: an increasing (isotonic) fit through the pooled frames, interpolated at
+    the crossing. The frames fall at a different phase against each burst, so together
+    they sample one opening densely. NaN when it does not cross."""
+    from scipy.optimize import isotonic_regression
+
+    o = np.argsort(u_ms, kind="stable")
+    u, fit = u_ms[o], isotonic_regression(gap[o]).x
+    above = np.nonzero(fit > closed_gap)[0]
+    if len(above) == 0 or above[0] == 0:
+        return float("nan")
+    j = int(above[0])
+    f = (closed_gap - fit[j - 1]) / (fit[j] - fit[j - 1])
+    return float(u[j - 1] + f * (u[j] - u[j - 1]))
 
 
 def pair_offset(
@@ -309,7 +345,7 @@ def pair_offset(
                           "of a lip release")  # fmt: skip
     tol = cfg.tolerance_ms
     lo_c, hi_c = lo[r_idx, b_idx] - tol, hi[r_idx, b_idx] + tol
-    coarse = _most_agreed(lo_c, hi_c, r_idx, 0.25)
+    coarse = float(np.mean(_agreed_run(lo_c, hi_c, r_idx, 0.25)))
     # each release keeps the burst whose interval lies nearest the agreed offset
     dist = np.maximum(np.maximum(lo_c - coarse, coarse - hi_c), 0.0)
     chosen: dict[int, int] = {}
@@ -318,14 +354,27 @@ def pair_offset(
             chosen[int(r_idx[k])] = int(k)
     ks = np.array(sorted(chosen.values()), dtype=np.int64)
     n = len(ks)
-    own = np.arange(n)
-    est = _most_agreed(lo_c[ks], hi_c[ks], own, 0.05)
+    # the pooled frames around each pair's release, on time since its burst
+    u_parts, g_parts = [], []
+    t_f, g_f = releases.frame_t_ns, releases.frame_gap
+    for k in ks:
+        i = int(releases.after_index[r_idx[k]]) if len(releases.after_index) else -1
+        sl = slice(max(0, i - 1), min(len(t_f), i + 3)) if i >= 0 else slice(0, 0)
+        u_parts.append((t_f[sl] - b[b_idx[k]]) / 1e6 + travel_ms)
+        g_parts.append(g_f[sl])
+
+    def estimate(sel: npt.NDArray[np.int64]) -> float:
+        """The crossing of the pooled opening, kept inside the offsets the most pairs'
+        intervals agree on (their midpoint where the pooled frames do not cross)."""
+        first, last = _agreed_run(lo_c[ks][sel], hi_c[ks][sel], np.arange(len(sel)), 0.05)
+        u = np.concatenate([u_parts[j] for j in sel])
+        cross = _pooled_crossing_ms(u, np.concatenate([g_parts[j] for j in sel]),
+                                    cfg.closed_gap) if len(u) else float("nan")  # fmt: skip
+        return float(np.clip(-cross, first, last)) if np.isfinite(cross) else 0.5 * (first + last)
+
+    est = estimate(np.arange(n))
     rng = np.random.default_rng(seed)
-    boots = []
-    for _ in range(cfg.bootstrap):
-        pick = rng.integers(0, n, n)
-        boots.append(_most_agreed(lo_c[ks][pick], hi_c[ks][pick], np.arange(n), 0.1))
-    unc = float(np.std(boots))
+    unc = float(np.std([estimate(rng.integers(0, n, n)) for _ in range(cfg.bootstrap)]))
     mids = 0.5 * (lo[r_idx[ks], b_idx[ks]] + hi[r_idx[ks], b_idx[ks]])
     spread = float(1.4826 * np.median(np.abs(mids - np.median(mids))))
     pairs = tuple(

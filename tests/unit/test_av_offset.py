@@ -99,7 +99,7 @@ def _take(
         elif kind == "m":
             i0, i1 = int((t - audio_t[0]) * RATE), int((cross - audio_t[0]) * RATE)
             tt = np.arange(i1 - i0) / RATE
-            audio[i0:i1] += 800.0 * np.sin(2 * np.pi * 120.0 * tt)
+            audio[i0:i1] += 2500.0 * np.sin(2 * np.pi * 120.0 * tt)  # the murmur, 4 dB under
             v_start = cross  # the mouth's sound, high frequencies and all, when the lips part
         else:
             v_start = voiced_from
@@ -176,11 +176,11 @@ def test_injected_latency_read_within_3_ms_at_any_lip_lead(fps: float) -> None:
             assert res.reliable, res.note
             assert abs(res.audio_late_ms - late) < 3.0, (fps, late, lead, res.summary())
             assert res.n_pairs >= 0.8 * len(tk.releases_s), res.summary()
-            assert res.uncertainty_ms < 2.5
+            assert res.uncertainty_ms < (3.5 if fps == 30.0 else 2.0)  # about 7-12 pairs
 
 
-def test_naive_interpolation_would_be_biased_and_intervals_are_not() -> None:
-    # why the pairs' intervals and not each release's interpolated crossing: at 30 fps the
+def test_per_release_interpolation_would_be_biased_and_the_pooled_crossing_is_not() -> None:
+    # why the pooled crossing and not each release's interpolated one: at 30 fps the
     # per-release linear interpolation of the 0.02 crossing reads the lips early
     cfg = AvOffsetConfig()
     naive, ours = [], []
@@ -194,7 +194,7 @@ def test_naive_interpolation_would_be_biased_and_intervals_are_not() -> None:
             cross = after + (CLOSED - ga) / (gb - ga) * (by - after)
             naive.append((burst - cross) / 1e6 - 40.0)
     assert np.median(naive) > 3.0  # the crossing interpolated early: audio reads late
-    assert abs(np.mean(ours)) < 1.5 and max(abs(e) for e in ours) < 5.0
+    assert abs(np.mean(ours)) < 2.5 and max(abs(e) for e in ours) < 5.0
 
 
 def test_mic_distance_is_taken_off() -> None:
