@@ -12,10 +12,41 @@ Example (every key is optional; these are the defaults)::
     seed = 7                 # identity: face shape, skin tone, the subject's own blendshapes
 
     [speech]
-    voice = "kal"            # Festival voice: "kal" or "slt"
-    lead_ms = 80.0           # the lips lead the sound by this much
+    voice = "kal"            # Festival "kal", "ked" or "slt"; an espeak-ng voice with its variant,
+                             # "espeak:en-us+f3" (`espeak-ng --voices=en`, variants in its !v);
+                             # or "any": per take (seed), Festival or espeak-ng at even odds,
+                             # then any of its voices
+    lead_ms = 80.0           # the lips lead the sound by this much on average (mean over the
+                             # take's speech phones; each phone's lead depends on its context)
+    lead_jitter = 0.25       # std of the log of each phone's lead (seeded per phone)
     snr_db = 30.0            # speech to room noise at the microphone
     babble = false           # a second voice in the background
+    articulation_min = 0.75  # per-subject articulation gain on every speech target, drawn
+    articulation_max = 1.25  #   in [min, max] from subject.seed (hypo- to hyper-articulation)
+    jaw_gain_min = 0.5       # per-subject jaw range, drawn in [min, max] from subject.seed
+    jaw_gain_max = 1.5
+    asymmetry_max = 0.25     # per-subject left/right imbalance, drawn in [-max, max]
+    utterance_gain_sd = 0.12 # std of the log of each utterance's gain (and, apart, its jaw's)
+    pitch_sd_st = 1.5        # per take: the voice's pitch shift, std in semitones
+    formant_sd = 0.05        # per take: vocal-tract (formant) ratio, std of its log
+    tempo_sd = 0.06          # per take: speaking rate, std of its log (phone times follow)
+    rt60_max_s = 0.5         # per take: room reverberation time drawn in [0, max] (0: dry)
+    drr_min_db = 3.0         # per take: direct-to-reverberant ratio drawn in [min, max]
+    drr_max_db = 15.0
+    mic_colour = true        # per take: a microphone response (low cut, roll-off, presence)
+
+    [behaviour]
+    emotion_p = 0.5          # chance that an utterance wears an emotion (smile, frown, ...)
+    emotion_min = 0.3        # its intensity, drawn in [min, max]
+    emotion_max = 1.0
+    mouth_actions_per_min = 6.0  # silent lip presses, bites, pouts, smiles, jaw drops and
+                             # swallows, in pauses lengthened to hold them (per minute of take)
+    enroll_reaction_min_s = 0.25 # enrollment: the subject starts each hold late after its
+    enroll_reaction_max_s = 0.7  #   prompt, by a reaction drawn in [min, max]
+    enroll_gain_sd = 0.15    # under/overshoot: std of the log of each hold's intensity
+    enroll_coactivation = 1.0  # scale of the muscles that come along (a smile lifts the cheeks)
+    enroll_drift = 0.1       # std of the intensity's relative drift over a hold
+    enroll_tremor = 0.02     # amplitude of a 4-9 Hz tremor on the held controls
 
     [camera]
     width = 640              # RGB and (registered) depth resolution
@@ -54,10 +85,10 @@ from typing import Any
 
 from capture.errors import ConfigError
 from capture.messages import exact_div
+from sim.speech import VOICES, is_voice
 
 PACINGS = ("realtime", "virtual")
 KINDS = ("speech", "enrollment")
-VOICES = ("kal", "slt")
 CONDITIONS = ("clean", "noisy", "dark", "blur", "occluded")
 
 
@@ -77,13 +108,71 @@ class SubjectSection:
 class SpeechSection:
     voice: str = "kal"
     lead_ms: float = 80.0
+    lead_jitter: float = 0.25
     snr_db: float = 30.0
     babble: bool = False
+    articulation_min: float = 0.75
+    articulation_max: float = 1.25
+    jaw_gain_min: float = 0.5
+    jaw_gain_max: float = 1.5
+    asymmetry_max: float = 0.25
+    utterance_gain_sd: float = 0.12
+    pitch_sd_st: float = 1.5
+    formant_sd: float = 0.05
+    tempo_sd: float = 0.06
+    rt60_max_s: float = 0.5
+    drr_min_db: float = 3.0
+    drr_max_db: float = 15.0
+    mic_colour: bool = True
 
     def __post_init__(self) -> None:
-        _check(self.voice in VOICES, "speech.voice", f"must be one of {VOICES}")
+        _check(is_voice(self.voice) or self.voice == "any", "speech.voice",
+               f"must be one of {(*VOICES, 'any')} or an espeak-ng voice like 'espeak:en-us+f3'")  # fmt: skip
         _check(-50.0 <= self.lead_ms <= 300.0, "speech.lead_ms", "must be within -50..300 ms")
+        _in(self.lead_jitter, 0.0, 1.0, "speech.lead_jitter")
         _check(-10.0 <= self.snr_db <= 80.0, "speech.snr_db", "must be within -10..80 dB")
+        _check(0.2 <= self.articulation_min <= self.articulation_max <= 2.0,
+               "speech.articulation_min/max", "must satisfy 0.2 <= min <= max <= 2")  # fmt: skip
+        _check(0.2 <= self.jaw_gain_min <= self.jaw_gain_max <= 2.0,
+               "speech.jaw_gain_min/max", "must satisfy 0.2 <= min <= max <= 2")  # fmt: skip
+        _in(self.asymmetry_max, 0.0, 1.0, "speech.asymmetry_max")
+        _in(self.utterance_gain_sd, 0.0, 0.5, "speech.utterance_gain_sd")
+        _in(self.pitch_sd_st, 0.0, 4.0, "speech.pitch_sd_st")
+        _in(self.formant_sd, 0.0, 0.1, "speech.formant_sd")
+        _in(self.tempo_sd, 0.0, 0.15, "speech.tempo_sd")
+        _in(self.rt60_max_s, 0.0, 1.5, "speech.rt60_max_s")
+        _check(-10.0 <= self.drr_min_db <= self.drr_max_db <= 30.0, "speech.drr_min_db/max_db",
+               "must satisfy -10 <= min <= max <= 30")  # fmt: skip
+
+
+def _in(value: float, lo: float, hi: float, key: str) -> None:
+    _check(lo <= value <= hi, key, f"must be within {lo}..{hi}")
+
+
+@dataclass(frozen=True)
+class BehaviourSection:
+    emotion_p: float = 0.5
+    emotion_min: float = 0.3
+    emotion_max: float = 1.0
+    mouth_actions_per_min: float = 6.0
+    enroll_reaction_min_s: float = 0.25
+    enroll_reaction_max_s: float = 0.7
+    enroll_gain_sd: float = 0.15
+    enroll_coactivation: float = 1.0
+    enroll_drift: float = 0.1
+    enroll_tremor: float = 0.02
+
+    def __post_init__(self) -> None:
+        _in(self.emotion_p, 0.0, 1.0, "behaviour.emotion_p")
+        _check(0.0 <= self.emotion_min <= self.emotion_max <= 1.5, "behaviour.emotion_min/max",
+               "must satisfy 0 <= min <= max <= 1.5")  # fmt: skip
+        _in(self.mouth_actions_per_min, 0.0, 60.0, "behaviour.mouth_actions_per_min")
+        _check(0.0 <= self.enroll_reaction_min_s <= self.enroll_reaction_max_s <= 2.0,
+               "behaviour.enroll_reaction_min_s/max_s", "must satisfy 0 <= min <= max <= 2")  # fmt: skip
+        _in(self.enroll_gain_sd, 0.0, 0.5, "behaviour.enroll_gain_sd")
+        _in(self.enroll_coactivation, 0.0, 2.0, "behaviour.enroll_coactivation")
+        _in(self.enroll_drift, 0.0, 0.5, "behaviour.enroll_drift")
+        _in(self.enroll_tremor, 0.0, 0.1, "behaviour.enroll_tremor")
 
 
 @dataclass(frozen=True)
@@ -153,6 +242,24 @@ class VideoSection:
 
 
 @dataclass(frozen=True)
+class ScriptStep:
+    """One prompt of an enrollment script, as the sim performs it (set by the CLI wiring from
+    the production protocol; not a TOML key). ``weights`` are the prompted controls as
+    ``(name, value)`` pairs; ``say`` is text to speak (a calibration prompt) or empty."""
+
+    name: str
+    weights: tuple[tuple[str, float], ...]
+    start_s: float
+    end_s: float
+    ramp_s: float
+    say: str = ""
+
+    def __post_init__(self) -> None:
+        _check(0.0 <= self.start_s < self.end_s and self.ramp_s > 0,
+               f"enrollment step {self.name!r}", "needs 0 <= start_s < end_s and ramp_s > 0")  # fmt: skip
+
+
+@dataclass(frozen=True)
 class SimConfig:
     seed: int = 0
     pacing: str = "virtual"
@@ -160,9 +267,13 @@ class SimConfig:
     kind: str = "speech"
     subject: SubjectSection = field(default_factory=SubjectSection)
     speech: SpeechSection = field(default_factory=SpeechSection)
+    behaviour: BehaviourSection = field(default_factory=BehaviourSection)
     camera: CameraSection = field(default_factory=CameraSection)
     mic: MicSection = field(default_factory=MicSection)
     video: VideoSection = field(default_factory=VideoSection)
+    # The script an enrollment take performs (kind = "enrollment"): passed in by the wiring
+    # that records it (avrig enroll), never read from TOML. Empty: a neutral face.
+    enrollment: tuple[ScriptStep, ...] = ()
 
     def __post_init__(self) -> None:
         _check(self.pacing in PACINGS, "pacing", f"must be one of {PACINGS}")
@@ -198,6 +309,11 @@ def _build(cls: type, data: dict[str, Any], where: str = "") -> Any:
         )
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
+        if cls is SimConfig and name == "enrollment":
+            raise ConfigError(
+                "sim config: enrollment is not a file key.",
+                hint="The enrollment script comes from `avrig enroll`; drop it from the file.",
+            )
         default = getattr(defaults, name)
         if dataclasses.is_dataclass(default):
             if not isinstance(value, dict):
