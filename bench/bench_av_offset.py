@@ -81,13 +81,14 @@ def lips_from_labels(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return lab.t_host_ns[ok].astype(np.float64), lip_gap(lab.blendshapes[ok])
 
 
-def burst_vs_true_release_ms(path: Path, res, first_sample_ns: float, late_ms: float) -> str:
-    """Median over the pairs of (burst found - the sim's true release - injected latency), on
-    the audio's own timeline; '-' when the truth has no ``bilabial_release_s``."""
+def burst_vs_true_release_ms(path: Path, res, first_sample_ns: float) -> str:
+    """Median over the pairs of (burst found - the sim's true /p b/ release), both on the
+    audio's own timeline (``bilabial_release_s`` is relative to audio sample 0, as heard at
+    the microphone); '-' when the truth has no releases."""
     truth = np.load(path.with_name(path.name.replace(".mcap", ".truth.npz")))
     if "bilabial_release_s" not in truth.files or not res.pairs:
         return "-"
-    rel = np.asarray(truth["bilabial_release_s"], np.float64) + late_ms / 1000.0
+    rel = np.asarray(truth["bilabial_release_s"], np.float64)
     bursts = (np.array([p[2] for p in res.pairs], np.float64) - first_sample_ns) / 1e9
     d = [(x - rel[np.argmin(np.abs(rel - x))]) * 1e3 for x in bursts]
     return f"{np.median(d):+.1f}"
@@ -102,6 +103,11 @@ def main() -> int:
     ap.add_argument("--lead", type=float, nargs="+", default=[30.0, 90.0, 150.0])
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--lips", choices=("truth", "labels"), default="truth")
+    ap.add_argument(
+        "--cycle-lead",
+        action="store_true",
+        help="one take per latency, the leads taken in turn (not every pair)",
+    )
     args = ap.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from fitting.av_offset import estimate_av_offset
@@ -112,22 +118,24 @@ def main() -> int:
     print(" fps  lead  latency   reading   error  +-unc  pairs/releases  bursts  "
           "env.lag  burst-vs-true-release")  # fmt: skip
     errors = []
-    for fps in args.fps:
-        for lead in args.lead:
-            for late in args.latency:
-                take = f"av_f{fps:.0f}_l{lead:.0f}_m{late:.0f}_s{args.seed}"
-                path = record(args.out, take, args.seconds, args.seed, fps, late, lead)
-                with SessionReader(path) as r:
-                    samples, st, rate = read_audio(r)
-                t, gap = (lips_from_truth if args.lips == "truth" else lips_from_labels)(path)
-                res = estimate_av_offset(t, gap, samples, st, rate)
-                err = res.audio_late_ms - late
-                errors.append(err)
-                print(f"{fps:4.0f} {lead:5.0f} {late:8.0f} {res.audio_late_ms:+9.1f} {err:+7.1f} "
-                      f"{res.uncertainty_ms:6.1f} {res.n_pairs:7d}/{res.n_releases:<7d} "
-                      f"{res.n_bursts:6d} {res.envelope_lag_ms:8.1f}  "
-                      f"{burst_vs_true_release_ms(path, res, st[0], late)}"
-                      + ("" if res.reliable else f"  ({res.note})"))  # fmt: skip
+    grid = [(fps, lead, late) for fps in args.fps for lead in args.lead for late in args.latency]
+    if args.cycle_lead:
+        grid = [(fps, args.lead[(i + j) % len(args.lead)], late) for j, fps in enumerate(args.fps)
+                for i, late in enumerate(args.latency)]  # fmt: skip
+    for fps, lead, late in grid:
+        take = f"av_f{fps:.0f}_l{lead:.0f}_m{late:.0f}_s{args.seed}"
+        path = record(args.out, take, args.seconds, args.seed, fps, late, lead)
+        with SessionReader(path) as r:
+            samples, st, rate = read_audio(r)
+        t, gap = (lips_from_truth if args.lips == "truth" else lips_from_labels)(path)
+        res = estimate_av_offset(t, gap, samples, st, rate)
+        err = res.audio_late_ms - late
+        errors.append(err)
+        print(f"{fps:4.0f} {lead:5.0f} {late:8.0f} {res.audio_late_ms:+9.1f} {err:+7.1f} "
+              f"{res.uncertainty_ms:6.1f} {res.n_pairs:7d}/{res.n_releases:<7d} "
+              f"{res.n_bursts:6d} {res.envelope_lag_ms:8.1f}  "
+              f"{burst_vs_true_release_ms(path, res, st[0])}"
+              + ("" if res.reliable else f"  ({res.note})"))  # fmt: skip
     e = np.abs(np.array(errors))
     print(f"max |error| {np.nanmax(e):.1f} ms, median {np.nanmedian(e):.1f} ms over {len(e)} takes; "
           f"within 5 ms: {int((e <= 5).sum())}/{len(e)}")  # fmt: skip

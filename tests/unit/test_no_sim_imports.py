@@ -23,8 +23,8 @@ ALLOWED = {
     ("avrig/pipelines.py", "open_backend"): "the sim branch of the backend factory",
     ("avrig/pipelines.py", "sim_backend"): "builds the sim Backend",
     ("avrig/commands/sim.py", "run"): "`avrig sim`: the simulator's own command",
-    ("avrig/demo.py", "_enroll"): "`avrig demo` runs on simulated subjects",
-    ("avrig/commands/enroll.py", "run"): "the --backend sim branch (see the xfail below)",
+    ("avrig/commands/enroll.py", "run"): "its --backend sim branch",
+    ("avrig/commands/enroll.py", "sim_script"): "the protocol as the sim's script data",
 }
 
 _BLOCKER = """
@@ -121,9 +121,21 @@ def test_the_backend_factory_imports_sim_only_in_its_sim_branch() -> None:
         assert func == "sim_backend" or in_if, f"avrig/pipelines.py:{line}"
 
 
-@pytest.mark.xfail(strict=True, reason="`avrig enroll` takes its holds from sim.behaviour for "
-                   "every backend; the enrollment protocol moves to fitting/enrollment.py "
-                   "(another branch of issue #12): remove this mark when it lands")  # fmt: skip
 def test_enrolling_from_an_oak_does_not_import_sim() -> None:
-    for _func, line, in_if in _sim_imports(ROOT / "avrig/commands/enroll.py"):
-        assert in_if, f"avrig/commands/enroll.py:{line} imports sim outside the sim branch"
+    # `avrig enroll` reads its protocol from fitting.enrollment; the sim is reached only in
+    # its --backend sim branch (directly, or through sim_script called there)
+    path = ROOT / "avrig/commands/enroll.py"
+    for func, line, in_if in _sim_imports(path):
+        assert func in ("run", "sim_script") and (in_if or func == "sim_script"), line
+    tree = ast.parse(path.read_text())
+    run = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "run")
+    calls_in_if = {
+        id(c)
+        for node in ast.walk(run)
+        if isinstance(node, ast.If)
+        for c in ast.walk(node)
+        if isinstance(c, ast.Call)
+    }
+    calls = [c for c in ast.walk(run) if isinstance(c, ast.Call)
+             and isinstance(c.func, ast.Name) and c.func.id == "sim_script"]  # fmt: skip
+    assert calls and all(id(c) in calls_in_if for c in calls)
