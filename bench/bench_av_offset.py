@@ -1,6 +1,6 @@
 """A/V offset benchmark: the bilabial-release reading on sim takes against injected latency.
 
-    python bench/bench_av_offset.py --out /tmp/avrig-bench-av [--seconds 8] [--fps 60 30]
+    python bench/bench_av_offset.py --out /tmp/avrig-bench-av [--seconds 16] [--fps 60 30]
         [--latency 0 20 40 80] [--lead 30 90 150] [--seed 11] [--lips truth|labels]
 
 Records (once per setting; kept in OUT) a sim speech take per colour rate, microphone latency
@@ -12,7 +12,8 @@ true blendshapes at each recorded frame (the detector and pairing alone, seconds
 minutes per take). Prints one row per take: the reading, its error against the injected
 latency, uncertainty, pairs; and, when the truth has ``bilabial_release_s``, how far the
 sim's true releases are from the bursts found. The bound (issue #12): within 5 ms of the
-injected latency on every take of at least 8 s, at 60 and 30 fps, lead anywhere in 30-150 ms.
+injected latency on every take of at least 8 s of speech (a 16 s sim take has 8-9 s: the
+sim's sentences have pauses), at 60 and 30 fps, lead anywhere in 30-150 ms.
 """
 
 from __future__ import annotations
@@ -81,6 +82,14 @@ def lips_from_labels(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return lab.t_host_ns[ok].astype(np.float64), lip_gap(lab.blendshapes[ok])
 
 
+def speech_seconds(path: Path) -> float:
+    """Seconds of speech in the take (its phones, pauses left out)."""
+    truth = np.load(path.with_name(path.name.replace(".mcap", ".truth.npz")))
+    ph = truth["phones"]
+    keep = ~np.isin(ph["label"], ("pau", "sil", "#", "h#"))
+    return float((ph["end_s"] - ph["start_s"])[keep].sum())
+
+
 def burst_vs_true_release_ms(path: Path, res, first_sample_ns: float) -> str:
     """Median over the pairs of (burst found - the sim's true /p b/ release), both on the
     audio's own timeline (``bilabial_release_s`` is relative to audio sample 0, as heard at
@@ -97,7 +106,9 @@ def burst_vs_true_release_ms(path: Path, res, first_sample_ns: float) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument(
+        "--seconds", type=float, default=16.0, help="take length (16 s: 8-9 s of speech)"
+    )
     ap.add_argument("--fps", type=float, nargs="+", default=[60.0, 30.0])
     ap.add_argument("--latency", type=float, nargs="+", default=[0.0, 20.0, 40.0, 80.0])
     ap.add_argument("--lead", type=float, nargs="+", default=[30.0, 90.0, 150.0])
@@ -115,7 +126,7 @@ def main() -> int:
 
     args.out.mkdir(parents=True, exist_ok=True)
     print(f"{args.seconds:.0f} s sim takes (subject 3, seed {args.seed}), lips from {args.lips}")
-    print(" fps  lead  latency   reading   error  +-unc  pairs/releases  bursts  "
+    print(" fps  lead  latency  speech   reading   error  +-unc  pairs/releases  bursts  "
           "env.lag  burst-vs-true-release")  # fmt: skip
     errors = []
     grid = [(fps, lead, late) for fps in args.fps for lead in args.lead for late in args.latency]
@@ -129,9 +140,10 @@ def main() -> int:
             samples, st, rate = read_audio(r)
         t, gap = (lips_from_truth if args.lips == "truth" else lips_from_labels)(path)
         res = estimate_av_offset(t, gap, samples, st, rate)
+        speech_s = speech_seconds(path)
         err = res.audio_late_ms - late
         errors.append(err)
-        print(f"{fps:4.0f} {lead:5.0f} {late:8.0f} {res.audio_late_ms:+9.1f} {err:+7.1f} "
+        print(f"{fps:4.0f} {lead:5.0f} {late:8.0f} {speech_s:6.1f} {res.audio_late_ms:+9.1f} {err:+7.1f} "
               f"{res.uncertainty_ms:6.1f} {res.n_pairs:7d}/{res.n_releases:<7d} "
               f"{res.n_bursts:6d} {res.envelope_lag_ms:8.1f}  "
               f"{burst_vs_true_release_ms(path, res, st[0])}"

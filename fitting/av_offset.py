@@ -16,13 +16,14 @@ offset is read from pairs of events, with no lip-lead constant anywhere:
    frames.
 2. **Burst onsets** (:func:`burst_onsets`), from the audio: high-passed energy (causal
    Butterworth: a zero-phase filter rings ahead of an onset) in 1 ms hops; a silence of at
-   least ``min_silence_ms`` near the take's noise floor (its 5th percentile), left by energy
-   at least ``rise_db`` over the floor within ``rise_ms``, the silence also unvoiced (energy
-   under ``lowpass_hz`` at least ``-max_closure_voicing_db`` under the take's loud speech:
-   an /m/'s murmur goes on through its closure, and its release is not a pressure release;
-   a /b/'s voice bar is weaker); the onset is where a 1 ms trailing
-   mean of the sample power first leaves the silence's level. Host time from the take's audio
-   clock model, sample by sample.
+   least ``min_silence_ms`` within ``silence_above_floor_db`` of the take's noise floor (its
+   5th percentile; a synthesiser's or a room's closure is rarely digital silence), unvoiced
+   (energy under ``lowpass_hz`` at least ``-max_closure_voicing_db`` under the take's loud
+   speech: an /m/'s murmur goes on through its closure, and a nasal release is no pressure
+   release), left by energy ``rise_db`` over the floor and ``jump_db`` over the silence's own
+   last 10 ms within ``rise_ms``. The onset is the first sample where a 1 ms trailing mean of
+   the power rises 6 dB over that silence. Host time from the take's audio clock model,
+   sample by sample.
 3. **Pairing** (:func:`pair_offset`): each release and each burst up to ``max_late_ms`` later
    (or ``max_early_ms`` earlier) give an interval of offsets consistent with the pair,
    ``[burst - first open frame, burst - last closed frame]``, one frame wide. The offsets
@@ -88,9 +89,10 @@ class AvOffsetConfig:
     open_within_ms: float = 120.0
     min_closed_ms: float = 30.0
     highpass_hz: float = 1000.0
-    min_silence_ms: float = 20.0
-    silence_above_floor_db: float = 10.0
-    rise_db: float = 12.0
+    min_silence_ms: float = 15.0
+    silence_above_floor_db: float = 18.0
+    rise_db: float = 17.0
+    jump_db: float = 12.0
     rise_ms: float = 3.0
     lowpass_hz: float = 400.0
     max_closure_voicing_db: float = -12.0
@@ -105,8 +107,10 @@ class AvOffsetConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.closed_gap < self.open_gap:
             raise ValueError("need 0 <= closed_gap < open_gap")
-        if min(self.highpass_hz, self.min_silence_ms, self.rise_ms, self.rise_db) <= 0:
-            raise ValueError("highpass_hz, min_silence_ms, rise_ms and rise_db must be positive")
+        if min(self.highpass_hz, self.min_silence_ms, self.rise_ms, self.rise_db,
+               self.jump_db) <= 0:  # fmt: skip
+            raise ValueError("highpass_hz, min_silence_ms, rise_ms, rise_db and jump_db must be "
+                             "positive")  # fmt: skip
         if self.max_late_ms <= 0 or self.max_early_ms < 0 or self.tolerance_ms < 0:
             raise ValueError("max_late_ms must be positive, max_early_ms, tolerance_ms >= 0")
         if self.min_pairs < 1 or self.bootstrap < 10:
@@ -268,16 +272,21 @@ def burst_onsets(
     leaving = np.nonzero(~quiet[1:] & (runs[:-1] >= min_sil))[0] + 1
     # 1 ms trailing mean: it rises at the first loud sample (a centred one, 0.5 ms early)
     smooth = np.convolve(p, np.ones(hop) / hop, "full")[: len(p)]
-    level = 10.0 ** ((floor_db + cfg.silence_above_floor_db) / 10.0)
+    pw = p[: n * hop].reshape(n, hop).mean(axis=1) + 1e-12
     out = []
     for k in leaving:
-        if k + rise > n or e_db[k : k + rise].max() < floor_db + cfg.rise_db:
+        if k + rise > n or k < min_sil:
+            continue
+        # the silence's own level (its last 10 ms): a burst jumps well above it at once
+        local_db = float(10.0 * np.log10(pw[max(0, k - 10) : k].mean()))
+        peak = e_db[k : k + rise].max()
+        if peak < max(floor_db + cfg.rise_db, local_db + cfg.jump_db):
             continue
         if 10.0 * np.log10(lo_pw[k - min_sil : k].mean()) > voiced_db:
             continue
-        # the onset: where the sample-level power first leaves the silence's level
+        # the onset: where the sample-level power first rises 6 dB over the silence's level
         lo = (k - 1) * hop
-        above = np.nonzero(smooth[lo : (k + rise) * hop] >= level)[0]
+        above = np.nonzero(smooth[lo : (k + rise) * hop] >= 10.0 ** ((local_db + 6.0) / 10.0))[0]
         out.append(lo + (int(above[0]) if len(above) else hop))
     return np.array(out, dtype=np.int64)
 
