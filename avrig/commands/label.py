@@ -172,7 +172,7 @@ def av_exit_status(
 
     A take whose reliable reading is outside the budget fails the run unless ``accept``; an
     unmeasurable one is only warned about (a take without /p b/ cannot be checked)."""
-    from fitting.av_offset import AvOffset
+    from fitting.av_offset import BUDGET_EARLY_MS, BUDGET_LATE_MS, AvOffset
 
     outside = []
     for path, rec in takes:
@@ -184,7 +184,8 @@ def av_exit_status(
             outside.append(f"{path} {av.audio_late_ms:+.1f} ms")
     if not outside:
         return 0, None
-    what = f"{len(outside)} take(s) outside the A/V budget (-5/+15 ms): {', '.join(outside)}"
+    budget = f"-{BUDGET_EARLY_MS:g}/+{BUDGET_LATE_MS:g} ms"
+    what = f"{len(outside)} take(s) outside the A/V budget ({budget}): {', '.join(outside)}"
     if accept:
         return 0, what + " (accepted: --accept-av-offset)"
     return EXIT_AV_OUTSIDE_BUDGET, (
