@@ -314,6 +314,22 @@ def test_dataset_build_applies_the_stored_offset_when_asked(tmp_path, face_image
                            blendshapes=lab.blendshapes[i], head_pose=lab.head_pose[i],
                            landmarks_px=lab.landmarks_px[i], trusted=bool(lab.trusted[i])))  # fmt: skip
     w.close()
+    # `avrig inspect TAKE --json` reports it at the top level, with its pairs and method
+    import argparse
+    import contextlib
+    import io
+
+    from avrig.commands import inspect
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert inspect.run(argparse.Namespace(take=take, json=True)) == 0
+    report = json.loads(buf.getvalue())
+    av = report["av_offset"]
+    assert av["audio_late_ms"] == 30.0 and av["uncertainty_ms"] == 0.6 and av["n_pairs"] == 12
+    assert "bilabial" in av["method"] and av["pairs"] == []
+    text = inspect.format_labels(inspect.labels_summary(take))
+    assert "audio +30.0 +- 0.6 ms late" in text and "outside the production budget" in text
     plain = build_dataset(DatasetConfig(takes=(take,), out_dir=tmp_path / "a", progress=False))
     moved = build_dataset(DatasetConfig(takes=(take,), out_dir=tmp_path / "b", progress=False,
                                         apply_av_offset=True))  # fmt: skip
