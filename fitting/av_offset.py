@@ -146,7 +146,8 @@ class AvOffset:
     n_releases: int
     n_bursts: int
     within_budget: bool
-    reliable: bool
+    reliable: bool  # measured, and precise: uncertainty at most max_uncertainty_ms
+    measured: bool = False  # at least min_pairs agreeing pairs: the reading means something
     method: str = METHOD
     envelope_lag_ms: float = float("nan")  # second estimate: lip lead + latency (xcorr)
     envelope_correlation: float = 0.0
@@ -171,16 +172,23 @@ class AvOffset:
         kw["pairs"] = tuple(tuple(int(x) for x in p) for p in d.get("pairs", ()))
         return cls(**kw)
 
+    @property
+    def outside_budget(self) -> bool:
+        """Measured, and the reading is outside the budget: what fails ``avrig label``."""
+        return self.measured and not self.within_budget
+
     def warning(self) -> str | None:
-        """A line for the operator when the take is outside the budget or unmeasurable."""
-        if not self.reliable:
+        """A line for the operator when the take is outside the budget, its reading is
+        uncertain, or it cannot be measured."""
+        if not self.measured:
             return f"A/V offset not measurable ({self.note})"
         if self.within_budget:
-            return None
+            return None if self.reliable else f"A/V offset uncertain ({self.note})"
         side = "late" if self.audio_late_ms > 0 else "early"
         return (
             f"audio {abs(self.audio_late_ms):.1f} ms {side}: outside the production budget "
             f"(-{BUDGET_EARLY_MS:.0f}/+{BUDGET_LATE_MS:.0f} ms, EBU R37)"
+            + ("" if self.reliable else f"; uncertain ({self.note})")
         )
 
     def summary(self) -> str:
@@ -390,13 +398,15 @@ def pair_offset(
         (int(releases.after_ns[r_idx[k]]), int(releases.by_ns[r_idx[k]]), int(b[b_idx[k]]))
         for k in ks
     )
-    reliable = n >= cfg.min_pairs and unc <= cfg.max_uncertainty_ms
+    measured = n >= cfg.min_pairs
+    reliable = measured and unc <= cfg.max_uncertainty_ms
     note = "" if reliable else (
         f"only {n} release/burst pairs agree (need {cfg.min_pairs})" if n < cfg.min_pairs
         else f"pairs disagree: uncertainty {unc:.1f} ms > {cfg.max_uncertainty_ms:.0f} ms"
     )  # fmt: skip
     within = bool(-BUDGET_EARLY_MS <= est <= BUDGET_LATE_MS)
-    return AvOffset(est, unc, spread, n, nr, nb, within, bool(reliable), note=note, pairs=pairs)
+    return AvOffset(est, unc, spread, n, nr, nb, within, bool(reliable), measured, note=note,
+                    pairs=pairs)  # fmt: skip
 
 
 def estimate_av_offset(

@@ -99,7 +99,7 @@ class DatasetConfig:
             ``speech.lead_ms`` when it can be read, else ``DEFAULT_LEAD_MS``.
         apply_av_offset: shift each take's audio by its measured A/V offset (``av_offset``
             in the take's labels, from ``avrig label``), so a frame's window is the sound
-            its lips made; a take without a reliable measurement is an error.
+            its lips made; a take without a measurement is an error.
         face: the tracker config (keep the live default unless live inference uses another).
         frames_per_shard: rows per shard file.
         progress: a tqdm bar over frames.
@@ -371,7 +371,7 @@ def av_shift_ns(take: Path) -> int:
     in ns: how much later than its frame a frame's sound lies on the audio timeline.
 
     Raises:
-        DatasetError: no labels, no measurement, or an unreliable one.
+        DatasetError: no labels, or no measurement (too few release/burst pairs).
     """
     from fitting.av_offset import AvOffset
     from fitting.labels import labels_path, read_labels
@@ -386,9 +386,9 @@ def av_shift_ns(take: Path) -> int:
         av = AvOffset.from_dict(json.loads(rec)) if rec else None
     except ValueError:
         av = None
-    if av is None or not av.reliable:
+    if av is None or not av.measured:
         why = av.note if av is not None else "no measurement in its labels"
-        raise DatasetError(f"{take}: no reliable A/V offset to apply ({why}).",
+        raise DatasetError(f"{take}: no measured A/V offset to apply ({why}).",
                            hint="Relabel it (`avrig label --force TAKE`) or leave it out; "
                            "--apply-av-offset needs takes with /p b/ in them.")  # fmt: skip
     return round(av.audio_late_ms * 1e6)

@@ -170,8 +170,9 @@ def av_exit_status(
 ) -> tuple[int, str | None]:
     """The exit status of ``avrig label`` from each take's A/V record, and what to say.
 
-    A take whose reliable reading is outside the budget fails the run unless ``accept``; an
-    unmeasurable one is only warned about (a take without /p b/ cannot be checked)."""
+    A take whose reading (at least ``min_pairs`` agreeing pairs, however uncertain) is
+    outside the budget fails the run unless ``accept``; an unmeasurable one is only warned
+    about (a take without /p b/ cannot be checked)."""
     from fitting.av_offset import BUDGET_EARLY_MS, BUDGET_LATE_MS, AvOffset
 
     outside = []
@@ -180,7 +181,7 @@ def av_exit_status(
             av = AvOffset.from_dict(rec) if rec is not None else None
         except ValueError:
             continue
-        if av is not None and av.reliable and not av.within_budget:
+        if av is not None and av.outside_budget:
             outside.append(f"{path} {av.audio_late_ms:+.1f} ms")
     if not outside:
         return 0, None

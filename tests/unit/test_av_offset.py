@@ -274,6 +274,10 @@ def test_avrig_label_fails_a_take_outside_the_budget_unless_accepted() -> None:
     code, msg = label.av_exit_status(recs, accept=True)
     assert code == 0 and msg is not None and "accepted" in msg
     assert label.av_exit_status(recs[:1], accept=False) == (0, None)
+    # measured from enough pairs but uncertain (30 fps, few pairs): far outside still fails
+    vague = AvOffset(60.0, 5.5, 9.0, 6, 10, 12, False, False, True, note="pairs disagree")
+    assert vague.outside_budget and "uncertain" in (vague.warning() or "")
+    assert label.av_exit_status([("v.mcap", vague.as_dict())], False)[0] != 0
     # an unmeasurable take is warned about by the report, not failed
     silent = estimate_av_offset(good.frame_t_ns, good.gap, np.zeros_like(good.samples),
                                 good.sample_t_ns, RATE)  # fmt: skip
@@ -298,12 +302,12 @@ def test_dataset_build_applies_the_stored_offset_when_asked(tmp_path, face_image
     image, lms = face_image
     take = td.write_take(take_path(tmp_path / "takes", "ann", "t1"), image)
     td.write_labels(take, lms)
-    with pytest.raises(DatasetError, match="no reliable A/V offset"):
+    with pytest.raises(DatasetError, match="no measured A/V offset"):
         build_dataset(DatasetConfig(takes=(take,), out_dir=tmp_path / "no", progress=False,
                                     apply_av_offset=True))  # fmt: skip
     # the labels again, now with the measured offset in their metadata
     lab = read_labels(labels_path(take))
-    measured = AvOffset(30.0, 0.6, 5.1, 12, 14, 20, False, True)
+    measured = AvOffset(30.0, 0.6, 5.1, 12, 14, 20, False, True, True)
     from fitting.labels import FrameLabel, LabelsWriter
 
     w = LabelsWriter(
