@@ -46,11 +46,11 @@ def test_a_take_with_8_s_of_speech_reads_the_injected_latency_within_5_ms(tmp_pa
     assert res.reliable, res.summary()
     assert abs(res.audio_late_ms - 40.0) <= 5.0, res.summary()
     assert not res.within_budget and "late" in (res.warning() or "")
-    # the pairs are the sim's /p b/: each burst found within 3 ms of a true release (the
-    # sim pins a release to the start of its burst's steepest 2 ms rise: about 2 ms before
+    # the pairs are the sim's /p b/: each burst found within 4 ms of a true release (the
+    # sim pins a release to the start of its burst's steepest 2 ms rise: 0.3-3.6 ms before
     # the first loud sample, which is what is found)
     rel = np.asarray(truth["bilabial_release_s"]) * 1e9 + st[0]
     for _after, _by, burst in res.pairs:
-        assert np.min(np.abs(rel - burst)) < 3e6, res.summary()
+        assert np.min(np.abs(rel - burst)) < 4e6, res.summary()
     # the cross-correlation reads the lead and the latency together: not the offset
     assert res.envelope_lag_ms > 40.0 + 30.0
