@@ -41,8 +41,8 @@ offset is read from pairs of events, with no lip-lead constant anywhere:
 crossing between its own two frames is biased early by the opening's curvature: on
 raised-cosine openings of 20-60 ms at random frame phases, the median per-release error was
 -4 ms at 60 fps and -11 ms at 30 fps. The agreed intervals alone are unbiased but coarse
-(std 1.7 ms at 60 fps, 2.5 ms at 30 fps on 24 synthetic 8 s takes of about 9 pairs); the
-pooled crossing inside them: mean +0.4 / +1.5 ms, std 0.7 / 1.9 ms, worst 2.3 / 6.0 ms (the
+(std 1.7 ms at 60 fps, 2.5 ms at 30 fps on 24 synthetic 8 s takes of about 9 pairs, with an
+earlier burst detector); the pooled crossing inside them: mean +0.4 / +1.1 ms, std 0.7 / 1.9 ms, worst 2.3 / 6.0 ms (the
 unit tests' synthetic takes). The uncertainty reported is the std of the reading over a
 bootstrap of the pairs; the spread is the robust std of the pairs' own interval midpoints
 (about frame / sqrt(12) for perfectly consistent pairs).
