@@ -31,7 +31,7 @@ class LabelJob:
     take: str
     rig: str
     landmarks: str = "auto"
-    lead_ms: float = 92.0
+    landmarker: str | None = None  # MediaPipe's face_landmarker.task, a path every node sees
     force: bool = False
 
 
@@ -52,7 +52,7 @@ def label_job(job: LabelJob, progress: Callable[[int, int], None]) -> dict[str, 
     from fitting.rig import FaceRig, generic_rig
 
     rig = generic_rig() if job.rig == "generic" else FaceRig.load(job.rig)
-    cfg = LabelConfig(landmarks=job.landmarks, expected_lead_ms=job.lead_ms)
+    cfg = LabelConfig(landmarks=job.landmarks, landmark_model=job.landmarker)
     r = label_take(
         job.take, rig, cfg, force=job.force, progress=progress, software_version=provenance()
     )
