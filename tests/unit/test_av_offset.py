@@ -338,7 +338,11 @@ def test_dataset_build_applies_the_stored_offset_when_asked(tmp_path, face_image
     moved = build_dataset(DatasetConfig(takes=(take,), out_dir=tmp_path / "b", progress=False,
                                         apply_av_offset=True))  # fmt: skip
     assert plain.takes[0].audio_shift_ms == 0.0 and moved.takes[0].audio_shift_ms == 30.0
-    fa, fb = np.load(tmp_path / "a" / "frames.npz"), np.load(tmp_path / "b" / "frames.npz")
+    from inference.shards import ShardSet
+
+    sa, sb = ShardSet(tmp_path / "a"), ShardSet(tmp_path / "b")
+    fa = {k: sa.column(k) for k in ("t_host_ns", "audio_sample")}
+    fb = {k: sb.column(k) for k in ("t_host_ns", "audio_sample")}
     clock = td._clock()
     for f in (10, 30):
         ra = int(np.flatnonzero(fa["t_host_ns"] == td.T0_NS + f * td.FRAME_NS)[0])

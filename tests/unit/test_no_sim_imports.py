@@ -25,6 +25,7 @@ ALLOWED = {
     ("avrig/commands/sim.py", "run"): "`avrig sim`: the simulator's own command",
     ("avrig/commands/enroll.py", "run"): "its --backend sim branch",
     ("avrig/commands/enroll.py", "sim_script"): "the protocol as the sim's script data",
+    ("avrig/demo_budget.py", "_frame_s"): "the demo runs on the sim: it times the sim's renderer",
 }
 
 _BLOCKER = """
