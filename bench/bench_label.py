@@ -49,8 +49,8 @@ def evaluate(labels_file: Path, rig, truth) -> dict[str, float]:
 
     lab = read_labels(labels_file)
     true = make_subject(int(truth["subject_seed"])).rig
-    f = np.nonzero(rig.neutral_mm[:, 2] < -60)[0]
-    ra, ta = rigid_align(rig.neutral_mm[f], true.neutral_mm[f])
+    # the sim's face has its own mesh: align on the semantic points both have (iBUG 17-67)
+    ra, ta = rigid_align(rig.landmarks(rig.neutral_mm)[17:], true.landmarks(true.neutral_mm)[17:])
     ok, idx = lab.trusted, lab.rgb_seq
     rp = R.from_rotvec(lab.head_pose[:, :3]) * R.from_matrix(ra).inv()
     tp = lab.head_pose[:, 3:] - rp.apply(ta)

@@ -9,7 +9,14 @@ Example (every key is optional; these are the defaults)::
     kind = "speech"          # "speech" (sentences) or "enrollment" (held expressions)
 
     [subject]
-    seed = 7                 # identity: face shape, skin tone, the subject's own blendshapes
+    seed = 7                 # identity: the sim face's proportions, age, skin tone, extras
+    facial_hair_p = 0.3      # probability of facial hair (stubble or a beard)
+    glasses_p = 0.15         # probability of glasses
+    asymmetry = 1.0          # scale of the left/right differences (0: a symmetric face)
+    age_min = 0.0            # age-like factor range drawn from (0 about 20 years, 1 about 75)
+    age_max = 1.0
+    monk_min = 1.0           # Monk skin tone range drawn from (1 light .. 10 dark)
+    monk_max = 10.0
 
     [speech]
     voice = "kal"            # Festival voice: "kal" or "slt"
@@ -68,9 +75,26 @@ def _check(ok: bool, key: str, msg: str) -> None:
 
 @dataclass(frozen=True)
 class SubjectSection:
-    # The default subject has a light-to-medium skin tone: OpenCV's Haar cascade (a detector
-    # with a known skin-tone bias) finds it, as the detector tests of a default take need.
+    """Who is in front of the camera: ``sim.face``'s generator, seeded (see the keys above)."""
+
     seed: int = 7
+    facial_hair_p: float = 0.3
+    glasses_p: float = 0.15
+    asymmetry: float = 1.0
+    age_min: float = 0.0
+    age_max: float = 1.0
+    monk_min: float = 1.0
+    monk_max: float = 10.0
+
+    def __post_init__(self) -> None:
+        _check(self.seed >= 0, "subject.seed", "must be >= 0")
+        _check(0.0 <= self.facial_hair_p <= 1.0, "subject.facial_hair_p", "must be within 0..1")
+        _check(0.0 <= self.glasses_p <= 1.0, "subject.glasses_p", "must be within 0..1")
+        _check(0.0 <= self.asymmetry <= 2.0, "subject.asymmetry", "must be within 0..2")
+        _check(0.0 <= self.age_min <= self.age_max <= 1.0, "subject.age_min/age_max",
+               "must satisfy 0 <= age_min <= age_max <= 1")  # fmt: skip
+        _check(1.0 <= self.monk_min <= self.monk_max <= 10.0, "subject.monk_min/monk_max",
+               "must satisfy 1 <= monk_min <= monk_max <= 10")  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -379,7 +379,7 @@ class SimWorld:
             if self._subject is None:
                 from sim.subject import make_subject
 
-                self._subject = make_subject(self.cfg.subject.seed)
+                self._subject = make_subject(self.cfg.subject.seed, self.cfg.subject)
             return self._subject
 
     @property
@@ -599,13 +599,8 @@ class SimWorld:
         t_s = self.perf_time_s(rgb_t)
         weights = perf.blendshapes(t_s).astype(np.float32)
         pose = perf.head_pose(t_s).astype(np.float64)
-        rig = self.subject.rig
-        lm_idx = rig.landmark_vertices
-        lm_neutral = rig.neutral_mm[lm_idx]  # (68, 3)
-        lm_deltas = rig.deltas_mm[:, lm_idx].reshape(52, -1).astype(np.float64)
-        lm_head = lm_neutral[None] + (weights.astype(np.float64) @ lm_deltas).reshape(
-            -1, len(lm_idx), 3
-        )
+        # the sim face's own semantic points, articulated frame by frame (nonlinear)
+        lm_head = self.subject.face.landmarks_batch(weights.astype(np.float64))
         landmarks_2d = project_points(lm_head, pose, self.calibration).astype(np.float32)
         # phones are heard at the microphone mic.latency_ms late; times from audio sample 0
         shift_s = (self.t0_ns + self.cfg.mic.latency_ms * 1e6 - mic.t_start_ns) / NS

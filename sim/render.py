@@ -389,7 +389,23 @@ class RenderResult:
 
 
 class FaceRigLike(Protocol):
-    """What the renderer needs of ``fitting.rig.FaceRig``."""
+    """What the renderer needs of a face: a mesh that deforms with 52 weights, landmarks,
+    and its materials, in one of two ways.
+
+    * Per-vertex materials (the sim's own face, ``sim.face.model.SimFace``): attributes
+      ``vertex_regions`` (V,) uint8 material labels (they pick the specular weight) and
+      ``vertex_albedo_bgr`` (V, 3) sRGB albedo; the renderer interpolates both between
+      vertices, so features are geometry (an eyeball's iris and pupil, lids, teeth) with
+      their own material, and no ``paint`` is called (the palette then only meters the
+      exposure and colours the occluding hand). Optional: ``vertex_specular`` (V,), the
+      specular weight per vertex (instead of the material's), ``ao_vertices_mm`` (V, 3), the
+      pose the ambient occlusion is baked on (the sim face bakes with the mouth open, so
+      teeth and cavity get their occlusion from the opening, not from closed lips), and
+      ``ao_fixed`` (V,), an occlusion that replaces the baked one where finite (parts that
+      move under others, as eyeballs and lids do).
+    * Procedural paint (any rig with ``paint``, e.g. a fitting-side rig in its tests):
+      ``paint(points_neutral_mm, weights)`` labels the hits at their neutral coordinates.
+    """
 
     @property
     def neutral_mm(self) -> npt.NDArray[np.float64]: ...
@@ -614,16 +630,31 @@ class RigBake:
     vertex_occlusion: npt.NDArray[np.float32]
 
 
+def _has_materials(rig: Any) -> bool:
+    return getattr(rig, "vertex_regions", None) is not None
+
+
 def bake_rig(rig: FaceRigLike) -> RigBake:
-    """Find the feature triangles and bake the ambient occlusion of ``rig`` (about a
-    second for the generic rig: it paints ~1 M sample points and casts ~280 k rays)."""
+    """Find the feature triangles (painted rigs only) and bake the ambient occlusion of
+    ``rig`` (about a second for a 12 k-vertex mesh: ~280 k rays, plus ~1 M paint samples for
+    a painted rig)."""
     neutral = np.ascontiguousarray(rig.neutral_mm, dtype=np.float32)
     faces = np.ascontiguousarray(rig.faces, dtype=np.uint32)
     incidence = _vertex_face_incidence(faces, neutral.shape[0])
-    return RigBake(
-        feature_faces=_feature_faces(rig, neutral, faces.astype(np.intp)),
-        vertex_occlusion=_ambient_occlusion(neutral, faces, incidence),
-    )
+    fixed = None
+    if _has_materials(rig):
+        feature = np.zeros(faces.shape[0], bool)
+        ao_pose = getattr(rig, "ao_vertices_mm", None)
+        if ao_pose is not None:
+            neutral = np.ascontiguousarray(ao_pose, dtype=np.float32)
+        fixed = getattr(rig, "ao_fixed", None)
+    else:
+        feature = _feature_faces(rig, neutral, faces.astype(np.intp))
+    ao = _ambient_occlusion(neutral, faces, incidence)
+    if fixed is not None:
+        fixed = np.asarray(fixed, np.float32)
+        ao = np.where(np.isfinite(fixed), fixed, ao).astype(np.float32)
+    return RigBake(feature_faces=feature, vertex_occlusion=ao)
 
 
 def _vertex_face_incidence(faces: npt.NDArray[np.uint32], n_vertices: int) -> Any:
@@ -733,7 +764,26 @@ class Renderer:
                 "TONGUE": 1.5,
                 "TEETH": 1.5,
                 "NOSTRIL": 0.1,
+                "BEARD": 0.2,
+                "GUM": 1.2,
+                "FRAME": 2.5,
             }.get(name, 1.0)
+        # A face with per-vertex materials: linear albedo and specular weight per vertex
+        # (geometry carries the features, so no recess dimming and no paint).
+        self._vertex_material: npt.NDArray[np.float32] | None = None
+        if _has_materials(rig):
+            reg = np.asarray(getattr(rig, "vertex_regions"), np.intp)
+            albedo = np.asarray(getattr(rig, "vertex_albedo_bgr"), np.float64)
+            if reg.shape != (n_vertices,) or albedo.shape != (n_vertices, 3):
+                raise ConfigError(
+                    "vertex_regions (V,) and vertex_albedo_bgr (V, 3) must match the vertices",
+                    hint="Build the face with sim.face.model.build_face().",
+                )
+            mat = np.empty((n_vertices, 4), np.float32)
+            mat[:, :3] = _srgb_to_linear(np.clip(albedo, 0.0, 255.0))
+            spec = getattr(rig, "vertex_specular", None)
+            mat[:, 3] = self._spec_weight[reg] if spec is None else np.asarray(spec, np.float32)
+            self._vertex_material = mat
         skin = self._albedo[0].copy()
         self._hand_albedo = (skin * np.array([0.95, 0.97, 1.06], np.float32)).astype(np.float32)
 
@@ -1120,7 +1170,9 @@ class Renderer:
                 return np.einsum("nk,nkc->nc", bary[rows], np.take(attr, tri[rows], axis=0))
 
             # paint: neutral coordinates of the hits, only where anything but skin can be
-            if self._feature_faces is None:
+            if self._vertex_material is not None:
+                labels = None
+            elif self._feature_faces is None:
                 labels = np.asarray(
                     self.rig.paint(interpolate(self._neutral).astype(np.float64), w52), np.intp
                 )
@@ -1132,12 +1184,19 @@ class Renderer:
                     labels[feat] = self.rig.paint(p_neutral, w52)
             clock.lap("paint")
             # smooth normals and baked occlusion in one gather: (V, 4) = normal, occlusion
-            per_vertex = np.empty((self._ao.size, 4), np.float32)
+            mat = self._vertex_material
+            per_vertex = np.empty((self._ao.size, 4 if mat is None else 8), np.float32)
             per_vertex[:, :3] = self._incidence @ face_normals
             per_vertex[:, 3] = self._ao
+            if mat is not None:
+                per_vertex[:, 4:] = mat
             smooth = interpolate(per_vertex)
-            head_albedo = np.take(self._albedo, labels, axis=0)
-            head_spec_w = np.take(self._spec_weight, labels)
+            if labels is None:
+                head_albedo = np.ascontiguousarray(smooth[:, 4:7])
+                head_spec_w = np.ascontiguousarray(smooth[:, 7])
+            else:
+                head_albedo = np.take(self._albedo, labels, axis=0)
+                head_spec_w = np.take(self._spec_weight, labels)
             if all_head:
                 normal = _normalise_rows(smooth[:, :3])
                 occlusion = np.ascontiguousarray(smooth[:, 3])

@@ -66,8 +66,9 @@ def _errors(labels, truth, rig, true_rig):
 
     from fitting.geometry import rigid_align
 
-    f = np.nonzero(rig.neutral_mm[:, 2] < -60)[0]
-    ra, ta = rigid_align(rig.neutral_mm[f], true_rig.neutral_mm[f])
+    # the sim's face has its own mesh: align on the semantic points both have (iBUG 17-67)
+    ra, ta = rigid_align(rig.landmarks(rig.neutral_mm)[17:],
+                         true_rig.landmarks(true_rig.neutral_mm)[17:])  # fmt: skip
     idx = labels.rgb_seq
     rp = R.from_rotvec(labels.head_pose[:, :3]) * R.from_matrix(ra).inv()
     tp = labels.head_pose[:, 3:] - rp.apply(ta)

@@ -15,9 +15,9 @@ from fitting.frame_fit import FitConfig, FrameFitter
 @functools.lru_cache(maxsize=1)
 def _scene():
     from sim.render import RenderConfig, Renderer, oak_d_calibration
-    from sim.subject import make_subject
+    from tests.rig_subjects import make_rig_subject
 
-    s = make_subject(2)
+    s = make_rig_subject(2)
     cal = oak_d_calibration()
     return s, cal, Renderer(cal, s.rig, s.palette, RenderConfig(cast_threads=1))
 

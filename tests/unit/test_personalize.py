@@ -13,9 +13,9 @@ from fitting.rig import generic_rig
 
 def _neutral_frames(n: int):
     from sim.render import RenderConfig, Renderer, oak_d_calibration
-    from sim.subject import make_subject
+    from tests.rig_subjects import make_rig_subject
 
-    s = make_subject(4)
+    s = make_rig_subject(4)
     cal = oak_d_calibration()
     ren = Renderer(cal, s.rig, s.palette, RenderConfig(cast_threads=1))
     frames = []
@@ -63,9 +63,9 @@ def test_jaw_calibration_makes_the_labeller_read_the_prompted_jaw() -> None:
     from fitting.frame_fit import FitConfig, FrameFitter
     from fitting.personalize import calibrate_jaw, locked_for
     from sim.render import RenderConfig, Renderer, oak_d_calibration
-    from sim.subject import make_subject
+    from tests.rig_subjects import make_rig_subject
 
-    s = make_subject(3)  # its jawOpen delta is about 0.78 of the generic one
+    s = make_rig_subject(3)  # its jawOpen delta is about 0.78 of the generic one
     cal = oak_d_calibration()
     ren = Renderer(cal, s.rig, s.palette, RenderConfig(cast_threads=1))
     w, locked = locked_for({"jawOpen": 0.9, "mouthLowerDownLeft": 0.3,

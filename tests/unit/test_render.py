@@ -11,7 +11,9 @@ import pytest
 
 from capture.errors import ConfigError
 from fitting.geometry import pose_points, project_points
-from fitting.rig import Region, generic_rig
+from fitting.rig import Region as RigRegion
+from fitting.rig import generic_rig
+from sim.face.regions import Region
 from sim.render import (
     CONDITIONS,
     Background,
@@ -28,19 +30,19 @@ NEUTRAL = np.zeros(52)
 POSE = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 600.0])
 
 
-# A light-to-medium skin tone and the usual features, sRGB BGR.
+# A painted rig's palette (the renderer's other path: a rig with ``paint``), sRGB BGR.
 PALETTE = {
-    Region.SKIN: (125, 155, 205),
-    Region.LIPS: (95, 95, 170),
-    Region.SCLERA: (225, 230, 235),
-    Region.IRIS: (50, 75, 95),
-    Region.PUPIL: (15, 15, 15),
-    Region.BROW: (40, 50, 65),
-    Region.MOUTH_INTERIOR: (45, 40, 95),
-    Region.TEETH: (205, 220, 228),
-    Region.TONGUE: (95, 95, 175),
-    Region.NOSTRIL: (45, 55, 85),
-    Region.EYELID_LINE: (50, 60, 95),
+    RigRegion.SKIN: (125, 155, 205),
+    RigRegion.LIPS: (95, 95, 170),
+    RigRegion.SCLERA: (225, 230, 235),
+    RigRegion.IRIS: (50, 75, 95),
+    RigRegion.PUPIL: (15, 15, 15),
+    RigRegion.BROW: (40, 50, 65),
+    RigRegion.MOUTH_INTERIOR: (45, 40, 95),
+    RigRegion.TEETH: (205, 220, 228),
+    RigRegion.TONGUE: (95, 95, 175),
+    RigRegion.NOSTRIL: (45, 55, 85),
+    RigRegion.EYELID_LINE: (50, 60, 95),
 }
 
 
@@ -53,6 +55,16 @@ class _Subject:
 
 @pytest.fixture(scope="module")
 def subject():
+    """The sim's default subject: its own face, with per-vertex materials."""
+    from sim.subject import make_subject
+
+    s = make_subject(7)
+    return _Subject(s.face, s.palette, bake_rig(s.face))
+
+
+@pytest.fixture(scope="module")
+def painted():
+    """A rig with procedural paint (the labeller's generic rig), the renderer's other path."""
     rig = generic_rig()
     return _Subject(rig, PALETTE, bake_rig(rig))
 
@@ -74,12 +86,11 @@ def grey(img):
     return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float64)
 
 
-def painted_pixel(rig, region, pose=POSE, weights=NEUTRAL):
-    """Pixel of the mean neutral vertex painted ``region`` (posed and projected)."""
-    labels = rig.paint(rig.neutral_mm, weights)
+def material_pixel(rig, region, pose=POSE, weights=NEUTRAL):
+    """Pixels of the vertices made of ``region`` (posed and projected)."""
     verts = rig.shape(weights)
-    sel = labels == region
-    assert sel.any(), f"the rig paints no vertex {region!r}"
+    sel = np.asarray(rig.vertex_regions) == region
+    assert sel.any(), f"the face has no vertex of {region!r}"
     return project_points(verts[sel], pose, CAL), sel
 
 
@@ -155,15 +166,18 @@ def test_pupils_and_lips_are_darker_than_skin(renderer, subject):
         return float(g[ij[:, 1], ij[:, 0]].mean())
 
     # skin: the median over skin vertices inside the landmarks' box (the frontal face)
-    skin_px, _ = painted_pixel(rig, Region.SKIN)
+    skin_px, _ = material_pixel(rig, Region.SKIN)
     lo, hi = res.landmarks_2d.min(axis=0), res.landmarks_2d.max(axis=0)
     inside = np.all((skin_px > lo) & (skin_px < hi), axis=1)
     ij = np.round(skin_px[inside]).astype(int)
     on_head = res.coverage[ij[:, 1], ij[:, 0]] == 1
     skin = float(np.median(g[ij[on_head, 1], ij[on_head, 0]]))
-    pupil_px, _ = painted_pixel(rig, Region.PUPIL)
-    lips_px, _ = painted_pixel(rig, Region.LIPS)
-    assert mean_at(pupil_px) < 0.5 * skin
+    pupil_px, _ = material_pixel(rig, Region.PUPIL)
+    lips_px, _ = material_pixel(rig, Region.LIPS)
+    sclera_px, _ = material_pixel(rig, Region.SCLERA)
+    # the pupil is about 3 px across at 600 mm: after the optics' blur it reads dark, not black
+    assert mean_at(pupil_px) < 0.6 * skin
+    assert mean_at(pupil_px) < 0.6 * np.percentile(g[tuple(np.round(sclera_px[:, ::-1]).astype(int).T)], 90)
     assert mean_at(lips_px) < skin
 
 
@@ -183,11 +197,13 @@ def test_back_face_culling_changes_nothing_visible(subject):
     on = make_renderer(subject, depth=exact)
     off = make_renderer(subject, depth=exact, cull_back_faces=False)
     w = NEUTRAL.copy()
-    w[17] = 0.6  # an open mouth shows the inside surfaces
+    w[23] = w[24] = 0.5  # a smile, the mouth closed
+    w[2] = w[9] = 0.4  # eyes turned, lids following
     pose = np.array([0.1, -0.25, 0.05, 0.0, 0.0, 600.0])
     a, b = render(on, w, pose), render(off, w, pose)
-    # The face is a closed surface (the mouth pocket included); only the open bottom of the
-    # neck differs (without culling one sees into it), so compare the face.
+    # With the mouth closed the face is a closed surface; only the open bottom of the neck
+    # differs (without culling one sees into it), so compare the face. (The mouth's cavity
+    # is wound inwards and relies on culling once the lips part: RenderConfig's note.)
     box = _box(a)
     assert np.array_equal(a.bgr[box], b.bgr[box])
     assert np.array_equal(a.depth_mm[box], b.depth_mm[box])
@@ -220,7 +236,7 @@ class _Plane:
 
 def test_depth_noise_grows_with_the_square_of_distance():
     plane = _Plane()
-    r = Renderer(CAL, plane, {Region.SKIN: (150, 160, 170)}, RenderConfig())
+    r = Renderer(CAL, plane, {RigRegion.SKIN: (150, 160, 170)}, RenderConfig())
     stds = []
     for z in (600.0, 1200.0):
         res = render(r, pose=np.array([0, 0, 0, 0, 0, z]), seed=11)
@@ -314,14 +330,13 @@ HAAR_POSES = [
 ]
 
 
-# Subjects from light (5) through medium (8, 4) to dark (6, 10) skin. The two darkest tones
-# of sim.subject's scale (seeds 1 and 9) pass only frontal: OpenCV's Haar cascade is known
-# to miss dark faces (docs/renderer.md), a reason to use MediaPipe, not to narrow subjects.
-@pytest.mark.parametrize("seed", [5, 8, 4, 6, 10])
+# Subjects across the Monk scale: 16 (tone 1.4, beard, glasses), 2 (2.2, stubble), 3 (4.7,
+# beard), 4 (6.6, glasses), 1 (9.3), 19 (9.7, beard).
+@pytest.mark.parametrize("seed", [16, 2, 3, 4, 1, 19])
 def test_haar_cascade_finds_the_face(seed):
     subject_mod = pytest.importorskip("sim.subject", reason="needs sim/subject.py (subjects)")
     subject = subject_mod.make_subject(seed)
-    r = Renderer(CAL, subject.rig, subject.palette, RenderConfig())
+    r = Renderer(CAL, subject.face, subject.palette, RenderConfig())
     cascade = cv2.CascadeClassifier(cv2.data.haarcascades + "haarcascade_frontalface_default.xml")
     found = 0
     for i, (w, rot) in enumerate(HAAR_POSES):
@@ -343,9 +358,9 @@ def test_replace_keeps_validation():
         replace(RenderConfig(), noisy_gain=0.5)
 
 
-def test_painting_only_feature_triangles_changes_no_pixel(subject):
-    fast = make_renderer(subject)
-    full = make_renderer(subject, paint_features_only=False)
+def test_painting_only_feature_triangles_changes_no_pixel(painted):
+    fast = make_renderer(painted)
+    full = make_renderer(painted, paint_features_only=False)
     rng = np.random.default_rng(8)
     for _ in range(3):
         w = rng.uniform(0.0, 0.8, 52)  # eyes half shut, looking about, mouth moving
@@ -385,3 +400,23 @@ def test_casting_only_inside_the_hull_misses_no_head_pixel(subject):
     rays = np.concatenate([np.zeros_like(d), d], -1).astype(np.float32)
     hit = np.isfinite(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
     assert np.array_equal(hit, res.coverage == 1)
+
+
+def test_the_eyes_are_geometry_that_turns_and_closes(renderer, subject):
+    rig = subject.rig
+    g0 = cv2.GaussianBlur(grey(render(renderer, depth=False).bgr), (0, 0), 1.0)
+    pupil_px, _ = material_pixel(rig, Region.PUPIL)
+    left = pupil_px[:, 0] > CAL.cx
+    ij = np.round(pupil_px[left].mean(axis=0)).astype(int)
+    w = NEUTRAL.copy()
+    w[0] = w[7] = 1.0  # eyeBlink: the lid shell covers the eyeball
+    g_blink = cv2.GaussianBlur(grey(render(renderer, w, depth=False).bgr), (0, 0), 1.0)
+    assert g_blink[ij[1], ij[0]] > 2.0 * g0[ij[1], ij[0]]
+    w = NEUTRAL.copy()
+    w[3] = 1.0  # eyeLookOutLeft: the left eye (image right) turns to image right
+    turned_px, _ = material_pixel(rig, Region.PUPIL, weights=w)
+    shift = turned_px[turned_px[:, 0] > CAL.cx].mean(axis=0) - pupil_px[left].mean(axis=0)
+    assert shift[0] > 3.0 and abs(shift[1]) < 1.5
+    g_turn = cv2.GaussianBlur(grey(render(renderer, w, depth=False).bgr), (0, 0), 1.0)
+    kj = np.round(turned_px[turned_px[:, 0] > CAL.cx].mean(axis=0)).astype(int)
+    assert g_turn[kj[1], kj[0]] < g_turn[ij[1], ij[0]]  # the dark pupil went with it
