@@ -139,6 +139,82 @@ def write_grid(path: str, subject_seed: int) -> None:
     print(f"wrote {path}")
 
 
+GALLERY_SEEDS = (16, 2, 3, 7, 4, 19)  # Monk 1.4 .. 9.7, with beards, stubble, glasses
+GALLERY_FACES = (
+    {},
+    {"jawOpen": 0.45, "mouthFunnel": 0.3, "browInnerUp": 0.3},
+    {"mouthSmileLeft": 0.8, "mouthSmileRight": 0.7, "cheekSquintLeft": 0.4, "jawOpen": 0.15},
+    {"eyeBlinkLeft": 1.0, "eyeBlinkRight": 1.0, "mouthPressLeft": 0.6, "mouthPressRight": 0.6},
+    {"eyeLookOutLeft": 0.8, "eyeLookInRight": 0.8, "mouthPucker": 0.8, "browDownLeft": 0.5},
+    {"jawOpen": 0.6, "tongueOut": 0.7},
+)
+
+
+def write_gallery(path: str) -> None:
+    """Subjects of the sim's generator (rows) with expressions (columns), clean light."""
+    import cv2
+
+    from fitting.arkit import INDEX
+    from sim.render import RenderConfig, Renderer, oak_d_calibration
+    from sim.subject import make_subject
+
+    rows = []
+    for seed in GALLERY_SEEDS:
+        s = make_subject(seed)
+        r = Renderer(oak_d_calibration(), s.face, s.palette, RenderConfig(cast_threads=1))
+        row = []
+        for k, face in enumerate(GALLERY_FACES):
+            w = np.zeros(52)
+            for name, v in face.items():
+                w[INDEX[name]] = v
+            pose = np.array([0.03, 0.18 * math.sin(1.7 * k + seed), 0.0, 0.0, 0.0, 520.0])
+            res = r.render(w, pose, 0.3, np.random.default_rng(k), False)
+            crop = res.bgr[40:360, 200:440].copy()
+            if k == 0:
+                idn = s.identity
+                label = f"{s.name} Monk {idn.monk_tone:.1f}"
+                cv2.putText(crop, label, (5, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255))
+            row.append(crop)
+        rows.append(np.hstack(row))
+    cv2.imwrite(path, np.vstack(rows), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    print(f"wrote {path}")
+
+
+def run_ab(subject_seed: int, n: int) -> None:
+    """The sim face against the labeller's generic rig (the mesh the sim rendered before it
+    had its own face: 11.6 k vertices, painted), frame by frame in one process with one cast
+    thread, so both see the same load; thread CPU ms per frame and the stage breakdown."""
+    from fitting.rig import Region as RigRegion
+    from fitting.rig import generic_rig
+    from sim.render import RenderConfig, Renderer, oak_d_calibration
+    from sim.subject import make_subject
+
+    s = make_subject(subject_seed)
+    cal = oak_d_calibration()
+    cfg = RenderConfig(cast_threads=1)
+    rig_palette = {RigRegion[r.name]: c for r, c in s.palette.items() if r.name in RigRegion.__members__}
+    pair = {
+        "sim face": Renderer(cal, s.face, s.palette, cfg),
+        "generic rig": Renderer(cal, generic_rig(), rig_palette, cfg),
+    }
+    cpu = {k: 0.0 for k in pair}
+    stages: dict[str, dict[str, float]] = {k: {} for k in pair}
+    rng = {k: np.random.default_rng(0) for k in pair}
+    for k, r in pair.items():
+        r.render(*performance(0), rng[k], True)  # warm-up
+    for i in range(n):
+        w, pose, t = performance(i)
+        for k, r in pair.items():
+            c0 = time.thread_time()
+            r.render(w, pose, t, rng[k], i % DEPTH_EVERY == 0, timings=stages[k])
+            cpu[k] += time.thread_time() - c0
+    for k in pair:
+        br = "  ".join(f"{name} {1e3 * v / n:.2f}" for name, v in stages[k].items())
+        print(f"A/B {k:12s} {1e3 * cpu[k] / n:6.2f} ms CPU/frame (60+30 schedule) | {br}")
+    print(f"A/B ratio sim face / generic rig: {cpu['sim face'] / cpu['generic rig']:.2f}, "
+          f"load average {os.getloadavg()[0]:.1f}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=240)
@@ -151,15 +227,24 @@ def main() -> int:
         "--threads", type=int, default=0, help="open3d cast threads in-process (0: all cores)"
     )
     ap.add_argument("--grid", help="write the conditions grid PNG here and exit")
+    ap.add_argument("--ab", action="store_true",
+                    help="A/B the sim face against the generic rig's mesh in one process and exit")  # fmt: skip
+    ap.add_argument("--gallery", help="write the subjects gallery PNG here and exit")
     args = ap.parse_args()
+    if args.gallery:
+        write_gallery(args.gallery)
+        return 0
     if args.grid:
         write_grid(args.grid, args.subject)
+        return 0
+    if args.ab:
+        run_ab(args.subject, args.frames)
         return 0
 
     r = build(args.condition, args.width, args.height, args.subject, threads=args.threads)
     n_faces = len(r.rig.faces)
     print(
-        f"renderer {args.width}x{args.height} {args.condition}, rig {len(r.rig.neutral_mm)} "
+        f"renderer {args.width}x{args.height} {args.condition}, sim face {len(r.rig.neutral_mm)} "
         f"vertices / {n_faces} faces, {os.cpu_count()} CPUs, {args.frames} frames, "
         f"load average {os.getloadavg()[0]:.1f}"
     )

@@ -421,7 +421,7 @@ class Articulation:
         if plan is None:
             plan = self._plan(None if ids is None else np.asarray(ids, np.int64))
             self._plans[key] = plan
-        p = self.neutral[plan.work]
+        p = self.neutral.copy() if ids is None else self.neutral[plan.work]
         p += (plan.matrix @ self._controls(w)).reshape(-1, 3)
         self._puff(p, w, plan)
         self._tongue_out(p, w, plan)
@@ -503,9 +503,9 @@ class Articulation:
                 gain = idn.asymmetry.blink_gain_left if left else idn.asymmetry.blink_gain_right
                 state = eyes.lid_state(w, left, idn.eye_opening, gain)
                 if lu_at.size:
-                    p[lu_at] = eyes.lid_vertices(state, True)[lu_k] + c
+                    p[lu_at] = eyes.lid_vertices(state, True, left)[lu_k] + c
                 if ll_at.size:
-                    p[ll_at] = eyes.lid_vertices(state, False)[ll_k] + c
+                    p[ll_at] = eyes.lid_vertices(state, False, left)[ll_k] + c
 
 
 @dataclass

@@ -33,7 +33,7 @@ UPPER_LID_RADIUS_MM = 13.4  # > eyeball + cornea, so a closed lid covers the cor
 LOWER_LID_RADIUS_MM = 13.15
 LID_PSI_MAX = math.radians(86.0)  # the shells wrap this far round the globe
 LID_HIDDEN_PHI = math.radians(82.0)  # the shells' hidden edges, under brow and cheek
-CANTHUS_PSI = math.radians(69.0)  # where the margins meet (the eye's corners)
+CANTHUS_PSI = math.radians(74.0)  # where the margins meet (the eye's corners)
 
 # Gaze ranges (degrees at weight 1), about what ARKit's eyeLook* span.
 GAZE_OUT_DEG = 30.0
@@ -175,26 +175,42 @@ def lid_state(
                     peak_psi=0.35 * yaw)  # fmt: skip
 
 
-def lid_vertices(state: LidState, upper: bool) -> F64:
+CANTHAL_TILT = math.radians(7.0)  # the outer corner sits higher than the inner one
+
+
+def lid_vertices(state: LidState, upper: bool, left: bool) -> F64:
     """(N_LID_ROWS * N_LID_ACROSS, 3) lid shell vertices in the eye frame; row 0 is the
-    margin, the last row the hidden edge."""
-    psi = np.linspace(-LID_PSI_MAX, LID_PSI_MAX, N_LID_ACROSS)
-    rel = np.clip((psi - state.peak_psi) / (CANTHUS_PSI - np.sign(psi - state.peak_psi) * state.peak_psi + 1e-9), -1.0, 1.0)
+    margin, the last row the hidden edge. ``left``: the subject's left eye (its outer
+    corner towards +x)."""
+    psi = _PSI
+    corner = _CORNER_LEFT if left else _CORNER_RIGHT
+    d = psi - state.peak_psi
+    rel = np.clip(d / (CANTHUS_PSI - np.sign(d) * state.peak_psi + 1e-9), -1.0, 1.0)
     bump = (1.0 - rel * rel) ** 1.2
     if upper:
-        margin = (CANTHUS_PHI - math.radians(1.5)) + (state.upper - CANTHUS_PHI) * bump
+        margin = (corner - math.radians(1.5)) + (state.upper - corner) * bump
         edge = np.full_like(psi, LID_HIDDEN_PHI)
         radius = UPPER_LID_RADIUS_MM
     else:
-        margin = (CANTHUS_PHI + math.radians(1.5)) + (state.lower - CANTHUS_PHI) * bump
+        margin = (corner + math.radians(1.5)) + (state.lower - corner) * bump
         edge = np.full_like(psi, -LID_HIDDEN_PHI)
         radius = LOWER_LID_RADIUS_MM
-    u = np.array([0.0, 0.03, 0.08, 0.18, 0.34, 0.55, 0.78, 1.0])[:, None]
-    phi = margin[None, :] + (edge - margin)[None, :] * u
-    r = radius - 0.35 * (u < 0.05)  # the margin row rounds in towards the globe
-    ps = np.broadcast_to(psi[None, :], phi.shape)
-    p = np.stack([r * np.sin(ps) * np.cos(phi), -r * np.sin(phi), -r * np.cos(ps) * np.cos(phi)], axis=-1)
+    phi = margin[None, :] + (edge - margin)[None, :] * _U
+    r = radius - _ROUND  # the margin rows round in towards the globe
+    cphi = np.cos(phi)
+    p = np.empty((N_LID_ROWS, N_LID_ACROSS, 3))
+    p[..., 0] = r * _SIN_PSI * cphi
+    p[..., 1] = -r * np.sin(phi)
+    p[..., 2] = -r * _COS_PSI * cphi
     return p.reshape(-1, 3)
+
+
+_PSI = np.linspace(-LID_PSI_MAX, LID_PSI_MAX, N_LID_ACROSS)
+_SIN_PSI, _COS_PSI = np.sin(_PSI)[None, :], np.cos(_PSI)[None, :]
+_U = np.array([0.0, 0.03, 0.08, 0.18, 0.34, 0.55, 0.78, 1.0])[:, None]
+_ROUND = 0.35 * (_U < 0.05)
+_CORNER_LEFT = CANTHUS_PHI + 0.5 * CANTHAL_TILT * np.clip(_PSI / CANTHUS_PSI, -1.0, 1.0)
+_CORNER_RIGHT = _CORNER_LEFT[::-1].copy()
 
 
 def lid_faces(upper: bool) -> npt.NDArray[np.int64]:

@@ -305,7 +305,9 @@ def build_skin(idn: Identity) -> tuple[Part, SkinLayout, F64, float]:
     c = np.array(centres)
     for e in c:
         d = verts - e
-        inside = smoothstep(1.15, 0.9, np.hypot(d[:, 0] / 14.6, d[:, 1] / (8.4 * idn.eye_opening)))
+        # wider towards the nose: the inner corner reaches further from the pupil
+        half_width = np.where(d[:, 0] * np.sign(e[0]) < 0.0, 17.0, 15.6)
+        inside = smoothstep(1.15, 0.9, np.hypot(d[:, 0] / half_width, d[:, 1] / (8.4 * idn.eye_opening)))
         inside *= d[:, 2] < 2.0
         rho2 = d[:, 0] ** 2 + d[:, 1] ** 2
         back = e[2] - np.sqrt(np.clip((eyes.UPPER_LID_RADIUS_MM + 0.7) ** 2 - rho2, 0.0, None))
@@ -476,7 +478,7 @@ def build_eyes(idn: Identity, centres: F64) -> tuple[list[Part], eyes.EyeballMes
                           ball.regions.copy(), ball.shade.copy()))  # fmt: skip
         rest = eyes.lid_state(np.zeros(52), side == "left", idn.eye_opening)
         for upper in (True, False):
-            v = eyes.lid_vertices(rest, upper) + c
+            v = eyes.lid_vertices(rest, upper, side == "left") + c
             f = eyes.lid_faces(upper)
             tri = v[f]
             n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])

@@ -160,7 +160,7 @@ def _landmark_vertices(mesh: FaceMesh) -> npt.NDArray[np.int64]:
     for sx in (-1.0, 1.0):
         ex = sx * idn.eye_half_spacing_mm
         by = BROW_Y + idn.brow_height_mm + (a.brow_dy_mm if sx > 0 else 0.0)
-        rels = (20.0, 11.0, 3.0, -5.0, -13.0) if sx < 0 else (-13.0, -5.0, 3.0, 11.0, 20.0)
+        rels = (24.0, 15.0, 5.0, -4.0, -12.0) if sx < 0 else (-12.0, -4.0, 5.0, 15.0, 24.0)
         for rel in rels:
             x = ex + sx * rel
             ids.append(nearest(x, by - 3.0 * (1.0 - ((rel + 2.0) / 20.0) ** 2)))
@@ -169,12 +169,12 @@ def _landmark_vertices(mesh: FaceMesh) -> npt.NDArray[np.int64]:
     band = near_mid & (sv[:, 1] > EYE_Y) & (sv[:, 1] < EYE_Y + 60.0)
     tip = int(outer[np.flatnonzero(band)[np.argmin(sv[band, 2])]])
     tip_y = float(v[tip, 1])
-    for f in (0.0, 1.0 / 3.0, 2.0 / 3.0):
+    for f in (0.0, 0.4, 0.72):
         ids.append(nearest(0.0, EYE_Y - 1.0 + f * (tip_y - EYE_Y + 1.0)))
     ids.append(tip)
-    sub_y = tip_y + 11.5 * idn.nose_length
-    for x in (-9.0, -4.5, 0.0, 4.5, 9.0):
-        ids.append(nearest(x * idn.nose_width + a.nose_dx_mm, sub_y))
+    # the nostrils' base: the alae's lower ends either side, the subnasale in the middle
+    for x, dy in ((-10.5, 1.5), (-5.0, 8.5), (0.0, 10.5), (5.0, 8.5), (10.5, 1.5)):
+        ids.append(nearest(x * idn.nose_width + a.nose_dx_mm, tip_y + dy * idn.nose_length))
     # 36-47: eyes on the lid margins
     psi = np.linspace(-eyes.LID_PSI_MAX, eyes.LID_PSI_MAX, eyes.N_LID_ACROSS)
 
@@ -218,9 +218,9 @@ def _landmark_vertices(mesh: FaceMesh) -> npt.NDArray[np.int64]:
         return int(skin_ids[(lay.seam_upper if upper else lay.seam_lower)[k]])
 
     ids.append(corner(-1.0))
-    ids += [border(f * mw, True) for f in (-0.6, -0.3, 0.0, 0.3, 0.6)]
+    ids += [border(f * mw, True) for f in (-0.7, -0.3, 0.0, 0.3, 0.7)]
     ids.append(corner(1.0))
-    ids += [border(f * mw, False) for f in (0.6, 0.3, 0.0, -0.3, -0.6)]
+    ids += [border(f * mw, False) for f in (0.7, 0.3, 0.0, -0.3, -0.7)]
     ids.append(seam(-0.85 * mw, True))
     ids += [seam(f * mw, True) for f in (-0.4, 0.0, 0.4)]
     ids.append(seam(0.85 * mw, True))
