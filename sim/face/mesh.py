@@ -375,14 +375,17 @@ def _paint_skin(
     rng = np.random.default_rng(np.random.PCG64([0x51FACE, idn.seed, 9]))
     shade *= 1.0 + 0.025 * rng.standard_normal(shade.size)  # mottling
     if idn.facial_hair != "none":
-        beard = smoothstep(mouth_y - 22.0, mouth_y - 12.0, y) * smoothstep(-15.0, -40.0, v[:, 2])
-        beard *= smoothstep(72.0, 55.0, np.abs(x)) * (reg == Region.SKIN)
+        beard = smoothstep(mouth_y - 18.0, mouth_y - 2.0, y + 0.35 * np.abs(x)) * smoothstep(-15.0, -40.0, v[:, 2])
+        beard *= smoothstep(70.0, 50.0, np.abs(x)) * (reg == Region.SKIN) * smoothstep(118.0, 100.0, y)
         moustache = gauss2(x, y, 0.0, mouth_y - 8.0, 22.0, 4.0)
         cover = np.clip(np.maximum(beard * (y > mouth_y - 6.0), moustache), 0.0, 1.0)
         cover *= 1.0 - 0.8 * gauss2(x, y, 0.0, mouth_y + 20.0, 5.0, 6.0) * (idn.facial_hair == "stubble")
-        density = 0.4 if idn.facial_hair == "stubble" else 0.85
+        density = 0.22 if idn.facial_hair == "stubble" else 0.7
+        # patchy: hair grows in tufts, thinner at the cheeks' edge
+        tufts = np.clip(1.0 + 0.35 * rng.standard_normal(cover.size), 0.3, 1.5)
+        cover = cover * smoothstep(0.0, 0.6, cover) * tufts
         skin_like = (reg == Region.SKIN) | (reg == Region.BEARD)
-        part.hair_cover[:] = np.maximum(part.hair_cover, cover * density * skin_like)
+        part.hair_cover[:] = np.maximum(part.hair_cover, np.clip(cover * density, 0.0, 0.9) * skin_like)
         reg[(cover * density > 0.35) & (reg == Region.SKIN)] = Region.BEARD
 
 
