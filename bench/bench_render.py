@@ -192,7 +192,9 @@ def run_ab(subject_seed: int, n: int) -> None:
     s = make_subject(subject_seed)
     cal = oak_d_calibration()
     cfg = RenderConfig(cast_threads=1)
-    rig_palette = {RigRegion[r.name]: c for r, c in s.palette.items() if r.name in RigRegion.__members__}
+    rig_palette = {
+        RigRegion[r.name]: c for r, c in s.palette.items() if r.name in RigRegion.__members__
+    }
     pair = {
         "sim face": Renderer(cal, s.face, s.palette, cfg),
         "generic rig": Renderer(cal, generic_rig(), rig_palette, cfg),
@@ -211,8 +213,10 @@ def run_ab(subject_seed: int, n: int) -> None:
     for k in pair:
         br = "  ".join(f"{name} {1e3 * v / n:.2f}" for name, v in stages[k].items())
         print(f"A/B {k:12s} {1e3 * cpu[k] / n:6.2f} ms CPU/frame (60+30 schedule) | {br}")
-    print(f"A/B ratio sim face / generic rig: {cpu['sim face'] / cpu['generic rig']:.2f}, "
-          f"load average {os.getloadavg()[0]:.1f}")
+    print(
+        f"A/B ratio sim face / generic rig: {cpu['sim face'] / cpu['generic rig']:.2f}, "
+        f"load average {os.getloadavg()[0]:.1f}"
+    )
 
 
 def main() -> int:

@@ -772,8 +772,8 @@ class Renderer:
         # (geometry carries the features, so no recess dimming and no paint).
         self._vertex_material: npt.NDArray[np.float32] | None = None
         if _has_materials(rig):
-            reg = np.asarray(getattr(rig, "vertex_regions"), np.intp)
-            albedo = np.asarray(getattr(rig, "vertex_albedo_bgr"), np.float64)
+            reg = np.asarray(rig.vertex_regions, np.intp)
+            albedo = np.asarray(rig.vertex_albedo_bgr, np.float64)
             if reg.shape != (n_vertices,) or albedo.shape != (n_vertices, 3):
                 raise ConfigError(
                     "vertex_regions (V,) and vertex_albedo_bgr (V, 3) must match the vertices",

@@ -47,7 +47,9 @@ def _identity(seed: int, cfg: SubjectSection) -> Identity:
     )
 
 
-def subject_palette(seed: int, config: SubjectSection | None = None) -> dict[Region, tuple[int, int, int]]:
+def subject_palette(
+    seed: int, config: SubjectSection | None = None
+) -> dict[Region, tuple[int, int, int]]:
     """The albedo palette of subject ``seed``; cheap, no mesh built."""
     cfg = SubjectSection(seed=seed) if config is None else config
     return palette(_identity(seed, cfg))

@@ -228,7 +228,8 @@ def make_rig_subject(seed: int, config: SubjectConfig | None = None) -> Subject:
     cfg = SubjectConfig(seed=seed) if config is None else config
     if cfg.seed != seed:
         raise ConfigError(
-            f"make_rig_subject({seed}) got a config for seed {cfg.seed}", hint="Pass matching seeds."
+            f"make_rig_subject({seed}) got a config for seed {cfg.seed}",
+            hint="Pass matching seeds.",
         )
     gen = generic_rig()
     centres, sigmas, vectors = _identity_rbf(cfg, _rng(seed, 1))

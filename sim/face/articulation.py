@@ -84,9 +84,10 @@ class _Field:
 
 @dataclass
 class _Turn:
-    """A rotation field: vertex i turns by ``act(w) * falloff_i`` radians... in the small
-    form ``p += (cos a - 1) * perp_i + sin a * cross_i`` with the angle ``a = act(w)`` and
-    the falloff folded into ``perp`` and ``cross`` (about a pivot per vertex)."""
+    """A rotation field: vertex i turns about its own pivot by the angle ``a = act(w)``,
+    weighted by a falloff: ``p += (cos a - 1) * perp_i + sin a * cross_i``, where ``perp_i``
+    is the falloff times the vertex's offset from its pivot off the axis and ``cross_i`` the
+    falloff times axis x offset (exact for falloff 1, a blend towards rest below it)."""
 
     name: str
     ids: I64
@@ -106,7 +107,6 @@ class Articulation:
     def __init__(self, mesh: FaceMesh) -> None:
         self.mesh = mesh
         self.neutral = mesh.vertices.astype(np.float64)
-        idn = mesh.identity
         sk = mesh.part_slices["skin"]
         self._skin = np.arange(sk.start, sk.stop)
         v = self.neutral[self._skin]
@@ -152,9 +152,7 @@ class Articulation:
         if keep.size:
             self._fields.append(_Field(name, self._skin[keep], fall[keep, None] * vec[keep], act))
 
-    def _add_turn(
-        self, name: str, fall: F64, pivots: F64, axis: F64, act: _Act
-    ) -> None:
+    def _add_turn(self, name: str, fall: F64, pivots: F64, axis: F64, act: _Act) -> None:
         keep = np.flatnonzero(fall > 1e-3)
         if not keep.size:
             return
@@ -166,7 +164,7 @@ class Articulation:
         self._turns.append(_Turn(name, self._skin[keep], f * perp, f * cross, act))
 
     def _build_fields(self) -> None:
-        mesh, idn = self.mesh, self.mesh.identity
+        idn = self.mesh.identity
         x, y, z = self._x, self._y, self._z
         my, mw = self._my, self._mw
         front = smoothstep(-30.0, -70.0, z)
@@ -176,8 +174,16 @@ class Articulation:
         lip_l = (self._lip_side > 0) | ((self._lip_side == 0) & (y > my))
         up_h, lo_h = vermilion(idn, x, my)
         above = -self._below
-        upper_lip = lip_u * smoothstep(up_h + 7.0, up_h - 1.0, above) * smoothstep(mw + 6.0, mw - 4.0, np.abs(x))
-        lower_lip = lip_l * smoothstep(lo_h + 8.0, lo_h - 1.0, self._below) * smoothstep(mw + 6.0, mw - 4.0, np.abs(x))
+        upper_lip = (
+            lip_u
+            * smoothstep(up_h + 7.0, up_h - 1.0, above)
+            * smoothstep(mw + 6.0, mw - 4.0, np.abs(x))
+        )
+        lower_lip = (
+            lip_l
+            * smoothstep(lo_h + 8.0, lo_h - 1.0, self._below)
+            * smoothstep(mw + 6.0, mw - 4.0, np.abs(x))
+        )
         a = idn.asymmetry
         vec = lambda dx, dy, dz: np.tile([dx, dy, dz], (n, 1)).astype(float)  # noqa: E731
         for s, side in ((1.0, "Left"), (-1.0, "Right")):
@@ -254,8 +260,12 @@ class Articulation:
         self._add("mouthFunnel", mouth, 0.3 * towards_mid + vec(0.0, 0.0, -5.5),
                   _Act(INDEX["mouthFunnel"], ease=1.5))  # fmt: skip
         mid = smoothstep(mw * 0.95, mw * 0.2, np.abs(x))
-        self._add("mouthFunnel.open.upper", upper_lip * mid, vec(0.0, -2.8, 0.0), _weight("mouthFunnel"))
-        self._add("mouthFunnel.open.lower", lower_lip * mid, vec(0.0, 3.5, 0.0), _weight("mouthFunnel"))
+        self._add(
+            "mouthFunnel.open.upper", upper_lip * mid, vec(0.0, -2.8, 0.0), _weight("mouthFunnel")
+        )
+        self._add(
+            "mouthFunnel.open.lower", lower_lip * mid, vec(0.0, 3.5, 0.0), _weight("mouthFunnel")
+        )
         jf = _Act(INDEX["jawOpen"], times=INDEX["mouthFunnel"])
         jp = _Act(INDEX["jawOpen"], times=INDEX["mouthPucker"])
         self._add("corrective.jaw*funnel", mouth, 0.2 * towards_mid + vec(0.0, 0.0, -2.0), jf)
@@ -455,7 +465,9 @@ class Articulation:
         jo = float(np.clip(w[INDEX["jawOpen"]], 0.0, 1.0))
         jo = min(1.0, jo + 0.25 * float(np.clip(w[INDEX["tongueOut"]], 0.0, 1.0)) * (1.0 - jo))
         mc = float(np.clip(w[INDEX["mouthClose"]], 0.0, 1.0))
-        side = float(np.clip(w[INDEX["jawLeft"]], 0.0, 1.0) - np.clip(w[INDEX["jawRight"]], 0.0, 1.0))
+        side = float(
+            np.clip(w[INDEX["jawLeft"]], 0.0, 1.0) - np.clip(w[INDEX["jawRight"]], 0.0, 1.0)
+        )
         fwd = float(np.clip(w[INDEX["jawForward"]], 0.0, 1.0))
         if (jo == 0.0 and side == 0.0 and fwd == 0.0) or plan.jaw_at.size == 0:
             return
@@ -463,7 +475,11 @@ class Articulation:
         glide = CONDYLE_SLIDE_MM * float(smoothstep(0.2, 1.0, jo))
         slide = glide * np.array([0.0, 0.35, -0.94])
         close = math.radians(JAW_OPEN_DEG) * min(mc, jo)
-        close_slide = CONDYLE_SLIDE_MM * float(smoothstep(0.2, 1.0, min(mc, jo))) * np.array([0.0, 0.35, -0.94])
+        close_slide = (
+            CONDYLE_SLIDE_MM
+            * float(smoothstep(0.2, 1.0, min(mc, jo)))
+            * np.array([0.0, 0.35, -0.94])
+        )
         at, k = plan.jaw_at, plan.jaw_k
         jw, lw = self._jaw_w[k], self._lip_w[k]
         ang = jw * theta - lw * close

@@ -67,8 +67,13 @@ def eyeball_mesh(n_around: int = 28) -> EyeballMesh:
     base = 0
     for betas, region in ((pupil, Region.PUPIL), (iris, Region.IRIS), (sclera, Region.SCLERA)):
         b, g = np.meshgrid(betas, gamma, indexing="ij")
-        r = EYE_RADIUS_MM + CORNEA_BULGE_MM * np.clip(1.0 - (b / (IRIS_HALF_ANGLE * 1.12)) ** 2, 0.0, None) ** 2
-        p = np.stack([r * np.sin(b) * np.cos(g), r * np.sin(b) * np.sin(g), -r * np.cos(b)], axis=-1)
+        r = (
+            EYE_RADIUS_MM
+            + CORNEA_BULGE_MM * np.clip(1.0 - (b / (IRIS_HALF_ANGLE * 1.12)) ** 2, 0.0, None) ** 2
+        )
+        p = np.stack(
+            [r * np.sin(b) * np.cos(g), r * np.sin(b) * np.sin(g), -r * np.cos(b)], axis=-1
+        )
         verts.append(p.reshape(-1, 3))
         regions.append(np.full(p.shape[0] * p.shape[1], region, np.uint8))
         if region == Region.IRIS:
@@ -151,9 +156,7 @@ LOWER_REST = math.radians(-24.0)
 CANTHUS_PHI = math.radians(1.0)
 
 
-def lid_state(
-    weights: F64, left: bool, opening: float = 1.0, blink_gain: float = 1.0
-) -> LidState:
+def lid_state(weights: F64, left: bool, opening: float = 1.0, blink_gain: float = 1.0) -> LidState:
     """The lids of one eye for the 52 weights: nonlinear in blink (the upper lid falls
     slowly at first, then fast, as a lid does), following gaze (the upper lid rides on the
     cornea: 0.8 of the pitch; the lower 0.4), raised by eyeWide, lowered by squint and

@@ -300,14 +300,18 @@ def build_skin(idn: Identity) -> tuple[Part, SkinLayout, F64, float]:
     for sx in (-1.0, 1.0):
         ex = sx * idn.eye_half_spacing_mm
         ey = EYE_Y + (a.eye_dy_mm if sx > 0 else 0.0)
-        near = np.argmin((verts[:, 0] - ex) ** 2 + (verts[:, 1] - ey) ** 2 + 1e3 * (verts[:, 2] > -40))
+        near = np.argmin(
+            (verts[:, 0] - ex) ** 2 + (verts[:, 1] - ey) ** 2 + 1e3 * (verts[:, 2] > -40)
+        )
         centres.append((ex, ey, verts[near, 2] + eyes.UPPER_LID_RADIUS_MM - 4.0))
     c = np.array(centres)
     for e in c:
         d = verts - e
         # wider towards the nose: the inner corner reaches further from the pupil
         half_width = np.where(d[:, 0] * np.sign(e[0]) < 0.0, 17.0, 15.6)
-        inside = smoothstep(1.15, 0.9, np.hypot(d[:, 0] / half_width, d[:, 1] / (8.4 * idn.eye_opening)))
+        inside = smoothstep(
+            1.15, 0.9, np.hypot(d[:, 0] / half_width, d[:, 1] / (8.4 * idn.eye_opening))
+        )
         inside *= d[:, 2] < 2.0
         rho2 = d[:, 0] ** 2 + d[:, 1] ** 2
         back = e[2] - np.sqrt(np.clip((eyes.UPPER_LID_RADIUS_MM + 0.7) ** 2 - rho2, 0.0, None))
@@ -353,11 +357,13 @@ def _paint_skin(
         reg[ids] = Region.LIPS if depth == 0 else Region.MOUTH_INTERIOR
     # brows: a band over each eye, thicker inside, arching
     a = idn.asymmetry
-    for sx, e in zip((-1.0, 1.0), eye_c):
+    for sx, e in zip((-1.0, 1.0), eye_c, strict=False):
         rel = (x - e[0]) * sx  # outward positive
         by = BROW_Y + idn.brow_height_mm + (a.brow_dy_mm if sx > 0 else 0.0)
         centre = by - 3.0 * (1.0 - ((rel + 2.0) / 20.0) ** 2)
-        thick = idn.brow_thickness_mm * np.interp(rel, (-20.0, -12.0, 0.0, 16.0, 24.0), (0.0, 1.2, 1.0, 0.6, 0.0))
+        thick = idn.brow_thickness_mm * np.interp(
+            rel, (-20.0, -12.0, 0.0, 16.0, 24.0), (0.0, 1.2, 1.0, 0.6, 0.0)
+        )
         cover = smoothstep(thick / 2.0 + 1.2, thick / 2.0 - 0.8, np.abs(y - centre))
         cover *= (v[:, 2] < -60.0) * smoothstep(-20.0, -15.0, rel) * smoothstep(25.0, 19.0, rel)
         part.hair_cover[:] = np.maximum(part.hair_cover, 0.92 * cover)
@@ -369,23 +375,31 @@ def _paint_skin(
         on = ((x - nx) / (3.2 * idn.nose_width)) ** 2 + ((y - ny) / 2.0) ** 2 < 1.0
         reg[on & (v[:, 2] < -80.0)] = Region.NOSTRIL
     # albedo variation: rosy cheeks and lips' edge, age shadows under the eyes and in folds
-    for sx, e in zip((-1.0, 1.0), eye_c):
+    for sx, e in zip((-1.0, 1.0), eye_c, strict=False):
         shade *= 1.0 - (0.05 + 0.12 * idn.age) * gauss2(x, y, e[0], e[1] + 9.0, 10.0, 4.0)
         shade *= 1.0 + 0.03 * gauss2(x, y, sx * 42.0, 20.0, 14.0, 12.0)
     rng = np.random.default_rng(np.random.PCG64([0x51FACE, idn.seed, 9]))
     shade *= 1.0 + 0.025 * rng.standard_normal(shade.size)  # mottling
     if idn.facial_hair != "none":
-        beard = smoothstep(mouth_y - 18.0, mouth_y - 2.0, y + 0.35 * np.abs(x)) * smoothstep(-15.0, -40.0, v[:, 2])
-        beard *= smoothstep(70.0, 50.0, np.abs(x)) * (reg == Region.SKIN) * smoothstep(118.0, 100.0, y)
+        beard = smoothstep(mouth_y - 18.0, mouth_y - 2.0, y + 0.35 * np.abs(x)) * smoothstep(
+            -15.0, -40.0, v[:, 2]
+        )
+        beard *= (
+            smoothstep(70.0, 50.0, np.abs(x)) * (reg == Region.SKIN) * smoothstep(118.0, 100.0, y)
+        )
         moustache = gauss2(x, y, 0.0, mouth_y - 8.0, 22.0, 4.0)
         cover = np.clip(np.maximum(beard * (y > mouth_y - 6.0), moustache), 0.0, 1.0)
-        cover *= 1.0 - 0.8 * gauss2(x, y, 0.0, mouth_y + 20.0, 5.0, 6.0) * (idn.facial_hair == "stubble")
+        cover *= 1.0 - 0.8 * gauss2(x, y, 0.0, mouth_y + 20.0, 5.0, 6.0) * (
+            idn.facial_hair == "stubble"
+        )
         density = 0.22 if idn.facial_hair == "stubble" else 0.7
         # patchy: hair grows in tufts, thinner at the cheeks' edge
         tufts = np.clip(1.0 + 0.35 * rng.standard_normal(cover.size), 0.3, 1.5)
         cover = cover * smoothstep(0.0, 0.6, cover) * tufts
         skin_like = (reg == Region.SKIN) | (reg == Region.BEARD)
-        part.hair_cover[:] = np.maximum(part.hair_cover, np.clip(cover * density, 0.0, 0.9) * skin_like)
+        part.hair_cover[:] = np.maximum(
+            part.hair_cover, np.clip(cover * density, 0.0, 0.9) * skin_like
+        )
         reg[(cover * density > 0.35) & (reg == Region.SKIN)] = Region.BEARD
 
 
@@ -424,14 +438,20 @@ def _ellipsoid(
 
 
 def _arch_strip(
-    centre_z: float, radius_x: float, radius_z: float, y0: float, y1: float, n: int = 26, rows: int = 3
+    centre_z: float,
+    radius_x: float,
+    radius_z: float,
+    y0: float,
+    y1: float,
+    n: int = 26,
+    rows: int = 3,
 ) -> tuple[F64, I64]:
     """A band on an elliptic arch (a row of teeth), facing out of the arch."""
     ang = np.linspace(-math.radians(80.0), math.radians(80.0), n)
     ys = np.linspace(y0, y1, rows)
     x = radius_x * np.sin(ang)
     z = centre_z - radius_z * np.cos(ang)
-    v = np.array([(xi, yi, zi) for yi in ys for xi, zi in zip(x, z)], float)
+    v = np.array([(xi, yi, zi) for yi in ys for xi, zi in zip(x, z, strict=False)], float)
     faces = []
     for r in range(rows - 1):
         for k in range(n - 1):
@@ -453,7 +473,9 @@ def build_mouth(idn: Identity, skin: Part, layout: SkinLayout, mouth_y: float) -
     mw = idn.mouth_half_width_mm
     back = seam_z + 10.0  # the inner folds reach about 7.5 mm in
     parts = []
-    v, f = _ellipsoid((0.0, mouth_y + 2.0, back + 16.0), (mw + 6.0, 17.0, 20.0), 14, 24, inward=True)
+    v, f = _ellipsoid(
+        (0.0, mouth_y + 2.0, back + 16.0), (mw + 6.0, 17.0, 20.0), 14, 24, inward=True
+    )
     parts.append(Part("cavity", v, f, np.full(v.shape[0], Region.MOUTH_INTERIOR, np.uint8),
                       0.55 + 0.45 * smoothstep(mouth_y + 18.0, mouth_y - 10.0, v[:, 1])))  # fmt: skip
     arch_z = back + 20.0
@@ -468,7 +490,9 @@ def build_mouth(idn: Identity, skin: Part, layout: SkinLayout, mouth_y: float) -
         # darker towards the back of the arch (less light gets there)
         shade = 0.6 + 0.4 * smoothstep(arch_z - 6.0, arch_z - 19.0, v[:, 2])
         parts.append(Part(name, v, f, reg, shade))
-    v, f = _ellipsoid((0.0, mouth_y + 9.5, back + 13.0), (mw - 8.0, 5.5, 16.0), 8, 20, top_only=True)
+    v, f = _ellipsoid(
+        (0.0, mouth_y + 9.5, back + 13.0), (mw - 8.0, 5.5, 16.0), 8, 20, top_only=True
+    )
     parts.append(Part("tongue", v, f, np.full(v.shape[0], Region.TONGUE, np.uint8)))
     return parts
 
@@ -476,7 +500,7 @@ def build_mouth(idn: Identity, skin: Part, layout: SkinLayout, mouth_y: float) -
 def build_eyes(idn: Identity, centres: F64) -> tuple[list[Part], eyes.EyeballMesh]:
     ball = eyes.eyeball_mesh()
     parts = []
-    for side, c in zip(("right", "left"), centres):
+    for side, c in zip(("right", "left"), centres, strict=False):
         parts.append(Part(f"eyeball_{side}", ball.vertices + c, ball.faces.copy(),
                           ball.regions.copy(), ball.shade.copy()))  # fmt: skip
         rest = eyes.lid_state(np.zeros(52), side == "left", idn.eye_opening)
@@ -516,7 +540,9 @@ def build_glasses(idn: Identity, centres: F64) -> list[Part]:
         b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
         b2 = np.cross(tang, b1)
         ang = np.linspace(0.0, 2 * math.pi, 8, endpoint=False)
-        ring = radius * (np.cos(ang)[None, :, None] * b1[:, None] + np.sin(ang)[None, :, None] * b2[:, None])
+        ring = radius * (
+            np.cos(ang)[None, :, None] * b1[:, None] + np.sin(ang)[None, :, None] * b2[:, None]
+        )
         v = (path[:, None] + ring).reshape(-1, 3)
         m = n if closed else n - 1
         for i in range(m):
@@ -531,14 +557,30 @@ def build_glasses(idn: Identity, centres: F64) -> list[Part]:
 
     t = np.linspace(0.0, 2 * math.pi, 36, endpoint=False)
     for c in centres:
-        rim = np.stack([c[0] + 21.0 * np.cos(t), c[1] + 2.0 + 15.0 * np.sin(t), np.full(t.size, front_z)], -1)
+        rim = np.stack(
+            [c[0] + 21.0 * np.cos(t), c[1] + 2.0 + 15.0 * np.sin(t), np.full(t.size, front_z)], -1
+        )
         tube(rim, 1.3, True)
     xb = abs(float(centres[0, 0])) - 21.0
-    bridge = np.stack([np.linspace(-xb, xb, 8), centres[0, 1] - 4.0 - 3.0 * np.sin(np.linspace(0, math.pi, 8)), np.full(8, front_z)], -1)
+    bridge = np.stack(
+        [
+            np.linspace(-xb, xb, 8),
+            centres[0, 1] - 4.0 - 3.0 * np.sin(np.linspace(0, math.pi, 8)),
+            np.full(8, front_z),
+        ],
+        -1,
+    )
     tube(bridge, 1.1, False)
-    for sx, c in zip((-1.0, 1.0), centres):
+    for sx, c in zip((-1.0, 1.0), centres, strict=False):
         x0 = c[0] + sx * 21.0
-        temple = np.stack([np.linspace(x0, sx * 74.0, 10), np.full(10, c[1] - 2.0), np.linspace(front_z, 5.0, 10)], -1)
+        temple = np.stack(
+            [
+                np.linspace(x0, sx * 74.0, 10),
+                np.full(10, c[1] - 2.0),
+                np.linspace(front_z, 5.0, 10),
+            ],
+            -1,
+        )
         tube(temple, 1.2, False)
     v = np.concatenate(verts)
     f = np.array(faces, np.int64)
@@ -553,7 +595,12 @@ def build_face_mesh(idn: Identity) -> FaceMesh:
     skin, layout, centres, mw = build_skin(idn)
     mouth_y = EYE_Y + (MOUTH_Y - EYE_Y) * idn.length
     eye_parts, ball = build_eyes(idn, centres)
-    parts = [skin, *eye_parts, *build_mouth(idn, skin, layout, mouth_y), *build_glasses(idn, centres)]
+    parts = [
+        skin,
+        *eye_parts,
+        *build_mouth(idn, skin, layout, mouth_y),
+        *build_glasses(idn, centres),
+    ]
     verts, faces, regions, shade, slices, albedo = [], [], [], [], {}, []
     pal = palette(idn)
     table = np.zeros((max(int(r) for r in Region) + 1, 3))
@@ -572,7 +619,9 @@ def build_face_mesh(idn: Identity) -> FaceMesh:
         # hair over skin: the skin's colour where the hair is sparse
         skin_col = table[Region.SKIN] * p.shade[:, None]
         hairy = (p.regions == Region.BROW) | (p.regions == Region.BEARD) | (p.hair_cover > 0)
-        col[hairy] = (1.0 - p.hair_cover[hairy, None]) * skin_col[hairy] + p.hair_cover[hairy, None] * hair
+        col[hairy] = (1.0 - p.hair_cover[hairy, None]) * skin_col[hairy] + p.hair_cover[
+            hairy, None
+        ] * hair
         albedo.append(col)
         base += n
     return FaceMesh(

@@ -139,7 +139,9 @@ def _landmark_vertices(mesh: FaceMesh) -> npt.NDArray[np.int64]:
 
     ids: list[int] = []
     # 0-16: the frontal outline from the right ear level round the chin to the left
-    chin_y = float(v[outer][np.abs(sv[:, 0]) < 2.0][:, 1][v[outer][np.abs(sv[:, 0]) < 2.0][:, 2] < -50.0].max())
+    chin_y = float(
+        v[outer][np.abs(sv[:, 0]) < 2.0][:, 1][v[outer][np.abs(sv[:, 0]) < 2.0][:, 2] < -50.0].max()
+    )
     top_y = EYE_Y + 8.0
     from sim.face.articulation import _vertex_normals
 
@@ -186,7 +188,11 @@ def _landmark_vertices(mesh: FaceMesh) -> npt.NDArray[np.int64]:
 
     def in_sight(i: int) -> bool:
         # in front of the skin there (the corners of the opening tuck under it)
-        d = (skin_v[:, 0] - v[i, 0]) ** 2 + (skin_v[:, 1] - v[i, 1]) ** 2 + 1e6 * (skin_v[:, 2] > -40.0)
+        d = (
+            (skin_v[:, 0] - v[i, 0]) ** 2
+            + (skin_v[:, 1] - v[i, 1]) ** 2
+            + 1e6 * (skin_v[:, 2] > -40.0)
+        )
         near = np.argsort(d)[:4]
         return bool(v[i, 2] < skin_v[near, 2].min() - 0.3)
 

@@ -88,13 +88,17 @@ EVERY = 6  # frames: a few per take keeps the detectors' cost modest
 
 
 @pytest.fixture(scope="module")
-def diverse_frames(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[int, str], tuple[list[VideoFrame], dict]]:
+def diverse_frames(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> dict[tuple[int, str], tuple[list[VideoFrame], dict]]:
     """Every sixth colour frame of a 1.5 s take per subject and light."""
     cache = tmp_path_factory.mktemp("cache")
     out = {}
     for seed in DIVERSE:
         for condition in CONDITIONS:
-            cfg = SimConfig(duration_s=1.5).replace(**{"subject.seed": seed, "video.condition": condition})
+            cfg = SimConfig(duration_s=1.5).replace(
+                **{"subject.seed": seed, "video.condition": condition}
+            )
             world = SimWorld(cfg, cache_dir=cache)
             frames = []
             with world.camera as cam:
@@ -116,8 +120,12 @@ def test_haar_finds_diverse_subjects_in_studio_and_dark_light(diverse_frames) ->
     rates = {}
     for key, (frames, _) in diverse_frames.items():
         found = sum(
-            len(cascade.detectMultiScale(cv2.cvtColor(f.bgr(), cv2.COLOR_BGR2GRAY), 1.1, 4,
-                                         minSize=(60, 60))) > 0  # fmt: skip
+            len(
+                cascade.detectMultiScale(
+                    cv2.cvtColor(f.bgr(), cv2.COLOR_BGR2GRAY), 1.1, 4, minSize=(60, 60)
+                )
+            )
+            > 0
             for f in frames
         )
         assert len(frames) >= 14
@@ -127,7 +135,9 @@ def test_haar_finds_diverse_subjects_in_studio_and_dark_light(diverse_frames) ->
 
 
 @pytest.mark.shared
-def test_mediapipe_finds_diverse_subjects_where_they_are(diverse_frames, face_landmarker_model: Path) -> None:
+def test_mediapipe_finds_diverse_subjects_where_they_are(
+    diverse_frames, face_landmarker_model: Path
+) -> None:
     if importlib.util.find_spec("mediapipe") is None:
         pytest.skip("mediapipe is not installed (pip install --no-deps mediapipe; see docs)")
     from fitting.landmarks import MediaPipeLandmarks
@@ -144,7 +154,9 @@ def test_mediapipe_finds_diverse_subjects_where_they_are(diverse_frames, face_la
                 if lm is None:
                     continue
                 found += 1
-                d = np.linalg.norm(lm.points_px[17:] - truth["landmarks_2d"][f.stamp.seq][17:], axis=1)
+                d = np.linalg.norm(
+                    lm.points_px[17:] - truth["landmarks_2d"][f.stamp.seq][17:], axis=1
+                )
                 err.append(float(np.median(d)))
         rates[key] = found / len(frames)
         errors[key] = float(np.median(err)) if err else float("inf")

@@ -177,7 +177,9 @@ def test_pupils_and_lips_are_darker_than_skin(renderer, subject):
     sclera_px, _ = material_pixel(rig, Region.SCLERA)
     # the pupil is about 3 px across at 600 mm: after the optics' blur it reads dark, not black
     assert mean_at(pupil_px) < 0.6 * skin
-    assert mean_at(pupil_px) < 0.6 * np.percentile(g[tuple(np.round(sclera_px[:, ::-1]).astype(int).T)], 90)
+    assert mean_at(pupil_px) < 0.6 * np.percentile(
+        g[tuple(np.round(sclera_px[:, ::-1]).astype(int).T)], 90
+    )
     assert mean_at(lips_px) < skin
 
 

@@ -73,7 +73,9 @@ def test_identity_stays_in_realistic_ranges() -> None:
         # the iBUG layout: image-left eye (36-41) at -x, brows above eyes above the nose tip
         # above the mouth above the chin (y down)
         assert lm[36:42, 0].mean() < 0 < lm[42:48, 0].mean()
-        assert lm[17:27, 1].mean() < lm[36:48, 1].mean() < lm[30, 1] < lm[48:68, 1].mean() < lm[8, 1]
+        assert (
+            lm[17:27, 1].mean() < lm[36:48, 1].mean() < lm[30, 1] < lm[48:68, 1].mean() < lm[8, 1]
+        )
 
 
 def test_lips_meet_at_jaw_open_equals_mouth_close_and_part_when_the_jaw_opens(subjects) -> None:
