@@ -253,7 +253,8 @@ class Articulation:
             # mouthLeft/Right move the whole mouth to that side, round the face
             self._add("mouth" + side, gauss2(x, y, 0.0, my + 2.0, 24.0, 16.0) * front,
                       vec(s * 7.0, 0.0, 1.0), _weight("mouth" + side))  # fmt: skip
-        mouth = gauss2(x, y, 0.0, my, 22.0, 13.0) * front
+        # flat across the mouth (a super-gaussian in x): the corners move with the lips
+        mouth = np.exp(-((x / (mw + 4.0)) ** 4) - ((y - my) / 13.0) ** 2) * front
         towards_mid = np.stack([-x, 0.0 * x, 0.0 * x], -1)
         self._add("mouthPucker", mouth, 0.45 * towards_mid + vec(0.0, 0.0, -7.5),
                   _Act(INDEX["mouthPucker"], ease=1.5))  # fmt: skip

@@ -217,3 +217,28 @@ def test_config_is_checked() -> None:
         make_subject(2, SubjectSection(seed=1))
     with pytest.raises(ConfigError):
         make_subject(1).face.shape(np.zeros(51))
+
+
+def test_combinations_keep_their_meaning_with_the_jaw_open(subjects) -> None:
+    """The correctives: a pucker or funnel on an open jaw still purses the lips forward and
+    in; a smile on an open jaw still lifts and widens the corners (less lift, more width)."""
+    f = subjects[2].face
+
+    def lm(**kw: float) -> np.ndarray:
+        return f.landmarks(f.shape(w_of(**kw)))
+
+    def width(p: np.ndarray) -> float:
+        return float(p[54, 0] - p[48, 0])
+
+    jaw = lm(jawOpen=0.5)
+    for shape in ("mouthPucker", "mouthFunnel"):
+        both = lm(jawOpen=0.5, **{shape: 1.0})
+        assert both[[51, 57], 2].mean() < jaw[[51, 57], 2].mean() - 5.0  # forward (-z)
+        assert width(both) < 0.8 * width(jaw)
+    smile = lm(jawOpen=0.5, mouthSmileLeft=1.0, mouthSmileRight=1.0)
+    assert width(smile) > width(jaw) + 6.0
+    assert smile[[48, 54], 1].mean() < jaw[[48, 54], 1].mean() - 2.0  # corners up (-y)
+    lift_closed = (
+        lm()[[48, 54], 1].mean() - lm(mouthSmileLeft=1.0, mouthSmileRight=1.0)[[48, 54], 1].mean()
+    )
+    assert jaw[[48, 54], 1].mean() - smile[[48, 54], 1].mean() < lift_closed
