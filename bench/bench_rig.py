@@ -153,7 +153,7 @@ def mediapipe_check(seed: int) -> None:
     from fitting.arkit import BLENDSHAPE_NAMES
     from fitting.landmarks import MediaPipeLandmarks
     from sim.render import RenderConfig, Renderer, oak_d_calibration
-    from sim.subject import make_subject
+    from tests.rig_subjects import make_rig_subject as make_subject
 
     model = (
         Path(__file__).resolve().parent.parent.parent / "shared" / "models" / "face_landmarker.task"
@@ -229,7 +229,7 @@ def main() -> None:
     print(f"paint() 40k points: {(time.perf_counter() - t0) / 10 * 1e3:.1f} ms")
     palette = DEFAULT_PALETTE
     if args.seed is not None:
-        from sim.subject import make_subject
+        from tests.rig_subjects import make_rig_subject as make_subject
 
         t0 = time.perf_counter()
         subj = make_subject(args.seed)
@@ -253,7 +253,7 @@ def main() -> None:
     if args.subjects:
         import cv2
 
-        from sim.subject import make_subject
+        from tests.rig_subjects import make_rig_subject as make_subject
 
         rows = []
         for expr in ({}, {"mouthSmileLeft": 0.8, "mouthSmileRight": 0.8, "jawOpen": 0.15}):
