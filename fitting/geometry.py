@@ -50,6 +50,38 @@ def rigid_align(src: npt.ArrayLike, dst: npt.ArrayLike) -> tuple[F64, F64]:
     return rot, cb - rot @ ca
 
 
+def align_head_frames(pred_pose: npt.ArrayLike, true_pose: npt.ArrayLike) -> tuple[F64, F64]:
+    """The one rigid transform ``X`` between two head frames, from pose trajectories.
+
+    Two systems that track the same head may each put its head frame elsewhere in the head
+    (a rig's origin and axes are its author's choice), so their poses differ by a constant
+    ``X`` applied on the head side: ``T_true(t) ~ T_pred(t) X``, i.e. ``R_true = R_pred R_X``
+    and ``t_true = R_pred t_X + t_pred``. ``R_X`` is the chordal mean of ``R_pred^T R_true``
+    over the frames (the SVD projection of their sum onto SO(3)) and ``t_X`` the least-squares
+    translation given it. Only a constant offset is taken out: a per-frame tracking error
+    stays. Poses are (N, 6): axis-angle (rad) then mm.
+
+    Returns:
+        ``(R_X, t_X)``: apply with :func:`compose_head_frame`.
+    """
+    p, q = np.asarray(pred_pose, np.float64), np.asarray(true_pose, np.float64)
+    rp, rq = axis_angle_to_matrix(p[:, :3]), axis_angle_to_matrix(q[:, :3])
+    m = np.einsum("nji,njk->ik", rp, rq)  # sum of R_pred^T R_true
+    u, _, vt = np.linalg.svd(m)
+    rot = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    t = np.einsum("nji,nj->ni", rp, q[:, 3:] - p[:, 3:]).mean(axis=0)
+    return rot, t
+
+
+def compose_head_frame(pose: npt.ArrayLike, rot: npt.ArrayLike, t: npt.ArrayLike) -> F64:
+    """Poses (N, 6) with the head frame moved by ``(rot, t)``: ``T(t) X``."""
+    p = np.asarray(pose, np.float64)
+    rp = axis_angle_to_matrix(p[:, :3])
+    r_new = rp @ np.asarray(rot, np.float64)
+    t_new = np.einsum("nij,j->ni", rp, np.asarray(t, np.float64)) + p[:, 3:]
+    return np.concatenate([matrix_to_axis_angle(r_new), t_new], axis=1)
+
+
 def pose_points(points_head: npt.ArrayLike, pose: npt.ArrayLike) -> F64:
     """Head-frame points (..., N, 3) in the camera frame for poses (..., 6)."""
     p = np.asarray(points_head, dtype=np.float64)
