@@ -2,8 +2,8 @@
 
     python bench/bench_demo.py [--competitors 1] [--out /tmp/demo-bench] [--quick]
 
-Removes ``--out``, optionally starts N competitors (``nice -n 10``, each one Python busy
-loop: one CPU-bound process per competitor), runs ``avrig demo --out OUT --preview 0
+Removes ``--out``, optionally starts N competitors (each one Python busy loop at the
+demo's own priority unless ``--nice``: one CPU-bound process per competitor), runs ``avrig demo --out OUT --preview 0
 --no-progress`` in a subprocess, and prints the demo's own expectation (its first lines),
 the seconds of each step (from the demo's own timestamps of its step lines), the total, and
 the load average before and after. The issue's budget: 10 minutes on 2 quiet cores, 15
@@ -28,6 +28,7 @@ BUSY = "while True: pass"
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--competitors", type=int, default=1, help="CPU-bound processes beside it")
+    p.add_argument("--nice", type=int, default=0, help="the competitors' niceness (0: as the demo)")
     p.add_argument("--out", type=Path, default=Path("/tmp/demo-bench"))
     p.add_argument("--quick", action="store_true", help="avrig demo --quick (smoke)")
     a = p.parse_args()
@@ -35,7 +36,7 @@ def main() -> None:
         shutil.rmtree(a.out)
     load0 = os.getloadavg()[0]
     busy = [
-        subprocess.Popen(["nice", "-n", "10", sys.executable, "-c", BUSY])
+        subprocess.Popen(["nice", "-n", str(a.nice), sys.executable, "-c", BUSY])
         for _ in range(a.competitors)
     ]
     cmd = [sys.executable, "-m", "avrig", "demo", "--out", str(a.out), "--preview", "0",
