@@ -33,7 +33,7 @@ import numpy.typing as npt
 
 from capture.errors import AvrigError
 from fitting.arkit import INDEX, N_BLENDSHAPES
-from fitting.av_offset import SIM_LIP_LEAD_MS
+from fitting.av_offset import AvOffsetConfig
 from fitting.frame_fit import FitConfig, FitResult, FrameFitter
 from fitting.labels import FrameLabel, LabelsWriter, labels_path
 from fitting.rig import FaceRig
@@ -53,8 +53,8 @@ class LabelConfig:
 
     ``landmarks``: ``auto`` uses MediaPipe's Face Landmarker when it is installed and its
     model is found, else none; ``mediapipe`` requires it; ``none`` labels from depth (and
-    the colour image for gaze) alone. ``expected_lead_ms``: the lips' natural lead over
-    the sound, subtracted by the A/V check (see :mod:`fitting.av_offset`).
+    the colour image for gaze) alone. ``av``: the A/V offset check from bilabial releases
+    (see :mod:`fitting.av_offset`).
     """
 
     fit: FitConfig = field(default_factory=FitConfig)
@@ -62,7 +62,7 @@ class LabelConfig:
     landmark_model: str | None = None
     chunk_frames: int = 300
     av_check: bool = True
-    expected_lead_ms: float = SIM_LIP_LEAD_MS
+    av: AvOffsetConfig = field(default_factory=AvOffsetConfig)
     interp_prior_weight: float = 1.0
 
     def __post_init__(self) -> None:
@@ -176,8 +176,7 @@ def label_take(
                 lm_src.close()
         av = None
         if cfg.av_check and "/audio" in topics:
-            av = _av_check(reader, info, index.rgb_t, state.weights, state.trusted,
-                           cfg.expected_lead_ms)  # fmt: skip
+            av = _av_check(reader, info, index.rgb_t, state.weights, state.trusted, cfg.av)
     depth_frames = int((index.depth_of_rgb >= 0).sum())
     meta = {
         "take": str(take.name),
@@ -552,24 +551,24 @@ def _fit_for_depth_rate(fit: FitConfig, depth_t_ns: npt.NDArray[np.int64]) -> Fi
     return fit if k == 1 else dataclasses.replace(fit, iterations=fit.iterations * k)
 
 
-def _av_check(reader: Any, info: Any, rgb_t, W, trusted, lead_ms: float) -> dict[str, Any] | None:
+def _av_check(
+    reader: Any, info: Any, rgb_t, W, trusted, cfg: AvOffsetConfig
+) -> dict[str, Any] | None:
     """The A/V offset of the take from its labels and audio (see fitting.av_offset)."""
     from capture.messages import AudioBlock
-    from fitting.av_offset import estimate_av_offset, speech_envelope
+    from fitting.av_offset import estimate_av_offset, lip_gap
     from sync.clock import ClockModel, audio_sample_time
 
     clock = info.clocks.get("audio")
-    blocks = []
-    for rec in reader.messages(["/audio"]):
-        if isinstance(rec.message, AudioBlock):
-            blocks.append((rec.t_host_ns, rec.message))
+    take_audio = reader.take_audio()  # one sample timeline across a reopened microphone
+    blocks = [(t, b) for t, b in take_audio.blocks if isinstance(b, AudioBlock)]
     if not blocks:
         return None
     rate = blocks[0][1].rate_hz
     samples = np.concatenate([b.samples for _, b in blocks])
     first = np.concatenate([b.first_sample + np.arange(len(b.samples)) for _, b in blocks])
-    model = None
-    if isinstance(clock, dict):
+    model = take_audio.model
+    if model is None and isinstance(clock, dict):
         try:
             model = ClockModel.from_dict(clock)
         except (ValueError, KeyError, TypeError):
@@ -578,11 +577,9 @@ def _av_check(reader: Any, info: Any, rgb_t, W, trusted, lead_ms: float) -> dict
         t_ns = np.asarray(audio_sample_time(model, first), dtype=np.float64)
     else:  # no fitted model: each block's log time (host time of its first sample)
         t_ns = np.concatenate([t + np.arange(len(b.samples)) * 1e9 / rate for t, b in blocks])
-    env_t, env = speech_envelope(samples, t_ns, rate)
     ok = trusted & np.isfinite(W).all(axis=1)
-    mouth = (W[:, INDEX["jawOpen"]] - W[:, INDEX["mouthClose"]]).astype(np.float64)
-    res = estimate_av_offset(rgb_t[ok].astype(np.float64), mouth[ok], env_t, env,
-                             expected_lead_ms=lead_ms)  # fmt: skip
+    res = estimate_av_offset(rgb_t[ok].astype(np.float64), lip_gap(W[ok]), samples, t_ns, rate,
+                             cfg)  # fmt: skip
     d = res.as_dict()
     d["source"] = "audio clock model" if model is not None else "block log times"
     w = res.warning()

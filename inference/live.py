@@ -10,6 +10,13 @@ Stages, in data-flow order (threads in brackets):
    tap whose ``read`` also hands each block to the worker (enqueue, nothing more), so the
    worker's log-mel runs on the audio as it arrives rather than on the synchroniser's
    fixed window.
+1b. **Hand-over** [router -> worker]: :class:`BundleSlot`. Under a real clock it holds ONE
+   bundle, the newest: a bundle the worker has not taken before the next one comes is
+   dropped as ``stale``, and one that waited longer than ``LiveConfig.shed_age_ns`` in the
+   slot is dropped as ``late`` when taken, so under CPU contention frames are shed instead
+   of queued and the latency stays bounded. Every drop is counted by reason
+   (``LiveStats.shed``). Under virtual time nothing is dropped (a FIFO): there is no
+   deadline to keep.
 2. **Face crop** [worker]: :class:`BackgroundDetectTracker`, the shared
    :class:`~inference.face_track.FaceTracker` with its periodic re-detection (tens of ms
    with Haar) moved to a thread of its own, so no frame waits for the detector while the
@@ -43,6 +50,14 @@ Latency (host monotonic ns, per frame; only under a real clock):
   half the exposure, readout, USB);
 * ``microphone``: the completing block's arrival minus the host time of that block's last
   sample (the microphone's own latency: its block length is on top of this, in the window).
+
+On a replay (``LiveConfig.replay``) the take's timeline runs on the replay's own clock (each
+message is due at its recorded host time, re-based and divided by the speed), which the
+synchroniser's clock models (fitted for devices that drift by ppm, not by a factor of two)
+do not follow at another speed than 1. So ``end_to_end`` is then taken from the frame's due
+time on the replay's clock, and ``camera`` / ``microphone`` are not measured: a replay
+releases each message at its recorded capture time, so they would measure nothing.
+``added`` is host clock to host clock and means the same on a replay.
 """
 
 from __future__ import annotations
@@ -69,6 +84,7 @@ from inference.face_track import FaceTrackConfig, FaceTracker, Track
 from inference.features import (
     HOP_SAMPLES,
     N_MELS,
+    PAST_FRAMES,
     WIN_SAMPLES,
     StreamingLogMel,
     context_frames,
@@ -78,7 +94,7 @@ from inference.outputs import LiveFrame
 from inference.runtime import CROP_PX, ModelError, OnnxModel
 from inference.smoothing import OutputSmoother, SmoothingConfig
 from sync.replay import EndOfStream as ReplayEnd
-from sync.router import Router, RouterConfig, RouterResult
+from sync.router import Router, RouterConfig, RouterResult, outage_lines
 from sync.synchroniser import Bundle, SyncConfig
 
 log = logging.getLogger(__name__)
@@ -129,6 +145,13 @@ class LiveConfig:
             replay as fast as possible): no waiting on the wall clock, no latency figures.
         read_timeout_s: a device read waits at most this (DeviceTimeout beyond it).
         status_interval_s: how often ``status`` is called.
+        replay: the devices are a replayed take (``sync.replay.SessionReplay``): latencies on
+            the replay's own clock, the devices' own not measured (module docstring).
+        shed_stale_frames: under a real clock, keep only the newest bundle for the worker
+            (see :class:`BundleSlot`); False queues every bundle (the latency then grows
+            without bound whenever the worker is slower than the camera).
+        shed_age_ns: a bundle that waited longer than this for the worker is dropped as
+            late (default 25 ms: 1.5 frame intervals at 60 fps).
 
     Raises:
         ConfigError: an unknown context or a value out of range.
@@ -145,9 +168,16 @@ class LiveConfig:
     virtual_time: bool = False
     read_timeout_s: float = 1.0
     status_interval_s: float = 1.0
+    replay: bool = False
+    shed_stale_frames: bool = True
+    shed_age_ns: int = 25 * _MS
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "model_path", Path(self.model_path))
+        if not 0 < self.shed_age_ns <= 1_000 * _MS:
+            raise ConfigError(
+                f"shed_age_ns must be in (0, 1 s], got {self.shed_age_ns}", hint="Use the default."
+            )
         if self.context not in ("causal", "noncausal"):
             raise ConfigError(
                 f"context must be 'causal' or 'noncausal', got {self.context!r}",
@@ -213,11 +243,16 @@ class LiveStats:
         rgb_seq_missing: RGB frames lost before the synchroniser (sequence gaps: the
             device or its link dropped them) and ``rgb_buffer_full``: dropped by the
             router's queue (avrig fell behind).
+        shed: bundles the hand-over dropped instead of queueing, by reason ("stale":
+            replaced by a newer frame before the worker took it, "late": waited longer than
+            ``shed_age_ns``); under virtual time always zero.
         seq: device sequence number of each frame sent.
         added_ns, end_to_end_ns, camera_ns, microphone_ns: per frame (see the module
             docstring); empty under virtual time. ``microphone_ns`` only where the frame's
             audio came from a block (so it may be shorter).
         cpu_ns: worker thread CPU time per frame (crop, features, network, smoothing, sends).
+        detector_cpu_ns: the background detector thread's CPU time over the whole run (not
+            in ``cpu_ns``; add it for the pipeline's full cost).
         infer_ns: wall time of the network call per frame.
         wall_s: the run's length.
         router: the router's result (per-stream accounting, clock models).
@@ -232,6 +267,7 @@ class LiveStats:
     n_inline_detections: int
     rgb_seq_missing: int
     rgb_buffer_full: int
+    shed: dict[str, int]
     seq: npt.NDArray[np.int64]
     added_ns: npt.NDArray[np.int64]
     end_to_end_ns: npt.NDArray[np.int64]
@@ -239,13 +275,16 @@ class LiveStats:
     microphone_ns: npt.NDArray[np.int64]
     cpu_ns: npt.NDArray[np.int64]
     infer_ns: npt.NDArray[np.int64]
+    detector_cpu_ns: int
     wall_s: float
     router: RouterResult | None
     context: str
+    replay: bool = False
 
     @property
     def dropped_frames(self) -> int:
-        """Frames avrig itself lost: refused by a full queue, or delivered without an output."""
+        """Frames avrig itself lost: refused by a full queue, or delivered without an output
+        (shed by the hand-over, ``shed``, or cut off by a failure)."""
         return self.rgb_buffer_full + (self.n_bundles - self.n_outputs)
 
     def latency_ms(self) -> dict[str, dict[str, float | None]]:
@@ -262,7 +301,9 @@ class LiveStats:
         lines = [
             f"{self.n_outputs}/{self.n_bundles} frames sent in {self.wall_s:.1f} s ({fps:.1f} fps), "
             f"{self.context} model; face lost in {self.n_video_missing}, "
-            f"audio missing in {self.n_audio_missing}; dropped by avrig {self.dropped_frames}, "
+            f"audio missing in {self.n_audio_missing}; dropped by avrig {self.dropped_frames} "
+            f"(shed stale {self.shed.get('stale', 0)}, late {self.shed.get('late', 0)}; "
+            f"router queue full {self.rgb_buffer_full}), "
             f"lost before avrig (sequence gaps) {self.rgb_seq_missing}",
         ]
         lat = self.latency_ms()
@@ -273,7 +314,16 @@ class LiveStats:
                 return "n/a"
             return f"p50 {d['p50']:.2f} ms, p99 {d['p99']:.2f} ms, max {d['max']:.2f} ms"
 
-        if len(self.added_ns):
+        if len(self.added_ns) and self.replay:
+            lines.append(f"latency avrig adds (last input's arrival -> sent): {fmt('added')}")
+            lines.append(
+                f"end to end on the replay's clock (frame due -> sent): {fmt('end_to_end')}"
+            )
+            lines.append(
+                "devices' own: not measured on a replay (it releases each message at its "
+                "recorded capture time)"
+            )
+        elif len(self.added_ns):
             lines.append(f"latency avrig adds (last input's arrival -> sent): {fmt('added')}")
             lines.append(f"end to end (mid-exposure -> sent): {fmt('end_to_end')}")
             lines.append(
@@ -283,6 +333,9 @@ class LiveStats:
         else:
             lines.append("latency: not measured (virtual time)")
         lines.append(f"worker CPU per frame: {fmt('cpu')}; network call: {fmt('infer')}")
+        if self.n_outputs:
+            per = self.detector_cpu_ns / self.n_outputs / 1e6
+            lines.append(f"background detector CPU: {per:.2f} ms per frame sent (mean)")
         return lines
 
 
@@ -311,6 +364,7 @@ class BackgroundDetectTracker(FaceTracker):
         self._flowed: npt.NDArray[np.float64] | None = None
         self.n_inline_detections = 0
         self.n_background_detections = 0
+        self.background_cpu_ns = 0  # the detector thread's CPU time (the worker's is counted apart)
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
@@ -362,9 +416,22 @@ class BackgroundDetectTracker(FaceTracker):
             self.n_background_detections += 1
             self._pending_raw = tracked.copy()
             self._pending = self._pool.submit(
-                super()._detect, np.array(bgr, copy=True), np.array(work, copy=True), scale, t_ms
+                self._timed_detect,
+                np.array(bgr, copy=True),
+                np.array(work, copy=True),
+                scale,
+                t_ms,
             )
         return tracked.copy()  # agrees with the track: no change now, features re-seeded
+
+    def _timed_detect(
+        self, bgr: npt.NDArray[np.uint8], work: npt.NDArray[np.uint8], scale: float, t_ms: int
+    ) -> npt.NDArray[np.float64] | None:
+        t0 = time.thread_time_ns()
+        try:
+            return FaceTracker._detect(self, bgr, work, scale, t_ms)
+        finally:
+            self.background_cpu_ns += time.thread_time_ns() - t0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -403,11 +470,37 @@ class AudioTap(OpenCloseContext):
     def read(self, timeout_s: float) -> AudioBlock:
         try:
             block = self.microphone.read(timeout_s)
+        except DeviceDisconnected as e:
+            # a microphone the router will reopen is not the end of the audio: the features
+            # restart on the new timeline when its blocks come
+            if isinstance(e, EndOfStream | ReplayEnd) or not self.reopenable:
+                self.blocks.put(None)
+            raise
         except BaseException:
             self.blocks.put(None)
             raise
         self.blocks.put(block)
         return block
+
+    @property
+    def reopenable(self) -> bool:
+        return callable(getattr(self.microphone, "reconnect", None))
+
+    def reconnect(self, timeout_s: float) -> str:
+        """The microphone's own ``reconnect`` (the router reopens it through the tap).
+
+        Raises:
+            DeviceDisconnected: this microphone cannot be reopened (the run ends).
+            DeviceNotFound, DeviceBusy, DeviceTimeout: as the microphone's.
+        """
+        reconnect = getattr(self.microphone, "reconnect", None)
+        if reconnect is None:
+            self.blocks.put(None)
+            raise DeviceDisconnected(
+                f"{self.microphone.info.name or 'The microphone'} cannot be reopened.",
+                hint="Replug it and start again.",
+            )
+        return str(reconnect(timeout_s))
 
 
 class AudioFeatures:
@@ -526,6 +619,72 @@ def _level_db(samples: npt.NDArray[np.int16]) -> float | None:
 
 
 # ---------------------------------------------------------------------------------------------
+# The hand-over from the router to the worker: latest frame wins
+
+
+class BundleSlot:
+    """The router's bundles for the worker: one slot (newest wins) or, without shedding, a FIFO.
+
+    ``put`` runs on the router's pump and never blocks. With ``shed`` a bundle still in the
+    slot when the next comes is dropped as ``stale``; ``get`` drops a bundle that waited
+    longer than ``max_age_ns`` in the slot (by ``now_ns``, from its ``put``) as ``late``
+    and waits for a newer one. ``None`` marks the end: ``get`` returns the bundle still held first, then None.
+
+    Attributes:
+        shed: {"stale": n, "late": n}, bundles dropped by reason.
+    """
+
+    def __init__(
+        self, *, shed: bool, max_age_ns: int, now_ns: Callable[[], int] | None = None
+    ) -> None:
+        self._shed = shed
+        self._max_age_ns = max_age_ns
+        self._now_ns = now_ns
+        self._items: deque[tuple[Bundle, int]] = deque()
+        self._ended = False
+        self._cond = threading.Condition()
+        self.shed: dict[str, int] = {"stale": 0, "late": 0}
+
+    def put(self, bundle: Bundle | None) -> None:
+        with self._cond:
+            if bundle is None:
+                self._ended = True
+            else:
+                if self._shed and self._items:
+                    self._items.popleft()
+                    self.shed["stale"] += 1
+                self._items.append((bundle, self._now_ns() if self._now_ns is not None else 0))
+            self._cond.notify()
+
+    def get(self, timeout: float | None = None) -> Bundle | None:
+        """The next bundle (None at the end).
+
+        Raises:
+            queue.Empty: nothing came within ``timeout`` seconds (as ``queue.Queue.get``).
+        """
+        with self._cond:
+            while True:
+                if not self._cond.wait_for(lambda: bool(self._items) or self._ended, timeout):
+                    raise queue.Empty
+                if not self._items:
+                    return None
+                b, t_put = self._items.popleft()
+                if (
+                    self._shed
+                    and self._now_ns is not None
+                    and not self._ended
+                    and self._now_ns() - t_put > self._max_age_ns
+                ):
+                    self.shed["late"] += 1
+                    continue
+                return b
+
+    @property
+    def n_shed(self) -> int:
+        return sum(self.shed.values())
+
+
+# ---------------------------------------------------------------------------------------------
 # The worker
 
 
@@ -571,7 +730,11 @@ class _Worker:
         self.on_frame = on_frame
         self.now_ns = now_ns
         self.smoother = OutputSmoother(cfg.smoothing)
-        self.bundles: queue.SimpleQueue[Bundle | None] = queue.SimpleQueue()
+        self.bundles = BundleSlot(
+            shed=cfg.shed_stale_frames and now_ns is not None,
+            max_age_ns=cfg.shed_age_ns,
+            now_ns=now_ns,
+        )
         self.error: BaseException | None = None
         self.audio_stalled = False
         self._zero_crop = np.zeros((CROP_PX, CROP_PX), np.uint8)
@@ -588,14 +751,88 @@ class _Worker:
         self.cpu: list[int] = []
         self.infer: list[int] = []
         self.router_stats: Callable[[], Mapping[str, Any]] = dict
+        self.camera_down: Callable[[], bool] = lambda: False
+        """Whether the camera is away now (the router is reopening it)."""
+        self.n_audio_only = 0
+        self._audio_map: tuple[int, int, float] | None = None  # (sample, host ns, rate)
+        self._last_seq = 0
+        self._last_t_ns = 0  # time of the last output (video or audio-only)
+        self._prev_rgb_t_ns: int | None = None
+        self._rgb_period_ns = _DEFAULT_PERIOD_NS
         self.thread = threading.Thread(target=self._loop, name="avrig-live", daemon=True)
 
     def _loop(self) -> None:
         try:
-            while (b := self.bundles.get()) is not None:
+            while True:
+                try:
+                    b = self.bundles.get(timeout=_AUDIO_ONLY_PERIOD_S)
+                except queue.Empty:
+                    # no frames: while the camera is away (and under a real clock), the
+                    # outputs go on from the audio alone, as the model was trained to
+                    if self.now_ns is not None and self.camera_down():
+                        self.process_audio_only()
+                    continue
+                if b is None:
+                    break
                 self.process(b)
         except BaseException as e:  # the model, an output: stop the run with it
             self.error = e
+
+    def process_audio_only(self) -> None:
+        """One output from the newest audio window and no video (the camera is away, under
+        a real clock): the video input zeroed, its controls easing to neutral; its time is
+        the window's, through the audio clock."""
+        feats = self.features
+        feats.poll()
+        amap = self._audio_map
+        n = self.cfg.audio_frames
+        if amap is None or feats.ended or feats.n_frames < n:
+            return
+        first, stop = feats.n_frames - n, feats.n_frames
+        future = n - PAST_FRAMES - 1
+        current_sample = (stop - 1 - future) * HOP_SAMPLES + WIN_SAMPLES // 2
+        t = amap[1] + round((current_sample - amap[0]) * 1e9 / amap[2])
+        self._audio_only_frame(t, feats.window(first, stop))
+
+    def _fill_hole(self, t_next_ns: int) -> None:
+        """Audio-only outputs, one a frame period, for a stretch without video frames
+        before ``t_next_ns`` (the camera was away, or its frames were lost) that the idle
+        path did not cover already (the worker was behind)."""
+        prev, amap = self._prev_rgb_t_ns, self._audio_map
+        if prev is None or amap is None or t_next_ns - prev <= _HOLE_NS:
+            return
+        period = self._rgb_period_ns
+        t = max(prev, self._last_t_ns) + period
+        while t < t_next_ns - period // 2:
+            s = amap[0] + (t - amap[1]) * amap[2] / 1e9
+            first, stop = window_bounds(s, self.cfg.context)
+            self.features.poll(until_frame=stop)
+            self._audio_only_frame(t, self.features.window(first, stop))
+            t += period
+
+    def _audio_only_frame(self, t: int, mel: npt.NDArray[np.float32] | None) -> None:
+        if mel is None or t <= self._last_t_ns:
+            return
+        out = self.model.predict(self._zero_crop, mel, audio_present=True, video_present=False)
+        weights, pose = self.smoother.update(out["blendshapes"], out["head_pose"], t, False)
+        self._last_t_ns = t
+        frame = LiveFrame(
+            t_host_ns=t,
+            seq=self._last_seq,
+            blendshapes=weights,
+            head_pose=pose,
+            video_ok=False,
+            audio_ok=True,
+        )
+        for o in self.outputs:
+            o.send(frame)
+        if self.preview is not None:
+            self.preview.publish(
+                frame, None, _level_db(self.features.last_samples), stats=self.router_stats()
+            )
+        if self.on_frame is not None:
+            self.on_frame(frame)
+        self.n_audio_only += 1
 
     def _deadline(self, b: Bundle) -> Callable[[], bool]:
         """When to give up waiting for a frame's audio."""
@@ -617,6 +854,7 @@ class _Worker:
         if (feats.ended and feats.n_frames == 0) or w is None or w.rate_host_hz <= 0:
             feats.poll()
             return self._zero_mel, False, None, None
+        self._audio_map = (w.first_sample, w.t0_host_ns, w.rate_host_hz)
         s = w.first_sample + (b.t_host_ns - w.t0_host_ns) * w.rate_host_hz / 1e9
         first, stop = window_bounds(s, self.cfg.context)
         end_sample = (stop - 1) * HOP_SAMPLES + WIN_SAMPLES
@@ -636,6 +874,10 @@ class _Worker:
         return mel, True, arrival, t_last
 
     def process(self, b: Bundle) -> None:
+        self._fill_hole(b.t_host_ns)
+        if self._prev_rgb_t_ns is not None and 0 < b.t_host_ns - self._prev_rgb_t_ns < _HOLE_NS:
+            self._rgb_period_ns = b.t_host_ns - self._prev_rgb_t_ns
+        self._prev_rgb_t_ns = b.t_host_ns
         cpu0 = time.thread_time_ns()
         self.n_bundles_seen += 1
         rgb = b.rgb
@@ -647,9 +889,12 @@ class _Worker:
         t_inf = time.perf_counter_ns()
         out = self.model.predict(crop, mel, audio_present=audio_ok, video_present=video_ok)
         infer_ns = time.perf_counter_ns() - t_inf
+        # after audio-only outputs (the camera was away) time goes on from the newest
+        t_smooth = max(b.t_host_ns, self._last_t_ns + 1)
         weights, pose = self.smoother.update(
-            out["blendshapes"], out["head_pose"], b.t_host_ns, video_ok
+            out["blendshapes"], out["head_pose"], t_smooth, video_ok
         )
+        self._last_t_ns, self._last_seq = t_smooth, rgb.stamp.seq
         last_input = rgb.stamp.t_arrival_ns
         if audio_arrival is not None:
             last_input = max(last_input, audio_arrival)
@@ -679,16 +924,27 @@ class _Worker:
         if self.now_ns is not None:
             sent = self.now_ns()
             self.added.append(sent - last_input)
-            self.e2e.append(sent - b.t_host_ns)
-            self.camera.append(rgb.stamp.t_arrival_ns - b.t_host_ns)
-            if audio_arrival is not None and t_last_sample is not None:
-                self.mic.append(audio_arrival - t_last_sample)
+            if self.cfg.replay:
+                self.e2e.append(sent - rgb.stamp.t_host_ns)  # its due time, replay's clock
+            else:
+                self.e2e.append(sent - b.t_host_ns)
+                self.camera.append(rgb.stamp.t_arrival_ns - b.t_host_ns)
+                if audio_arrival is not None and t_last_sample is not None:
+                    self.mic.append(audio_arrival - t_last_sample)
         self.seq.append(rgb.stamp.seq)
         self.n_outputs += 1
         self.n_video_missing += not video_ok
         self.n_audio_missing += not audio_ok
         self.infer.append(infer_ns)
         self.cpu.append(time.thread_time_ns() - cpu0)
+
+
+_GOES_ON = "live outputs continue from the other modality"
+_AUDIO_ONLY_PERIOD_S = 1.0 / 60.0
+_DEFAULT_PERIOD_NS = 16_666_667
+_HOLE_NS = 100_000_000
+"""No video frame for this long: the outputs go on from the audio alone, a frame period apart."""
+"""While the camera is away, outputs from the audio alone at about a camera's frame rate."""
 
 
 def _is_end(err: BaseException | None) -> bool:
@@ -744,10 +1000,18 @@ def run_live(
             "rgb_seq_missing": rgb.get("seq_missing", 0),
             "face_lost": worker.n_video_missing,
             "audio_missing": worker.n_audio_missing,
-            "queued": r.n_bundles - worker.n_bundles_seen,
+            "queued": r.n_bundles - worker.n_bundles_seen - worker.bundles.n_shed,
+            "audio_only_frames": worker.n_audio_only,
+            "devices": "; ".join(outage_lines(router.outages(), time.monotonic(), _GOES_ON))
+            or "ok",
+            "shed": dict(worker.bundles.shed),
         }
 
+    def camera_down() -> bool:
+        return any(o.device == "camera" and o.back_at_s is None for o in router.outages())
+
     worker.router_stats = health
+    worker.camera_down = camera_down
     t0 = time.monotonic()
     result: RouterResult | None = None
     error: BaseException | None = None
@@ -803,7 +1067,9 @@ def _watch(
             return
         if status is not None and now >= next_status:
             next_status += cfg.status_interval_s
-            status(_status_line(worker, now - t0))
+            line = _status_line(worker, now - t0)
+            outages = outage_lines(router.outages(), now, _GOES_ON)
+            status(line + "".join(f"  | {o}" for o in outages))
         time.sleep(0.05)
 
 
@@ -844,6 +1110,7 @@ def _stats(
         n_inline_detections=getattr(tracker, "n_inline_detections", tracker.n_detections),
         rgb_seq_missing=int(rgb.get("seq_missing", 0)),
         rgb_buffer_full=int(dropped.get("buffer_full", 0)),
+        shed=dict(worker.bundles.shed),
         seq=arr(worker.seq),
         added_ns=arr(worker.added),
         end_to_end_ns=arr(worker.e2e),
@@ -851,9 +1118,11 @@ def _stats(
         microphone_ns=arr(worker.mic),
         cpu_ns=arr(worker.cpu),
         infer_ns=arr(worker.infer),
+        detector_cpu_ns=int(getattr(tracker, "background_cpu_ns", 0)),
         wall_s=wall_s,
         router=result,
         context=cfg.context,
+        replay=cfg.replay,
     )
 
 
@@ -861,6 +1130,7 @@ __all__ = [
     "AudioFeatures",
     "AudioTap",
     "BackgroundDetectTracker",
+    "BundleSlot",
     "LiveConfig",
     "LiveOutput",
     "LiveStats",

@@ -51,7 +51,7 @@ from capture.errors import (
 from capture.messages import NS_PER_S, AudioBlock, DepthFrame, VideoFrame
 from capture.protocols import Microphone, RGBDCamera
 from sync.accounting import LossReport
-from sync.router import Router, RouterConfig, RouterResult
+from sync.router import Outage, Router, RouterConfig, RouterResult, outage_lines
 from sync.session_schema import SessionWriteError
 from sync.session_writer import SessionWriter, WriterConfig, take_path
 
@@ -126,6 +126,9 @@ class RecordStatus:
         drift_ppm: fitted drift of each clock (``rgb`` for the camera, ``audio``).
         disk_mb_s: growth of the take's file over the interval, MB (1e6 bytes) per second.
         file_bytes: the file's size now.
+        outages: what a device that went away is doing, for the operator (a device lost
+            and being reopened, or back after how long and why), while current or for
+            ``sync.router.OUTAGE_SHOWN_S`` after it ended.
     """
 
     elapsed_s: float
@@ -137,6 +140,7 @@ class RecordStatus:
     drift_ppm: dict[str, float]
     disk_mb_s: float
     file_bytes: int
+    outages: tuple[str, ...] = ()
 
     def line(self) -> str:
         """The status as one line of text (see docs/recording.md)."""
@@ -155,9 +159,10 @@ class RecordStatus:
             if not math.isfinite(self.audio_dbfs)
             else f"  audio {self.audio_dbfs:6.1f} dBFS (peak {self.audio_peak_dbfs:5.1f})"
         )
+        events = "".join(f"  | {o}" for o in self.outages)
         return (
             f"{self.elapsed_s:7.1f} s  {rates}  drops {sum(self.dropped.values())}{level}"
-            f"  drift ppm {drift or '-'}  disk {self.disk_mb_s:5.2f} MB/s"
+            f"  drift ppm {drift or '-'}  disk {self.disk_mb_s:5.2f} MB/s{events}"
         )
 
 
@@ -176,6 +181,11 @@ class RecordResult:
         stopped: why the take ended.
         error: the device or disk error that ended it, if one did.
         loss: the synchroniser's report (``received == forwarded + dropped``).
+        segments: each stream's clock segments (``ClockSegment.as_dict()``): one per device
+            session, more where a device reset or was unplugged and came back.
+        gaps: the spans between a stream's sessions, with their reasons
+            (``StreamGap.as_dict()``).
+        outages: the devices that went away during the take (and came back, or not).
     """
 
     path: Path
@@ -186,6 +196,9 @@ class RecordResult:
     stopped: StopReason
     error: AvrigError | None
     loss: LossReport | None
+    segments: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    gaps: list[dict[str, Any]] = field(default_factory=list)
+    outages: tuple[Outage, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -286,6 +299,9 @@ class _StatusSink:
 
     def set_loss(self, loss: Mapping[str, Any]) -> None:
         self.writer.set_loss(loss)
+
+    def set_segments(self, segments: Mapping[str, Any], gaps: list[Mapping[str, Any]]) -> None:
+        self.writer.set_segments(segments, gaps)
 
 
 @contextlib.contextmanager
@@ -457,6 +473,7 @@ class Recorder:
                     drift_ppm=dict(sink.drift_ppm),
                     disk_mb_s=(size - last_bytes) / dt / 1e6,
                     file_bytes=size,
+                    outages=outage_lines(router.outages(), now),
                 )
             )
             last_t, last_n, last_bytes = now, n, size
@@ -492,6 +509,9 @@ class Recorder:
             stopped=stopped,
             error=error,
             loss=None if outcome is None else outcome.loss,
+            segments={} if outcome is None else dict(outcome.segments),
+            gaps=[] if outcome is None else list(outcome.gaps),
+            outages=() if outcome is None else outcome.outages,
         )
 
 

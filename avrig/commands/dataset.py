@@ -3,8 +3,9 @@
 Per RGB frame: the live face tracker's 128 x 128 grey crop, the 21 x 40 log-mel window around
 the frame's time on the audio timeline (through the take's fitted audio clock model), and the
 targets from ``<take>.labels.mcap`` (``--targets truth``: a sim take's ground truth instead).
-Writes memory-mapped shards (docs/network.md), ``dataset.json`` (the subject split, per-take
-counts) and ``frames.npz``. See docs/experiments.md.
+Writes one part of WebDataset tar shards per take and one merged index (docs/network.md),
+and ``dataset.json`` (the subject split, per-take counts). ``--ray [ADDRESS]`` builds the
+takes as Ray tasks across a cluster (docs/cluster.md). See docs/experiments.md.
 """
 
 from __future__ import annotations
@@ -43,7 +44,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument(
         "--lead-ms", type=float, default=None, help="lips-lead-sound shift for /p b m/ frames"
     )
+    b.add_argument(
+        "--apply-av-offset",
+        action="store_true",
+        help="shift each take's audio by the A/V offset `avrig label` measured and stored in its "
+        "labels (a studio whose microphone is late still trains on aligned data)",
+    )
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument(
+        "--ray", nargs="?", const="auto", default=None, metavar="ADDRESS",
+        help="one Ray task per take on the cluster at ADDRESS (default: auto); --out must be "
+        "a folder every node sees (docs/cluster.md)",
+    )  # fmt: skip
 
 
 def expand_takes(paths: list[Path]) -> list[Path]:
@@ -58,10 +70,15 @@ def expand_takes(paths: list[Path]) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from avrig.commands.checks import output_dir, readable_take
     from inference.dataset import DatasetConfig, build_dataset
 
+    takes = expand_takes(args.takes)
+    for take in takes:
+        readable_take(take)
+    output_dir(args.out, "--out")
     cfg = DatasetConfig(
-        takes=tuple(expand_takes(args.takes)),
+        takes=tuple(takes),
         out_dir=args.out,
         context=args.context,
         targets=args.targets,
@@ -69,7 +86,9 @@ def run(args: argparse.Namespace) -> int:
         holdout_fraction=args.holdout_fraction,
         split_seed=args.split_seed,
         lead_ms=args.lead_ms,
+        apply_av_offset=args.apply_av_offset,
         progress=not args.no_progress,
+        ray=args.ray,
     )
     s = build_dataset(cfg)
     for t in s.takes:

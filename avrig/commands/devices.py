@@ -1,9 +1,10 @@
-"""List what avrig can capture from: OAK cameras on USB, audio inputs, and the simulator.
+"""List what avrig can capture from: OAK cameras on USB, webcams, audio inputs, the simulator.
 
 Discovery is passive: OAK cameras are found by their USB vendor id (libusb), never by
 depthai's discovery, which broadcasts on the network. Audio inputs come from PortAudio.
 A missing library is reported in the listing instead of failing it, and the simulator
-(which needs no hardware) is always listed. ``--json`` prints the same as data.
+(which needs no hardware) is always listed. ``--json`` prints the same as data: its
+``problems`` are the ``!`` lines at the end of the table, one for each thing to fix.
 """
 
 from __future__ import annotations
@@ -23,6 +24,10 @@ NO_OAK_HINT = """\
     then run `avrig devices` again. Without a camera, `sim` below works."""
 USB2_HINT = "on a USB2 link: move it to a USB3 port and use a USB3 cable for RGB + depth"
 NO_AUDIO_HINT = "No audio input found. Plug in the USB microphone and check `arecord -l`."
+NO_OAK_PROBLEM = (
+    "No OAK camera found (USB vendor 03e7). Check the cable, the USB3 port and the udev rule "
+    "(`avrig devices` prints it), or record from the simulator with --backend sim."
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -94,22 +99,67 @@ def audio_entries(
     return entries, []
 
 
+def webcam_entries(sysfs: Any = None) -> list[dict[str, Any]]:
+    """V4L2 webcams from sysfs (nothing is opened)."""
+    from pathlib import Path
+
+    from capture.webcam import list_webcams
+
+    found = list_webcams(Path(sysfs)) if sysfs is not None else list_webcams()
+    return [
+        {
+            "backend": "webcam",
+            "kind": "camera",
+            "name": d["name"],
+            "serial": d["device"],
+            "available": True,
+            "details": {"index": str(d["index"]), "device": d["device"]},
+        }
+        for d in found
+    ]
+
+
 def collect(
     *,
     usb_backend: Any = None,
     list_audio_inputs: Callable[[], list[Any]] | None = None,
+    video4linux: Any = None,
 ) -> dict[str, Any]:
     """Everything avrig can open, as plain data (what ``--json`` prints).
 
-    ``usb_backend`` (a pyusb backend) and ``list_audio_inputs`` replace the real libusb and
-    PortAudio listings, for tests.
+    ``usb_backend`` (a pyusb backend), ``list_audio_inputs`` and ``video4linux`` (a folder
+    laid out as /sys/class/video4linux) replace the real listings, for tests.
     """
     oaks, oak_problems = oak_entries(usb_backend)
     mics, audio_problems = audio_entries(list_audio_inputs)
+    webcams = webcam_entries(video4linux)
     return {
-        "devices": [*oaks, *mics, sim_entry()],
-        "problems": [*oak_problems, *audio_problems],
+        "devices": [*oaks, *webcams, *mics, sim_entry()],
+        "problems": [
+            *oak_problems,
+            *device_problems(oaks, listed=not oak_problems),
+            *audio_problems,
+            *([NO_AUDIO_HINT] if not mics and not audio_problems else []),
+        ],
     }
+
+
+def device_problems(oaks: list[dict[str, Any]], *, listed: bool) -> list[str]:
+    """What is wrong with the OAK cameras found (or that none is, when USB was listed)."""
+    if not oaks:
+        return [NO_OAK_PROBLEM] if listed else []
+    out = []
+    for d in oaks:
+        det = d["details"]
+        name = f"OAK {det.get('usb_id', '?')} at bus-port {det.get('location', '?')}"
+        if det.get("state") != "unbooted" and det.get("usb") != "USB3":
+            out.append(f"{name} is {USB2_HINT}.")
+        if not d["serial"]:
+            out.append(
+                f"{name}: serial unreadable ({det.get('serial_error', '?')}); check the udev "
+                "rule (`avrig devices` prints it)."
+            )
+    return out
 
 
 def render(listing: dict[str, Any]) -> str:
@@ -136,6 +186,12 @@ def render(listing: dict[str, Any]) -> str:
             lines.append(f"    ! {USB2_HINT}")
     if not oaks:
         lines.append(NO_OAK_HINT)
+    lines.append("Webcams (V4L2; `--backend webcam --camera INDEX`):")
+    cams = [d for d in devices if d["backend"] == "webcam"]
+    for d in cams:
+        lines.append(f"  [{d['details']['index']:>2}] {d['name']:<40} {d['serial']}")
+    if not cams:
+        lines.append("  none found (a video file works too: `--camera clip.mp4`).")
     lines.append("Audio inputs (PortAudio):")
     for d in mics:
         det = d["details"]
@@ -144,7 +200,7 @@ def render(listing: dict[str, Any]) -> str:
             f"{det.get('channels', '?')} ch, default {det.get('default_rate_hz', '?')} Hz"
         )
     if not mics:
-        lines.append(f"  none. {NO_AUDIO_HINT}")
+        lines.append("  none found")
     lines.append("Simulator:")
     for d in devices:
         if d["backend"] == "sim":

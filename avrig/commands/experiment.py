@@ -38,6 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", type=Path, default=None, help="festival speech cache folder")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--ray", nargs="?", const="auto", default=None, metavar="ADDRESS",
+        help="record the corpus and build the dataset as Ray tasks (docs/cluster.md)",
+    )  # fmt: skip
 
 
 def record_sim_take(spec: Any, sim_config: Path, takes_dir: Path, cache_dir: Path) -> Path:
@@ -66,7 +70,10 @@ def record_sim_take(spec: Any, sim_config: Path, takes_dir: Path, cache_dir: Pat
 
 
 def run(args: argparse.Namespace) -> int:
+    from avrig.commands.checks import output_dir
     from inference.experiment import QUICK, ExperimentConfig, run_experiment
+
+    output_dir(args.out, "--out")
 
     kw: dict[str, Any] = dict(QUICK) if args.quick else {}
     for key, value in (
@@ -89,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
         cache_dir=args.cache,
         threads=args.threads,
         progress=not args.no_progress,
+        ray=args.ray,
         **kw,
     )
     command = "avrig " + " ".join(shlex.quote(a) for a in sys.argv[1:])

@@ -91,7 +91,31 @@ def format_report(r: dict[str, Any]) -> str:
             )
     else:
         lines += ["", "  clocks: no avrig.clocks record"]
+    lines += _segment_lines(r)
     return "\n".join(lines)
+
+
+def _segment_lines(r: dict[str, Any]) -> list[str]:
+    """A device that went away and came back: its sessions (each with its own clock
+    model) and the gaps between them, with their reasons."""
+    segs, gaps = r.get("segments") or {}, r.get("gaps") or []
+    if not gaps and all(len(v) <= 1 for v in segs.values()):
+        return []
+    t0 = r["span"]["first_ns"]
+    lines = ["", "  clock segments (avrig.segments: one per device session)"]
+    for name, entries in segs.items():
+        for e in entries:
+            lines.append(
+                f"    {name:<7}#{e['index']}  {e['began']:<13}from +{(e['first_ns'] - t0) / 1e9:.2f} s"
+                f"  {e['seconds']:.2f} s  {e['messages']} msgs  drift {e['drift_ppm']:+.2f} ppm"
+            )
+    lines += ["", "  gaps (nothing recorded from the stream)"]
+    for g in gaps:
+        lines.append(
+            f"    {g['stream']:<7}{g['reason']:<13}{g['duration_ns'] / 1e9:.2f} s"
+            f" from +{(g['t_from_ns'] - t0) / 1e9:.2f} s"
+        )
+    return lines
 
 
 def _json_safe(v: Any) -> Any:
@@ -105,12 +129,16 @@ def _json_safe(v: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    from avrig.commands.checks import take_file
     from sync.export import inspect_take
 
-    report = inspect_take(args.take)
+    report = inspect_take(take_file(args.take))
     labels = labels_summary(args.take)
     if labels is not None:
         report["labels"] = labels
+        # the take's A/V offset (measured when it was labelled), at the top: what a studio
+        # script checks
+        report["av_offset"] = labels["av_offset"]
     if args.json:
         print(json.dumps(_json_safe(report), indent=2, sort_keys=True))
     else:
@@ -142,8 +170,10 @@ def labels_summary(take: Any) -> dict[str, Any] | None:
 
 
 def format_labels(s: dict[str, Any]) -> str:
-    """The labels section of ``avrig inspect``: counts, and the A/V offset with a warning
-    beyond the production budget (audio 5 ms early .. 15 ms late, EBU R37)."""
+    """The labels section of ``avrig inspect``: counts, and the A/V offset (from bilabial
+    releases: reading, uncertainty, pairs) with a warning beyond the production budget (audio
+    5 ms early .. 15 ms late, EBU R37). ``--json`` gives ``labels.av_offset`` in full:
+    ``audio_late_ms``, ``uncertainty_ms``, ``n_pairs``, ``pairs``, ``method``, ..."""
     lines = [
         f"labels: {s['path']}",
         f"  {s['frames']} frames, {s['trusted']} trusted; rig {s['rig']}, "
@@ -153,11 +183,13 @@ def format_labels(s: dict[str, Any]) -> str:
     if av:
         from fitting.av_offset import AvOffset
 
-        off = AvOffset(**{k: v for k, v in av.items() if k in AvOffset.__dataclass_fields__})
-        lines.append(f"  A/V offset: audio {off.audio_late_ms:+.1f} ms late "
-                     f"(lag {off.raw_lag_ms:.1f} ms - lip lead {off.expected_lead_ms:.0f} ms, "
-                     f"r={off.correlation:.2f})")  # fmt: skip
-        warn = off.warning()
-        if warn:
-            lines.append(f"  WARNING: {warn}")
+        try:
+            off = AvOffset.from_dict(av)
+        except ValueError as e:
+            lines.append(f"  A/V offset: {e}")
+        else:
+            lines.append(f"  {off.summary()}")
+            warn = off.warning()
+            if warn:
+                lines.append(f"  WARNING: {warn}")
     return "\n".join(lines)

@@ -20,7 +20,7 @@ from avrig.pipelines import add_device_arguments
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--backend", choices=("oak", "sim"), required=True, help="what to record from"
+        "--backend", choices=("webcam", "oak", "sim"), required=True, help="what to record from"
     )
     parser.add_argument("--subject", required=True, help="subject name (a folder under --out)")
     parser.add_argument("--take", required=True, help="take name (the file name)")
@@ -28,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seconds", type=float, default=None, help="stop after N seconds (default: until Ctrl-C)"
     )
     parser.add_argument("--out", type=Path, required=True, help="recordings folder")
+    parser.add_argument("--no-mic", action="store_true", help="colour only: no microphone")
     add_device_arguments(parser)
     parser.add_argument(
         "--status-interval", type=float, default=1.0, help="seconds between status updates"
@@ -44,15 +45,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 class StatusPrinter:
-    """One updating line on a terminal (carriage return), plain lines otherwise."""
+    """One updating line on a terminal (carriage return), plain lines otherwise.
 
-    def __init__(self, stream: Any = None) -> None:
+    The recorder's rates are per second of wall time. From the simulator with virtual
+    pacing the take's time runs as fast as the renderer goes, which under load is slower
+    than real time: then 60 frames per take second show as, say, 12/s. The line then says
+    so, with the pace and the rates per second of take time.
+    """
+
+    SLOW_PACE = 0.9  # below this fraction of real time, say that the take runs slow
+
+    def __init__(self, stream: Any = None, *, clock: Any = None) -> None:
+        import time
+
         self.stream = stream if stream is not None else sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self._width = 0
+        self._clock = clock if clock is not None else time.monotonic
+        self._last: tuple[float, float] = (self._clock(), 0.0)  # (wall s, take s)
+
+    def pace_note(self, status: Any) -> str:
+        """ "" at real time; else how fast the take runs and its rates in take time."""
+        wall, take = self._clock(), float(status.elapsed_s)
+        wall0, take0 = self._last
+        self._last = (wall, take)
+        if wall - wall0 <= 0 or take <= take0:
+            return ""
+        pace = (take - take0) / (wall - wall0)
+        if pace >= self.SLOW_PACE:
+            return ""
+        rates = " ".join(f"{k} {v / pace:.0f}" for k, v in status.rate_hz.items())
+        return (
+            f"  [rendering slower than real time: {pace:.2f}x; the rates are per wall "
+            f"second, per take second: {rates}]"
+        )
 
     def __call__(self, status: Any) -> None:
-        line = status.line()
+        line = status.line() + self.pace_note(status)
         if self.tty:
             pad = max(0, self._width - len(line))
             self.stream.write("\r" + line + " " * pad)
@@ -69,10 +98,13 @@ class StatusPrinter:
 
 
 def run(args: argparse.Namespace) -> int:
+    from avrig.commands.checks import output_dir
     from avrig.pipelines import backend_from_args
     from sync.recorder import RecordConfig, Recorder
     from sync.router import RouterConfig
+    from sync.synchroniser import SyncConfig
 
+    output_dir(args.out, "--out")
     backend = backend_from_args(args)
     cfg = RecordConfig(
         out_dir=args.out,
@@ -83,12 +115,16 @@ def run(args: argparse.Namespace) -> int:
         status_interval_s=args.status_interval,
         virtual_time=backend.virtual_time,
         session_extra=backend.session_extra or {},
-        router=RouterConfig(read_timeout_s=backend.read_timeout_s),
+        router=RouterConfig(
+            read_timeout_s=backend.read_timeout_s,
+            sync=SyncConfig(expect_depth=backend.expect_depth),
+        ),
     )
     printer = StatusPrinter()
     print(f"recording {cfg.path} from {backend.name}; Ctrl-C ends the take", file=sys.stderr)
     try:
-        result = Recorder(backend.camera, backend.microphone, cfg, status=printer).run()
+        microphone = None if getattr(args, "no_mic", False) else backend.microphone
+        result = Recorder(backend.camera, microphone, cfg, status=printer).run()
     finally:
         printer.end()
     truth = None

@@ -21,6 +21,8 @@ from scipy.signal import resample_poly
 from capture.errors import (
     ConfigError,
     DeviceBusy,
+    DeviceDisconnected,
+    DeviceNotFound,
     DevicePermissionDenied,
     DeviceTimeout,
     MissingBackend,
@@ -416,3 +418,79 @@ def test_streaming_resampler_restarts_after_a_gap() -> None:
     first, _ = rs.push(np.ones(4800))
     assert first == 3200  # output index of input sample 9600
     assert rs.output_position(first) == 9600
+
+
+class PluggableSoundDevice(FakeSoundDevice):
+    """The fake with a device list PortAudio re-reads on ``_initialize`` (as sounddevice's
+    private ``_terminate``/``_initialize`` make it do): unplug it and it is not listed."""
+
+    def __init__(self) -> None:
+        super().__init__(default_rate=16_000)
+        self.plugged = True
+        self.inits = 0
+
+    def _terminate(self) -> None: ...
+
+    def _initialize(self) -> None:
+        self.inits += 1
+
+    def query_devices(self, device: Any = None, kind: str | None = None) -> Any:
+        if device is None and kind is None:
+            return [self.device] if self.plugged else []
+        return super().query_devices(device, kind)
+
+
+def test_an_unplugged_microphone_stalls_then_is_reopened_by_name_at_its_new_index() -> None:
+    sd = PluggableSoundDevice()
+    mic = fake_mic(sd, stall_timeout_s=0.05)
+    block = np.arange(BLOCK, dtype=np.int16).reshape(-1, 1)
+    with mic:
+        cb = sd.streams[0].callback
+        for k in range(3):
+            cb(block, BLOCK, TimeInfo(100.0 + k * 0.01, 100.02 + k * 0.01), Status())
+        got = [mic.read(0.1).first_sample for _ in range(3)]
+        # unplugged: the callback stops, the stream still says it is active
+        sd.plugged = False
+        with pytest.raises(DeviceTimeout):
+            mic.read(0.01)  # a short silence is only a timeout
+        with pytest.raises(DeviceDisconnected, match="stalled"):
+            mic.read(0.1)
+        with pytest.raises(DeviceNotFound, match="not connected"):
+            mic.reconnect(0.05)
+        assert sd.streams[0].closed
+        sd.plugged = True
+        sd.device = dict(sd.device, index=4)  # back, numbered differently
+        assert mic.reconnect(0.5) == "unplugged"
+        assert sd.streams[-1].kw["device"] == 4 and sd.inits >= 2
+        cb = sd.streams[-1].callback
+        cb(block, BLOCK, TimeInfo(105.0, 105.02), Status())
+        again = mic.read(0.1)
+        # a stream error with the device still there is "reopened"
+        assert mic.reconnect(0.5) == "reopened"
+    assert got == [0, 160, 320]
+    assert again.first_sample == 0 and not again.overflow  # a new timeline from sample 0
+    assert again.stamp.t_device_ns == 105_000_000_000
+
+
+def test_a_real_alsa_input_that_stalls_is_reopened_by_name_and_starts_from_zero(
+    tmp_path: Path,
+) -> None:
+    """The real PortAudio path: the FIFO's writer stops for 2 s (the device went silent, as
+    a USB microphone pulled out can leave its stream), the driver calls it a stall, and
+    ``reconnect`` re-lists PortAudio's devices, finds it by name and reads it again."""
+    sent = np.random.default_rng(8).integers(-32768, 32768, size=6 * RATE_HZ).astype(np.int16)
+    with FifoAlsaDevice(
+        tmp_path, sent, rate_hz=RATE_HZ, period_frames=BLOCK, name="avrigstall"
+    ) as dev:
+        dev.pause_at_frame, dev.pause_s = RATE_HZ, 2.0
+        summary = run_capture(dev, seconds=5.0, out=tmp_path / "cap.npz", reconnect=True,
+                              config={"device": "avrigstall", "stall_timeout_s": 0.5})  # fmt: skip
+    assert "error" not in summary, summary
+    (event,) = summary["events"]
+    assert "stalled" in event["error"] and event["reason"] == "reopened"
+    blocks = np.load(tmp_path / "cap.npz")["blocks"]
+    first = blocks[:, 0]
+    restart = int(np.flatnonzero(np.diff(first) < 0)[0]) + 1
+    assert first[restart] == 0 and restart > 50  # a second of audio, then from 0 again
+    assert len(first) - restart > 150  # the stream runs on after the reopen
+    assert np.all(np.diff(first[restart:]) == BLOCK)
