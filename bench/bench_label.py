@@ -50,19 +50,18 @@ def evaluate(labels_file: Path, rig, truth) -> dict[str, float]:
     from scipy.spatial.transform import Rotation as R
 
     from fitting.arkit import INDEX
-    from fitting.geometry import rigid_align
+    from fitting.geometry import align_head_frames, compose_head_frame
     from fitting.labels import read_labels
-    from sim.subject import make_subject
-
     lab = read_labels(labels_file)
-    true = make_subject(int(truth["subject_seed"])).rig
-    # the sim's face has its own mesh: align on the semantic points both have (iBUG 17-67)
-    ra, ta = rigid_align(rig.landmarks(rig.neutral_mm)[17:], true.landmarks(true.neutral_mm)[17:])
     ok, idx = lab.trusted, lab.rgb_seq
-    rp = R.from_rotvec(lab.head_pose[:, :3]) * R.from_matrix(ra).inv()
-    tp = lab.head_pose[:, 3:] - rp.apply(ta)
-    rot = np.degrees((rp.inv() * R.from_rotvec(truth["head_pose"][idx][:, :3])).magnitude())
-    tr = np.linalg.norm(tp - truth["head_pose"][idx][:, 3:], axis=1)
+    # one rigid alignment of head frames: the rig's head frame is its own, the sim's face has
+    # another; the constant offset between them comes from the trusted pose trajectories
+    pred, want = lab.head_pose, truth["head_pose"][idx]
+    fin = ok & np.isfinite(pred).all(axis=1)
+    r_x, t_x = align_head_frames(pred[fin], want[fin])
+    aligned = compose_head_frame(pred, r_x, t_x)
+    rot = np.degrees((R.from_rotvec(aligned[:, :3]).inv() * R.from_rotvec(want[:, :3])).magnitude())
+    tr = np.linalg.norm(aligned[:, 3:] - want[:, 3:], axis=1)
     e = np.abs(lab.blendshapes - truth["blendshapes"][idx])
     # closures: frames inside a /p b m/ phone, shifted back by the lips' lead (80 ms), where
     # the truth has the lips closed; labelled closed = jawOpen - mouthClose <= 0.02
