@@ -11,7 +11,7 @@ import pytest
 
 from avrig.cli import main
 from fitting.arkit import INDEX
-from inference.dataset import bilabial_frames, load_truth, read_dataset_meta, truth_path
+from inference.dataset import load_truth, read_dataset_meta, truth_path
 from inference.shards import ShardSet
 
 pytestmark = pytest.mark.sim
@@ -76,19 +76,19 @@ def test_crops_are_the_live_trackers(data: Path, take: Path) -> None:
     assert compared == s.n_frames
 
 
-def test_lip_closures_line_up_with_the_audio_at_the_sims_lead(data: Path, take: Path) -> None:
-    """The truth's lips are closed most often on frames showing a /p b m/ when the phones
-    (audio time) are shifted by the sim's 80 ms lead: the windows and the phone times share
-    the audio timeline through the clock model."""
+def test_windows_sit_on_the_audio_timeline_of_each_frame(data: Path, take: Path) -> None:
+    """Each frame's audio time (through the clock model) is the true time of its exposure
+    after audio sample 0, and frames marked /p b m/ mostly show closed lips. (The sim's lip
+    lead depends on the phone now, so no constant lead lines closures up; the lips' timing
+    against the sound is tested on the truth in tests/unit/test_lip_timing.py.)"""
     s = ShardSet(data)
-    frames = {k: s.column(k) for k in ("audio_s", "bilabial")}
+    frames = {k: s.column(k) for k in ("audio_s", "bilabial", "frame")}
     bs = s.column("blendshapes")
     closed = (bs[:, INDEX["jawOpen"]] - bs[:, INDEX["mouthClose"]]) <= 0.02
     truth = load_truth(truth_path(take))
-    phones = [(float(p["start_s"]), float(p["end_s"]), str(p["label"])) for p in truth["phones"]]
-    leads = np.arange(-40, 201, 20)
-    frac = [closed[bilabial_frames(frames["audio_s"], phones, lead)].mean() for lead in leads]
-    best = int(leads[int(np.argmax(frac))])
-    assert 60 <= best <= 100, dict(zip(leads.tolist(), np.round(frac, 2).tolist(), strict=True))
+    seq = np.asarray(frames["frame"], np.int64)
+    want = (truth["rgb_t_true_ns"][seq] - int(truth["audio_t0_true_ns"])) / 1e9
+    err_ms = np.abs(np.asarray(frames["audio_s"], np.float64) - want) * 1e3
+    assert np.percentile(err_ms, 99) < 2.0, np.percentile(err_ms, [50, 99])
     assert frames["bilabial"].sum() > 0
     assert closed[frames["bilabial"]].mean() > 0.4
