@@ -52,6 +52,7 @@ def evaluate(labels_file: Path, rig, truth) -> dict[str, float]:
     from fitting.arkit import INDEX
     from fitting.geometry import align_head_frames, compose_head_frame
     from fitting.labels import read_labels
+
     lab = read_labels(labels_file)
     ok, idx = lab.trusted, lab.rgb_seq
     # one rigid alignment of head frames: the rig's head frame is its own, the sim's face has

@@ -61,12 +61,14 @@ def _same_labels(a: Path, b: Path) -> None:
     assert len(la) == len(lb) > 0
     for k in ("t_host_ns", "rgb_seq", "trusted"):
         assert np.array_equal(getattr(la, k), getattr(lb, k)), k
-    for k in ("blendshapes", "icp_fitness", "icp_rmse_mm"):  # float32: bit for bit
-        np.testing.assert_array_equal(getattr(la, k), getattr(lb, k), err_msg=k)
-    # float64 pose and landmarks: equal to rounding (seen: 5e-15), as BLAS sums in another
-    # order with one thread per Ray worker than with this process's threads
+    # equal to rounding: BLAS sums in another order with one thread per Ray worker than with
+    # this process's threads, and the iterative fit (ICP, the solve) carries that rounding
+    # along (on the sim's own face: poses 3e-9 mm apart; the float32 fields are float64
+    # solves rounded, so such a difference flips a last bit: seen 6e-8)
+    for k in ("blendshapes", "icp_fitness", "icp_rmse_mm"):
+        np.testing.assert_allclose(getattr(la, k), getattr(lb, k), rtol=1e-6, atol=1e-6, err_msg=k)
     for k in ("head_pose", "landmarks_px"):
-        np.testing.assert_allclose(getattr(la, k), getattr(lb, k), rtol=1e-10, atol=1e-9, err_msg=k)
+        np.testing.assert_allclose(getattr(la, k), getattr(lb, k), rtol=1e-9, atol=1e-6, err_msg=k)
     assert la.source == lb.source
 
 

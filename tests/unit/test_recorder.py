@@ -521,6 +521,8 @@ def test_status_printer_rewrites_one_line_on_a_terminal() -> None:
     class Line:
         def __init__(self, text: str) -> None:
             self.text = text
+            self.elapsed_s = 0.0  # the take's time: no pace to report (StatusPrinter.pace_note)
+            self.rate_hz: dict[str, float] = {}
 
         def line(self) -> str:
             return self.text
