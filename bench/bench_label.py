@@ -47,22 +47,17 @@ def record(out: Path, take: str, seconds: float, seed: int, latency_ms: float) -
 
 
 def evaluate(labels_file: Path, rig, truth) -> dict[str, float]:
-    from scipy.spatial.transform import Rotation as R
-
     from fitting.arkit import INDEX
-    from fitting.geometry import align_head_frames, compose_head_frame
+    from fitting.geometry import aligned_head_pose_errors
     from fitting.labels import read_labels
 
     lab = read_labels(labels_file)
     ok, idx = lab.trusted, lab.rgb_seq
     # one rigid alignment of head frames: the rig's head frame is its own, the sim's face has
     # another; the constant offset between them comes from the trusted pose trajectories
-    pred, want = lab.head_pose, truth["head_pose"][idx]
+    pred = lab.head_pose
     fin = ok & np.isfinite(pred).all(axis=1)
-    r_x, t_x = align_head_frames(pred[fin], want[fin])
-    aligned = compose_head_frame(pred, r_x, t_x)
-    rot = np.degrees((R.from_rotvec(aligned[:, :3]).inv() * R.from_rotvec(want[:, :3])).magnitude())
-    tr = np.linalg.norm(aligned[:, 3:] - want[:, 3:], axis=1)
+    rot, tr = aligned_head_pose_errors(pred, truth["head_pose"][idx], fin)
     e = np.abs(lab.blendshapes - truth["blendshapes"][idx])
     # closures: frames inside a /p b m/ phone, shifted back by the lips' lead (80 ms), where
     # the truth has the lips closed; labelled closed = jawOpen - mouthClose <= 0.02

@@ -82,6 +82,21 @@ def compose_head_frame(pose: npt.ArrayLike, rot: npt.ArrayLike, t: npt.ArrayLike
     return np.concatenate([matrix_to_axis_angle(r_new), t_new], axis=1)
 
 
+def aligned_head_pose_errors(
+    pred_pose: npt.ArrayLike, true_pose: npt.ArrayLike, fit_rows: npt.ArrayLike
+) -> tuple[F64, F64]:
+    """Per-frame rotation (deg) and translation (mm) errors of ``pred_pose`` against
+    ``true_pose`` (N, 6) after one rigid alignment of head frames
+    (:func:`align_head_frames`), fitted on the rows ``fit_rows`` (a boolean mask)."""
+    from scipy.spatial.transform import Rotation
+
+    p, q = np.asarray(pred_pose, np.float64), np.asarray(true_pose, np.float64)
+    rows = np.asarray(fit_rows, bool)
+    aligned = compose_head_frame(p, *align_head_frames(p[rows], q[rows]))
+    rel = Rotation.from_rotvec(aligned[:, :3]).inv() * Rotation.from_rotvec(q[:, :3])
+    return np.degrees(rel.magnitude()), np.linalg.norm(aligned[:, 3:] - q[:, 3:], axis=1)
+
+
 def pose_points(points_head: npt.ArrayLike, pose: npt.ArrayLike) -> F64:
     """Head-frame points (..., N, 3) in the camera frame for poses (..., 6)."""
     p = np.asarray(points_head, dtype=np.float64)

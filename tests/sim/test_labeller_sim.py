@@ -80,17 +80,12 @@ def setup(tmp_path_factory):
 
 
 def _errors(labels, truth):
-    from scipy.spatial.transform import Rotation as R
-
-    from fitting.geometry import align_head_frames, compose_head_frame
+    from fitting.geometry import aligned_head_pose_errors
 
     idx = labels.rgb_seq
-    pred, want = labels.head_pose, truth["head_pose"][idx]
+    pred = labels.head_pose
     fin = labels.trusted & np.isfinite(pred).all(axis=1)
-    r_x, t_x = align_head_frames(pred[fin], want[fin])
-    aligned = compose_head_frame(pred, r_x, t_x)
-    rot = np.degrees((R.from_rotvec(aligned[:, :3]).inv() * R.from_rotvec(want[:, :3])).magnitude())
-    tr = np.linalg.norm(aligned[:, 3:] - want[:, 3:], axis=1)
+    rot, tr = aligned_head_pose_errors(pred, truth["head_pose"][idx], fin)
     e = np.abs(labels.blendshapes - truth["blendshapes"][idx])
     return e, rot, tr
 

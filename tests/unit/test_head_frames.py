@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation as R
 
 from fitting.geometry import align_head_frames, compose_head_frame
@@ -47,3 +48,18 @@ def test_tracking_error_is_not_aligned_away() -> None:
     rot0, tr0 = _errors(pred, true)
     # the alignment is near identity, and the per-frame error survives it
     assert np.median(rot) > 0.8 * np.median(rot0) and np.median(tr) > 0.8 * np.median(tr0)
+
+
+def test_aligned_errors_are_the_alignment_then_the_per_frame_errors() -> None:
+    from fitting.geometry import aligned_head_pose_errors
+
+    rng = np.random.default_rng(5)
+    true = _trajectory(120, rng)
+    x_rot = R.from_euler("x", 9.0, degrees=True).inv()
+    pred = compose_head_frame(true, x_rot.as_matrix(), np.array([2.0, -3.0, 5.0]))
+    pred[7, 3] += 4.0  # one frame tracked 4 mm off
+    rows = np.ones(len(true), bool)
+    rows[7] = False  # fitted without it
+    rot, tr = aligned_head_pose_errors(pred, true, rows)
+    assert np.median(rot) < 1e-6 and np.median(tr) < 1e-6
+    assert tr[7] == pytest.approx(4.0, abs=1e-6)
