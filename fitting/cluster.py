@@ -172,6 +172,12 @@ def _connect(ray: Any, address: str) -> bool:
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     try:
         ray.init(address=address, log_to_driver=False, configure_logging=False)
+    except ray.exceptions.AuthenticationError as e:  # Ray >= 2.61 clusters want a token
+        raise ConfigError(
+            f"The Ray cluster at {address!r} refused this machine's token ({e}).",
+            hint="Copy the head's token (`ray get-auth-token` there) into RAY_AUTH_TOKEN here, "
+            "or into ~/.ray/auth_token (docs/cluster.md, 'The cluster's token').",
+        ) from e
     except ConnectionError as e:
         raise ConfigError(
             f"No Ray cluster at {address!r} ({e}).",

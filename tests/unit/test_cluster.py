@@ -36,3 +36,27 @@ def test_bad_configs_say_what_to_do(tmp_path) -> None:
     with pytest.raises(ConfigError):
         Task(1, num_cpus=0)
     assert {"host", "avrig_version", "pid"} <= set(made_by())
+
+
+def test_a_cluster_that_refuses_the_token_says_where_to_get_one() -> None:
+    """Ray 2.61 clusters authenticate drivers with a token: a missing or wrong one is a
+    ConfigError that names `ray get-auth-token` and RAY_AUTH_TOKEN, not 'no cluster'."""
+    import types
+
+    from fitting import cluster
+
+    class AuthenticationError(ConnectionError):
+        pass
+
+    def init(**_kw: object) -> None:
+        raise AuthenticationError("token mismatch")
+
+    fake = types.SimpleNamespace(
+        is_initialized=lambda: False,
+        init=init,
+        exceptions=types.SimpleNamespace(AuthenticationError=AuthenticationError),
+    )
+    with pytest.raises(ConfigError) as e:
+        cluster._connect(fake, "10.0.0.1:6379")
+    assert "token" in str(e.value) and "RAY_AUTH_TOKEN" in e.value.hint
+    assert "get-auth-token" in e.value.hint
