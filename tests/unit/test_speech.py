@@ -169,13 +169,18 @@ def test_shifted_voice_keeps_its_timing_and_changes_pitch(utterances, cache):
         snd = parselmouth.Sound(x.astype(np.float64) / 32768, 16000.0)
         return call(call(snd, "To Pitch", 0.0, 75.0, 600.0), "Get quantile", 0, 0, 0.5, "Hertz")
 
-    ratio = median_f0(v.samples) / median_f0(u.samples)
+    f0_v = median_f0(v.samples)
+    ratio = f0_v / median_f0(u.samples)
     print(f"{u.voice}: pitch ratio {ratio:.3f} for +3 st (expected {2**0.25:.3f})")
     assert ratio == pytest.approx(2 ** (3 / 12), rel=0.04)
-    # the bursts of the shifted audio are the original ones, scaled (median within 3 ms: PSOLA
-    # moves a transient by up to about a pitch period's fraction)
+    # the bursts survive the shift, at the original times scaled: PSOLA rebuilds the signal
+    # from pitch-synchronous windows, so a transient lands within about one period of the new
+    # pitch (the sim pins each release to the burst it finds in the shifted audio it plays).
     b_u = speech.bilabial_bursts_s(u.samples, u.phones) / shift.tempo
     b_v = speech.bilabial_bursts_s(v.samples, v.phones)
+    assert np.sum(~np.isnan(b_v)) >= np.sum(~np.isnan(b_u)) - 1
     both = ~np.isnan(b_u) & ~np.isnan(b_v)
     if both.sum() >= 3:
-        assert abs(np.median(b_v[both] - b_u[both])) < 0.003
+        moved = np.abs(b_v[both] - b_u[both])
+        print(f"{u.voice}: bursts moved {np.round(moved * 1e3, 1)} ms (period {1e3 / f0_v:.1f} ms)")
+        assert np.median(moved) < 1.0 / f0_v
