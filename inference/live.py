@@ -567,7 +567,12 @@ class AudioFeatures:
         """
         if self._blocks is None:
             return
-        while until_frame is None or self._stream is None or self.n_frames < until_frame:
+        while (
+            until_frame is None
+            or self._stream is None
+            or self.n_frames < until_frame
+            or self._stale(until_frame)
+        ):
             try:
                 b = self._blocks.get_nowait()
             except queue.Empty:
@@ -582,7 +587,7 @@ class AudioFeatures:
         stop waiting first or the microphone ended."""
         self.poll(until_frame=stop_frame)
         assert self._blocks is not None or self.ended
-        while self.n_frames < stop_frame or self._stream is None:
+        while self.n_frames < stop_frame or self._stream is None or self._stale(stop_frame):
             if self.ended or deadline():
                 return False
             try:
@@ -594,6 +599,13 @@ class AudioFeatures:
                 return False
             self._add(b)
         return True
+
+    def _stale(self, stop_frame: int) -> bool:
+        """Whether a window ending at ``stop_frame`` lies wholly before what the ring holds:
+        the frames asked for are on a newer timeline (the microphone was reopened and its
+        count started again) whose blocks are still queued, not frames already passed (the
+        bounded poll never runs a ring's length ahead of the frames that ask)."""
+        return self._stream is not None and stop_frame <= self._oldest
 
     def window(self, first: int, stop: int) -> npt.NDArray[np.float32] | None:
         """Frames ``[first, stop)`` of the timeline, or None if not all are held."""

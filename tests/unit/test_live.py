@@ -92,6 +92,33 @@ def test_a_gap_in_the_audio_is_zeros_and_the_frame_grid_stays_put() -> None:
     np.testing.assert_allclose(feats.window(0, feats.n_frames), offline, atol=1e-5)
 
 
+def test_a_reopened_microphone_whose_count_starts_again_is_taken_up_not_left_queued() -> None:
+    """The microphone came back (a new stream, its sample count from 0 again) while the
+    features still hold the old timeline, seconds further on: a frame asking for a window of
+    the new timeline drains the queue to it instead of finding the old count 'far enough'."""
+    rng = np.random.default_rng(4)
+    audio = (rng.normal(0, 3000, 80_000)).astype(np.int16)
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    for pos in range(0, 72_000, 1600):  # 4.5 s of the first session
+        q.put(block(pos, audio[pos : pos + 1600], pos))
+    feats = AudioFeatures(q)
+    feats.poll()
+    assert feats.n_frames > 400
+    for pos in range(0, 16_000, 1600):  # the second session, from sample 0
+        q.put(block(pos, audio[pos : pos + 1600], 100_000 + pos))
+    feats.poll(until_frame=50)  # a frame 0.5 s into the new session
+    assert feats.window(20, 50) is not None
+    np.testing.assert_allclose(feats.window(20, 50), log_mel(audio[:16_000])[20:50], atol=1e-5)
+    # and waiting for it does the same
+    feats2 = AudioFeatures(q2 := queue.SimpleQueue())
+    for pos in range(0, 72_000, 1600):
+        q2.put(block(pos, audio[pos : pos + 1600], pos))
+    feats2.poll()
+    for pos in range(0, 16_000, 1600):
+        q2.put(block(pos, audio[pos : pos + 1600], 100_000 + pos))
+    assert feats2.wait_for(50, lambda: False) and feats2.window(20, 50) is not None
+
+
 def test_causal_window_ends_within_17_5_ms_after_the_frame() -> None:
     for s in np.linspace(3000, 3160, 17):
         _, stop = window_bounds(s, "causal")
