@@ -176,7 +176,8 @@ def label_take(
                 lm_src.close()
         av = None
         if cfg.av_check and "/audio" in topics:
-            av = _av_check(reader, info, index.rgb_t, state.weights, state.trusted, cfg.av)
+            rgb_host = index.rgb_t if index.rgb_host is None else index.rgb_host
+            av = _av_check(reader, info, rgb_host, state.weights, state.trusted, cfg.av)
     depth_frames = int((index.depth_of_rgb >= 0).sum())
     meta = {
         "take": str(take.name),
@@ -204,14 +205,18 @@ def _cfg_dict(cfg: LabelConfig) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class TakeIndex:
-    """The frames of a take, read without decoding an image: each RGB frame's host time and
-    sequence number, each depth frame's host time, and the depth frame paired with each RGB
-    frame (-1: none)."""
+    """The frames of a take, read without decoding an image: each RGB frame's log time (its
+    key in the take and in the labels), clock segment and sequence number (the sequence
+    restarts after a camera reset), each depth frame's log time, and the depth frame paired
+    with each RGB frame (-1: none). ``rgb_host`` is each RGB frame's host time through its
+    segment's clock model (``SessionReader.take_frames``), the time the A/V check uses."""
 
     rgb_t: npt.NDArray[np.int64]
     rgb_seq: npt.NDArray[np.int64]
     depth_t: npt.NDArray[np.int64]
     depth_of_rgb: npt.NDArray[np.int64]
+    rgb_segment: npt.NDArray[np.int64] | None = None
+    rgb_host: npt.NDArray[np.int64] | None = None
 
     @property
     def n(self) -> int:
@@ -221,22 +226,16 @@ class TakeIndex:
     def read(cls, reader: Any, take: Path) -> TakeIndex:
         """Raises:
         LabelError: the take has no RGB or no depth frames."""
-        rgb_t: list[int] = []
-        rgb_seq: list[int] = []
-        depth_t: list[int] = []
-        for _schema, channel, msg in reader.raw_messages(["/rgb", "/depth"]):
-            if channel.topic == "/rgb":
-                rgb_t.append(msg.log_time)
-                rgb_seq.append(msg.sequence)
-            else:
-                depth_t.append(msg.log_time)
-        if not rgb_t:
+        rgb = reader.take_frames("rgb")
+        rgb_t = rgb.log_ns
+        depth_t = [msg.log_time for _s, _c, msg in reader.raw_messages(["/depth"])]
+        if not len(rgb_t):
             raise LabelError(f"{take} has no RGB frames", hint="Check the take with avrig inspect.")
         if not depth_t:
             raise LabelError(
                 f"{take} has no depth frames", hint="Check the take with avrig inspect."
             )
-        rgb_t_a = np.array(rgb_t, dtype=np.int64)
+        rgb_t_a = rgb_t
         depth_t_a = np.array(depth_t, dtype=np.int64)
         period = float(np.median(np.diff(rgb_t_a))) if len(rgb_t_a) > 1 else 1e9 / 30
         # each depth frame pairs with the RGB frame nearest in host time (same instant on
@@ -249,7 +248,7 @@ class TakeIndex:
         paired = np.abs(rgb_t_a[pick] - depth_t_a) < period / 2
         depth_of_rgb = np.full(len(rgb_t_a), -1, dtype=np.int64)
         depth_of_rgb[pick[paired]] = np.nonzero(paired)[0]
-        return cls(rgb_t_a, np.array(rgb_seq, dtype=np.int64), depth_t_a, depth_of_rgb)
+        return cls(rgb_t_a, rgb.seq, depth_t_a, depth_of_rgb, rgb.segment, rgb.t_host_ns)
 
 
 @dataclass
@@ -345,6 +344,7 @@ class LabelState:
                 q = self.quality[i]
                 writer.write(FrameLabel(
                     t_host_ns=int(index.rgb_t[i]), rgb_seq=int(index.rgb_seq[i]),
+                    rgb_segment=0 if index.rgb_segment is None else int(index.rgb_segment[i]),
                     blendshapes=self.weights[i], head_pose=self.poses[i],
                     landmarks_px=self.landmarks_px[i], trusted=bool(self.trusted[i]),
                     reason=self.reasons[i], icp_fitness=float(q[0]), icp_rmse_mm=float(q[1]),

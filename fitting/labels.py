@@ -17,7 +17,7 @@ import functools
 import json
 import os
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -97,6 +97,7 @@ def _labels_file_proto() -> descriptor_pb2.FileDescriptorProto:
                 None,
             ),  # "depth+landmarks", "depth", "landmarks", "interpolated"
             ("depth_seq", 10, t.TYPE_INT64, False, None),  # depth frame fitted, -1 for none
+            ("rgb_segment", 11, t.TYPE_UINT32, False, None),  # the frame's clock segment
         ],
     )
     message(
@@ -106,6 +107,7 @@ def _labels_file_proto() -> descriptor_pb2.FileDescriptorProto:
             ("rotation", 3, t.TYPE_DOUBLE, True, None),  # axis-angle rx ry rz, radians
             ("translation_mm", 4, t.TYPE_DOUBLE, True, None),  # tx ty tz
             ("trusted", 5, t.TYPE_BOOL, False, None),
+            ("rgb_segment", 6, t.TYPE_UINT32, False, None),
         ],
     )
     return f
@@ -128,7 +130,12 @@ def _classes() -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class FrameLabel:
-    """The label of one RGB frame."""
+    """The label of one RGB frame.
+
+    The frame is the take's RGB message at log time ``t_host_ns`` (the key a label is
+    matched by); ``(rgb_segment, rgb_seq)`` names it too: the sequence number alone repeats
+    after a camera reset (its next clock segment numbers from 0 again).
+    """
 
     t_host_ns: int
     rgb_seq: int
@@ -142,6 +149,7 @@ class FrameLabel:
     landmark_px: float = float("nan")
     source: str = ""
     depth_seq: int = -1
+    rgb_segment: int = 0
 
 
 class LabelsWriter:
@@ -185,11 +193,12 @@ class LabelsWriter:
             rgb_seq=label.rgb_seq, values=[float(v) for v in label.blendshapes],
             trusted=label.trusted, reason=label.reason, icp_fitness=label.icp_fitness,
             icp_rmse_mm=label.icp_rmse_mm, landmark_px=label.landmark_px, source=label.source,
-            depth_seq=label.depth_seq,
+            depth_seq=label.depth_seq, rgb_segment=label.rgb_segment,
         )  # fmt: skip
         hp = c["HeadPoseLabel"](
             rgb_seq=label.rgb_seq, rotation=[float(v) for v in label.head_pose[:3]],
             translation_mm=[float(v) for v in label.head_pose[3:]], trusted=label.trusted,
+            rgb_segment=label.rgb_segment,
         )  # fmt: skip
         for m in (bs, hp):
             # this pool's Timestamp type is not the global one: copy the fields
@@ -231,7 +240,13 @@ class LabelsWriter:
 
 @dataclass(frozen=True)
 class Labels:
-    """A whole labels file as arrays, in RGB frame order."""
+    """A whole labels file as arrays, in RGB frame order.
+
+    ``t_host_ns`` is each labelled frame's log time in the take (unique: the key to match a
+    frame by, :meth:`row_of`); ``rgb_segment`` its clock segment (0 in a file written
+    before segments, which reads as a take of one segment), ``rgb_seq`` its sequence
+    number within that segment.
+    """
 
     t_host_ns: npt.NDArray[np.int64]
     rgb_seq: npt.NDArray[np.int64]
@@ -244,9 +259,14 @@ class Labels:
     icp_rmse_mm: npt.NDArray[np.float32]
     landmark_px: npt.NDArray[np.float32]
     metadata: dict[str, str]
+    rgb_segment: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def __len__(self) -> int:
         return int(self.rgb_seq.shape[0])
+
+    def row_of(self) -> dict[int, int]:
+        """Row of each label by its frame's log time."""
+        return {int(t): i for i, t in enumerate(self.t_host_ns.tolist())}
 
 
 def _iter(path: Path) -> Iterator[tuple[str, int, bytes]]:
@@ -300,4 +320,5 @@ def read_labels(path: str | os.PathLike[str]) -> Labels:
         icp_rmse_mm=np.array([b.icp_rmse_mm for b in bs], dtype=np.float32),
         landmark_px=np.array([b.landmark_px for b in bs], dtype=np.float32),
         metadata=meta,
+        rgb_segment=np.array([b.rgb_segment for b in bs], dtype=np.int64),
     )

@@ -10,14 +10,17 @@ Per RGB frame of a take, in data-flow order:
    the stored crop is exactly the live framing (see docs/experiments.md).
 2. **Audio.** The take's audio blocks are laid on their sample timeline (``first_sample``);
    missing samples (dropped blocks, overflows) are zeros and remembered. The frame's host time
-   (MCAP log time, mid-exposure) maps to a fractional sample index through the take's fitted
-   audio clock model (``sync.clock.audio_sample_index``), never ``index / fps``; the log-mel
+   (mid-exposure, through its clock segment's final model: ``SessionReader.take_frames``,
+   not the online log time, which is a quarter of a millisecond off in a device session's
+   first seconds) maps to a fractional sample index through the take's fitted audio clock
+   model (``sync.clock.audio_sample_index``), never ``index / fps``; the log-mel
    window around it (``features.extract_window``) is stored raw, 21 x 40 (the causal window is
    rows 0..10). A frame whose window leaves the take or touches missing samples is left out.
    With ``context="causal"`` frames near the take's end whose *future* frames are missing are
    kept, their rows 11..20 filled with the log floor: such a dataset trains causal models only.
 3. **Targets** from the labels sidecar ``<take>.labels.mcap`` (``fitting.labels``), matched by
-   RGB sequence number: 52 blendshapes in ARKit order (the network's heads split them into
+   the frame's log time (unique in the take; its sequence number must agree: it repeats
+   after a camera reset, so it is no key): 52 blendshapes in ARKit order (the network's heads split them into
    ``fitting.arkit.SPEECH_INDICES`` (31) and ``OTHER_INDICES`` (21)), head pose, landmarks
    converted from RGB pixels to crop-normalised coordinates ``(p - box_origin) / box_side``.
    A frame whose label is untrusted is kept with ``valid = 0`` (the losses mask it, the clip
@@ -30,7 +33,10 @@ Each take becomes one part of the dataset (``shards.PartWriter``: its own WebDat
 shards, written to a temporary folder and renamed when complete), so takes build in parallel:
 one Ray task per take with ``ray`` set (``avrig dataset build --ray``, see docs/cluster.md),
 else one after the other here. The index is merged at the end (``shards.merge_parts``).
-Per row it also holds, beside the shards' fields, ``t_host_ns``, ``audio_sample``
+A row's ``frame`` is the frame's number on the take's frame grid (``TakeFrames.frame``: the
+sequence number in a take without a camera reset), so it is unique in the take and a clip
+never spans a reset. Per row it also holds, beside the shards' fields, ``t_host_ns`` (the
+frame's log time: its key in the take and its labels), ``audio_sample``
 (fractional, on the take's audio timeline), ``audio_s`` (seconds from audio sample 0 in host
 time, through the fitted rate: the time base of the truth's phones) and ``bilabial`` (the frame
 lies in a /p b m/ phone shifted by the lead, see :func:`bilabial_frames`; false without phones).
@@ -221,13 +227,15 @@ def load_truth(path: Path | str) -> dict[str, Any]:
 def truth_to_labels(
     truth: Path | str,
     out_path: Path | str,
-    frame_times_ns: dict[int, int] | None = None,
+    frame_times_ns: dict[tuple[int, int], int] | None = None,
 ) -> Path:
     """Write a labels sidecar from a sim truth file, every frame trusted, source "sim-truth".
 
-    ``frame_times_ns`` maps RGB sequence numbers to the take's recorded host times (MCAP log
-    time), the time labels are stamped with; without it the true render times are used.
-    Frames the sim dropped in transport are not in the take and get no label.
+    ``frame_times_ns`` maps the take's RGB frames, ``(clock segment, sequence number)``, to
+    their log times, the time labels are stamped with (the truth's device sessions are the
+    take's segments: ``rgb_session``, ``rgb_device_seq``; a truth file without them has one
+    session numbered as the grid); without it the true render times are used. Frames the
+    sim dropped in transport or never exposed (the camera was down) get no label.
 
     Raises:
         DatasetError: if the truth file is missing.
@@ -238,16 +246,21 @@ def truth_to_labels(
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     dropped = t.get("rgb_dropped", np.zeros(len(t["rgb_seq"]), bool))
+    session = t.get("rgb_session", np.zeros(len(t["rgb_seq"]), np.int64)).tolist()
+    device_seq = t.get("rgb_device_seq", t["rgb_seq"]).tolist()
     writer = LabelsWriter(out, {"source": TRUTH_SOURCE, "truth": str(truth)})
     try:
-        for i, seq in enumerate(t["rgb_seq"].tolist()):
-            if dropped[i] or (frame_times_ns is not None and seq not in frame_times_ns):
+        for i, key in enumerate(zip(session, device_seq, strict=True)):
+            if dropped[i] or key[0] < 0:
                 continue
-            t_ns = frame_times_ns[seq] if frame_times_ns is not None else int(t["rgb_t_true_ns"][i])
+            if frame_times_ns is not None and key not in frame_times_ns:
+                continue
+            t_ns = frame_times_ns[key] if frame_times_ns is not None else int(t["rgb_t_true_ns"][i])
             writer.write(
                 FrameLabel(
                     t_host_ns=int(t_ns),
-                    rgb_seq=int(seq),
+                    rgb_seq=int(key[1]),
+                    rgb_segment=int(key[0]),
                     blendshapes=t["blendshapes"][i].astype(np.float32),
                     head_pose=t["head_pose"][i].astype(np.float64),
                     landmarks_px=t["landmarks_2d"][i].astype(np.float64),
@@ -486,6 +499,8 @@ def _build_take(path: Path, cfg: DatasetConfig, tick: Callable[[int], None]) -> 
                 hint="The take was not closed properly: run `avrig recover` on it.",
             )
         clock = reader.take_audio().model or ClockModel.from_dict(info.clocks["audio"])
+        frames = reader.take_frames("rgb")
+        frame_row = frames.by_log_time()
         truth: dict[str, Any] = {}
         tp = truth_path(path)
         if tp.is_file():
@@ -494,7 +509,8 @@ def _build_take(path: Path, cfg: DatasetConfig, tick: Callable[[int], None]) -> 
             if not truth:
                 load_truth(tp)  # raises the explanatory DatasetError
             times = {
-                int(m.sequence): int(m.log_time) for _s, _c, m in reader.raw_messages(["/rgb"])
+                (int(g), int(q)): int(t)
+                for g, q, t in zip(frames.segment, frames.seq, frames.log_ns, strict=True)
             }
             lp = truth_to_labels(
                 tp, cfg.out_dir / "labels" / subject / f"{take}.labels.mcap", times
@@ -508,7 +524,7 @@ def _build_take(path: Path, cfg: DatasetConfig, tick: Callable[[int], None]) -> 
                     "--targets truth.",
                 )
         labels = read_labels(lp)
-        by_seq = {int(s): i for i, s in enumerate(labels.rgb_seq.tolist())}
+        label_row = labels.row_of()
         lead_ms = _take_lead_ms(info, cfg.lead_ms)
         shift_ns = av_shift_ns(path) if cfg.apply_av_offset else 0
         phones = _phones_list(truth)
@@ -530,7 +546,7 @@ def _build_take(path: Path, cfg: DatasetConfig, tick: Callable[[int], None]) -> 
         stats = dict(rgb_frames=0, kept=0, untrusted=0, no_face=0, no_label=0,
                      audio_outside=0, audio_missing=0, clips=0)  # fmt: skip
         rows = _Rows()
-        prev_seq: int | None = None
+        prev_frame: int | None = None
         writer = PartWriter(cfg.out_dir / "parts", subject, take_key, cfg.frames_per_shard)
 
         def flush() -> None:
@@ -562,15 +578,24 @@ def _build_take(path: Path, cfg: DatasetConfig, tick: Callable[[int], None]) -> 
                     assert isinstance(frame, VideoFrame)
                     stats["rgb_frames"] += 1
                     tick(1)
-                    seq = frame.stamp.seq
+                    fi = frame_row[rec.t_host_ns]
+                    number = int(frames.frame[fi])
                     # The tracker sees every frame, kept or not, as it would live.
                     track = tracker.update(frame.bgr(), rec.t_host_ns)
-                    if prev_seq is not None and seq != prev_seq + 1:
+                    if prev_frame is not None and number != prev_frame + 1:
                         flush()
-                    prev_seq = seq
+                    prev_frame = number
                     reason = None
-                    li = by_seq.get(seq)
-                    s = audio_sample_index(clock, rec.t_host_ns + shift_ns)
+                    li = label_row.get(rec.t_host_ns)
+                    if li is not None and int(labels.rgb_seq[li]) != frame.stamp.seq:
+                        raise DatasetError(
+                            f"{lp.name} labels the frame at log time {rec.t_host_ns} as "
+                            f"sequence {int(labels.rgb_seq[li])}, but {path.name} has "
+                            f"{frame.stamp.seq} there: the labels are of another take.",
+                            hint="Relabel the take (`avrig label --force TAKE`).",
+                        )
+                    t_frame = int(frames.t_host_ns[fi])
+                    s = audio_sample_index(clock, t_frame + shift_ns)
                     first, stop = window_bounds(s, need)
                     if not track.found or track.crop is None or track.box is None:
                         reason = "no_face"
@@ -601,7 +626,7 @@ def _build_take(path: Path, cfg: DatasetConfig, tick: Callable[[int], None]) -> 
                         head_pose=labels.head_pose[li].astype(np.float32),
                         landmarks=lm.astype(np.float32),
                         valid=np.uint8(7 if trusted else 0),
-                        frame=seq,
+                        frame=number,
                         utterance=int(utterance_of([t_s], spans)[0]),
                         t_host_ns=rec.t_host_ns,
                         audio_sample=s,

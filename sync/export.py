@@ -9,8 +9,9 @@ out), the loss accounting and the clock models, as one JSON-able report.
 The MP4 has one timeline, starting (time 0) at the host time of the take's first RGB frame:
 
 * **Video** is constant frame rate (the take's RGB rate, 60 fps from an OAK-D), each
-  recorded frame placed in the slot nearest its host time (mid-exposure):
-  ``slot = round((t_host - t0) * fps)``. A slot no frame falls into (a dropped frame) repeats
+  recorded frame placed in the slot nearest its host time (mid-exposure, through its clock
+  segment's final model, ``SessionReader.take_frames``, as the audio is; not the online log
+  time): ``slot = round((t_host - t0) * fps)``. A slot no frame falls into (a dropped frame) repeats
   the previous frame; two frames in one slot (never with a fitted clock) keep the first.
   Constant rate was chosen over variable rate because every player, editor and ``ffmpeg``
   filter handles it, and the placement error is at most half a frame (8.3 ms at 60 fps).
@@ -410,9 +411,8 @@ def export_mp4(
         reader = SessionReader(take)
     with reader:
         info = reader.info
-        times = np.array(
-            [m.log_time for _, _, m in reader.raw_messages([TOPIC_RGB])], dtype=np.int64
-        )
+        # host times through each camera session's final model, in the messages' order
+        times = reader.take_frames("rgb").t_host_ns
         if times.size == 0:
             raise SessionFormatError(
                 f"{reader.path} has no RGB frames", hint="Only takes with video can be exported."

@@ -33,6 +33,7 @@ from types import TracebackType
 from typing import Any, Self
 
 import numpy as np
+import numpy.typing as npt
 
 from capture.messages import (
     NS_PER_S,
@@ -100,6 +101,77 @@ class TakeAudio:
     blocks: list[tuple[int, AudioBlock]]
     model: ClockModel | None
     offsets: tuple[int, ...]
+
+
+_MODEL_AGREEMENT_NS = 20_000_000
+"""A segment's model is trusted for a message only if it maps the segment's messages within
+this of their log times (median): further off, it belongs to another epoch (a take written
+before segments, whose one model covers only the last clock epoch) or the file was edited."""
+
+
+@dataclass(frozen=True, slots=True)
+class TakeFrames:
+    """A take's video frames of one stream (``rgb`` or ``depth``), in recorded order, each
+    with what identifies it and the best host time the take knows
+    (:meth:`SessionReader.take_frames`).
+
+    A frame is identified in the take by its **log time** (``log_ns``, the MCAP log_time:
+    unique per stream, and the time its labels are stamped with in the sidecar) or by
+    ``(segment, seq)``; the sequence number alone is not unique once a camera reset (its
+    numbering starts again at 0 in the next segment).
+
+    Attributes:
+        stream: ``rgb`` or ``depth``.
+        log_ns: MCAP log time: the online host time the recorder wrote.
+        segment: the clock segment (device session) of each frame, 0 in a take without.
+        seq: the device's sequence number (repeats across segments).
+        t_device_ns: the device's timestamp (MCAP publish_time).
+        t_host_ns: host ns through the frame's segment's final clock model: within a tenth
+            of a millisecond where the online ``log_ns`` can be off by a quarter in a
+            session's first seconds (docs/sync.md); the log time where the take has no
+            usable model (``timed_by``).
+        frame: the frame's number on the take's frame grid: ``seq`` in segment 0, a later
+            segment's numbers moved to where its frames fall after the first segment's at
+            the first segment's frame rate (the outage a hole, never an overlap), so
+            numbers are unique, increase, and step by 1 between consecutive frames of a
+            session.
+        timed_by: per segment, ``"clock_model"`` or ``"log_time"`` (no usable model).
+    """
+
+    stream: str
+    log_ns: npt.NDArray[np.int64]
+    segment: npt.NDArray[np.int64]
+    seq: npt.NDArray[np.int64]
+    t_device_ns: npt.NDArray[np.int64]
+    t_host_ns: npt.NDArray[np.int64]
+    frame: npt.NDArray[np.int64]
+    timed_by: tuple[str, ...]
+
+    def __len__(self) -> int:
+        return int(self.log_ns.shape[0])
+
+    def by_log_time(self) -> dict[int, int]:
+        """Row of each frame by its log time."""
+        return {int(t): i for i, t in enumerate(self.log_ns.tolist())}
+
+
+def _frame_numbers(
+    segment: npt.NDArray[np.int64], seq: npt.NDArray[np.int64], t_ns: npt.NDArray[np.int64]
+) -> npt.NDArray[np.int64]:
+    """Frame numbers on the take's grid (:attr:`TakeFrames.frame`)."""
+    frame = seq.copy()
+    first = segment == segment[0] if len(seq) else np.zeros(0, bool)
+    s0, t0 = seq[first], t_ns[first]
+    period = (t0[-1] - t0[0]) / (s0[-1] - s0[0]) if len(s0) > 1 and s0[-1] > s0[0] else 0.0
+    end = int(s0.max()) if len(s0) else -1
+    for k in np.unique(segment[~first]).tolist():
+        sel = segment == k
+        lo = int(np.argmax(sel))
+        at = round(s0[0] + (t_ns[lo] - t0[0]) / period) if period > 0 else end + 1
+        offset = max(at, end + 1) - int(seq[lo])
+        frame[sel] = seq[sel] + offset
+        end = int(frame[sel].max())
+    return frame
 
 
 @dataclass(frozen=True, slots=True)
@@ -798,6 +870,50 @@ class SessionReader:
             yield Recorded(
                 channel.topic, msg.log_time, _decode(channel.topic, schema, channel, msg)
             )
+
+    def take_frames(self, stream: str = "rgb") -> TakeFrames:
+        """The take's ``rgb`` or ``depth`` frames as a :class:`TakeFrames` index (read
+        without decoding an image): their keys, segments, and host times through each
+        segment's final clock model. What the labeller, the dataset build and the export
+        time frames by, instead of the online log time.
+
+        Raises:
+            SessionFormatError: ``stream`` is not a video stream; two frames of the stream
+                share a log time (a damaged or edited take).
+        """
+        topic = {"rgb": TOPIC_RGB, "depth": TOPIC_DEPTH}.get(stream)
+        if topic is None:
+            raise SessionFormatError(
+                f"take_frames reads rgb or depth, not {stream!r}", hint="Use take_audio()."
+            )
+        rows = [(m.log_time, m.sequence, m.publish_time) for _, _, m in self.raw_messages([topic])]
+        a = np.array(rows, np.int64).reshape(-1, 3)
+        log_ns, seq, dev = a[:, 0].copy(), a[:, 1].copy(), a[:, 2].copy()
+        if len(np.unique(log_ns)) != len(log_ns):
+            raise SessionFormatError(
+                f"{self.path}: two {stream} frames share a log time, so frames cannot be told "
+                "apart",
+                hint="The take was edited or damaged; re-record it.",
+            )
+        try:
+            segs = self.info.clock_segments(stream)
+        except SessionFormatError:
+            segs = []
+        segment = np.zeros(len(log_ns), np.int64)
+        t_host = log_ns.copy()
+        timed_by: list[str] = []
+        if len(segs) > 1:
+            segment[:] = [segment_at(segs, t).index for t in log_ns.tolist()]
+        for seg in segs:
+            sel = segment == seg.index
+            mapped = np.asarray(seg.model.to_host(dev[sel]), np.int64)
+            agree = not sel.any() or np.median(np.abs(mapped - log_ns[sel])) <= _MODEL_AGREEMENT_NS
+            timed_by.append("clock_model" if agree else "log_time")
+            if agree:
+                t_host[sel] = mapped
+        frame = _frame_numbers(segment, seq, t_host)
+        return TakeFrames(stream, log_ns, segment, seq, dev, t_host, frame,
+                          tuple(timed_by) or ("log_time",))  # fmt: skip
 
     def take_audio(self) -> TakeAudio:
         """The take's audio on one sample timeline, for consumers that index audio by

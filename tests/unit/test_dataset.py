@@ -287,7 +287,8 @@ def test_truth_to_labels_round_trip(tmp_path: Path) -> None:
         head_pose=rng.normal(0, 1, (n, 6)),
         landmarks_2d=rng.uniform(0, 640, (n, 68, 2)).astype(np.float32),
     )
-    times = {0: 7, 1: 8, 3: 10}  # recorded host times; frame 4 is not in the take
+    # recorded log times by (segment, seq); frame 4 is not in the take
+    times = {(0, 0): 7, (0, 1): 8, (0, 3): 10}
     out = truth_to_labels(truth, tmp_path / "t.labels.mcap", times)
     lab = read_labels(out)
     assert lab.rgb_seq.tolist() == [0, 1, 3]
