@@ -66,10 +66,12 @@ def take(tmp_path_factory: pytest.TempPathFactory) -> dict:
             s: [(rec.t_host_ns, rec.message) for rec in r.messages([f"/{s}"])]
             for s in ("rgb", "depth", "audio")
         }
+        frames = {s: r.take_frames(s) for s in ("rgb", "depth")}
     return {
         "result": result,
         "info": info,
         "msgs": msgs,
+        "frames": frames,
         "truth": world.truth(),
         "counts": world.counts(),
         "statuses": statuses,
@@ -171,6 +173,26 @@ def test_host_times_within_a_quarter_millisecond_on_both_sides_of_each_break(
         assert np.percentile(err, 99) < 0.25, (stream, side, np.percentile(err, [50, 99]))
 
 
+@pytest.mark.parametrize("stream", ["rgb", "depth"])
+def test_the_frame_times_consumers_read_are_within_a_quarter_millisecond(
+    take: dict, stream: str
+) -> None:
+    """``take_frames``, what the labeller, the dataset build and the export time frames by:
+    each frame keyed by (segment, seq), every recorded frame once, its host time within
+    0.25 ms of the truth at the 99th percentile on both sides of the reset (the online log
+    time misses that in a session's first seconds: docs/sync.md)."""
+    f, truth = take["frames"][stream], take["truth"]
+    assert [int(m.stamp.seq) for _, m in take["msgs"][stream]] == f.seq.tolist()
+    key = {(int(s), int(q)): i for i, (s, q) in enumerate(
+        zip(truth[f"{stream}_session"], truth[f"{stream}_device_seq"], strict=True))}  # fmt: skip
+    rows = [key[(int(s), int(q))] for s, q in zip(f.segment, f.seq, strict=True)]
+    assert len(set(rows)) == len(f)
+    err_ms = np.abs(f.t_host_ns - truth[f"{stream}_t_true_ns"][rows]) / 1e6
+    for side in (0, 1):
+        e = err_ms[f.segment == side]
+        assert len(e) > 400 and np.percentile(e, 99) < 0.25, (side, np.percentile(e, [50, 99]))
+
+
 def test_inspect_shows_each_segment_and_gap(take: dict) -> None:
     from avrig.commands.inspect import format_report
     from sync.export import inspect_take
@@ -241,12 +263,13 @@ def test_take_audio_lays_both_microphone_sessions_on_one_timeline(take: dict) ->
     firsts = np.array([b.first_sample for _, b in audio.blocks])
     assert np.all(np.diff(firsts) > 0)  # in order, no overlap
     t0s, rate_true = truth["audio_session_t0_true_ns"], float(truth["audio_rate_true_hz"])
-    err = []
+    err: dict[int, list[float]] = {0: [], 1: []}
     for (t_log, b), (_, orig) in zip(audio.blocks, take["msgs"]["audio"], strict=True):
         s = _segment(segs, t_log).index
         true = t0s[s] + orig.first_sample * 1e9 / rate_true
-        err.append(abs(audio.model.to_host(b.first_sample) - true) / 1e6)
-    assert np.percentile(err, 99) < 0.25, np.percentile(err, [50, 99])
+        err[s].append(abs(audio.model.to_host(b.first_sample) - true) / 1e6)
+    for side, e in err.items():  # on both sides of the unplug
+        assert len(e) > 1000 and np.percentile(e, 99) < 0.25, (side, np.percentile(e, [50, 99]))
     # the outage is a hole of about its length in the timeline
     hole = (audio.offsets[1] - firsts[firsts < audio.offsets[1]].max()) / 16_000
     assert UNPLUG_S <= hole < UNPLUG_S + 0.1
