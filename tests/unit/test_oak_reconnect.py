@@ -229,3 +229,40 @@ def test_a_stand_in_oak_torn_down_mid_take_is_reopened_by_serial_and_segmented()
             for k, m, t in sink.rows if k == kind
         ]  # fmt: skip
         assert np.percentile(err, 99) < 1e6, (kind, np.percentile(err, [50, 99]))
+
+
+def test_a_take_recorded_from_the_torn_down_stand_in_reads_back_frame_by_frame(
+    tmp_path: Any,
+) -> None:
+    """The same outage through the recorder and the session writer: the take's RGB frames of
+    both device sessions read back once each under (segment, seq) (their sequence numbers
+    collide), numbered on the take's frame grid, each at the host time its session's model
+    gives, as the labeller and the dataset build read them."""
+    from sync.recorder import RecordConfig, Recorder
+    from sync.session_reader import SessionReader
+
+    cam = StandInOak()
+    rec = Recorder(cam, None, RecordConfig(tmp_path, "S01", "t1", backend="oak"))
+    got: list[Any] = []
+    worker = threading.Thread(target=lambda: got.append(rec.run()))
+    worker.start()
+    try:
+        time.sleep(1.5)
+        cam.pull_plug(outage_s=0.6)
+        time.sleep(2.0)
+    finally:
+        rec.stop()
+        worker.join(30)
+    (result,) = got
+    assert result.ok, result.error
+    with SessionReader(result.path) as r:
+        frames = r.take_frames("rgb")
+        n_written = sum(1 for _ in r.raw_messages(["/rgb"]))
+    assert len(frames) == n_written and sorted(set(frames.segment.tolist())) == [0, 1]
+    keys = list(zip(frames.segment.tolist(), frames.seq.tolist(), strict=True))
+    assert len(set(keys)) == len(keys) > len(set(frames.seq.tolist()))
+    assert np.all(np.diff(frames.frame) > 0)
+    sent = [{seq: host for seq, _, host in s[RGB_LIVE].truth} for s in cam.sessions]
+    assert all(q in sent[g] for g, q in keys)  # nothing the device did not send
+    err = [abs(int(t) - sent[g][q]) for (g, q), t in zip(keys, frames.t_host_ns, strict=True)]
+    assert np.percentile(err, 99) < 1e6, np.percentile(err, [50, 99])
