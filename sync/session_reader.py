@@ -104,9 +104,9 @@ class TakeAudio:
 
 
 _MODEL_AGREEMENT_NS = 20_000_000
-"""A segment's model is trusted for a message only if it maps the segment's messages within
-this of their log times (median): further off, it belongs to another epoch (a take written
-before segments, whose one model covers only the last clock epoch) or the file was edited."""
+"""A segment's model times a frame only if it maps it within this of its log time: further
+off, the frame is of another clock epoch (a take written before segments, whose one model
+covers only the last epoch) or the file was edited."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,13 +129,13 @@ class TakeFrames:
         t_host_ns: host ns through the frame's segment's final clock model: within a tenth
             of a millisecond where the online ``log_ns`` can be off by a quarter in a
             session's first seconds (docs/sync.md); the log time where the take has no
-            usable model (``timed_by``).
+            usable model for the frame (``by_model`` false).
         frame: the frame's number on the take's frame grid: ``seq`` in segment 0, a later
             segment's numbers moved to where its frames fall after the first segment's at
             the first segment's frame rate (the outage a hole, never an overlap), so
             numbers are unique, increase, and step by 1 between consecutive frames of a
             session.
-        timed_by: per segment, ``"clock_model"`` or ``"log_time"`` (no usable model).
+        by_model: whether ``t_host_ns`` came from the segment's model (else the log time).
     """
 
     stream: str
@@ -145,7 +145,7 @@ class TakeFrames:
     t_device_ns: npt.NDArray[np.int64]
     t_host_ns: npt.NDArray[np.int64]
     frame: npt.NDArray[np.int64]
-    timed_by: tuple[str, ...]
+    by_model: npt.NDArray[np.bool_]
 
     def __len__(self) -> int:
         return int(self.log_ns.shape[0])
@@ -158,14 +158,19 @@ class TakeFrames:
 def _frame_numbers(
     segment: npt.NDArray[np.int64], seq: npt.NDArray[np.int64], t_ns: npt.NDArray[np.int64]
 ) -> npt.NDArray[np.int64]:
-    """Frame numbers on the take's grid (:attr:`TakeFrames.frame`)."""
+    """Frame numbers on the take's grid (:attr:`TakeFrames.frame`). A run is a segment, or
+    within one a stretch whose sequence numbers increase (a take written before segments
+    whose camera reset numbers again from 0 in the same segment)."""
+    if len(seq) == 0:
+        return seq.copy()
+    run = np.cumsum(np.concatenate([[0], (np.diff(segment) != 0) | (np.diff(seq) <= 0)]))
     frame = seq.copy()
-    first = segment == segment[0] if len(seq) else np.zeros(0, bool)
+    first = run == 0
     s0, t0 = seq[first], t_ns[first]
     period = (t0[-1] - t0[0]) / (s0[-1] - s0[0]) if len(s0) > 1 and s0[-1] > s0[0] else 0.0
-    end = int(s0.max()) if len(s0) else -1
-    for k in np.unique(segment[~first]).tolist():
-        sel = segment == k
+    end = int(s0.max())
+    for k in range(1, int(run[-1]) + 1):
+        sel = run == k
         lo = int(np.argmax(sel))
         at = round(s0[0] + (t_ns[lo] - t0[0]) / period) if period > 0 else end + 1
         offset = max(at, end + 1) - int(seq[lo])
@@ -900,20 +905,18 @@ class SessionReader:
         except SessionFormatError:
             segs = []
         segment = np.zeros(len(log_ns), np.int64)
-        t_host = log_ns.copy()
-        timed_by: list[str] = []
         if len(segs) > 1:
             segment[:] = [segment_at(segs, t).index for t in log_ns.tolist()]
+        t_host = log_ns.copy()
         for seg in segs:
             sel = segment == seg.index
-            mapped = np.asarray(seg.model.to_host(dev[sel]), np.int64)
-            agree = not sel.any() or np.median(np.abs(mapped - log_ns[sel])) <= _MODEL_AGREEMENT_NS
-            timed_by.append("clock_model" if agree else "log_time")
-            if agree:
-                t_host[sel] = mapped
+            t_host[sel] = np.asarray(seg.model.to_host(dev[sel]), np.int64)
+        # a frame its segment's model maps far from its log time is of another clock epoch
+        # (a take written before segments: its one model is the last epoch's): log time
+        by_model = np.abs(t_host - log_ns) <= _MODEL_AGREEMENT_NS
+        t_host = np.where(by_model, t_host, log_ns)
         frame = _frame_numbers(segment, seq, t_host)
-        return TakeFrames(stream, log_ns, segment, seq, dev, t_host, frame,
-                          tuple(timed_by) or ("log_time",))  # fmt: skip
+        return TakeFrames(stream, log_ns, segment, seq, dev, t_host, frame, by_model)
 
     def take_audio(self) -> TakeAudio:
         """The take's audio on one sample timeline, for consumers that index audio by
