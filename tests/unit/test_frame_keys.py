@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 
 from capture.messages import NS_PER_S, Stamp, VideoFrame
-from fitting.labels import FrameLabel, LabelsWriter, read_labels
+from fitting.labels import FrameLabel, LabelsWriter, labels_path, read_labels
 from sync.clock import ClockModel, ClockSegment
 from sync.session_reader import SessionReader
 from sync.session_schema import SessionFormatError
 from sync.session_writer import SessionWriter
+from tests.unit.test_dataset import face  # noqa: F401  (the fixture)
 
 T0_NS = 7_000 * NS_PER_S
 FRAME_NS = 16_666_667
@@ -115,3 +116,26 @@ def test_labels_carry_the_segment_and_a_label_without_one_reads_as_segment_0(
     assert lab.rgb_seq.tolist() == [3, 4, 3, 4, 9]
     row = lab.row_of()
     np.testing.assert_array_equal(lab.blendshapes[row[30]], weights[2])  # its own, not seq 3's
+
+
+def test_labels_whose_frames_do_not_match_the_take_are_refused(tmp_path: Path, face) -> None:  # type: ignore[no-untyped-def]  # noqa: F811
+    """The dataset matches a label by its frame's log time; one naming another sequence
+    number there is of another take (or of the take before it was re-recorded)."""
+    from inference.dataset import DatasetConfig, DatasetError, build_dataset
+    from sync.session import take_path
+    from tests.unit.test_dataset import write_labels
+    from tests.unit.test_dataset import write_take as write_dataset_take
+
+    image, lms = face
+    path = write_dataset_take(take_path(tmp_path, "ann", "t1"), image)
+    write_labels(path, lms)
+    lab = read_labels(labels_path(path))
+    w = LabelsWriter(labels_path(path), {"source": "test"})
+    for i in range(len(lab)):  # the same times, the sequence numbers one off
+        w.write(FrameLabel(t_host_ns=int(lab.t_host_ns[i]), rgb_seq=int(lab.rgb_seq[i]) + 1,
+                           blendshapes=lab.blendshapes[i], head_pose=lab.head_pose[i],
+                           landmarks_px=lab.landmarks_px[i], trusted=True))  # fmt: skip
+    w.close()
+    with pytest.raises(DatasetError, match="labels are of another take") as e:
+        build_dataset(DatasetConfig(takes=(path,), out_dir=tmp_path / "ds", progress=False))
+    assert "avrig label --force" in (e.value.hint or "")
