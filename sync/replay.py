@@ -106,13 +106,13 @@ class _Stream:
         self._window = window
         self._it: Iterator[Recorded] | None = None
         self._next: Recorded | None = None
-        self._session = 0  # the recorded device session of the last message handed out
+        self._session: int | None = None  # recorded device session of the last message out
         self._gone: str | None = None  # why the device went away here, until reconnect
 
     def open(self) -> None:
         self._it = self._reader.messages(self._topics, *self._window)
         self._next = None
-        self._session = 0
+        self._session = None  # a window may open in a later session: no break before it
         self._gone = None
         self._clock.start()
 
@@ -169,7 +169,7 @@ class _Stream:
                 )
         rec = self._next
         session, began = self._session_of(rec)
-        if session > self._session and began != "clock reset":
+        if self._session is not None and session > self._session and began != "clock reset":
             # the recorded device went away here (a reset, an unplug): as it did live
             self._gone = began
         if self._gone is not None:

@@ -139,3 +139,25 @@ def test_labels_whose_frames_do_not_match_the_take_are_refused(tmp_path: Path, f
     with pytest.raises(DatasetError, match="labels are of another take") as e:
         build_dataset(DatasetConfig(takes=(path,), out_dir=tmp_path / "ds", progress=False))
     assert "avrig label --force" in (e.value.hint or "")
+
+
+def test_a_replay_window_opening_after_the_reset_starts_without_an_outage(
+    tmp_path: Path,
+) -> None:
+    """Replayed whole, the take's camera goes away at the reset and comes back with its
+    recorded reason; replayed from inside the second session, it is simply there."""
+    from capture.errors import DeviceDisconnected
+    from sync.replay import SessionReplay
+
+    path = tmp_path / "t.mcap"
+    write_take(path)
+    with SessionReplay(path, speed=None) as replay, replay.camera as cam:
+        seqs = [cam.read(1.0).stamp.seq for _ in range(N0)]
+        with pytest.raises(DeviceDisconnected, match="device reset"):
+            cam.read(1.0)
+        assert cam.reconnect(1.0) == "device reset"
+        assert cam.read(1.0).stamp.seq == 0
+    assert seqs == list(range(N0))
+    start = _true_host(1, 5)
+    with SessionReplay(path, speed=None, start_ns=start) as replay, replay.camera as cam:
+        assert [cam.read(1.0).stamp.seq for _ in range(3)] == [5, 6, 7]
