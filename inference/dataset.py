@@ -39,7 +39,8 @@ never spans a reset. Per row it also holds, beside the shards' fields, ``t_host_
 frame's log time: its key in the take and its labels), ``audio_sample``
 (fractional, on the take's audio timeline), ``audio_s`` (seconds from audio sample 0 in host
 time, through the fitted rate: the time base of the truth's phones) and ``bilabial`` (the frame
-lies in a /p b m/ phone shifted by the lead, see :func:`bilabial_frames`; false without phones).
+shows a /p b m/ phone, each shifted by its own lip lead from the truth, see
+:func:`bilabial_frames`; false without phones).
 ``DS/dataset.json`` holds the build config, the subject split and per take its condition,
 lead, counts of frames kept and dropped by reason, and the node and version that built it.
 Utterances (the shards' ``utterance`` field) come from the phones too: runs of phones between
@@ -115,8 +116,9 @@ class DatasetConfig:
         targets: "labels" (``<take>.labels.mcap``) or "truth" (a sim take's truth sidecar).
         holdout: held-out subject names; empty: ``holdout_fraction`` of the subjects.
         holdout_fraction, split_seed: the deterministic split when ``holdout`` is empty.
-        lead_ms: lips-lead-sound shift for the /p b m/ frames; None: the take's sim config
-            ``speech.lead_ms`` when it can be read, else ``DEFAULT_LEAD_MS``.
+        lead_ms: lips-lead-sound shift for the /p b m/ frames of takes whose truth has no
+            per-phone leads (``phone_lead_s``, recorded since 17 Dec); None: the take's sim
+            config ``speech.lead_ms`` when it can be read, else ``DEFAULT_LEAD_MS``.
         apply_av_offset: shift each take's audio by its measured A/V offset (``av_offset``
             in the take's labels, from ``avrig label``), so a frame's window is the sound
             its lips made; a take without a measurement is an error.
@@ -313,22 +315,35 @@ def utterance_of(
 
 
 def bilabial_frames(
-    times_s: npt.ArrayLike, phones: Sequence[tuple[float, float, str]], lead_ms: float
+    times_s: npt.ArrayLike,
+    phones: Sequence[tuple[float, float, str]],
+    lead_s: float | npt.ArrayLike,
 ) -> npt.NDArray[np.bool_]:
-    """Whether each video time (seconds from audio sample 0) falls in a /p b m/ phone.
+    """Whether each video time (seconds from audio sample 0) shows a /p b m/ phone.
 
-    The lips lead the sound (sim/visemes.py: the mouth shape of a phone appears ``lead_ms``
-    before the phone is heard), so a video frame at ``t`` shows the phone heard at
-    ``t + lead``. Evaluation counts a closure frame where this holds *and* the true lips are
-    closed (``inference.evaluate.lips_closed``), which leaves out the ramps into and out of
-    the closure.
+    The lips lead the sound: the mouth shape of a phone appears ``lead_s`` before the phone
+    is heard, so a video frame at ``t`` shows phone ``k`` when ``t + lead_s[k]`` falls in it.
+    ``lead_s`` is one lead for every phone, or one per phone (a sim take's truth records how
+    far the lips led each, ``phone_lead_s``: the lead depends on the phone and its context).
+    Evaluation counts a closure frame where this holds *and* the true lips are closed
+    (``inference.evaluate.lips_closed``), which leaves out the ramps into and out of it.
     """
-    t = np.asarray(times_s, np.float64) + lead_ms / 1000.0
+    t = np.asarray(times_s, np.float64)
+    leads = np.broadcast_to(np.asarray(lead_s, np.float64), (len(phones),))
     out = np.zeros(t.shape, bool)
-    for s, e, label in phones:
+    for (s, e, label), lead in zip(phones, leads, strict=True):
         if str(label) in BILABIALS:
-            out |= (t >= s) & (t < e)
+            out |= (t + lead >= s) & (t + lead < e)
     return out
+
+
+def _phone_leads_s(truth: dict[str, Any], n_phones: int, lead_ms: float) -> npt.NDArray[np.float64]:
+    """Each phone's lip lead: the truth's own (``phone_lead_s``) where the take has it, else
+    the one ``lead_ms`` (takes recorded before the truth kept it)."""
+    lead = truth.get("phone_lead_s")
+    if lead is not None and np.shape(lead) == (n_phones,):
+        return np.asarray(lead, np.float64)
+    return np.full(n_phones, lead_ms / 1000.0)
 
 
 def _phones_list(truth: dict[str, Any]) -> list[tuple[float, float, str]]:
@@ -529,6 +544,7 @@ def _build_take(path: Path, cfg: DatasetConfig, tick: Callable[[int], None]) -> 
         shift_ns = av_shift_ns(path) if cfg.apply_av_offset else 0
         phones = _phones_list(truth)
         spans = utterance_spans(phones)
+        leads_s = _phone_leads_s(truth, len(phones), lead_ms)
 
         logmel = log_mel(audio.samples)
         # Frames touching a gap: a frame k covers samples [160k, 160k + 400).
@@ -631,7 +647,7 @@ def _build_take(path: Path, cfg: DatasetConfig, tick: Callable[[int], None]) -> 
                         t_host_ns=rec.t_host_ns,
                         audio_sample=s,
                         audio_s=t_s,
-                        bilabial=bool(bilabial_frames([t_s], phones, lead_ms)[0])
+                        bilabial=bool(bilabial_frames([t_s], phones, leads_s)[0])
                         if phones
                         else False,
                     )

@@ -91,4 +91,6 @@ def test_windows_sit_on_the_audio_timeline_of_each_frame(data: Path, take: Path)
     err_ms = np.abs(np.asarray(frames["audio_s"], np.float64) - want) * 1e3
     assert np.percentile(err_ms, 99) < 2.0, np.percentile(err_ms, [50, 99])
     assert frames["bilabial"].sum() > 0
+    print(f"/p b m/ frames: {frames['bilabial'].sum()}, lips closed at "
+          f"{closed[frames['bilabial']].mean():.0%}")  # fmt: skip
     assert closed[frames["bilabial"]].mean() > 0.4

@@ -310,6 +310,10 @@ def test_utterances_split_at_long_pauses() -> None:
 def test_bilabial_frames_are_shifted_by_the_lead() -> None:
     phones = [(1.00, 1.10, "p"), (1.10, 1.30, "aa")]
     t = np.array([0.90, 0.95, 1.05, 1.12])
-    # The lips show a phone lead_ms before it is heard: with 80 ms, video at 0.95 s shows /p/.
-    assert bilabial_frames(t, phones, 80.0).tolist() == [False, True, False, False]
+    # The lips show a phone its lead before it is heard: with 80 ms, video at 0.95 s shows /p/.
+    assert bilabial_frames(t, phones, 0.080).tolist() == [False, True, False, False]
     assert bilabial_frames(t, phones, 0.0).tolist() == [False, False, True, False]
+    # each phone its own lead (the truth's phone_lead_s): /p/ led by 150 ms, /aa/ by 0
+    assert bilabial_frames(t, phones, [0.150, 0.0]).tolist() == [True, True, False, False]
+    with pytest.raises(ValueError):
+        bilabial_frames(t, phones, [0.1, 0.1, 0.1])  # one lead per phone, or one for all
