@@ -1,19 +1,24 @@
 """A/V offset benchmark: the bilabial-release reading on sim takes against injected latency.
 
     python bench/bench_av_offset.py --out /tmp/avrig-bench-av [--seconds 16] [--fps 60 30]
-        [--latency 0 20 40 80] [--lead 30 90 150] [--seed 11] [--lips truth|labels]
+        [--latency 0 20 40 80] [--lead 30 90 150] [--seed 11 ...] [--size 160x120]
+        [--lips truth|labels] [--cycle-lead]
 
-Records (once per setting; kept in OUT) a sim speech take per colour rate, microphone latency
-(``mic.latency_ms``) and mean lip lead (``speech.lead_ms``), then reads the A/V offset the way
-``avrig label`` does (``fitting.av_offset.estimate_av_offset``: the take's RGB host times,
-its audio through the fitted clock model). ``--lips truth`` takes the lip gap from the sim's
-true blendshapes at each recorded frame (the detector and pairing alone, seconds per take);
-``--lips labels`` labels the take with the subject's own rig first (``fitting.labeller``,
-minutes per take). Prints one row per take: the reading, its error against the injected
-latency, uncertainty, pairs; and, when the truth has ``bilabial_release_s``, how far the
-sim's true releases are from the bursts found. The bound (issue #12): within 5 ms of the
-injected latency on every take of at least 8 s of speech (a 16 s sim take has 8-9 s: the
-sim's sentences have pauses), at 60 and 30 fps, lead anywhere in 30-150 ms.
+Records (once per setting; kept in OUT) a sim speech take per seed, colour rate, microphone
+latency (``mic.latency_ms``) and mean lip lead (``speech.lead_ms``), then reads the A/V
+offset the way ``avrig label`` does (``fitting.av_offset.estimate_av_offset``: the take's RGB
+host times, its audio through the fitted clock model). ``--lips truth`` takes the lip gap from
+the sim's true blendshapes at each recorded frame (the detector and pairing alone; with
+``--size 160x120`` a take records in a minute or two, and reads the same as at 640x400, the
+images never being looked at); ``--lips labels`` labels the take first (``fitting.labeller``,
+depth only, with a rig personalised from 11 renders of subject 3, kept in OUT; minutes per
+take at 640x400), and leaves out the colour frames interpolated between two depth fits.
+Prints one row per take: the reading, its error against the injected latency, uncertainty,
+pairs; and how far the sim's true releases (``bilabial_release_s``) are from the bursts
+found. The bound (issue #12): within 5 ms of the injected latency on every take of at least
+8 s of speech (a 16 s sim take has 8-9 s: the sim's sentences have pauses), at 60 and 30 fps,
+lead anywhere in 30-150 ms. The latency only moves the sound: takes of one seed and lead
+share their speech and lips, and read alike whatever the latency.
 """
 
 from __future__ import annotations
@@ -32,11 +37,12 @@ import numpy as np
 
 
 def record(out: Path, take: str, seconds: float, seed: int, fps: float, latency_ms: float,
-           lead_ms: float) -> Path:  # fmt: skip
+           lead_ms: float, size: tuple[int, int] = (640, 400)) -> Path:  # fmt: skip
     cfg = out / f"{take}.toml"
     cfg.write_text(
         f"seed = {seed}\n[subject]\nseed = 3\n[speech]\nlead_ms = {lead_ms}\n"
-        f"[camera]\nrgb_fps = {fps}\n[mic]\nlatency_ms = {latency_ms}\n"
+        f"[camera]\nrgb_fps = {fps}\nwidth = {size[0]}\nheight = {size[1]}\n"
+        f"[mic]\nlatency_ms = {latency_ms}\n"
     )
     path = out / "s3" / f"{take}.mcap"
     if not path.exists():
@@ -70,16 +76,50 @@ def lips_from_truth(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return t, lip_gap(truth["blendshapes"][row])
 
 
-def lips_from_labels(path: Path) -> tuple[np.ndarray, np.ndarray]:
+def subject_rig(out: Path):
+    """Subject 3's rig, personalised from 11 depth renders (8 neutral yaws, 3 jaw holds) as
+    tests/sim/test_labeller_sim.py does (cheaper than ``avrig enroll``); kept in OUT."""
+    from fitting.personalize import EnrollFrame, PersonalizeConfig, locked_for, personalize
+    from fitting.rig import FaceRig, generic_rig
+    from sim.render import RenderConfig, Renderer, oak_d_calibration
+    from sim.subject import make_subject
+
+    path = out / "s3" / "rig3.npz"
+    if path.exists():
+        return FaceRig.load(path)
+    s = make_subject(3)
+    cal = oak_d_calibration()
+    ren = Renderer(cal, s.rig, s.palette, RenderConfig(cast_threads=1))
+    frames = []
+    for k, yaw in enumerate(np.linspace(-0.3, 0.3, 8)):
+        pose = np.array([0.05 * np.sin(k), yaw, 0.0, 0.0, 0.0, 600.0])
+        r = ren.render(np.zeros(52), pose, 0.0, np.random.default_rng(100 + k))
+        frames.append(EnrollFrame("neutral", r.depth_mm, None, np.zeros(52), np.ones(52, bool)))
+    w_jaw, locked = locked_for({"jawOpen": 0.9, "mouthLowerDownLeft": 0.3,
+                                "mouthLowerDownRight": 0.3})  # fmt: skip
+    for k, yaw in enumerate((-0.2, 0.0, 0.2)):
+        pose = np.array([0.0, yaw, 0.0, 0.0, 0.0, 600.0])
+        r = ren.render(w_jaw, pose, 0.0, np.random.default_rng(200 + k))
+        frames.append(EnrollFrame("jaw_open", r.depth_mm, None, w_jaw, locked))
+    rig, _ = personalize(generic_rig(), frames, cal, PersonalizeConfig(identity_rounds=3,
+                                                                      expression_rounds=0))  # fmt: skip
+    rig.save(path)
+    return rig
+
+
+def lips_from_labels(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trusted labelled frames: host ns, lip gap, and whether each has its own depth fit
+    (the others are interpolated between two)."""
     from fitting.av_offset import lip_gap
     from fitting.labeller import LabelConfig, label_take
     from fitting.labels import read_labels
-    from sim.subject import make_subject
 
-    res = label_take(path, make_subject(3).rig, LabelConfig(landmarks="none", av_check=False))
+    res = label_take(path, subject_rig(path.parents[1]), LabelConfig(landmarks="none",
+                                                                     av_check=False))  # fmt: skip
     lab = read_labels(res.path)
     ok = lab.trusted
-    return lab.t_host_ns[ok].astype(np.float64), lip_gap(lab.blendshapes[ok])
+    own = np.array([s.startswith("depth") for s in lab.source])
+    return lab.t_host_ns[ok].astype(np.float64), lip_gap(lab.blendshapes[ok]), own[ok]
 
 
 def speech_seconds(path: Path) -> float:
@@ -112,7 +152,13 @@ def main() -> int:
     ap.add_argument("--fps", type=float, nargs="+", default=[60.0, 30.0])
     ap.add_argument("--latency", type=float, nargs="+", default=[0.0, 20.0, 40.0, 80.0])
     ap.add_argument("--lead", type=float, nargs="+", default=[30.0, 90.0, 150.0])
-    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--seed", type=int, nargs="+", default=[11])
+    ap.add_argument(
+        "--size",
+        default="640x400",
+        help="colour and depth WxH (the sim's default; 160x120 renders 13x fewer pixels, "
+        "enough for --lips truth, which never looks at the images)",
+    )
     ap.add_argument("--lips", choices=("truth", "labels"), default="truth")
     ap.add_argument(
         "--cycle-lead",
@@ -125,25 +171,33 @@ def main() -> int:
     from sync.session_reader import SessionReader
 
     args.out.mkdir(parents=True, exist_ok=True)
-    print(f"{args.seconds:.0f} s sim takes (subject 3, seed {args.seed}), lips from {args.lips}")
-    print(" fps  lead  latency  speech   reading   error  +-unc  pairs/releases  bursts  "
+    print(f"{args.seconds:.0f} s sim takes (subject 3, seeds {args.seed}, {args.size}), lips from "
+          f"{args.lips}")  # fmt: skip
+    print("seed  fps  lead  latency  speech   reading   error  +-unc  pairs/releases  bursts  "
           "env.lag  burst-vs-true-release")  # fmt: skip
     errors = []
     grid = [(fps, lead, late) for fps in args.fps for lead in args.lead for late in args.latency]
     if args.cycle_lead:
         grid = [(fps, args.lead[(i + j) % len(args.lead)], late) for j, fps in enumerate(args.fps)
                 for i, late in enumerate(args.latency)]  # fmt: skip
-    for fps, lead, late in grid:
-        take = f"av_f{fps:.0f}_l{lead:.0f}_m{late:.0f}_s{args.seed}"
-        path = record(args.out, take, args.seconds, args.seed, fps, late, lead)
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    size = "" if (w, h) == (640, 400) else f"_{w}x{h}"
+    for seed, (fps, lead, late) in ((s, g) for s in args.seed for g in grid):
+        take = f"av_f{fps:.0f}_l{lead:.0f}_m{late:.0f}_s{seed}{size}"
+        path = record(args.out, take, args.seconds, seed, fps, late, lead, (w, h))
         with SessionReader(path) as r:
             samples, st, rate = read_audio(r)
-        t, gap = (lips_from_truth if args.lips == "truth" else lips_from_labels)(path)
+        if args.lips == "truth":
+            (t, gap), own = lips_from_truth(path), None
+        else:
+            t, gap, own = lips_from_labels(path)
+        if own is not None:  # colour frames with their own depth fit, not interpolated
+            t, gap = t[own], gap[own]
         res = estimate_av_offset(t, gap, samples, st, rate)
         speech_s = speech_seconds(path)
         err = res.audio_late_ms - late
         errors.append(err)
-        print(f"{fps:4.0f} {lead:5.0f} {late:8.0f} {speech_s:6.1f} {res.audio_late_ms:+9.1f} {err:+7.1f} "
+        print(f"{seed:4d} {fps:4.0f} {lead:5.0f} {late:8.0f} {speech_s:6.1f} {res.audio_late_ms:+9.1f} {err:+7.1f} "
               f"{res.uncertainty_ms:6.1f} {res.n_pairs:7d}/{res.n_releases:<7d} "
               f"{res.n_bursts:6d} {res.envelope_lag_ms:8.1f}  "
               f"{burst_vs_true_release_ms(path, res, st[0])}"
