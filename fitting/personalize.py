@@ -408,10 +408,18 @@ def personalize(
     rms_generic = float("nan")
     rig = generic
     for rnd in range(cfg.identity_rounds):
-        # poses in order, each warm-started from the previous frame's
+        # round 1: poses in order, each from a rigid ICP started at the previous frame's (the
+        # ray fit alone, warm started, slid the face sideways instead of turning it when the
+        # head had turned 5 deg between two frames, and the warp then baked a 20 deg turn
+        # into the subject's neutral: the labels' eyes, brows and lips off their places on
+        # the sim's own face, docs/labeller.md, 22 Dec); later rounds from each frame's own
+        # pose of the round before (the previous frame's let the turn creep back in)
         for i, fr in enumerate(neutral_frames):
-            w0 = ws[i - 1] if i else ws[0]
-            p_start = poses[i - 1] if i else poses[0]
+            if rnd == 0:
+                w0 = ws[i - 1] if i else ws[0]
+                p_start = poses[0] if i == 0 else fitter.coarse_pose(fr.depth_mm, poses[i - 1], w0)
+            else:
+                w0, p_start = ws[i], poses[i]
             res = _fit_hold(fitter, fr, w0, p_start, cfg)
             poses[i], ws[i] = res.pose, res.weights
         h = np.eye(3 * k) * cfg.identity_ridge
