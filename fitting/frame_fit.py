@@ -34,7 +34,7 @@ from fitting.arkit import INDEX, N_BLENDSHAPES
 from fitting.fit_geometry import FitGeometry, face_triangles
 from fitting.fit_quality import DepthStats, FitQuality, GateConfig, QualityGate
 from fitting.fit_rows import depth_rows, landmark_rows
-from fitting.gaze import GAZE_SHAPES, IrisGaze, PaintedIrisGaze
+from fitting.gaze import GAZE_SHAPES, IrisConfig, IrisGaze, PaintedIrisGaze
 from fitting.geometry import axis_angle_to_matrix, matrix_to_axis_angle
 from fitting.lip_seal import ImageSeal, ImageSealConfig, sealed_solution
 from fitting.pose_init import coarse_pose
@@ -93,6 +93,7 @@ class FitConfig:
     antagonist_l1_scale: float = 3.0
     gaze_grey_weight: float = 0.2
     gaze_method: str = "iris"
+    gaze_recentre: int = 900
     gate_min_fitness: float = 0.6
     gate_max_rmse_mm: float = 3.0
     gate_max_landmark_px: float = 8.0
@@ -215,7 +216,9 @@ class FrameFitter:
         neither eye was seen."""
         if self._gaze is None:
             if self.cfg.gaze_method == "iris":
-                self._gaze = IrisGaze(self.geo, self.calibration)
+                self._gaze = IrisGaze(
+                    self.geo, self.calibration, IrisConfig(recentre_readings=self.cfg.gaze_recentre)
+                )
             else:
                 self._gaze = PaintedIrisGaze(self.geo, self.calibration, self.cfg.gaze_grey_weight)
         return self._gaze(bgr, weights, pose, debug)

@@ -19,6 +19,7 @@ painted eye opening, split by chroma): kept for comparison (``FitConfig.gaze_met
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -226,7 +227,10 @@ class IrisConfig:
     on the current sim's eyes it reads vertical gaze 0.07 too high (10 frames), 2 mm 0.06 too
     low but horizontal gaze 0.15 too far on an eye looking down and out; to be measured on
     the new sim's eyes, not tuned on these. ``min_pixels``: fewer visible
-    opening pixels and the eye is not read (a blink).
+    opening pixels and the eye is not read (a blink). ``recentre_readings`` (> 0): the
+    rest position is the subject's, not the rig's: the median of the last this many
+    readings (per estimator, i.e. per take) is taken as looking ahead and subtracted
+    (0: the rig's rest; see :class:`IrisGaze`).
     """
 
     radius_scales: tuple[float, ...] = (0.9, 1.0, 1.1)
@@ -235,6 +239,7 @@ class IrisConfig:
     highlight_grey: float = 30.0
     lid_margin_mm: float = 0.9
     min_pixels: int = 20
+    recentre_readings: int = 0
 
     def __post_init__(self) -> None:
         if not self.radius_scales or min(self.radius_scales) <= 0 or self.step_px <= 0:
@@ -379,6 +384,7 @@ class IrisGaze:
         self.geo = geo
         self.calibration = calibration
         self.cfg = cfg or IrisConfig()
+        self._readings: deque[tuple[float, float]] = deque(maxlen=max(self.cfg.recentre_readings, 1))
 
     def __call__(
         self,
@@ -435,4 +441,12 @@ class IrisGaze:
         # mostly under the lid, shows less and is read worse)
         o = np.asarray(offsets)
         ix, iy = (o[:, :2] * o[:, 2:]).sum(axis=0) / max(float(o[:, 2].sum()), 1e-9)
+        if self.cfg.recentre_readings > 0:
+            # where the subject's iris sits when looking ahead is not where the rig's does
+            # (on the sim's own eyes the finder read 0.36 of horizontal and 0.77 of vertical
+            # travel off at rest, 10 frames of subject 4): the take's median reading is
+            # taken as ahead (a subject talking to the camera fixates near it)
+            self._readings.append((float(ix), float(iy)))
+            mx, my = np.median(np.asarray(self._readings), axis=0)
+            ix, iy = ix - mx, iy - my
         return gaze_weights(weights, ix / GAZE_X_MM, -ix / GAZE_X_MM, iy / GAZE_Y_MM)

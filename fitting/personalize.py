@@ -106,6 +106,10 @@ class PersonalizeConfig:
     identity_sigma_mm: float = 24.0
     identity_ridge: float = 3.0
     identity_rounds: int = 3
+    detail_rounds: int = 2
+    detail_smooth: float = 1.0
+    detail_ridge: float = 0.01
+    detail_max_mm: float = 6.0
     identity_rigid_weight: float = 0.0  # >0 holds the warp's rigid part at 0 (off: measured worse)
     expression_ridge: float = 0.05
     expression_rounds: int = 1
@@ -458,6 +462,11 @@ def personalize(
         fitter = FrameFitter(rig, calibration, cfg.fit)
         say(f"identity round {rnd + 1}: RMS {np.sqrt(sq / cnt):.2f} mm")
 
+    # ---- 1b. detail ----------------------------------------------------------------------
+    if cfg.detail_rounds > 0:
+        neutral = _fit_detail(rig, fitter, neutral_frames, poses, ws, cfg, say)
+        rig = _rig_with(generic, neutral, d_g, centres, np.full(k, sig), coef, name, {})
+
     # ---- 2. deformation transfer -------------------------------------------------------------
     # J = I + sum_k c_k grad(phi_k)^T, grad(phi_k) = -phi_k (n - c_k) / sigma^2
     diff = n_g[:, None, :] - centres[None]  # (V, K, 3)
@@ -500,6 +509,88 @@ def personalize(
                       name, prov)  # fmt: skip
     return final, report
 
+
+
+def _vertex_normals(vertices: F64, faces: npt.NDArray[np.int64]) -> F64:
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = np.zeros_like(vertices)
+    for c in range(3):
+        np.add.at(vn, faces[:, c], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+
+
+def _graph_laplacian(n_vertices: int, faces: npt.NDArray[np.int64]):  # type: ignore[no-untyped-def]
+    import scipy.sparse as sp
+
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    adj = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices,) * 2)
+    adj = (adj + adj.T).tocsr()
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    return sp.diags(deg) - adj
+
+
+def _fit_detail(
+    rig: FaceRig,
+    fitter: FrameFitter,
+    frames: Sequence[EnrollFrame],
+    poses: list[F64],
+    ws: list[F64],
+    cfg: PersonalizeConfig,
+    say: Callable[[str], None],
+) -> F64:
+    """Step 1b: the neutral's detail the warp is too coarse for (a lip's, a lid's, a
+    chin's own shape): each vertex moved along its normal, ``n'_v = n_v + s_v N_v``, from
+    the neutral frames' point-to-plane rows, with a membrane (graph Laplacian,
+    ``detail_smooth``) and a ridge (``detail_ridge``) so that a vertex the depth does not
+    see stays where the warp put it. Without it the labeller explained the sim's own
+    lips and chin with expressions: mouthClose 0.44 against 0.02 true, mouthShrugLower,
+    mouthRollLower 0.12-0.15 where the subject did none (docs/labeller.md, 22 Dec)."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    neutral = np.asarray(rig.neutral_mm, dtype=np.float64).copy()
+    n_v = len(neutral)
+    lap = _graph_laplacian(n_v, np.asarray(rig.faces, dtype=np.int64))
+    reg = cfg.detail_smooth * (lap.T @ lap) + cfg.detail_ridge * sp.identity(n_v)
+    for rnd in range(cfg.detail_rounds):
+        normals = _vertex_normals(neutral, np.asarray(rig.faces, dtype=np.int64))
+        rows, cols, vals, rhs = [], [], [], []
+        sq, cnt, off = 0.0, 0, 0
+        for i, fr in enumerate(frames):
+            res = _fit_hold(fitter, fr, ws[i], poses[i], cfg)
+            poses[i], ws[i] = res.pose, res.weights
+            got = _pairs(fitter, fr, ws[i], poses[i])
+            if got is None:
+                continue
+            hits, m_head, r0 = got
+            vids = fitter.faces[hits.tri]  # (N, 3)
+            scale = np.sqrt(1000.0 / len(r0))
+            coef = hits.bary * np.einsum("nvc,nc->nv", normals[vids], m_head) * scale
+            rows.append(np.repeat(np.arange(off, off + len(r0)), 3))
+            cols.append(vids.reshape(-1))
+            vals.append(coef.reshape(-1))
+            rhs.append(-r0 * scale)
+            off += len(r0)
+            sq += float(np.sum(r0**2))
+            cnt += len(r0)
+        if cnt == 0:
+            return neutral
+        a = sp.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(off, n_v)
+        )
+        step = spla.spsolve((a.T @ a + reg).tocsc(), a.T @ np.concatenate(rhs))
+        step = np.clip(step, -cfg.detail_max_mm, cfg.detail_max_mm)
+        neutral += normals * step[:, None]
+        say(f"detail round {rnd + 1}: RMS {np.sqrt(sq / cnt):.2f} mm before, "
+            f"vertices moved up to {np.abs(step).max():.1f} mm")  # fmt: skip
+        fitter = FrameFitter(
+            _rig_with(rig, neutral, np.asarray(rig.deltas_mm, np.float64), rig.warp_centres_mm,
+                      rig.warp_sigmas_mm, rig.warp_vectors_mm, rig.name, {}),
+            fitter.calibration, cfg.fit,
+        )  # fmt: skip
+    return neutral
 
 def _neutral_rms(
     rig: FaceRig,
