@@ -2,6 +2,7 @@
 
     python bench/bench_label.py --out /tmp/avrig-bench-label [--seconds 8] [--enroll]
     python bench/bench_label.py --out OUT --compare-tree OLD_CHECKOUT [--rounds 2]
+    python bench/bench_label.py --out OUT --subjects 5 6 [--seconds 6]
 
 Records (once) a sim enrollment for subject 3 and builds its rig with ``avrig enroll``
 (``--enroll``; otherwise a rig.npz already in OUT/s3 is used), records speech takes of the
@@ -16,6 +17,12 @@ fresh process by the code in DIR (e.g. ``git archive`` of an older commit, shari
 virtual environment) and by this tree, alternately, ``--rounds`` times each, with the same
 rig; it prints each run's CPU ms per depth frame (the machine is shared: alternating runs
 see the same load, a before and an after figure from different hours do not).
+
+``--subjects S ...`` measures held-out subjects instead (sim subject seeds the labeller was
+never tuned on: the tuning subject is 4, ``tests/sim/test_labeller_sim.py``): per subject an
+enrollment (``avrig enroll``, sim seed 100 + S) and one speech take (seed 200 + S, 40 ms mic
+latency), labelled with the subject's rig and the generic one; one line per subject and rig
+with every figure and its bound, ``(over)`` beside a figure outside it.
 """
 
 from __future__ import annotations
@@ -35,13 +42,17 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 
 
-def record(out: Path, take: str, seconds: float, seed: int, latency_ms: float) -> Path:
+def record(
+    out: Path, take: str, seconds: float, seed: int, latency_ms: float, subject: int = 3
+) -> Path:
     cfg = out / f"{take}.toml"
-    cfg.write_text(f"seed = {seed}\n[subject]\nseed = 3\n[mic]\nlatency_ms = {latency_ms}\n")
-    path = out / "s3" / f"{take}.mcap"
+    cfg.write_text(
+        f"seed = {seed}\n[subject]\nseed = {subject}\n[mic]\nlatency_ms = {latency_ms}\n"
+    )
+    path = out / f"s{subject}" / f"{take}.mcap"
     if not path.exists():
         subprocess.run([sys.executable, "-m", "avrig", "record", "--backend", "sim", "--subject",
-                        "s3", "--take", take, "--seconds", str(seconds), "--out", str(out),
+                        f"s{subject}", "--take", take, "--seconds", str(seconds), "--out", str(out),
                         "--sim-config", str(cfg)], check=True, capture_output=True)  # fmt: skip
     return path
 
@@ -108,6 +119,54 @@ def compare_trees(take: Path, rig_path: Path, old_tree: Path, rounds: int) -> No
     print(f"median CPU per depth frame: old {old:.1f} ms, new {new:.1f} ms ({new / old:.2f}x)")
 
 
+# the issue's bounds (#11): a figure passes when ``ok(value)``
+BOUNDS = {
+    "mae": ("<= 0.03", lambda v: v <= 0.03), "jaw": ("<= 0.02", lambda v: v <= 0.02),
+    "close": ("<= 0.02", lambda v: v <= 0.02), "rot_deg": ("<= 0.5", lambda v: v <= 0.5),
+    "tr_mm": ("<= 1", lambda v: v <= 1.0), "closed_share": (">= 0.9", lambda v: v >= 0.9),
+    "av_late_ms": ("40 +- 5", lambda v: abs(v - 40.0) <= 5.0),
+}  # fmt: skip
+
+
+def held_out(out: Path, subjects: list[int], seconds: float, landmarks: str) -> None:
+    """Enroll, record and label each held-out subject; print its figures against the bounds."""
+    from fitting.labeller import LabelConfig, label_take
+    from fitting.rig import FaceRig, generic_rig
+
+    maes: dict[str, list[float]] = {"personal": [], "generic": []}
+    out.mkdir(parents=True, exist_ok=True)
+    for subj in subjects:
+        folder = out / f"s{subj}"
+        if not (folder / "rig.npz").exists():
+            cfg = out / f"enroll{subj}.toml"
+            cfg.write_text(f"seed = {100 + subj}\n[subject]\nseed = {subj}\n")
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "avrig", "enroll", "--backend", "sim",
+                            "--subject", f"s{subj}", "--out", str(out), "--sim-config", str(cfg)],
+                           check=True, capture_output=True)  # fmt: skip
+            print(f"s{subj}: enroll {time.perf_counter() - t0:.0f} s wall", flush=True)
+        take = record(out, f"h{subj}", seconds, 200 + subj, 40.0, subject=subj)
+        truth = dict(np.load(take.with_name(take.stem + ".truth.npz")))
+        for name, rig in (
+            ("personal", FaceRig.load(folder / "rig.npz")),
+            ("generic", generic_rig()),
+        ):
+            res = label_take(take, rig, LabelConfig(landmarks=landmarks), force=True)
+            ev = evaluate(res.path, rig, truth)
+            ev["av_late_ms"] = (res.av_offset or {}).get("audio_late_ms", float("nan"))
+            maes[name].append(ev["mae"])
+            cells = []
+            for k, v in ev.items():
+                txt = f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                if k in BOUNDS and isinstance(v, float) and not BOUNDS[k][1](v):
+                    txt += f" (over: {BOUNDS[k][0]})"
+                cells.append(txt)
+            print(f"s{subj} {name:8s} " + " ".join(cells), flush=True)
+    ratio = float(np.mean(maes["personal"]) / np.mean(maes["generic"]))
+    print(f"personalized/generic MAE {ratio:.2f} (bound <= 0.70)"
+          + ("" if ratio <= 0.7 else " (over)"))  # fmt: skip
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, default=Path("/tmp/avrig-bench-label"))
@@ -116,7 +175,15 @@ def main() -> int:
     ap.add_argument("--landmarks", default="none")
     ap.add_argument("--compare-tree", type=Path, default=None)
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--subjects", type=int, nargs="+", default=None,
+                    help="held-out sim subject seeds (never 4, the tuning subject)")  # fmt: skip
     args = ap.parse_args()
+    if args.subjects is not None:
+        if 4 in args.subjects:
+            print("subject 4 is the tuning subject: pick held-out seeds (e.g. 5 6)")
+            return 2
+        held_out(args.out, args.subjects, args.seconds, args.landmarks)
+        return 0
     if args.compare_tree is not None:
         take = record(args.out, f"speed{args.seconds:g}", args.seconds, 7, 0.0)
         compare_trees(take, args.out / "s3" / "rig.npz", args.compare_tree, args.rounds)

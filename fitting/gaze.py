@@ -384,7 +384,9 @@ class IrisGaze:
         self.geo = geo
         self.calibration = calibration
         self.cfg = cfg or IrisConfig()
-        self._readings: deque[tuple[float, float]] = deque(maxlen=max(self.cfg.recentre_readings, 1))
+        self._readings: deque[tuple[float, float]] = deque(
+            maxlen=max(self.cfg.recentre_readings, 1)
+        )
 
     def __call__(
         self,

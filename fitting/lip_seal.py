@@ -7,7 +7,9 @@ Two tests, one per kind of frame:
   closed past contact). When the free solution's opening ``jawOpen - mouthClose`` is within
   ``max_open``, the model with one unknown fewer (both from one column, the sum of the two)
   is solved too and taken when its objective is higher by at most ``tolerance`` (the
-  objective's units: per-1000-pairs mm^2 / 2).
+  objective's units: per-1000-pairs mm^2 / 2); a solution closed past contact (an opening
+  below 0, by any amount) is always replaced by the sealed one (the contact is a
+  constraint: ``mouthClose <= jawOpen``).
 * :class:`ImageSeal` (a colour frame without depth, whose weights are interpolated: between
   a sealed and a parted depth frame the interpolation parts the lips halfway): whether the
   colour image shows the lips sealed rather than parted.
@@ -39,7 +41,14 @@ def sealed_solution(
     module docstring). Returns the chosen solution and, when the sealed model was tried,
     (its objective increase, the free opening); else (nan, nan)."""
     j, c = n_pose + INDEX["jawOpen"], n_pose + INDEX["mouthClose"]
-    if abs(x[j] - x[c]) > max_open or lo[c] == hi[c] or lo[j] == hi[j]:
+    # closed past contact (mouthClose > jawOpen) is no mouth: lips stop where they meet (the
+    # ARKit meaning, and the sim's face's). The objective is convex, so when the box's
+    # optimum lies past the contact the optimum with the contact lies on it: sealed, by
+    # any margin (on the sim's own face the free solve put mouthClose above jawOpen on 68%
+    # of a take's frames, by up to 0.2, to bend the linear rig's lower lip into the
+    # face's own lip shape: docs/labeller.md, 22 Dec)
+    past_contact = bool(x[c] > x[j])
+    if x[j] - x[c] > max_open or lo[c] == hi[c] or lo[j] == hi[j]:
         return x, (float("nan"), float("nan"))
     keep = np.array([i for i in range(len(x)) if i != c])
     tm = np.zeros((len(x), len(keep)))
@@ -58,7 +67,7 @@ def sealed_solution(
     y = box_qp(hs, gs, ls, y0, lo=lo[keep], hi=hi[keep], polish_sweeps=2, free=n_pose)
     xs = tm @ y
     diag = (f(xs) - f(x), float(x[j] - x[c]))
-    return (xs if f(xs) - f(x) <= tolerance else x), diag
+    return (xs if past_contact or f(xs) - f(x) <= tolerance else x), diag
 
 
 @dataclass(frozen=True)

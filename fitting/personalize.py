@@ -510,7 +510,6 @@ def personalize(
     return final, report
 
 
-
 def _vertex_normals(vertices: F64, faces: npt.NDArray[np.int64]) -> F64:
     tri = vertices[faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -591,6 +590,7 @@ def _fit_detail(
             fitter.calibration, cfg.fit,
         )  # fmt: skip
     return neutral
+
 
 def _neutral_rms(
     rig: FaceRig,

@@ -60,7 +60,9 @@ def test_gaze_is_read_from_the_iris() -> None:
     w[INDEX["eyeLookDownLeft"]] = w[INDEX["eyeLookDownRight"]] = 0.4
     pose = np.array([0.0, 0.1, 0.0, 0.0, 0.0, 600.0])
     r = _render(w, pose, seed=1)
-    ff = FrameFitter(s.rig, cal)
+    # one frame against the rig's own rest (a take's reading is recentred on its median:
+    # tests/unit/test_gaze.py)
+    ff = FrameFitter(s.rig, cal, FitConfig(gaze_recentre=0))
     est = ff.estimate_gaze(r.bgr, np.zeros(52), pose)
     assert est is not None
     assert abs(est[INDEX["eyeLookOutLeft"]] - 0.6) < 0.15

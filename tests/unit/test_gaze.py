@@ -167,3 +167,57 @@ def test_gaze_is_read_from_eyes_drawn_where_the_rigs_eyes_are():
         down = w[INDEX["eyeLookDownLeft"]] - w[INDEX["eyeLookUpLeft"]]
         assert abs(out_l - look_x) < 0.08 and abs(out_r + look_x) < 0.08, (look_x, out_l, out_r)
         assert abs(down - look_y) < 0.12, (look_y, down)
+
+
+def test_the_subjects_rest_is_the_takes_median_reading():
+    """A subject whose iris rests 1.2 mm out and 0.9 mm below where the rig's does: read
+    against the rig's rest every look is off by that much; with ``recentre_readings`` the
+    take's median reading (mostly looking ahead) is the rest, and the looks come back."""
+    from capture.messages import CameraCalibration
+    from fitting.arkit import INDEX
+    from fitting.fit_geometry import FitGeometry
+    from fitting.gaze import (
+        IRIS_RADIUS_ANATOMY_MM,
+        LEFT_EYE_LANDMARKS,
+        RIGHT_EYE_LANDMARKS,
+        IrisConfig,
+        IrisGaze,
+    )
+    from fitting.geometry import pose_points, project
+    from fitting.rig import generic_rig
+    from fitting.rig_mesh import EYE_X_MM, EYE_Y_MM, GAZE_X_MM, GAZE_Y_MM
+
+    geo = FitGeometry(generic_rig())
+    cal = CameraCalibration(640, 400, 900.0, 900.0, 319.5, 199.5)
+    pose = np.array([0.02, -0.1, 0.0, 0.0, -5.0, 560.0])
+    lm_px = project(pose_points(geo.lm_neutral, pose), cal)
+    rest_x, rest_y = 1.2, 0.9
+    looks = [(0.0, 0.0)] * 4 + [(0.4, 0.0), (-0.3, 0.0), (0.0, 0.0), (0.3, 0.0), (-0.4, 0.0)]
+    rng = np.random.default_rng(3)
+    frames = []
+    for look_x, look_y in looks:
+        img = np.full((400, 640, 3), SKIN, np.uint8)
+        for sgn, sl in ((1.0, LEFT_EYE_LANDMARKS), (-1.0, RIGHT_EYE_LANDMARKS)):
+            e = lm_px[sl]
+            iris_head = np.array([sgn * EYE_X_MM + rest_x + look_x * GAZE_X_MM,
+                                  EYE_Y_MM + rest_y + look_y * GAZE_Y_MM,
+                                  geo.lm_neutral[sl, 2].mean()])  # fmt: skip
+            c_px = project(pose_points(iris_head[None], pose), cal)[0]
+            z = pose_points(geo.lm_neutral[sl], pose)[:, 2].mean()
+            top = _lid_through(e[0], e[1], e[2], e[3])
+            bot = _lid_through(e[0], e[5], e[4], e[3])
+            draw_eye(img, top, bot, c_px, cal.fx * IRIS_RADIUS_ANATOMY_MM / z, BROWN, rng)
+        frames.append(_finish(img, rng))
+
+    def errors(cfg: IrisConfig) -> np.ndarray:
+        gaze = IrisGaze(geo, cal, cfg)
+        out = []
+        for img, (look_x, _y) in zip(frames, looks, strict=True):
+            w = gaze(img, np.zeros(52), pose)
+            assert w is not None
+            out.append(w[INDEX["eyeLookOutLeft"]] - w[INDEX["eyeLookInLeft"]] - look_x)
+        return np.abs(np.array(out[4:]))  # after the first looks ahead
+
+    assert errors(IrisConfig()).min() > 0.15  # the rig's rest: 1.2 mm is 0.4 of travel
+    got = errors(IrisConfig(recentre_readings=50))
+    assert got.max() < 0.08, got
