@@ -2,7 +2,7 @@
 
     python bench/bench_label.py --out /tmp/avrig-bench-label [--seconds 8] [--enroll]
     python bench/bench_label.py --out OUT --compare-tree OLD_CHECKOUT [--rounds 2]
-    python bench/bench_label.py --out OUT --subjects 5 6 [--seconds 6]
+    PYTHONPATH=. python bench/bench_label.py --out OUT --subjects 5 6 [--seconds 6]
 
 Records (once) a sim enrollment for subject 3 and builds its rig with ``avrig enroll``
 (``--enroll``; otherwise a rig.npz already in OUT/s3 is used), records speech takes of the
@@ -68,7 +68,14 @@ def evaluate(labels_file: Path, rig, truth) -> dict[str, float]:
     # another; the constant offset between them comes from the trusted pose trajectories
     pred = lab.head_pose
     fin = ok & np.isfinite(pred).all(axis=1)
-    rot, tr = aligned_head_pose_errors(pred, truth["head_pose"][idx], fin)
+    if fin.sum() < 3:  # nothing to align the head frames on (the generic rig lost the face)
+        rot = tr = np.full(len(idx), np.nan)
+    else:
+        try:
+            rot, tr = aligned_head_pose_errors(pred, truth["head_pose"][idx], fin)
+        except np.linalg.LinAlgError as e:  # the generic rig's poses on s5: SVD did not converge
+            print(f"  head frames not aligned ({e}): rotation and translation nan")
+            rot = tr = np.full(len(idx), np.nan)
     e = np.abs(lab.blendshapes - truth["blendshapes"][idx])
     # closures: frames inside a /p b m/ phone, shifted back by the lips' lead (80 ms), where
     # the truth has the lips closed; labelled closed = jawOpen - mouthClose <= 0.02

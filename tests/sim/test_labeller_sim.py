@@ -24,11 +24,12 @@ pytestmark = pytest.mark.sim
 
 # measured with this code on the sim's own face (run with --runxfail for the figures)
 XFAIL_REASON = (
-    "measured 17 Dec on the sim's own face (subject 4, 3.5 s take, rig from 8 neutral + 3 jaw "
-    "frames without expression refinement, depth only, iris gaze): rotation 0.54 deg (bound "
-    "0.5), MAE 0.153 over 52 (bound 0.03), jawOpen 0.026 and mouthClose 0.227 (bound 0.02), "
-    "eyes 0.220, A/V -43.2 ms for 40 injected (1 agreeing pair: too few /p b/ in 3.5 s); "
-    "translation 0.27 mm, trusted 100%, personalized/generic MAE 0.69 hold"
+    "measured 22 Dec on the sim's own face (subject 4, the tuning subject, 3.5 s take, rig from "
+    "8 neutral + 3 jaw frames without expression refinement, depth only, iris gaze recentred on "
+    "the take): MAE 0.061 over 52 (bound 0.03), jawOpen 0.025 and mouthClose 0.064 (bound "
+    "0.02), A/V -44.2 ms for 40 injected (1 agreeing pair: too few /p b/ in 3.5 s); rotation "
+    "0.075 deg, translation 0.12 mm, trusted 100%, personalized/generic MAE 0.30, eyes 0.082 "
+    "hold (17 Dec: MAE 0.153, rotation 0.54 deg, mouthClose 0.227, eyes 0.220)"
 )
 
 
