@@ -10,6 +10,9 @@ Three steps, each a linear least-squares problem on ray correspondences (see
    ``c``; a ridge keeps the warp small where the depth sees little. Each frame's pose is
    refitted with the new neutral, three rounds. The warp is the rig's own ``warp_*`` field, so
    paint (eyes, lips) follows it.
+1b. **Detail** (:func:`_fit_detail`, ``detail_rounds``): the warp is 22 mm coarse; each
+   vertex of the neutral then moves along its normal (a membrane and a ridge keep unseen
+   vertices where the warp put them), for the lips', lids' and chin's own shapes.
 2. **Deformation transfer.** Each generic delta is carried into the local frame of the new
    neutral: ``d' = J(n) d`` with ``J = I + dW/dn`` the warp's Jacobian (a wider cheek stretches
    a smile with it). mouthClose is rebuilt from the subject's jawOpen (the rig's rule: lips meet
