@@ -45,7 +45,7 @@ import logging
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -704,10 +704,16 @@ class Trainer:
             pin_memory=False,
         )
 
-    def run(self) -> RunResult:
+    def run(self, on_step: Callable[[int, dict[str, float]], bool] | None = None) -> RunResult:
+        """Train to ``cfg.steps``; ``on_step(step, row)`` after each step (the step count
+        reached and the loss terms) may stop the run early by returning True: the run then
+        logs, checkpoints and plots at that step as at its last. One process only (a DDP
+        rank stopping alone would leave the others waiting in the all-reduce)."""
         from tqdm import tqdm
 
         cfg = self.cfg
+        if on_step is not None and self.world_size > 1:
+            raise ConfigError("on_step stops one process: not for a DDP run")
         bar = tqdm(
             total=cfg.steps,
             initial=self.step,
@@ -723,11 +729,14 @@ class Trainer:
             frames += cfg.batch_size * cfg.clip_len * self.world_size
             self._pending.append(row)
             bar.update(1)
-            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+            stop = on_step is not None and on_step(self.step, row)
+            if self.step % cfg.log_every == 0 or self.step == cfg.steps or stop:
                 self._log_row()
                 bar.set_postfix(loss=f"{self.history[-1]['loss']:.4g}")
-            if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
+            if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps or stop:
                 ckpt = self.save()
+            if stop:
+                break
         bar.close()
         elapsed = time.perf_counter() - t0
         plot = None
