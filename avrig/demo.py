@@ -24,8 +24,14 @@ Everything is kept under ``out_dir`` (``~/.cache/avrig/demo`` by default): a sec
 the rigs, the takes, the labels, the dataset and the model, and only replays.
 
 Before step 1 it measures this machine for a few seconds (``avrig.demo_budget``: training
-steps with 1 and 2 torch threads, rendered frames, the load) and says how long the run will
-take here; it trains with the thread count that was fastest.
+steps with 1 and 2 torch threads, rendered frames, the load), sizes the training to the
+budget (``budget_s``, 10 minutes: as many steps as fit, between ``min_steps`` and ``steps``)
+and says how long the run will take here; it trains with the thread count that was fastest.
+After each step it says how long the run has taken and has left, during training every tenth
+of the way; if the steps before training took longer than expected, training stops early
+(at ``min_steps`` at the least) when the budget's time for it is up. At the end it scores
+the network's live output on the held-out take against the sim's truth (jawOpen's error and
+correlation), beside the labels' own accuracy.
 
 What can fail late is checked first: the output folder must be writable and the preview
 port is bound (and held) before step 1, so a port in use fails in the first second, not
@@ -41,6 +47,7 @@ import os
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -62,7 +69,12 @@ class DemoConfig:
         train_seconds: length of each training take (two per training subject).
         held_out_seconds: length of the held-out take replayed at the end.
         n_train_subjects: simulated training subjects (one held out besides).
-        steps, batch_size: training.
+        steps: the most training steps; with a budget the calibration sizes the run to fit
+            it (at least ``min_steps``), without one it trains exactly ``steps``.
+        min_steps: the fewest steps a budgeted run trains (fewer show nothing learnt).
+        batch_size, lr: training (clips per step; Adam's learning rate).
+        budget_s: the wall seconds the whole cold run should take (the issue's 10 minutes);
+            None: no budget, train ``steps``.
         width, height, rgb_fps: the simulated camera (30 fps halves the rendering cost; depth
             at half of it).
         enroll_fps: colour and depth rate of the enrollment take (the rig uses a few depth
@@ -89,8 +101,11 @@ class DemoConfig:
     train_seconds: float = 12.0
     held_out_seconds: float = 10.0
     n_train_subjects: int = 2
-    steps: int = 400
-    batch_size: int = 32
+    steps: int = 800
+    min_steps: int = 150
+    batch_size: int = 16
+    lr: float = 3e-4
+    budget_s: float | None = 600.0
     width: int = 640
     height: int = 400
     rgb_fps: float = 30.0
@@ -111,8 +126,13 @@ class DemoConfig:
             raise ConfigError("n_train_subjects must be 1..6", hint="Use 2.")
         if self.steps < 1 or self.batch_size < 1 or self.threads < 1 or self.workers < 1:
             raise ConfigError(
-                "steps, batch_size, threads and workers must be >= 1", hint="Use 400/32/2/2."
+                "steps, batch_size, threads and workers must be >= 1", hint="Use 800/16/2/2."
             )
+        if not 1 <= self.min_steps <= self.steps or not self.lr > 0:
+            raise ConfigError("min_steps must be within 1..steps and lr > 0",
+                              hint="Use min_steps 150 and lr 3e-4.")  # fmt: skip
+        if self.budget_s is not None and not self.budget_s > 0:
+            raise ConfigError("budget_s must be > 0 (None: no budget)", hint="Use 600 s.")
         if not self.replay_speed > 0:
             raise ConfigError("replay_speed must be > 0", hint="Use 1.0 (real time).")
         if not 2.0 <= self.enroll_fps <= self.rgb_fps or self.frames_per_hold < 1:
@@ -126,7 +146,10 @@ class DemoConfig:
     def model_key(self) -> dict[str, Any]:
         """What the trained model depends on (a change retrains)."""
         d = asdict(self)
-        for k in ("out_dir", "preview_port", "replay_speed", "progress", "threads", "workers"):
+        # the budget and min_steps only size the run here: a model trained to another
+        # machine's budget is reused
+        for k in ("out_dir", "preview_port", "replay_speed", "progress", "threads", "workers",
+                  "budget_s", "min_steps"):  # fmt: skip
             d.pop(k)
         return d
 
@@ -385,6 +408,53 @@ def label_accuracy(takes: list[Path]) -> LabelAccuracy:
     return LabelAccuracy(frames, trusted, float(e.mean()), float(e[:, INDEX["jawOpen"]].mean()))
 
 
+@dataclass(frozen=True)
+class LiveAccuracy:
+    """The network's live output on the held-out take against the sim's ground truth.
+
+    Attributes:
+        frames: frames sent by the live path and found in the truth.
+        jaw_mae, jaw_r: jawOpen's mean absolute error and Pearson correlation.
+        speech_mae: the mean absolute error over the 31 speech controls.
+        zero_jaw_mae: jawOpen's error of a still face (all zeros), for scale.
+    """
+
+    frames: int
+    jaw_mae: float
+    jaw_r: float
+    speech_mae: float
+    zero_jaw_mae: float
+
+
+def live_accuracy(frames: list[Any], take: Path) -> LiveAccuracy:
+    """Score the live path's frames (``LiveFrame``: ``seq``, ``blendshapes``) of ``take``
+    against ``<take>.truth.npz``, matched by RGB sequence number.
+
+    Raises:
+        DatasetError: the truth sidecar is missing.
+    """
+    import numpy as np
+
+    from fitting.arkit import INDEX, SPEECH_INDICES
+    from inference.dataset import load_truth, truth_path
+
+    truth = load_truth(truth_path(take))
+    row = {int(s): i for i, s in enumerate(truth["rgb_seq"].tolist())}
+    kept = [f for f in frames if int(f.seq) in row]
+    if len(kept) < 2:
+        return LiveAccuracy(len(kept), float("nan"), float("nan"), float("nan"), float("nan"))
+    pred = np.stack([np.asarray(f.blendshapes, np.float64) for f in kept])
+    true = truth["blendshapes"][[row[int(f.seq)] for f in kept]].astype(np.float64)
+    j = INDEX["jawOpen"]
+    speech = list(SPEECH_INDICES)
+    p, t = pred[:, j] - pred[:, j].mean(), true[:, j] - true[:, j].mean()
+    std = float(p.std() * t.std())
+    r = float(np.mean(p * t) / std) if std > 0 else float("nan")  # a constant output: none
+    return LiveAccuracy(len(kept), float(np.abs(pred[:, j] - true[:, j]).mean()), r,
+                        float(np.abs(pred[:, speech] - true[:, speech]).mean()),
+                        float(np.abs(true[:, j]).mean()))  # fmt: skip
+
+
 def _label(cfg: DemoConfig, takes: list[Path], stale: set[Path]) -> tuple[LabelAccuracy, bool]:
     """Label the training takes that have no labels (or stale ones); score all of them.
 
@@ -498,10 +568,16 @@ def _dataset(cfg: DemoConfig, takes: list[Path]) -> Path:
     return data
 
 
-def _train(cfg: DemoConfig, data: Path, threads: int) -> Path:
-    """Train and export (kept when trained before on the same dataset and settings)."""
+def _train(cfg: DemoConfig, data: Path, clock: _Clock) -> Path:
+    """Train and export (kept when trained before on the same dataset and settings).
+
+    Trains the steps the plan sized to the budget (calibrating now if the start did not:
+    a model was there but these labels need a new one), says every tenth of the way how
+    long training and the run have left, and stops early, at no fewer than ``min_steps``,
+    when the budget's time for training is up (the earlier steps took longer than
+    expected)."""
     from inference.export import export_checkpoint
-    from inference.train import TrainConfig, train
+    from inference.train import TrainConfig, Trainer
 
     run = cfg.out_dir / "run"
     model = cfg.out_dir / "model.onnx"
@@ -511,30 +587,38 @@ def _train(cfg: DemoConfig, data: Path, threads: int) -> Path:
         if json.loads(key_file.read_text()) == key:
             _say("5/6 train", f"{model}: trained before with these settings, reused")
             return model
+    if clock.plan is None:
+        clock.calibrate(cfg, done=("enroll", "record", "label", "dataset"))
+    plan, threads = clock.plan, clock.threads
+    assert plan is not None
     run_tmp = _partial(run)
+    sized = f" (sized to the budget; at most {cfg.steps})" if plan.steps < cfg.steps else ""
     _say("5/6 train", f"causal audiovisual network, modality dropout (audio 0.25, video 0.25), "
-         f"{cfg.steps} steps of {cfg.batch_size} clips, {threads} torch thread(s)")  # fmt: skip
-    result = train(
+         f"{plan.steps} steps{sized} of {cfg.batch_size} clips, Adam lr {cfg.lr:g}, "
+         f"{threads} torch thread(s)")  # fmt: skip
+    trainer = Trainer(
         TrainConfig(
             data_dir=data,
             out_dir=run_tmp,
             audio_drop=0.25,
             video_drop=0.25,
             context="causal",
-            steps=cfg.steps,
+            steps=plan.steps,
             batch_size=cfg.batch_size,
+            lr=cfg.lr,
             num_threads=threads,
-            checkpoint_every=cfg.steps,
+            checkpoint_every=plan.steps,
             progress=cfg.progress,
         )
     )
+    result = trainer.run(on_step=clock.training_step(cfg, plan))
     assert result.checkpoint is not None
     model_tmp = _partial(model)
     export_checkpoint(result.checkpoint, model_tmp)
     _replace(run_tmp, run)
     _replace(model_tmp, model)
     key_file.write_text(json.dumps(key))
-    _say("5/6 train", f"  loss {result.final_loss:.4g}; exported {model}")
+    _say("5/6 train", f"  {result.steps} steps, loss {result.final_loss:.4g}; exported {model}")
     return model
 
 
@@ -548,6 +632,7 @@ class DemoResult:
     csv: Path
     preview_url: str | None
     labels: LabelAccuracy
+    live: LiveAccuracy
     stats: Any
 
 
@@ -559,36 +644,85 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         LabelError, DemoError (an enrollment failed).
     """
 
-    t0 = time.perf_counter()
+    clock = _Clock(time.perf_counter())
     _say("start", f"everything goes to {cfg.out_dir} (a second run reuses it)")
     with ExitStack() as stack:
         preview = _preflight(cfg, stack)
-        threads = _expect(cfg)
-        return _run_steps(cfg, t0, preview, threads)
+        if (cfg.out_dir / "model.onnx").is_file() and (cfg.out_dir / "model.json").is_file():
+            _say("start", f"a model from an earlier run is there: this run may only replay "
+                 f"(about {cfg.held_out_seconds / cfg.replay_speed + 15:.0f} s)")  # fmt: skip
+        else:
+            clock.calibrate(cfg)
+        return _run_steps(cfg, clock, preview)
 
 
-def _expect(cfg: DemoConfig) -> int:
-    """Say how long this run will take here, from a calibration made now; returns the torch
-    thread count to train with (the fastest here now). A run with its model already made
-    only replays."""
-    from avrig.demo_budget import calibrate, estimate_s
+class _Clock:
+    """The run's start, its plan (``demo_budget.plan``: training steps sized to the budget,
+    the expected seconds of each step) and what it says about the time left."""
 
-    if (cfg.out_dir / "model.onnx").is_file() and (cfg.out_dir / "model.json").is_file():
-        _say("start", f"a model from an earlier run is there: this run may only replay "
-             f"(about {cfg.held_out_seconds / cfg.replay_speed + 15:.0f} s)")  # fmt: skip
-        return cfg.threads
-    _say("start", "measuring this machine (a few training steps and rendered frames)...")
-    cal = calibrate(cfg.width, cfg.height, cfg.batch_size, cfg.threads)
-    est = estimate_s(cfg, cal)
-    steps = ", ".join(f"{k} {v:.0f} s" for k, v in est.items())
-    per_step = ", ".join(f"{s:.2f} s with {t} thread{'s' if t > 1 else ''}"
-                         for t, s in cal.step_s.items())  # fmt: skip
-    _say("start", f"this will take about {sum(est.values()) / 60:.0f} minutes on this machine "
-         f"now, if nothing is reused ({steps}): a training step takes {per_step} (training "
-         f"with {cal.threads}), a frame renders in {cal.frame_wall_s * 1e3:.0f} ms "
-         f"({cal.frame_cpu_s * 1e3:.0f} ms of CPU), load average {cal.load:.1f} on "
-         f"{cal.cores} cores")  # fmt: skip
-    return cal.threads
+    def __init__(self, t0: float) -> None:
+        self.t0 = t0
+        self.plan: Any = None
+        self.threads = 1
+
+    def elapsed_s(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def calibrate(self, cfg: DemoConfig, done: tuple[str, ...] = ()) -> None:
+        """Measure this machine now, size the training and say how long the run will take
+        (``done``: the steps already behind, which the estimate leaves out)."""
+        from avrig.demo_budget import calibrate, minutes, plan
+
+        _say("start", "measuring this machine (a few training steps and rendered frames)...")
+        cal = calibrate(cfg.width, cfg.height, cfg.batch_size, cfg.threads)
+        self.plan, self.threads = plan(cfg, cal, self.elapsed_s(), done), cal.threads
+        est = ", ".join(f"{k} {v:.0f} s" for k, v in self.plan.estimate_s.items())
+        per_step = ", ".join(f"{s:.2f} s with {t} thread{'s' if t > 1 else ''}"
+                             for t, s in cal.step_s.items())  # fmt: skip
+        budget = "" if cfg.budget_s is None else f" (budget {minutes(cfg.budget_s)}"
+        if budget:
+            budget += ")" if self.plan.fits else (
+                f": this machine is too slow now to fit it even at the fewest training "
+                f"steps, {cfg.min_steps})")  # fmt: skip
+        _say("start", f"this will take about {minutes(self.plan.total_s)} on this machine now"
+             f"{budget}, if nothing is reused ({est}; training {self.plan.steps} steps): a "
+             f"training step takes {per_step} (training with {cal.threads}), a frame renders "
+             f"in {cal.frame_wall_s * 1e3:.0f} ms ({cal.frame_cpu_s * 1e3:.0f} ms of CPU), "
+             f"load average {cal.load:.1f} on {cal.cores} cores")  # fmt: skip
+
+    def eta(self, step: str, stage: str) -> None:
+        """Say how long the run has taken and has left, at the end of ``stage``."""
+        from avrig.demo_budget import minutes
+
+        if self.plan is not None:
+            _say(step, f"  {minutes(self.elapsed_s())} so far; about "
+                 f"{minutes(self.plan.left_after_s(stage))} left")  # fmt: skip
+
+    def training_step(self, cfg: DemoConfig, plan: Any) -> Callable[[int, dict[str, float]], bool]:
+        """The trainer's ``on_step``: the time left every tenth of the way, and True (stop)
+        once the budget's time for training is up, after ``min_steps`` at least."""
+        from avrig.demo_budget import EXPORT_S, minutes
+
+        start = time.perf_counter()
+        every = max(1, plan.steps // 10)
+        after = plan.estimate_s["replay"] + EXPORT_S  # what follows training
+        stop_at = None if cfg.budget_s is None else self.t0 + cfg.budget_s - after
+
+        def on_step(step: int, row: dict[str, float]) -> bool:
+            now = time.perf_counter()
+            late = stop_at is not None and now > stop_at and step >= cfg.min_steps
+            if late:
+                _say("5/6 train", f"  stopping at step {step} of {plan.steps}: the budget's "
+                     f"time for training is up (the steps before took longer than expected)")  # fmt: skip
+            elif step % every == 0 and step < plan.steps:
+                step_s = (now - start) / step
+                left = (plan.steps - step) * step_s
+                _say("5/6 train", f"  step {step}/{plan.steps}, loss {row['loss']:.4g}, "
+                     f"{step_s:.2f} s a step: training ends in about {minutes(left)}, the run "
+                     f"in about {minutes(left + after)} ({minutes(now - self.t0)} so far)")  # fmt: skip
+            return late
+
+        return on_step
 
 
 def _preflight(cfg: DemoConfig, stack: ExitStack) -> Any:
@@ -613,17 +747,22 @@ def _preflight(cfg: DemoConfig, stack: ExitStack) -> Any:
     return preview
 
 
-def _run_steps(cfg: DemoConfig, t0: float, preview_cm: Any, threads: int) -> DemoResult:
+def _run_steps(cfg: DemoConfig, clock: _Clock, preview_cm: Any) -> DemoResult:
     from inference.live import LiveConfig, run_live
-    from inference.outputs import CsvConfig, CsvWriter
+    from inference.outputs import CsvConfig, CsvWriter, LiveFrame
     from sync.replay import SessionReplay
 
     enrolled = _enroll(cfg)
+    clock.eta("1/6 enroll", "enroll")
     takes, held_out, recorded = _record(cfg)
+    clock.eta("2/6 record", "record")
     stale = recorded | {t for t in takes if t.parent.name in enrolled}
     accuracy, _ = _label(cfg, takes, stale)
+    clock.eta("3/6 label", "label")
     data = _dataset(cfg, takes)
-    model = _train(cfg, data, threads)
+    clock.eta("4/6 dataset", "dataset")
+    model = _train(cfg, data, clock)
+    clock.eta("5/6 train", "train")
 
     csv = cfg.out_dir / "demo_live.csv"
     csv_tmp = _partial(csv)
@@ -634,6 +773,7 @@ def _run_steps(cfg: DemoConfig, t0: float, preview_cm: Any, threads: int) -> Dem
          f"at {cfg.replay_speed:g}x real time")  # fmt: skip
     if preview_url:
         _say("6/6 live", f"open the preview page: {preview_url}")
+    frames: list[LiveFrame] = []
     try:
         with CsvWriter(CsvConfig(csv_tmp, fps=fps)) as writer:
             with SessionReplay(held_out, speed=cfg.replay_speed) as replay:
@@ -643,6 +783,7 @@ def _run_steps(cfg: DemoConfig, t0: float, preview_cm: Any, threads: int) -> Dem
                     replay.microphone,
                     [writer],
                     preview=preview_cm,
+                    on_frame=frames.append,
                     status=lambda line: _say("6/6 live", line),
                 )
     except BaseException:
@@ -651,7 +792,13 @@ def _run_steps(cfg: DemoConfig, t0: float, preview_cm: Any, threads: int) -> Dem
     _replace(csv_tmp, csv)
     for line in stats.summary_lines():
         _say("6/6 live", line)
-    _say("done", f"in {time.perf_counter() - t0:.0f} s. Where to look:")
+    live = live_accuracy(frames, held_out)
+    _say("6/6 live", f"the network on the held-out subject (never enrolled, labelled or "
+         f"trained on), {live.frames} frames against the sim's truth: jawOpen MAE "
+         f"{live.jaw_mae:.3f}, correlation {live.jaw_r:.2f}; MAE {live.speech_mae:.3f} over "
+         f"the 31 speech controls (all zeros, a still face, would give jawOpen "
+         f"{live.zero_jaw_mae:.3f})")  # fmt: skip
+    _say("done", f"in {clock.elapsed_s():.0f} s. Where to look:")
     print(f"  rigs:           {cfg.out_dir / 'takes'}/SUBJECT/rig.npz (enroll.log: the fit)")
     print(f"  takes:          {cfg.out_dir / 'takes'} (open a .mcap in Foxglove)")
     print(f"  labels:         TAKE.labels.mcap beside each training take: MAE {accuracy.mae:.3f}"
@@ -664,4 +811,4 @@ def _run_steps(cfg: DemoConfig, t0: float, preview_cm: Any, threads: int) -> Dem
         print(f"  preview page:   {preview_url} (served while the replay ran; run "
               f"`avrig replay {held_out} --model {model} --preview 8080` to see it again)")  # fmt: skip
     sys.stdout.flush()
-    return DemoResult(cfg.out_dir, model, held_out, csv, preview_url, accuracy, stats)
+    return DemoResult(cfg.out_dir, model, held_out, csv, preview_url, accuracy, live, stats)

@@ -5,8 +5,10 @@
 Removes ``--out``, optionally starts N competitors (each one Python busy loop at the
 demo's own priority unless ``--nice``: one CPU-bound process per competitor), runs ``avrig demo --out OUT --preview 0
 --no-progress`` in a subprocess, and prints the demo's own expectation (its first lines),
-the seconds of each step (from the demo's own timestamps of its step lines), the total, and
-the load average before and after. The issue's budget: 10 minutes on 2 quiet cores, 15
+the time left it says after each step (beside the bench's own clock), the training steps it
+sized to the budget, the labels' and the network's accuracy, the seconds of each step (from
+the bench's timestamps of the demo's step lines), the total, and the load average before
+and after. The issue's budget: 10 minutes on 2 quiet cores, 15
 beside one competitor. Long (6-15 minutes): a benchmark, never a test.
 """
 
@@ -23,11 +25,15 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 BUSY = "while True: pass"
+# the demo's lines shown as they come, with the bench's own clock: the expectation, the time
+# left after each step, the training it sized, and the two accuracy figures
+SHOWN = ("this will take", "so far", "steps of", "stopping at", "labels vs the simulator",
+         "on the held-out subject")  # fmt: skip
 
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--competitors", type=int, default=1, help="CPU-bound processes beside it")
+    p.add_argument("--competitors", type=int, default=0, help="CPU-bound processes beside it")
     p.add_argument("--nice", type=int, default=0, help="the competitors' niceness (0: as the demo)")
     p.add_argument("--out", type=Path, default=Path("/tmp/demo-bench"))
     p.add_argument("--quick", action="store_true", help="avrig demo --quick (smoke)")
@@ -52,7 +58,7 @@ def main() -> None:
                 m = re.match(r"\[demo (\S+ \w+|start|done)\]", line)
                 if m and m.group(1) not in first:
                     first[m.group(1)] = now
-                if m and m.group(1) == "start" and "this will take" in line:
+                if any(k in line for k in SHOWN):
                     print(f"{now:7.1f} s  {line.rstrip()}", flush=True)
             rc = proc.wait()
     finally:

@@ -21,15 +21,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preview", type=int, default=8080, metavar="PORT",
                         help="preview page port (0: any free port)")  # fmt: skip
     parser.add_argument("--no-preview", action="store_true", help="no preview page")
-    parser.add_argument("--steps", type=int, default=None, help="training steps")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="train exactly this many steps (default: as many as fit the budget)")  # fmt: skip
+    parser.add_argument("--budget", type=float, default=10.0, metavar="MIN",
+                        help="minutes the cold run should take here: the training is sized to "
+                        "fit, from a measurement at the start (default 10; 0: no budget, the "
+                        "most steps)")  # fmt: skip
     parser.add_argument("--quick", action="store_true", help="tiny takes and model (smoke test)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--workers", type=int, default=2,
                         help="processes for enrolling and labelling (one per core)")  # fmt: skip
 
 
+# the smoke version trains a fixed 30 steps (its budget would be a few minutes anyway)
 QUICK = dict(train_seconds=4.0, held_out_seconds=3.0, n_train_subjects=1, steps=30,
-             batch_size=8, width=320, height=200, frames_per_hold=1)  # fmt: skip
+             min_steps=30, batch_size=8, width=320, height=200, frames_per_hold=1,
+             budget_s=None)  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,8 +48,11 @@ def run(args: argparse.Namespace) -> int:
     kw: dict[str, object] = dict(QUICK) if args.quick else {}
     if args.out is not None:
         kw["out_dir"] = args.out
+    if not args.quick:
+        kw["budget_s"] = args.budget * 60.0 if args.budget != 0 else None
     if args.steps is not None:
-        kw["steps"] = args.steps
+        kw["steps"] = kw["min_steps"] = args.steps
+        kw["budget_s"] = None
     kw["preview_port"] = None if args.no_preview else args.preview
     kw["progress"] = not args.no_progress
     kw["workers"] = args.workers
