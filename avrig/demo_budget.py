@@ -83,8 +83,12 @@ class Calibration:
 
     def share(self, processes: int) -> float:
         """How many times longer than alone ``processes`` busy processes take here now: the
-        wall/CPU ratio seen, or the load on the cores, whichever says more."""
+        wall/CPU ratio seen, or the load on the cores, whichever says more. The load is a
+        1-minute average and lags a process started just before the demo; two torch threads
+        no faster than one say at once that another process holds a core."""
         others = max(0.0, self.load - 1.0)  # the calibration itself is one
+        if len(self.step_s) > 1 and self.threads == 1:
+            others = max(others, 1.0)
         crowd = (others + processes) / self.cores
         return max(1.0, self.frame_wall_s / self.frame_cpu_s if processes == 1 else 1.0, crowd)
 

@@ -95,6 +95,11 @@ def test_the_expectation_follows_what_the_calibration_measured() -> None:
     # a second process on two cores: the two worker processes get 2/3 of a core each
     assert b["enroll"] == pytest.approx(106.0 * 1.5, rel=0.01)
     assert b["replay"] == q["replay"] == 10.0 + REPLAY_OPEN_S
+    # a competitor started just before: the load average has not risen yet, but two threads
+    # no faster than one say a core is taken
+    fresh = Calibration({1: 0.85, 2: 1.4}, 0.0233, 0.0240, load=0.3, cores=2)
+    assert fresh.share(2) == pytest.approx(1.5) and quiet.share(2) == 1.0
+    assert estimate_s(cfg, fresh)["enroll"] == pytest.approx(b["enroll"])
 
 
 def _fixed_s(cfg: demo.DemoConfig, cal: object) -> float:
