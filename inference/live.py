@@ -62,13 +62,14 @@ releases each message at its recorded capture time, so they would measure nothin
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,7 +79,7 @@ import numpy as np
 import numpy.typing as npt
 
 from capture.errors import ConfigError, DeviceDisconnected, DeviceTimeout, EndOfStream
-from capture.messages import AudioBlock, AudioMode, DeviceInfo
+from capture.messages import AudioBlock, AudioMode, DeviceInfo, VideoFrame
 from capture.protocols import Microphone, OpenCloseContext, RGBDCamera
 from inference.face_track import FaceTrackConfig, FaceTracker, Track
 from inference.features import (
@@ -91,7 +92,7 @@ from inference.features import (
     window_bounds,
 )
 from inference.outputs import LiveFrame
-from inference.runtime import CROP_PX, ModelError, OnnxModel
+from inference.runtime import CROP_PX, ModelError, OnnxModel, lower_thread_priority
 from inference.smoothing import OutputSmoother, SmoothingConfig
 from sync.replay import EndOfStream as ReplayEnd
 from sync.router import Router, RouterConfig, RouterResult, outage_lines
@@ -151,7 +152,13 @@ class LiveConfig:
             (see :class:`BundleSlot`); False queues every bundle (the latency then grows
             without bound whenever the worker is slower than the camera).
         shed_age_ns: a bundle that waited longer than this for the worker is dropped as
-            late (default 25 ms: 1.5 frame intervals at 60 fps).
+            late (default 25 ms: 1.5 frame intervals at 60 fps); the worker drops one whose
+            inputs were ready longer ago than this, with a newer one waiting, before the
+            network (``overtaken``), and skips audio-only outputs as stale past it.
+        opencv_threads: OpenCV's thread count for the run (restored after it; None: leave
+            OpenCV's own, one a core). One by default: the tracker's resize, colour
+            conversion and optical flow are split in pieces a core each, and on cores shared
+            with other busy processes the frame waits for the last piece's core.
 
     Raises:
         ConfigError: an unknown context or a value out of range.
@@ -171,6 +178,7 @@ class LiveConfig:
     replay: bool = False
     shed_stale_frames: bool = True
     shed_age_ns: int = 25 * _MS
+    opencv_threads: int | None = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "model_path", Path(self.model_path))
@@ -182,6 +190,11 @@ class LiveConfig:
             raise ConfigError(
                 f"context must be 'causal' or 'noncausal', got {self.context!r}",
                 hint="Use causal for the lowest latency, noncausal for the 100 ms look-ahead.",
+            )
+        if self.opencv_threads is not None and not 1 <= self.opencv_threads <= 64:
+            raise ConfigError(
+                f"opencv_threads must be 1..64 or None, got {self.opencv_threads}",
+                hint="Use 1, or None for OpenCV's own.",
             )
         if not 1 <= self.threads <= 64:
             raise ConfigError(f"threads must be 1..64, got {self.threads}", hint="Use 1 or 2.")
@@ -243,9 +256,11 @@ class LiveStats:
         rgb_seq_missing: RGB frames lost before the synchroniser (sequence gaps: the
             device or its link dropped them) and ``rgb_buffer_full``: dropped by the
             router's queue (avrig fell behind).
-        shed: bundles the hand-over dropped instead of queueing, by reason ("stale":
-            replaced by a newer frame before the worker took it, "late": waited longer than
-            ``shed_age_ns``); under virtual time always zero.
+        shed: bundles dropped instead of queued, by reason: by the hand-over, "stale"
+            (replaced by a newer frame before the worker took it) and "late" (waited longer
+            than ``shed_age_ns``); by the worker, "overtaken" (its inputs were ready more
+            than ``shed_age_ns`` ago and a newer frame was waiting, so it was dropped before
+            the network). Under virtual time, or without ``shed_stale_frames``, always zero.
         seq: device sequence number of each frame sent.
         added_ns, end_to_end_ns, camera_ns, microphone_ns: per frame (see the module
             docstring); empty under virtual time. ``microphone_ns`` only where the frame's
@@ -257,6 +272,11 @@ class LiveStats:
         wall_s: the run's length.
         router: the router's result (per-stream accounting, clock models).
         context: the model's context.
+        n_audio_only: outputs from the audio alone (camera away, or a hole in its frames;
+            not in ``n_outputs``).
+        n_hole_skipped: audio-only outputs for a hole in the camera's frames that were not
+            made because their audio had come more than ``shed_age_ns`` before (stale work,
+            as a late bundle; shedding under a real clock only).
     """
 
     n_bundles: int
@@ -280,6 +300,8 @@ class LiveStats:
     router: RouterResult | None
     context: str
     replay: bool = False
+    n_audio_only: int = 0
+    n_hole_skipped: int = 0
 
     @property
     def dropped_frames(self) -> int:
@@ -302,9 +324,11 @@ class LiveStats:
             f"{self.n_outputs}/{self.n_bundles} frames sent in {self.wall_s:.1f} s ({fps:.1f} fps), "
             f"{self.context} model; face lost in {self.n_video_missing}, "
             f"audio missing in {self.n_audio_missing}; dropped by avrig {self.dropped_frames} "
-            f"(shed stale {self.shed.get('stale', 0)}, late {self.shed.get('late', 0)}; "
+            f"(shed stale {self.shed.get('stale', 0)}, late {self.shed.get('late', 0)}, "
+            f"overtaken {self.shed.get('overtaken', 0)}; "
             f"router queue full {self.rgb_buffer_full}), "
-            f"lost before avrig (sequence gaps) {self.rgb_seq_missing}",
+            f"lost before avrig (sequence gaps) {self.rgb_seq_missing}; "
+            f"audio-only outputs {self.n_audio_only} ({self.n_hole_skipped} skipped as stale)",
         ]
         lat = self.latency_ms()
 
@@ -357,7 +381,11 @@ class BackgroundDetectTracker(FaceTracker):
 
     def __init__(self, config: FaceTrackConfig | None = None) -> None:
         super().__init__(config)
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="avrig-detect")
+        # nicer than the worker: under contention the tracked frames come first, and a
+        # detection only nudges the box a few frames later
+        self._pool = ThreadPoolExecutor(
+            1, thread_name_prefix="avrig-detect", initializer=lower_thread_priority
+        )
         self._pending: Future[npt.NDArray[np.float64] | None] | None = None
         self._pending_raw: npt.NDArray[np.float64] | None = None
         self._ready: tuple[npt.NDArray[np.float64] | None, npt.NDArray[np.float64]] | None = None
@@ -623,6 +651,26 @@ class AudioFeatures:
         return ends[0][1] if ends else None
 
 
+def _tracking_image(rgb: VideoFrame) -> npt.NDArray[np.uint8]:
+    """The image the face tracker needs: the frame's own (BGR) where it has one, else its
+    JPEG decoded to the luma alone (the tracker works in grey; a 1280x720 frame so decodes
+    in about two thirds of the CPU of a colour decode and its conversion to grey, and the
+    grey levels agree with them to within rounding).
+
+    Raises:
+        ValueError: the JPEG does not decode.
+    """
+    if rgb.image is not None:
+        return rgb.image
+    import cv2  # the face tracker's dependency
+
+    assert rgb.jpeg is not None
+    grey = cv2.imdecode(np.frombuffer(rgb.jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if grey is None:
+        raise ValueError(f"frame {rgb.stamp.seq}: JPEG does not decode")
+    return np.asarray(grey, dtype=np.uint8)
+
+
 def _level_db(samples: npt.NDArray[np.int16]) -> float | None:
     if samples.size == 0:
         return None
@@ -640,10 +688,16 @@ class BundleSlot:
     ``put`` runs on the router's pump and never blocks. With ``shed`` a bundle still in the
     slot when the next comes is dropped as ``stale``; ``get`` drops a bundle that waited
     longer than ``max_age_ns`` in the slot (by ``now_ns``, from its ``put``) as ``late``
-    and waits for a newer one. ``None`` marks the end: ``get`` returns the bundle still held first, then None.
+    and waits for a newer one; the worker drops one it took with :meth:`drop` (its reason,
+    e.g. ``overtaken``, is counted with these). ``None`` marks the end: ``get`` returns the
+    bundle still held first, then None.
 
     Attributes:
-        shed: {"stale": n, "late": n}, bundles dropped by reason.
+        shed: {"stale": n, "late": n, "overtaken": n}, bundles dropped by reason.
+        prev_t_host_ns: the host time of the bundle the router delivered just before the one
+            ``get`` returned last, whether it was sent or shed (None before the second): a
+            stretch without frames is a hole in the camera's stream only if the router had
+            none either, not when the slot shed them.
     """
 
     def __init__(
@@ -652,10 +706,14 @@ class BundleSlot:
         self._shed = shed
         self._max_age_ns = max_age_ns
         self._now_ns = now_ns
-        self._items: deque[tuple[Bundle, int]] = deque()
+        # (bundle, put time, host time of the bundle put before it)
+        self._items: deque[tuple[Bundle, int, int | None]] = deque()
+        self._last_t_host_ns: int | None = None
+        self._last_put_ns: int | None = None
         self._ended = False
         self._cond = threading.Condition()
-        self.shed: dict[str, int] = {"stale": 0, "late": 0}
+        self.shed: dict[str, int] = {"stale": 0, "late": 0, "overtaken": 0}
+        self.prev_t_host_ns: int | None = None
 
     def put(self, bundle: Bundle | None) -> None:
         with self._cond:
@@ -665,7 +723,10 @@ class BundleSlot:
                 if self._shed and self._items:
                     self._items.popleft()
                     self.shed["stale"] += 1
-                self._items.append((bundle, self._now_ns() if self._now_ns is not None else 0))
+                t_put = self._now_ns() if self._now_ns is not None else 0
+                self._items.append((bundle, t_put, self._last_t_host_ns))
+                self._last_t_host_ns = getattr(bundle, "t_host_ns", None)
+                self._last_put_ns = t_put
             self._cond.notify()
 
     def get(self, timeout: float | None = None) -> Bundle | None:
@@ -680,7 +741,7 @@ class BundleSlot:
                     raise queue.Empty
                 if not self._items:
                     return None
-                b, t_put = self._items.popleft()
+                b, t_put, prev = self._items.popleft()
                 if (
                     self._shed
                     and self._now_ns is not None
@@ -689,7 +750,33 @@ class BundleSlot:
                 ):
                     self.shed["late"] += 1
                     continue
+                self.prev_t_host_ns = prev
                 return b
+
+    def drop(self, reason: str) -> None:
+        """Count a bundle the worker took and dropped (``reason``: why)."""
+        with self._cond:
+            self.shed[reason] = self.shed.get(reason, 0) + 1
+
+    @property
+    def newer_waiting(self) -> bool:
+        """Whether a bundle newer than the one the worker holds is waiting."""
+        with self._cond:
+            return bool(self._items)
+
+    @property
+    def n_waiting(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+    def since_last_put_ns(self) -> int | None:
+        """Time since the router's newest bundle came (None before the first, or without a
+        clock)."""
+        with self._cond:
+            last = self._last_put_ns
+        if last is None or self._now_ns is None:
+            return None
+        return self._now_ns() - last
 
     @property
     def n_shed(self) -> int:
@@ -766,6 +853,9 @@ class _Worker:
         self.camera_down: Callable[[], bool] = lambda: False
         """Whether the camera is away now (the router is reopening it)."""
         self.n_audio_only = 0
+        self.n_hole_skipped = 0
+        self._shedding = cfg.shed_stale_frames and now_ns is not None
+        self._next_image_ns = 0
         self._audio_map: tuple[int, int, float] | None = None  # (sample, host ns, rate)
         self._last_seq = 0
         self._last_t_ns = 0  # time of the last output (video or audio-only)
@@ -781,7 +871,7 @@ class _Worker:
                 except queue.Empty:
                     # no frames: while the camera is away (and under a real clock), the
                     # outputs go on from the audio alone, as the model was trained to
-                    if self.now_ns is not None and self.camera_down():
+                    if self.now_ns is not None and (self.camera_down() or self._no_frames()):
                         self.process_audio_only()
                     continue
                 if b is None:
@@ -789,6 +879,13 @@ class _Worker:
                 self.process(b)
         except BaseException as e:  # the model, an output: stop the run with it
             self.error = e
+
+    def _no_frames(self) -> bool:
+        """Whether no frame has come for longer than a hole (``_HOLE_NS``): the camera has
+        stopped sending before the router has called it away (its read timeout), so the
+        outputs go on from the audio now rather than be filled in late (:meth:`_fill_hole`)."""
+        since = self.bundles.since_last_put_ns()
+        return since is not None and since > _HOLE_NS
 
     def process_audio_only(self) -> None:
         """One output from the newest audio window and no video (the camera is away, under
@@ -809,7 +906,13 @@ class _Worker:
     def _fill_hole(self, t_next_ns: int) -> None:
         """Audio-only outputs, one a frame period, for a stretch without video frames
         before ``t_next_ns`` (the camera was away, or its frames were lost) that the idle
-        path did not cover already (the worker was behind)."""
+        path did not cover already (the worker was behind).
+
+        Only a hole in what the router delivered counts: frames the hand-over shed are not
+        a hole (filling them would cost a network call each for outputs already late, and
+        the worker would fall further behind with every fill). Under a real clock with
+        shedding, a hole frame whose audio came longer than ``shed_age_ns`` ago is skipped
+        (counted in ``n_hole_skipped``): it is stale work like a late bundle."""
         prev, amap = self._prev_rgb_t_ns, self._audio_map
         if prev is None or amap is None or t_next_ns - prev <= _HOLE_NS:
             return
@@ -819,8 +922,19 @@ class _Worker:
             s = amap[0] + (t - amap[1]) * amap[2] / 1e9
             first, stop = window_bounds(s, self.cfg.context)
             self.features.poll(until_frame=stop)
-            self._audio_only_frame(t, self.features.window(first, stop))
+            if self._stale_audio(stop):
+                self.n_hole_skipped += 1
+            else:
+                self._audio_only_frame(t, self.features.window(first, stop))
             t += period
+
+    def _stale_audio(self, stop_frame: int) -> bool:
+        """Whether an audio-only output whose window ends at ``stop_frame`` would be sent
+        more than ``shed_age_ns`` after the block completing it arrived (shedding only)."""
+        if not self._shedding or self.now_ns is None:
+            return False
+        arrival = self.features.arrival_of((stop_frame - 1) * HOP_SAMPLES + WIN_SAMPLES)
+        return arrival is not None and self.now_ns() - arrival > self.cfg.shed_age_ns
 
     def _audio_only_frame(self, t: int, mel: npt.NDArray[np.float32] | None) -> None:
         if mel is None or t <= self._last_t_ns:
@@ -845,6 +959,27 @@ class _Worker:
         if self.on_frame is not None:
             self.on_frame(frame)
         self.n_audio_only += 1
+
+    def _overtaken(self, last_input_ns: int) -> bool:
+        """Whether the frame in hand is already older than ``shed_age_ns`` (from its last
+        input) with a newer one waiting: its network call, smoothing and sends would only
+        delay the newer frame (shedding under a real clock only)."""
+        if not self._shedding or self.now_ns is None:
+            return False
+        late = self.now_ns() - last_input_ns > self.cfg.shed_age_ns
+        return late and self.bundles.newer_waiting
+
+    def _preview_image(self, rgb: VideoFrame) -> npt.NDArray[np.uint8] | None:
+        """The colour frame for the preview, or None (the page keeps its image) when one
+        was handed over within the preview's image period (``image_period_s``, where the
+        preview has one): it encodes no more often, and each hand-over decodes a JPEG in
+        colour and copies the frame (2.7 MB at 1280x720) on the worker's thread."""
+        period_ns = round(float(getattr(self.preview, "image_period_s", 0.0)) * 1e9)
+        now = self.now_ns() if self.now_ns is not None else time.monotonic_ns()
+        if period_ns > 0 and now < self._next_image_ns:
+            return None
+        self._next_image_ns = now + period_ns
+        return rgb.bgr()
 
     def _deadline(self, b: Bundle) -> Callable[[], bool]:
         """When to give up waiting for a frame's audio."""
@@ -886,6 +1021,9 @@ class _Worker:
         return mel, True, arrival, t_last
 
     def process(self, b: Bundle) -> None:
+        delivered_before = self.bundles.prev_t_host_ns  # sent or shed: the camera sent it
+        if delivered_before is not None and delivered_before < b.t_host_ns:
+            self._prev_rgb_t_ns = max(self._prev_rgb_t_ns or delivered_before, delivered_before)
         self._fill_hole(b.t_host_ns)
         if self._prev_rgb_t_ns is not None and 0 < b.t_host_ns - self._prev_rgb_t_ns < _HOLE_NS:
             self._rgb_period_ns = b.t_host_ns - self._prev_rgb_t_ns
@@ -893,11 +1031,16 @@ class _Worker:
         cpu0 = time.thread_time_ns()
         self.n_bundles_seen += 1
         rgb = b.rgb
-        bgr = rgb.bgr()  # a replayed frame is a JPEG: decoded here, on the worker
-        track = self.tracker.update(bgr, b.t_host_ns)
+        track = self.tracker.update(_tracking_image(rgb), b.t_host_ns)
         video_ok = bool(track.found and track.crop is not None)
         crop = track.crop if video_ok and track.crop is not None else self._zero_crop
         mel, audio_ok, audio_arrival, t_last_sample = self._audio(b)
+        last_input = rgb.stamp.t_arrival_ns
+        if audio_arrival is not None:
+            last_input = max(last_input, audio_arrival)
+        if self._overtaken(last_input):
+            self.bundles.drop("overtaken")
+            return
         t_inf = time.perf_counter_ns()
         out = self.model.predict(crop, mel, audio_present=audio_ok, video_present=video_ok)
         infer_ns = time.perf_counter_ns() - t_inf
@@ -907,9 +1050,6 @@ class _Worker:
             out["blendshapes"], out["head_pose"], t_smooth, video_ok
         )
         self._last_t_ns, self._last_seq = t_smooth, rgb.stamp.seq
-        last_input = rgb.stamp.t_arrival_ns
-        if audio_arrival is not None:
-            last_input = max(last_input, audio_arrival)
         now = self.now_ns() if self.now_ns is not None else None
         frame = LiveFrame(
             t_host_ns=b.t_host_ns,
@@ -927,7 +1067,7 @@ class _Worker:
         if self.preview is not None:
             self.preview.publish(
                 frame,
-                bgr,
+                self._preview_image(rgb),
                 _level_db(self.features.last_samples),
                 stats=self.router_stats(),
             )
@@ -1012,7 +1152,7 @@ def run_live(
             "rgb_seq_missing": rgb.get("seq_missing", 0),
             "face_lost": worker.n_video_missing,
             "audio_missing": worker.n_audio_missing,
-            "queued": r.n_bundles - worker.n_bundles_seen - worker.bundles.n_shed,
+            "queued": worker.bundles.n_waiting,
             "audio_only_frames": worker.n_audio_only,
             "devices": "; ".join(outage_lines(router.outages(), time.monotonic(), _GOES_ON))
             or "ok",
@@ -1028,7 +1168,7 @@ def run_live(
     result: RouterResult | None = None
     error: BaseException | None = None
     try:
-        with tracker:
+        with _opencv_threads(cfg.opencv_threads), tracker:
             worker.thread.start()
             try:
                 with camera:
@@ -1060,6 +1200,22 @@ def run_live(
     if error is not None:
         raise error
     return _stats(worker, tracker, result, time.monotonic() - t0, cfg)
+
+
+@contextlib.contextmanager
+def _opencv_threads(n: int | None) -> Iterator[None]:
+    """OpenCV's thread count set to ``n`` for the block (a process-wide setting, put back)."""
+    if n is None:
+        yield
+        return
+    import cv2  # the face tracker's dependency; imported where it is used
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
 
 
 def _watch(
@@ -1135,6 +1291,8 @@ def _stats(
         router=result,
         context=cfg.context,
         replay=cfg.replay,
+        n_audio_only=worker.n_audio_only,
+        n_hole_skipped=worker.n_hole_skipped,
     )
 
 

@@ -44,6 +44,7 @@ import numpy.typing as npt
 
 from fitting.arkit import BLENDSHAPE_NAMES
 from inference.outputs import LiveFrame, OutputError
+from inference.runtime import lower_thread_priority
 
 PAGE = Path(__file__).with_name("preview_page.html")
 LATENCY_WINDOW_FRAMES = 300
@@ -249,9 +250,16 @@ class PreviewServer:
 
     # -- server threads --------------------------------------------------------------------
 
+    @property
+    def image_period_s(self) -> float:
+        """The page's image is encoded at most this often: a publisher need not hand over
+        frames more often."""
+        return self._jpeg_period_s
+
     def _encode_loop(self) -> None:
         import cv2
 
+        lower_thread_priority()  # the live worker's frames come before the page's image
         done = 0
         while True:
             with self._cond:

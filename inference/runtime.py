@@ -10,6 +10,8 @@ zero input the network saw under modality dropout.
 from __future__ import annotations
 
 import json
+import os
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +31,26 @@ CROP_PX = 128
 
 class ModelError(AvrigError):
     """A model file (checkpoint or ONNX) is missing, corrupt or not the one expected."""
+
+
+BACKGROUND_NICE = 10
+"""How much nicer than the process a background thread of the live path runs (the periodic
+face detection, the preview's encoder): under CPU contention the worker's frames come first."""
+
+
+def lower_thread_priority(nice: int = BACKGROUND_NICE) -> bool:
+    """Make the calling thread ``nice`` steps nicer than it is (Linux schedules threads one
+    by one: ``setpriority`` on a thread id leaves the process's other threads alone).
+    Lowering one's own priority needs no privilege; returns False where it is not supported."""
+    setpriority = getattr(os, "setpriority", None)
+    if setpriority is None or not hasattr(threading, "get_native_id"):
+        return False
+    tid = threading.get_native_id()
+    try:
+        setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except OSError:
+        return False
+    return True
 
 
 _REEXPORT = "Give the RUN/model.onnx that `avrig train --out RUN` writes."
@@ -58,6 +80,9 @@ class OnnxModel:
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        # With more than one thread, the pool's threads spin between calls by default: on
+        # cores shared with other busy processes that spinning takes the CPU the call needs.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(
                 str(self.path), opts, providers=["CPUExecutionProvider"]

@@ -106,7 +106,7 @@ def test_every_frame_goes_out_with_latencies_vmc_and_csv(model: Path, tmp_path: 
     delivered = backend.counts()["rgb"].delivered
     assert stats.n_bundles == delivered > 80  # 2 s at 60 fps, minus the start
     assert stats.n_outputs == stats.n_bundles and stats.dropped_frames == 0
-    assert stats.shed == {"stale": 0, "late": 0}
+    assert stats.shed == {"stale": 0, "late": 0, "overtaken": 0}
     assert np.all(np.diff(stats.seq) > 0)
     # Latency fields: one per frame, positive, ordered as their definitions say.
     for arr in (stats.added_ns, stats.end_to_end_ns, stats.camera_ns):

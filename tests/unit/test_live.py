@@ -274,7 +274,7 @@ def test_the_hand_over_keeps_the_newest_bundle_and_counts_every_drop() -> None:
     for x in b[:3]:  # the worker is busy while three frames come
         slot.put(x)  # type: ignore[arg-type]
     assert slot.get() is b[2], "latest frame wins"
-    assert slot.shed == {"stale": 2, "late": 0}
+    assert slot.shed == {"stale": 2, "late": 0, "overtaken": 0}
     slot.put(b[3])  # type: ignore[arg-type]
     now[0] = 30_000_000  # it waited 30 ms in the slot: late, dropped when taken
     slot.put(b[4])  # type: ignore[arg-type]
@@ -333,3 +333,221 @@ def test_an_empty_slot_times_out_like_a_queue() -> None:
     assert slot.get(timeout=5.0) is b
     slot.put(None)
     assert slot.get(timeout=0.05) is None
+
+
+# -- shedding at every stage (issue #14): fake clocks, no timing ---------------------------
+
+
+class _FakeModel:
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def predict(self, crop, mel, audio_present, video_present):  # type: ignore[no-untyped-def]
+        self.calls += 1
+        return {"blendshapes": np.zeros(52, np.float32), "head_pose": np.zeros(6, np.float32)}
+
+
+class _FakeTracker:
+    def __init__(self) -> None:
+        self.images: list[np.ndarray] = []
+
+    def update(self, image, t_host_ns):  # type: ignore[no-untyped-def]
+        from inference.face_track import Track
+
+        self.images.append(image)
+        return Track(t_host_ns, None, None, False, 1, False)
+
+
+class _FakePreview:
+    image_period_s = 1.0 / 15.0
+
+    def __init__(self) -> None:
+        self.images: list[np.ndarray | None] = []
+
+    def publish(self, live_frame, bgr=None, audio_level_db=None, stats=None):  # type: ignore[no-untyped-def]
+        self.images.append(bgr)
+
+
+def _bundle(k: int, *, arrival_ns: int | None = None, audio=None, jpeg: bytes | None = None):  # type: ignore[no-untyped-def]
+    from capture.messages import VideoFrame
+    from sync.synchroniser import Bundle
+
+    t = k * FRAME_NS
+    stamp = Stamp(
+        t_device_ns=t, seq=k, clock_id="t", t_arrival_ns=t if arrival_ns is None else arrival_ns
+    )
+    rgb = (
+        VideoFrame(stamp, 16, 8, jpeg=jpeg)
+        if jpeg is not None
+        else VideoFrame(stamp, 16, 8, image=np.zeros((8, 16, 3), np.uint8))
+    )
+    return Bundle(rgb, t, None, None, None, audio, frozenset({"depth"}), "complete")
+
+
+def _worker(now: list[int] | None, features: AudioFeatures | None = None, preview=None):  # type: ignore[no-untyped-def]
+    from inference.live import _Worker
+
+    cfg = LiveConfig(model_path=Path("unused.onnx"), virtual_time=now is None)
+    clock = None if now is None else (lambda: now[0])
+    model, tracker = _FakeModel(), _FakeTracker()
+    feats = features if features is not None else AudioFeatures(None)
+    w = _Worker(cfg, model, tracker, feats, [], preview, None, clock)  # type: ignore[arg-type]
+    return w, model, tracker
+
+
+def test_a_frame_overtaken_before_the_network_is_dropped_and_counted() -> None:
+    """Its inputs were ready more than shed_age_ns ago and a newer frame waits: the network
+    call would only delay the newer one. A late frame with nothing newer, or a fresh one
+    with something newer, still goes out."""
+    now = [0]
+    w, model, _ = _worker(now)
+    w.bundles.put(_bundle(1))
+    assert w.bundles.get(timeout=1.0) is not None
+    now[0] = FRAME_NS + 30 * 1_000_000  # 30 ms after its arrival: older than the 25 ms budget
+    w.process(_bundle(1))
+    assert w.n_outputs == 1 and model.calls == 1, "late, but nothing newer waits: it goes out"
+    w.bundles.put(_bundle(2))  # now a newer one waits
+    now[0] = 3 * FRAME_NS
+    w.process(_bundle(2, arrival_ns=3 * FRAME_NS - 5_000_000))  # fresh (5 ms): goes out
+    assert w.n_outputs == 2 and w.bundles.shed["overtaken"] == 0
+    now[0] = 3 * FRAME_NS + 26_000_000
+    w.process(_bundle(3, arrival_ns=3 * FRAME_NS))
+    assert w.bundles.shed["overtaken"] == 1 and w.n_outputs == 2 and model.calls == 2
+    # without shedding (or under virtual time) nothing is dropped there
+    v, vmodel, _ = _worker(None)
+    v.bundles.put(_bundle(4))
+    v.process(_bundle(3, arrival_ns=0))
+    assert v.n_outputs == 1 and vmodel.calls == 1 and v.bundles.shed["overtaken"] == 0
+
+
+def test_the_slot_says_which_frame_came_before_the_one_taken_even_if_shed() -> None:
+    from inference.live import BundleSlot
+
+    now = [0]
+    slot = BundleSlot(shed=True, max_age_ns=25_000_000, now_ns=lambda: now[0])
+    assert slot.since_last_put_ns() is None
+    for k in range(5):  # the worker is busy: four are shed as stale
+        slot.put(_bundle(k))
+    now[0] = 7
+    assert slot.newer_waiting and slot.n_waiting == 1 and slot.since_last_put_ns() == 7
+    b = slot.get(timeout=1.0)
+    assert b is not None and b.t_host_ns == 4 * FRAME_NS
+    assert slot.prev_t_host_ns == 3 * FRAME_NS, "the shed frame 3 came just before"
+    assert not slot.newer_waiting and slot.shed["stale"] == 4
+    slot.drop("overtaken")
+    assert slot.shed["overtaken"] == 1 and slot.n_shed == 5
+
+
+def _audio_stream(seconds: float, mic_latency_ns: int) -> tuple[queue.SimpleQueue, object]:
+    """Blocks of 10 ms on a timeline whose sample s is at host time s / 16 kHz, each arriving
+    ``mic_latency_ns`` after its last sample; and the bundles' audio clock model."""
+    from sync.synchroniser import AudioWindow
+
+    rng = np.random.default_rng(7)
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    for pos in range(0, int(16_000 * seconds), 160):
+        t_last = round((pos + 159) * 1e9 / 16_000)
+        q.put(block(pos, rng.normal(0, 2000, 160), arrival_ns=t_last + mic_latency_ns))
+    window = AudioWindow(np.zeros(0, np.int16), 0, 0, 16_000, 16_000.0, 0)
+    return q, window
+
+
+def test_frames_the_slot_shed_are_no_hole_to_fill_with_audio_only_outputs() -> None:
+    """Under overload the slot sheds frames; the gap between the frames the worker takes is
+    not a hole in the camera's stream, and filling it (a network call per shed frame) made
+    the worker fall further behind with each fill (0.1 fps at load 15 before this fix)."""
+    q, window = _audio_stream(1.0, 10_000_000)
+    now = [0]
+    w, model, _ = _worker(now, AudioFeatures(q))
+    now[0] = 10 * FRAME_NS + 40_000_000
+    w.bundles.put(_bundle(10, audio=window))
+    w.process(w.bundles.get(timeout=1.0))  # type: ignore[arg-type]
+    for k in range(11, 30):  # 19 frames (317 ms) while the worker was busy: 18 shed
+        now[0] = k * FRAME_NS + 40_000_000
+        w.bundles.put(_bundle(k, audio=window))
+    w.process(w.bundles.get(timeout=1.0))  # type: ignore[arg-type]
+    assert w.bundles.shed["stale"] == 18
+    assert w.n_audio_only == 0 and w.n_hole_skipped == 0 and model.calls == 2
+
+
+def test_a_real_hole_is_filled_but_not_with_stale_outputs_under_a_real_clock() -> None:
+    """The camera lost 19 frames: under virtual time the hole is filled a frame period
+    apart; under a real clock the hole frames whose audio came more than shed_age_ns ago
+    are skipped and counted, and only the recent ones go out."""
+    frames = {}
+    for clock in ("virtual", "real"):
+        q, window = _audio_stream(1.0, 10_000_000)
+        now = [0] if clock == "real" else None
+        w, model, _ = _worker(now, AudioFeatures(q))
+        if now is not None:
+            now[0] = 10 * FRAME_NS + 40_000_000
+        w.process(_bundle(10, audio=window))
+        if now is not None:
+            now[0] = 30 * FRAME_NS + 25_000_000  # frame 29's audio came 14 ms ago, 28's 25.1
+        w.process(_bundle(30, audio=window))  # frames 11..29 never came
+        frames[clock] = (w.n_audio_only, w.n_hole_skipped, model.calls)
+    filled, skipped, calls = frames["virtual"]
+    assert filled == 19 and skipped == 0 and calls == 21
+    filled, skipped, calls = frames["real"]
+    assert skipped > 12 and filled + skipped == 19 and filled >= 1 and calls == 2 + filled
+
+
+def test_the_preview_gets_a_colour_image_at_its_own_rate_the_tracker_grey_for_each_frame() -> None:
+    import cv2
+
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 255, (8, 16, 3), dtype=np.uint8)
+    ok, buf = cv2.imencode(".jpg", img)
+    assert ok
+    now = [0]
+    preview = _FakePreview()
+    w, _, tracker = _worker(now, preview=preview)
+    for k in range(60):  # one second at 60 fps; the preview encodes 15 images a second
+        now[0] = k * FRAME_NS + 1_000_000
+        w.process(_bundle(k, jpeg=buf.tobytes()))
+    shown = [b for b in preview.images if b is not None]
+    assert len(preview.images) == 60 and len(shown) == 15
+    assert all(b.shape == (8, 16, 3) for b in shown)
+    assert all(t.ndim == 2 for t in tracker.images), "the tracker gets the luma only"
+    colour = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    grey = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY).astype(int)
+    # within rounding, but for colours a decode clips (this noise has many; a sim frame at
+    # 1280x720 differs in 0.004 % of its pixels by more than 1, at most by 5)
+    diff = np.abs(tracker.images[0].astype(int) - grey)
+    assert diff.mean() < 0.5 and np.mean(diff > 2) < 0.05
+
+
+def test_a_background_thread_is_made_nicer_and_the_others_are_not() -> None:
+    import threading
+
+    from inference.runtime import BACKGROUND_NICE, lower_thread_priority
+
+    if not hasattr(os, "getpriority"):
+        pytest.skip("no per-thread priorities here")
+    mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    seen: list[tuple[bool, int]] = []
+
+    def body() -> None:
+        ok = lower_thread_priority()
+        seen.append((ok, os.getpriority(os.PRIO_PROCESS, threading.get_native_id())))
+
+    th = threading.Thread(target=body)
+    th.start()
+    th.join()
+    assert seen == [(True, min(19, mine + BACKGROUND_NICE))]
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine
+
+
+def test_opencv_threads_are_set_for_the_run_and_put_back() -> None:
+    import cv2
+
+    from inference.live import _opencv_threads
+
+    before = cv2.getNumThreads()
+    with _opencv_threads(1):
+        assert cv2.getNumThreads() == 1
+    assert cv2.getNumThreads() == before
+    with _opencv_threads(None):
+        assert cv2.getNumThreads() == before
+    with pytest.raises(ConfigError):
+        LiveConfig(model_path=Path("m.onnx"), opencv_threads=0)
