@@ -1,7 +1,7 @@
 """Live latency on the simulator at 60 fps, real-time pacing: avrig's share and end to end.
 
     python bench/bench_live.py --seconds 60 [--noncausal] [--model M.onnx] [--render]
-        [--size 1280x720] [--bare] [--busy 2] [--cores 0,1] [--no-shed]
+        [--size 1280x720] [--bare] [--busy 2[,0]] [--cores 0,1] [--no-shed | --both]
 
 The honest path by default: every output on (VMC, Live Link Face, MetaHuman Live Link,
 CSV, JSON lines, to loopback and a temporary folder) and the preview page serving, at the
@@ -10,9 +10,16 @@ pipeline alone, as the figures before issue #14 did. ``--busy N`` starts N proce
 spin on the CPU for the whole run, and ``--cores`` pins this process and them to those
 cores (``0,1``: two cores shared by the pipeline and the load), so the run shows what
 contention does: with shedding (the default) stale frames are dropped and counted by
-reason; ``--no-shed`` queues every frame as before. The process's whole CPU time (the
-worker, the router, the background detector, the outputs, the preview's encoder) is
-reported per frame sent, next to the worker's own and the detector thread's.
+reason; ``--no-shed`` queues every frame as before. ``--busy 2,0`` and ``--both`` (shedding,
+then queueing) run each case back to back in one invocation, on the same pre-rendered loop
+and model, and print their figures side by side at the end: the fair comparison on a machine
+whose load from others changes. The process's whole CPU time (the worker, the router, the
+background detector, the outputs, the preview's encoder) is reported per frame sent, next to
+the worker's own and the detector thread's.
+
+The bound of issue #14: with two busy processes on the 2 cores (``--busy 2 --cores 0,1``),
+avrig's share p99 within 2 frame intervals (33.3 ms at 60 fps) and every frame sent or shed
+with a reason.
 
 The simulated devices run on the host clock (``pacing = "realtime"``), so every message is
 handed over when its arrival time comes, with the camera's and the microphone's own latency
@@ -100,16 +107,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-background-detection", action="store_true")
     p.add_argument("--size", default="1280x720", help="colour size (webcam: 640x480)")
     p.add_argument("--bare", action="store_true", help="no outputs, no preview")
-    p.add_argument("--busy", type=int, default=0, help="CPU-spinning processes during the run")
+    p.add_argument("--busy", default="0", help="CPU-spinning processes during the run; "
+                   "a list (2,0) runs each case back to back")  # fmt: skip
     p.add_argument("--cores", default=None, help="pin to these cores, e.g. 0,1")
-    p.add_argument("--no-shed", action="store_true", help="queue every frame (as before)")
+    shed = p.add_mutually_exclusive_group()
+    shed.add_argument("--no-shed", action="store_true", help="queue every frame (as before)")
+    shed.add_argument("--both", action="store_true", help="shedding, then queueing")
     args = p.parse_args(argv)
     width, height = (int(v) for v in args.size.lower().split("x"))
     cores = [int(c) for c in args.cores.split(",")] if args.cores else None
+    busy_counts = [int(n) for n in args.busy.split(",")]
     if cores:
         os.sched_setaffinity(0, cores)
 
-    from inference.live import LiveConfig, run_live
     from sim.config import SimConfig
     from sim.devices import SimWorld
 
@@ -118,34 +128,57 @@ def main(argv: list[str] | None = None) -> int:
     model = args.model or _model(context, tmp / f"{context}.onnx")
     cfg = SimConfig(pacing="realtime", duration_s=args.seconds + 0.5)
     cfg = cfg.replace(**{"camera.width": width, "camera.height": height})
-    # With the pre-rendered loop the camera must take its frames from ``_render`` (the render
-    # threads' path): render worker processes would render every frame live instead, taking
-    # the CPU the pipeline is measured on and holding their render-ahead in memory.
-    world = SimWorld(cfg, render_processes=2 if args.render else 0)
+    loop = None
     if not args.render:
         t0 = time.perf_counter()
         pre = SimWorld(cfg.replace(pacing="virtual", duration_s=LOOP_FRAMES / 60 + 1))
         pre.camera.open()
         loop = [pre.camera._render(k) for k in range(LOOP_FRAMES)]
         pre.camera.close()
-        world.camera._render = lambda k: loop[k % LOOP_FRAMES]  # type: ignore[method-assign]
         print(f"pre-rendered a {LOOP_FRAMES}-frame loop in {time.perf_counter() - t0:.0f} s")
+    sheds = [True, False] if args.both else [not args.no_shed]
+    rows = []
+    ok = True
+    for n_busy in busy_counts:
+        for shedding in sheds:
+            case = f"busy {n_busy}, {'shedding' if shedding else 'queueing'}"
+            row, good = _run_case(args, cfg, model, context, loop, cores, n_busy, shedding, tmp)
+            rows.append((case, row))
+            ok = ok and good
+    if len(rows) > 1:
+        print("\nside by side (one invocation, back to back):")
+    _print_table(rows)
+    return 0 if ok else 1
+
+
+def _run_case(args, cfg, model, context, loop, cores, n_busy, shedding, tmp):  # type: ignore[no-untyped-def]
+    """One run of the live path on a fresh simulated world; its figures for the table."""
+    from inference.live import LiveConfig, run_live
+    from sim.devices import SimWorld
+
+    # With the pre-rendered loop the camera must take its frames from ``_render`` (the render
+    # threads' path): render worker processes would render every frame live instead, taking
+    # the CPU the pipeline is measured on and holding their render-ahead in memory.
+    world = SimWorld(cfg, render_processes=2 if loop is None else 0)
+    if loop is not None:
+        world.camera._render = lambda k: loop[k % LOOP_FRAMES]  # type: ignore[method-assign]
     world.prepare()
+    width, height = cfg.camera.width, cfg.camera.height
     live = LiveConfig(
         model_path=model,
         context=context,
         threads=args.threads,
         read_timeout_s=15.0,
         background_detection=not args.no_background_detection,
-        shed_stale_frames=not args.no_shed,
+        shed_stale_frames=shedding,
     )
-    busy = [mp.Process(target=_spin, args=(cores,), daemon=True) for _ in range(args.busy)]
+    busy = [mp.Process(target=_spin, args=(cores,), daemon=True) for _ in range(n_busy)]
     for b in busy:
         b.start()
     load0 = os.getloadavg()
-    print(f"running {args.seconds:.0f} s of sim at 60 fps, {width}x{height}, {context} model, "
+    print(f"\nrunning {args.seconds:.0f} s of sim at 60 fps, {width}x{height}, {context} model, "
           f"{'bare' if args.bare else 'all outputs + preview'}, "
-          f"{'shedding' if not args.no_shed else 'queueing'}, {args.busy} busy processes, "
+          f"{'shedding' if shedding else 'queueing'}, {n_busy} busy processes, "
           f"cores {cores or 'all'} of {os.cpu_count()}, load average {load0[0]:.1f}")  # fmt: skip
     try:
         with ExitStack() as stack:
@@ -162,41 +195,62 @@ def main(argv: list[str] | None = None) -> int:
     print()
     for line in stats.summary_lines():
         print(line)
-    lat = stats.latency_ms()
     print(
         f"rgb frames: generated {counts['rgb'].generated}, delivered by the sim "
         f"{counts['rgb'].delivered}, bundled {stats.n_bundles}, sent {stats.n_outputs}, "
         f"dropped by avrig {stats.dropped_frames}"
     )
     print(f"detections {stats.n_detections} ({stats.n_inline_detections} in line)")
-    share = np.mean(stats.added_ns <= 8_000_000) * 100 if len(stats.added_ns) else float("nan")
+    added = stats.added_ns
+    share = np.mean(added <= 8_000_000) * 100 if len(added) else float("nan")
     print(f"frames within 8 ms of their last input: {share:.2f} %")
     two = 2 * 1e9 / 60
-    within = np.mean(stats.added_ns <= two) * 100 if len(stats.added_ns) else float("nan")
+    within = np.mean(added <= two) * 100 if len(added) else float("nan")
     print(f"frames within 2 frame intervals (33.3 ms) of their last input: {within:.2f} %")
     shed = sum(stats.shed.values())
+    accounted = stats.n_bundles == stats.n_outputs + shed
     print(f"accounting: bundled {stats.n_bundles} = sent {stats.n_outputs} + shed {shed} "
-          f"{stats.shed}: {'ok' if stats.n_bundles == stats.n_outputs + shed else 'MISMATCH'}")  # fmt: skip
+          f"{stats.shed}: {'ok' if accounted else 'MISMATCH'}; audio-only outputs "
+          f"{stats.n_audio_only}, hole frames skipped as stale {stats.n_hole_skipped}")  # fmt: skip
     n = max(stats.n_outputs, 1)
     print(f"process CPU per frame sent (all threads): {cpu_s / n * 1e3:.2f} ms; detector thread "
           f"{stats.detector_cpu_ns / n / 1e6:.2f} ms; {cpu_s:.1f} s CPU over {stats.wall_s:.1f} s")  # fmt: skip
     print(f"load average 1 min: {load0[0]:.1f} at start, {load1[0]:.1f} at end")
-    print(
-        "| figure | p50 ms | p99 ms |\n|---|---|---|\n"
-        + "\n".join(
-            f"| {name} | {lat[key]['p50']:.2f} | {lat[key]['p99']:.2f} |"
-            for name, key in (
-                ("avrig's share (last input -> sent)", "added"),
-                ("end to end (mid-exposure -> sent)", "end_to_end"),
-                ("camera's own (mid-exposure -> arrival)", "camera"),
-                ("microphone's own (last sample -> arrival)", "microphone"),
-                ("worker CPU per frame", "cpu"),
-                ("ONNX call (wall)", "infer"),
-            )
-            if lat[key]["p50"] is not None
-        )
+    lat = stats.latency_ms()
+    p99 = lat["added"]["p99"]
+    bound = p99 is not None and p99 <= two / 1e6
+    print(f"bound (#14): added p99 {p99 if p99 is None else round(p99, 2)} ms "
+          f"{'within' if bound else 'NOT within'} 33.3 ms; every frame accounted: {accounted}")  # fmt: skip
+    row = {key: lat[key] for key in ("added", "end_to_end", "camera", "microphone", "cpu", "infer")}
+    row["extra"] = {
+        "sent": f"{stats.n_outputs}/{stats.n_bundles}",
+        "shed": " ".join(f"{k} {v}" for k, v in stats.shed.items()),
+        "within 33 ms": f"{within:.1f} %",
+        "CPU/frame": f"{cpu_s / n * 1e3:.2f} ms",
+        "load": f"{load0[0]:.1f}-{load1[0]:.1f}",
+    }
+    return row, accounted
+
+
+def _print_table(rows) -> None:  # type: ignore[no-untyped-def]
+    names = (
+        ("avrig's share (last input -> sent)", "added"),
+        ("end to end (mid-exposure -> sent)", "end_to_end"),
+        ("camera's own (mid-exposure -> arrival)", "camera"),
+        ("microphone's own (last sample -> arrival)", "microphone"),
+        ("worker CPU per frame", "cpu"),
+        ("ONNX call (wall)", "infer"),
     )
-    return 0 if stats.n_bundles == stats.n_outputs + shed else 1
+
+    def cell(d) -> str:  # type: ignore[no-untyped-def]
+        return "-" if d["p50"] is None else f"{d['p50']:.2f} / {d['p99']:.2f}"
+
+    print("| figure, p50 / p99 ms | " + " | ".join(case for case, _ in rows) + " |")
+    print("|---" * (len(rows) + 1) + "|")
+    for name, key in names:
+        print(f"| {name} | " + " | ".join(cell(r[key]) for _, r in rows) + " |")
+    for key in rows[0][1]["extra"]:
+        print(f"| {key} | " + " | ".join(str(r["extra"][key]) for _, r in rows) + " |")
 
 
 if __name__ == "__main__":

@@ -17,10 +17,22 @@ Stages, in data-flow order (threads in brackets):
    of queued and the latency stays bounded. Every drop is counted by reason
    (``LiveStats.shed``). Under virtual time nothing is dropped (a FIFO): there is no
    deadline to keep.
+1c. **Stale work shed at every stage** (real clock, shedding on; issue #14): the worker
+   decodes only the frame it took, and to its luma only (the tracker works in grey; the
+   preview gets a colour decode at its own image rate, 15 a second); a frame whose inputs
+   were ready more than ``shed_age_ns`` ago when it reaches the network, with a newer one
+   waiting, is dropped there (``overtaken``); frames the slot shed are no hole to fill
+   with audio-only outputs, and hole frames whose audio came more than ``shed_age_ns``
+   ago are skipped (``LiveStats.n_hole_skipped``). The background threads (periodic
+   detection, the preview's JPEG encoder) run nice +10, OpenCV with one thread and ONNX
+   Runtime without spinning, so on cores shared with other busy processes the worker's
+   frame is what runs.
 2. **Face crop** [worker]: :class:`BackgroundDetectTracker`, the shared
    :class:`~inference.face_track.FaceTracker` with its periodic re-detection (tens of ms
    with Haar) moved to a thread of its own, so no frame waits for the detector while the
    face is tracked. Detection still runs in line when there is no face to track.
+   When no frame has come for 100 ms (``_HOLE_NS``) or the router has called the camera
+   away, the outputs go on from the audio alone, about a frame period apart.
 3. **Audio features** [worker]: :class:`~inference.features.StreamingLogMel` over the
    tapped blocks, frames numbered on the audio timeline exactly as the training set's
    (frame ``k`` covers samples ``[160 k, 160 k + 400)``). The frame's time maps to a sample
