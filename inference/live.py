@@ -982,15 +982,21 @@ class _Worker:
         return late and self.bundles.newer_waiting
 
     def _preview_image(self, rgb: VideoFrame) -> npt.NDArray[np.uint8] | None:
-        """The colour frame for the preview, or None (the page keeps its image) when one
-        was handed over within the preview's image period (``image_period_s``, where the
-        preview has one): it encodes no more often, and each hand-over decodes a JPEG in
-        colour and copies the frame (2.7 MB at 1280x720) on the worker's thread."""
+        """The colour frame for the preview, or None (the page keeps its image, or has the
+        camera's JPEG already) when one was handed over within the preview's image period
+        (``image_period_s``, where the preview has one): it shows no more, and each
+        hand-over decodes a JPEG in colour and copies the frame (2.7 MB at 1280x720) on the
+        worker's thread. A frame that is a JPEG goes to a preview that takes JPEGs
+        (``publish_jpeg``) as it is: no decode here, no encode there."""
         period_ns = round(float(getattr(self.preview, "image_period_s", 0.0)) * 1e9)
         now = self.now_ns() if self.now_ns is not None else time.monotonic_ns()
         if period_ns > 0 and now < self._next_image_ns:
             return None
         self._next_image_ns = now + period_ns
+        offer = getattr(self.preview, "publish_jpeg", None)
+        if rgb.image is None and rgb.jpeg is not None and callable(offer):
+            offer(rgb.jpeg, (rgb.width, rgb.height))
+            return None
         return rgb.bgr()
 
     def _deadline(self, b: Bundle) -> Callable[[], bool]:

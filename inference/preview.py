@@ -250,6 +250,18 @@ class PreviewServer:
 
     # -- server threads --------------------------------------------------------------------
 
+    def publish_jpeg(self, jpeg: bytes, size: tuple[int, int]) -> None:
+        """Offer the colour frame as the camera's own JPEG (``size``: its width and height):
+        the page shows it as it is, so the publisher need not decode it nor the encoder
+        thread encode it again (returns at once)."""
+        text = base64.b64encode(jpeg).decode("ascii")
+        with self._cond:
+            self._jpeg = text
+            self._jpeg_size = (int(size[0]), int(size[1]))
+            self._jpeg_version += 1
+            self.stats.jpegs += 1
+            self._cond.notify_all()
+
     @property
     def image_period_s(self) -> float:
         """The page's image is encoded at most this often: a publisher need not hand over

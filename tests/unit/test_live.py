@@ -517,6 +517,42 @@ def test_the_preview_gets_a_colour_image_at_its_own_rate_the_tracker_grey_for_ea
     assert diff.mean() < 0.5 and np.mean(diff > 2) < 0.05
 
 
+def test_a_preview_that_takes_jpegs_gets_the_cameras_own_at_its_rate_and_no_decode() -> None:
+    import cv2
+
+    class JpegPreview(_FakePreview):
+        def __init__(self) -> None:
+            super().__init__()
+            self.jpegs: list[tuple[bytes, tuple[int, int]]] = []
+
+        def publish_jpeg(self, jpeg: bytes, size: tuple[int, int]) -> None:
+            self.jpegs.append((jpeg, size))
+
+    ok, buf = cv2.imencode(".jpg", np.full((8, 16, 3), 90, np.uint8))
+    assert ok
+    now = [0]
+    preview = JpegPreview()
+    w, _, _ = _worker(now, preview=preview)
+    for k in range(60):
+        now[0] = k * FRAME_NS + 1_000_000
+        w.process(_bundle(k, jpeg=buf.tobytes()))
+    assert all(b is None for b in preview.images) and len(preview.images) == 60
+    assert len(preview.jpegs) == 15 and all(j == (buf.tobytes(), (16, 8)) for j in preview.jpegs)
+
+
+def test_the_preview_server_shows_a_jpeg_as_it_is() -> None:
+    import base64
+
+    from inference.preview import PreviewServer
+
+    with PreviewServer(port=0) as server:
+        assert server.image_period_s == pytest.approx(1 / 15)
+        server.publish_jpeg(b"\xff\xd8jpeg", (1280, 720))
+        assert server.stats.jpegs == 1
+        assert base64.b64decode(server._jpeg or "") == b"\xff\xd8jpeg"
+        assert server._jpeg_size == (1280, 720)
+
+
 def test_a_background_thread_is_made_nicer_and_the_others_are_not() -> None:
     import threading
 
