@@ -470,6 +470,24 @@ def test_frames_the_slot_shed_are_no_hole_to_fill_with_audio_only_outputs() -> N
     assert w.n_audio_only == 0 and w.n_hole_skipped == 0 and model.calls == 2
 
 
+def test_outputs_go_on_from_the_audio_100_ms_after_the_last_frame() -> None:
+    """Before the router calls the camera away (its read timeout, seconds), the worker goes
+    on from the audio once no frame has come for 100 ms: live, not filled in late."""
+    q, window = _audio_stream(1.0, 10_000_000)
+    now = [0]
+    w, model, _ = _worker(now, AudioFeatures(q))
+    assert not w._no_frames(), "no frame yet: nothing to go on from"
+    now[0] = 10 * FRAME_NS
+    w.bundles.put(_bundle(10, audio=window))
+    w.process(w.bundles.get(timeout=1.0))  # type: ignore[arg-type]
+    now[0] += 90_000_000
+    assert not w._no_frames()
+    now[0] += 20_000_000
+    assert w._no_frames()
+    w.process_audio_only()
+    assert w.n_audio_only == 1 and model.calls == 2
+
+
 def test_a_real_hole_is_filled_but_not_with_stale_outputs_under_a_real_clock() -> None:
     """The camera lost 19 frames: under virtual time the hole is filled a frame period
     apart; under a real clock the hole frames whose audio came more than shed_age_ns ago
