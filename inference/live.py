@@ -19,7 +19,8 @@ Stages, in data-flow order (threads in brackets):
    deadline to keep.
 1c. **Stale work shed at every stage** (real clock, shedding on; issue #14): the worker
    decodes only the frame it took, and to its luma only (the tracker works in grey; the
-   preview gets a colour decode at its own image rate, 15 a second); a frame whose inputs
+   preview gets the camera's JPEG as it is, or a colour frame, at its own image rate, 15 a
+   second); a frame whose inputs
    were ready more than ``shed_age_ns`` ago when it reaches the network, with a newer one
    waiting, is dropped there (``overtaken``); frames the slot shed are no hole to fill
    with audio-only outputs, and hole frames whose audio came more than ``shed_age_ns``
