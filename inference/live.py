@@ -168,6 +168,10 @@ class LiveConfig:
             late (default 25 ms: 1.5 frame intervals at 60 fps); the worker drops one whose
             inputs were ready longer ago than this, with a newer one waiting, before the
             network (``overtaken``), and skips audio-only outputs as stale past it.
+        budget_frames: the latency a frame is shed to keep, in frame intervals (of the
+            camera's measured rate): a frame whose age at the network plus the rest of its
+            work (as the recent frames took it) would pass this, with a newer one waiting,
+            is dropped as ``overtaken`` (default 2: issue #14's bound, 33.3 ms at 60 fps).
         opencv_threads: OpenCV's thread count for the run (restored after it; None: leave
             OpenCV's own, one a core). One by default: the tracker's resize, colour
             conversion and optical flow are split in pieces a core each, and on cores shared
@@ -192,6 +196,7 @@ class LiveConfig:
     shed_stale_frames: bool = True
     shed_age_ns: int = 25 * _MS
     opencv_threads: int | None = 1
+    budget_frames: float = 2.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "model_path", Path(self.model_path))
@@ -203,6 +208,11 @@ class LiveConfig:
             raise ConfigError(
                 f"context must be 'causal' or 'noncausal', got {self.context!r}",
                 hint="Use causal for the lowest latency, noncausal for the 100 ms look-ahead.",
+            )
+        if not 0.5 <= self.budget_frames <= 60:
+            raise ConfigError(
+                f"budget_frames must be in [0.5, 60], got {self.budget_frames}",
+                hint="Use the default, 2 frame intervals.",
             )
         if self.opencv_threads is not None and not 1 <= self.opencv_threads <= 64:
             raise ConfigError(
@@ -869,6 +879,7 @@ class _Worker:
         self.n_hole_skipped = 0
         self._shedding = cfg.shed_stale_frames and now_ns is not None
         self._next_image_ns = 0
+        self._rest_ns = 0  # recent wall time from the network call to the outputs sent
         self._audio_map: tuple[int, int, float] | None = None  # (sample, host ns, rate)
         self._last_seq = 0
         self._last_t_ns = 0  # time of the last output (video or audio-only)
@@ -974,12 +985,16 @@ class _Worker:
         self.n_audio_only += 1
 
     def _overtaken(self, last_input_ns: int) -> bool:
-        """Whether the frame in hand is already older than ``shed_age_ns`` (from its last
-        input) with a newer one waiting: its network call, smoothing and sends would only
-        delay the newer frame (shedding under a real clock only)."""
+        """Whether the frame in hand, with a newer one waiting, is already older than
+        ``shed_age_ns`` (from its last input), or would be sent later than
+        ``budget_frames`` frame intervals after it (its age plus what the network call,
+        smoothing and sends have taken lately): its rest of the work would only delay the
+        newer frame (shedding under a real clock only)."""
         if not self._shedding or self.now_ns is None:
             return False
-        late = self.now_ns() - last_input_ns > self.cfg.shed_age_ns
+        age = self.now_ns() - last_input_ns
+        budget = self.cfg.budget_frames * self._rgb_period_ns
+        late = age > self.cfg.shed_age_ns or age + self._rest_ns > budget
         return late and self.bundles.newer_waiting
 
     def _preview_image(self, rgb: VideoFrame) -> npt.NDArray[np.uint8] | None:
@@ -1060,6 +1075,7 @@ class _Worker:
         if self._overtaken(last_input):
             self.bundles.drop("overtaken")
             return
+        t_rest = self.now_ns() if self.now_ns is not None else 0
         t_inf = time.perf_counter_ns()
         out = self.model.predict(crop, mel, audio_present=audio_ok, video_present=video_ok)
         infer_ns = time.perf_counter_ns() - t_inf
@@ -1094,6 +1110,8 @@ class _Worker:
             self.on_frame(frame)
         if self.now_ns is not None:
             sent = self.now_ns()
+            # what the rest of a frame takes (network, smoothing, sends), smoothed over ~5
+            self._rest_ns += (sent - t_rest - self._rest_ns) // 5
             self.added.append(sent - last_input)
             if self.cfg.replay:
                 self.e2e.append(sent - rgb.stamp.t_host_ns)  # its due time, replay's clock

@@ -420,6 +420,26 @@ def test_a_frame_overtaken_before_the_network_is_dropped_and_counted() -> None:
     assert v.n_outputs == 1 and vmodel.calls == 1 and v.bundles.shed["overtaken"] == 0
 
 
+def test_a_frame_that_would_pass_the_budget_with_the_rest_of_its_work_is_dropped() -> None:
+    """10 ms old at the network, when the network and the sends have lately taken 30 ms:
+    it would go out 40 ms after its last input, past 2 frame intervals (33.3 ms), so with a
+    newer frame waiting it is dropped; with the rest taking 15 ms it goes out."""
+    now = [0]
+    w, model, _ = _worker(now)
+    w._rest_ns = 30_000_000
+    w.bundles.put(_bundle(2))
+    now[0] = FRAME_NS + 10_000_000
+    w.process(_bundle(1))
+    assert w.bundles.shed["overtaken"] == 1 and model.calls == 0
+    w._rest_ns = 15_000_000
+    w.process(_bundle(1))
+    assert w.n_outputs == 1 and model.calls == 1
+    # the rest of the work is measured: here it took no time on the fake clock
+    assert w._rest_ns == 15_000_000 - 15_000_000 // 5
+    with pytest.raises(ConfigError):
+        LiveConfig(model_path=Path("m.onnx"), budget_frames=0.1)
+
+
 def test_the_slot_says_which_frame_came_before_the_one_taken_even_if_shed() -> None:
     from inference.live import BundleSlot
 
