@@ -113,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     shed = p.add_mutually_exclusive_group()
     shed.add_argument("--no-shed", action="store_true", help="queue every frame (as before)")
     shed.add_argument("--both", action="store_true", help="shedding, then queueing")
+    p.add_argument("--track-thread", choices=("on", "off", "both"), default="off",
+                   help="decode and track on a thread of their own (both: each, back to back)")  # fmt: skip
     args = p.parse_args(argv)
     width, height = (int(v) for v in args.size.lower().split("x"))
     cores = [int(c) for c in args.cores.split(",")] if args.cores else None
@@ -137,21 +139,26 @@ def main(argv: list[str] | None = None) -> int:
         pre.camera.close()
         print(f"pre-rendered a {LOOP_FRAMES}-frame loop in {time.perf_counter() - t0:.0f} s")
     sheds = [True, False] if args.both else [not args.no_shed]
+    tracks = {"on": [True], "off": [False], "both": [True, False]}[args.track_thread]
     rows = []
     ok = True
     for n_busy in busy_counts:
         for shedding in sheds:
-            case = f"busy {n_busy}, {'shedding' if shedding else 'queueing'}"
-            row, good = _run_case(args, cfg, model, context, loop, cores, n_busy, shedding, tmp)
-            rows.append((case, row))
-            ok = ok and good
+            for track in tracks:
+                case = (f"busy {n_busy}, {'shedding' if shedding else 'queueing'}, "
+                        f"track thread {'on' if track else 'off'}")  # fmt: skip
+                row, good = _run_case(
+                    args, cfg, model, context, loop, cores, n_busy, shedding, tmp, track
+                )
+                rows.append((case, row))
+                ok = ok and good
     if len(rows) > 1:
         print("\nside by side (one invocation, back to back):")
     _print_table(rows)
     return 0 if ok else 1
 
 
-def _run_case(args, cfg, model, context, loop, cores, n_busy, shedding, tmp):  # type: ignore[no-untyped-def]
+def _run_case(args, cfg, model, context, loop, cores, n_busy, shedding, tmp, track):  # type: ignore[no-untyped-def]
     """One run of the live path on a fresh simulated world; its figures for the table."""
     from inference.live import LiveConfig, run_live
     from sim.devices import SimWorld
@@ -171,6 +178,7 @@ def _run_case(args, cfg, model, context, loop, cores, n_busy, shedding, tmp):  #
         read_timeout_s=15.0,
         background_detection=not args.no_background_detection,
         shed_stale_frames=shedding,
+        track_thread=track,
     )
     busy = [mp.Process(target=_spin, args=(cores,), daemon=True) for _ in range(n_busy)]
     for b in busy:
@@ -178,7 +186,7 @@ def _run_case(args, cfg, model, context, loop, cores, n_busy, shedding, tmp):  #
     load0 = os.getloadavg()
     print(f"\nrunning {args.seconds:.0f} s of sim at 60 fps, {width}x{height}, {context} model, "
           f"{'bare' if args.bare else 'all outputs + preview'}, "
-          f"{'shedding' if shedding else 'queueing'}, {n_busy} busy processes, "
+          f"{'shedding' if shedding else 'queueing'}, track thread {track}, {n_busy} busy processes, "
           f"cores {cores or 'all'} of {os.cpu_count()}, load average {load0[0]:.1f}")  # fmt: skip
     try:
         with ExitStack() as stack:

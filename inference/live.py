@@ -172,6 +172,12 @@ class LiveConfig:
             camera's measured rate): a frame whose age at the network plus the rest of its
             work (as the recent frames took it) would pass this, with a newer one waiting,
             is dropped as ``overtaken`` (default 2: issue #14's bound, 33.3 ms at 60 fps).
+        track_thread: under a real clock, decode and track on a thread of their own, a
+            frame ahead of the worker (its wait for a frame's audio then overlaps the next
+            frame's tracking). Off by default: it sends more frames under contention (2008
+            against 1187 of 2430 under ``bench_live.py --busy 2``) but at a longer latency
+            (p99 70.4 against 39.7 ms; at load 5-6, 101.3 against 56.5 ms): two threads of
+            the pipeline then compete for the cores with the busy processes and each other.
         opencv_threads: OpenCV's thread count for the run (restored after it; None: leave
             OpenCV's own, one a core). One by default: the tracker's resize, colour
             conversion and optical flow are split in pieces a core each, and on cores shared
@@ -197,6 +203,7 @@ class LiveConfig:
     shed_age_ns: int = 25 * _MS
     opencv_threads: int | None = 1
     budget_frames: float = 2.0
+    track_thread: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "model_path", Path(self.model_path))
@@ -829,8 +836,23 @@ def load_model(cfg: LiveConfig) -> OnnxModel:
     return model
 
 
+@dataclass(frozen=True)
+class _Tracked:
+    """A bundle with its face track, from the tracking stage to the worker."""
+
+    bundle: Bundle
+    track: Track
+    delivered_before: int | None  # host time of the bundle the router delivered before it
+    cpu_ns: int  # the tracking stage's CPU time on it
+
+    @property
+    def t_host_ns(self) -> int:
+        return self.bundle.t_host_ns
+
+
 class _Worker:
-    """Runs stages 2-6 on the bundles, one at a time, in RGB order."""
+    """Runs stages 2-6 on the bundles, one at a time, in RGB order (under a real clock
+    stage 2 on a tracking thread of its own, a frame ahead)."""
 
     def __init__(
         self,
@@ -885,22 +907,76 @@ class _Worker:
         self._last_t_ns = 0  # time of the last output (video or audio-only)
         self._prev_rgb_t_ns: int | None = None
         self._rgb_period_ns = _DEFAULT_PERIOD_NS
+        # With ``track_thread`` (real clock) the tracking runs on a thread of its own, a frame
+        # ahead: the worker's wait for a frame's audio (about 25 ms after the frame, at 60
+        # fps longer than a frame interval) then overlaps the next frame's decode and tracking.
+        self.pipelined = now_ns is not None and cfg.track_thread
+        # newest wins there too; its age is the worker's to judge (``_overtaken``), not the slot's
+        self.tracked = BundleSlot(shed=self._shedding, max_age_ns=_MS * 1_000_000, now_ns=now_ns)
         self.thread = threading.Thread(target=self._loop, name="avrig-live", daemon=True)
+        self.track_thread = threading.Thread(
+            target=self._track_loop, name="avrig-track", daemon=True
+        )
 
-    def _loop(self) -> None:
+    def start(self) -> None:
+        if self.pipelined:
+            self.track_thread.start()
+        self.thread.start()
+
+    def join(self) -> None:
+        if self.pipelined:
+            self.track_thread.join()
+        self.thread.join()
+
+    @property
+    def shed(self) -> dict[str, int]:
+        """Frames dropped by reason, at both hand-overs and by the worker."""
+        out = dict(self.bundles.shed)
+        for k, v in self.tracked.shed.items():
+            out[k] = out.get(k, 0) + v
+        return out
+
+    @property
+    def n_waiting(self) -> int:
+        return self.bundles.n_waiting + self.tracked.n_waiting
+
+    def _track_loop(self) -> None:
+        """The tracking thread (real clock): the newest bundle, decoded and tracked, to the
+        worker through a second newest-wins slot."""
         try:
             while True:
                 try:
                     b = self.bundles.get(timeout=_AUDIO_ONLY_PERIOD_S)
+                except queue.Empty:
+                    if self.error is not None:
+                        break
+                    continue
+                if b is None:
+                    break
+                self.tracked.put(self.prepare(b, self.bundles.prev_t_host_ns))  # type: ignore[arg-type]
+        except BaseException as e:  # the tracker: stop the run with it
+            self.error = e
+        finally:
+            self.tracked.put(None)
+
+    def _loop(self) -> None:
+        source: BundleSlot = self.tracked if self.pipelined else self.bundles
+        try:
+            while True:
+                try:
+                    item = source.get(timeout=_AUDIO_ONLY_PERIOD_S)
                 except queue.Empty:
                     # no frames: while the camera is away (and under a real clock), the
                     # outputs go on from the audio alone, as the model was trained to
                     if self.now_ns is not None and (self.camera_down() or self._no_frames()):
                         self.process_audio_only()
                     continue
-                if b is None:
+                if item is None:
                     break
-                self.process(b)
+                if self.pipelined:
+                    self.finish(item)  # type: ignore[arg-type]
+                else:
+                    self.process(item)
         except BaseException as e:  # the model, an output: stop the run with it
             self.error = e
 
@@ -995,7 +1071,7 @@ class _Worker:
         age = self.now_ns() - last_input_ns
         budget = self.cfg.budget_frames * self._rgb_period_ns
         late = age > self.cfg.shed_age_ns or age + self._rest_ns > budget
-        return late and self.bundles.newer_waiting
+        return late and self._newer_waiting()
 
     def _preview_image(self, rgb: VideoFrame) -> npt.NDArray[np.uint8] | None:
         """The colour frame for the preview, or None (the page keeps its image, or has the
@@ -1055,17 +1131,31 @@ class _Worker:
         return mel, True, arrival, t_last
 
     def process(self, b: Bundle) -> None:
-        delivered_before = self.bundles.prev_t_host_ns  # sent or shed: the camera sent it
+        """Stages 2-6 of one bundle on this thread (virtual time, and the tests)."""
+        self.finish(self.prepare(b, self.bundles.prev_t_host_ns))
+
+    def prepare(self, b: Bundle, delivered_before: int | None) -> _Tracked:
+        """Stage 2: the frame decoded (its luma) and its face tracked."""
+        cpu0 = time.thread_time_ns()
+        self.n_bundles_seen += 1
+        track = self.tracker.update(_tracking_image(b.rgb), b.t_host_ns)
+        return _Tracked(b, track, delivered_before, time.thread_time_ns() - cpu0)
+
+    def _newer_waiting(self) -> bool:
+        return self.bundles.newer_waiting or self.tracked.newer_waiting
+
+    def finish(self, p: _Tracked) -> None:
+        """Stages 3-6 of a tracked frame: audio, network, smoothing, outputs."""
+        b, track, delivered_before = p.bundle, p.track, p.delivered_before
+        # the frame the router delivered before this one, sent or shed: the camera sent it
         if delivered_before is not None and delivered_before < b.t_host_ns:
             self._prev_rgb_t_ns = max(self._prev_rgb_t_ns or delivered_before, delivered_before)
         self._fill_hole(b.t_host_ns)
         if self._prev_rgb_t_ns is not None and 0 < b.t_host_ns - self._prev_rgb_t_ns < _HOLE_NS:
             self._rgb_period_ns = b.t_host_ns - self._prev_rgb_t_ns
         self._prev_rgb_t_ns = b.t_host_ns
-        cpu0 = time.thread_time_ns()
-        self.n_bundles_seen += 1
+        cpu0 = time.thread_time_ns() - p.cpu_ns
         rgb = b.rgb
-        track = self.tracker.update(_tracking_image(rgb), b.t_host_ns)
         video_ok = bool(track.found and track.crop is not None)
         crop = track.crop if video_ok and track.crop is not None else self._zero_crop
         mel, audio_ok, audio_arrival, t_last_sample = self._audio(b)
@@ -1110,8 +1200,12 @@ class _Worker:
             self.on_frame(frame)
         if self.now_ns is not None:
             sent = self.now_ns()
-            # what the rest of a frame takes (network, smoothing, sends), smoothed over ~5
-            self._rest_ns += (sent - t_rest - self._rest_ns) // 5
+            # what the rest of a frame takes (network, smoothing, sends): up at once, down
+            # over ~8 frames, so a spell of slow frames is expected to go on
+            rest = sent - t_rest
+            self._rest_ns = (
+                rest if rest > self._rest_ns else self._rest_ns + (rest - self._rest_ns) // 8
+            )
             self.added.append(sent - last_input)
             if self.cfg.replay:
                 self.e2e.append(sent - rgb.stamp.t_host_ns)  # its due time, replay's clock
@@ -1189,11 +1283,11 @@ def run_live(
             "rgb_seq_missing": rgb.get("seq_missing", 0),
             "face_lost": worker.n_video_missing,
             "audio_missing": worker.n_audio_missing,
-            "queued": worker.bundles.n_waiting,
+            "queued": worker.n_waiting,
             "audio_only_frames": worker.n_audio_only,
             "devices": "; ".join(outage_lines(router.outages(), time.monotonic(), _GOES_ON))
             or "ok",
-            "shed": dict(worker.bundles.shed),
+            "shed": worker.shed,
         }
 
     def camera_down() -> bool:
@@ -1206,7 +1300,7 @@ def run_live(
     error: BaseException | None = None
     try:
         with _opencv_threads(cfg.opencv_threads), tracker:
-            worker.thread.start()
+            worker.start()
             try:
                 with camera:
                     if tap is not None:
@@ -1227,7 +1321,7 @@ def run_live(
                             tap.close()
             finally:
                 worker.bundles.put(None)
-                worker.thread.join()
+                worker.join()
     except KeyboardInterrupt:
         if router.running:
             router.stop(timeout_s=cfg.read_timeout_s * 4 + 30)
@@ -1315,7 +1409,7 @@ def _stats(
         n_inline_detections=getattr(tracker, "n_inline_detections", tracker.n_detections),
         rgb_seq_missing=int(rgb.get("seq_missing", 0)),
         rgb_buffer_full=int(dropped.get("buffer_full", 0)),
-        shed=dict(worker.bundles.shed),
+        shed=worker.shed,
         seq=arr(worker.seq),
         added_ns=arr(worker.added),
         end_to_end_ns=arr(worker.e2e),

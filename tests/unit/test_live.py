@@ -435,9 +435,32 @@ def test_a_frame_that_would_pass_the_budget_with_the_rest_of_its_work_is_dropped
     w.process(_bundle(1))
     assert w.n_outputs == 1 and model.calls == 1
     # the rest of the work is measured: here it took no time on the fake clock
-    assert w._rest_ns == 15_000_000 - 15_000_000 // 5
+    assert w._rest_ns == 15_000_000 - 15_000_000 // 8
     with pytest.raises(ConfigError):
         LiveConfig(model_path=Path("m.onnx"), budget_frames=0.1)
+
+
+def test_with_a_tracking_thread_every_frame_is_sent_or_shed_in_order() -> None:
+    """track_thread: decode and track a frame ahead on a thread of their own; the two
+    hand-overs' drops are counted together, the frames sent stay in order."""
+    from inference.live import _Worker
+
+    now = [0]
+    cfg = LiveConfig(model_path=Path("unused.onnx"), track_thread=True)
+    model, tracker = _FakeModel(), _FakeTracker()
+    sent: list[int] = []
+    w = _Worker(cfg, model, tracker, AudioFeatures(None), [], None,  # type: ignore[arg-type]
+                lambda f: sent.append(f.seq), lambda: now[0])  # fmt: skip
+    assert w.pipelined
+    w.start()
+    for k in range(200):
+        w.bundles.put(_bundle(k))
+    w.bundles.put(None)
+    w.join()
+    assert w.error is None
+    assert len(sent) == w.n_outputs and len(sent) + sum(w.shed.values()) == 200
+    assert sent == sorted(sent) and sent[-1] == 199, "the newest frame always goes out"
+    assert set(w.shed) == {"stale", "late", "overtaken"} and w.shed["late"] == 0
 
 
 def test_the_slot_says_which_frame_came_before_the_one_taken_even_if_shed() -> None:
