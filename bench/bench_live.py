@@ -115,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     shed.add_argument("--both", action="store_true", help="shedding, then queueing")
     p.add_argument("--track-thread", choices=("on", "off", "both"), default="off",
                    help="decode and track on a thread of their own (both: each, back to back)")  # fmt: skip
+    p.add_argument("--shed-age-ms", default="25", help="LiveConfig.shed_age_ns in ms; a list "
+                   "(25,16) runs each back to back")  # fmt: skip
     args = p.parse_args(argv)
     width, height = (int(v) for v in args.size.lower().split("x"))
     cores = [int(c) for c in args.cores.split(",")] if args.cores else None
@@ -145,20 +147,22 @@ def main(argv: list[str] | None = None) -> int:
     for n_busy in busy_counts:
         for shedding in sheds:
             for track in tracks:
-                case = (f"busy {n_busy}, {'shedding' if shedding else 'queueing'}, "
-                        f"track thread {'on' if track else 'off'}")  # fmt: skip
-                row, good = _run_case(
-                    args, cfg, model, context, loop, cores, n_busy, shedding, tmp, track
-                )
-                rows.append((case, row))
-                ok = ok and good
+                for age_ms in (float(a) for a in args.shed_age_ms.split(",")):
+                    case = (f"busy {n_busy}, {'shedding' if shedding else 'queueing'}, "
+                            f"track thread {'on' if track else 'off'}, shed age {age_ms:g} ms")  # fmt: skip
+                    row, good = _run_case(
+                        args, cfg, model, context, loop, cores, n_busy, shedding, tmp, track,
+                        round(age_ms * 1e6),
+                    )  # fmt: skip
+                    rows.append((case, row))
+                    ok = ok and good
     if len(rows) > 1:
         print("\nside by side (one invocation, back to back):")
     _print_table(rows)
     return 0 if ok else 1
 
 
-def _run_case(args, cfg, model, context, loop, cores, n_busy, shedding, tmp, track):  # type: ignore[no-untyped-def]
+def _run_case(args, cfg, model, context, loop, cores, n_busy, shedding, tmp, track, age_ns):  # type: ignore[no-untyped-def]
     """One run of the live path on a fresh simulated world; its figures for the table."""
     from inference.live import LiveConfig, run_live
     from sim.devices import SimWorld
@@ -179,6 +183,7 @@ def _run_case(args, cfg, model, context, loop, cores, n_busy, shedding, tmp, tra
         background_detection=not args.no_background_detection,
         shed_stale_frames=shedding,
         track_thread=track,
+        shed_age_ns=age_ns,
     )
     busy = [mp.Process(target=_spin, args=(cores,), daemon=True) for _ in range(n_busy)]
     for b in busy:

@@ -1200,12 +1200,8 @@ class _Worker:
             self.on_frame(frame)
         if self.now_ns is not None:
             sent = self.now_ns()
-            # what the rest of a frame takes (network, smoothing, sends): up at once, down
-            # over ~8 frames, so a spell of slow frames is expected to go on
-            rest = sent - t_rest
-            self._rest_ns = (
-                rest if rest > self._rest_ns else self._rest_ns + (rest - self._rest_ns) // 8
-            )
+            # what the rest of a frame takes (network, smoothing, sends), smoothed over ~5
+            self._rest_ns += (sent - t_rest - self._rest_ns) // 5
             self.added.append(sent - last_input)
             if self.cfg.replay:
                 self.e2e.append(sent - rgb.stamp.t_host_ns)  # its due time, replay's clock

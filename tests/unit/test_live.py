@@ -435,7 +435,7 @@ def test_a_frame_that_would_pass_the_budget_with_the_rest_of_its_work_is_dropped
     w.process(_bundle(1))
     assert w.n_outputs == 1 and model.calls == 1
     # the rest of the work is measured: here it took no time on the fake clock
-    assert w._rest_ns == 15_000_000 - 15_000_000 // 8
+    assert w._rest_ns == 15_000_000 - 15_000_000 // 5
     with pytest.raises(ConfigError):
         LiveConfig(model_path=Path("m.onnx"), budget_frames=0.1)
 
