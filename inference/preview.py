@@ -44,6 +44,7 @@ import numpy.typing as npt
 
 from fitting.arkit import BLENDSHAPE_NAMES
 from inference.outputs import LiveFrame, OutputError
+from inference.runtime import lower_thread_priority
 
 PAGE = Path(__file__).with_name("preview_page.html")
 LATENCY_WINDOW_FRAMES = 300
@@ -249,9 +250,28 @@ class PreviewServer:
 
     # -- server threads --------------------------------------------------------------------
 
+    def publish_jpeg(self, jpeg: bytes, size: tuple[int, int]) -> None:
+        """Offer the colour frame as the camera's own JPEG (``size``: its width and height):
+        the page shows it as it is, so the publisher need not decode it nor the encoder
+        thread encode it again (returns at once)."""
+        text = base64.b64encode(jpeg).decode("ascii")
+        with self._cond:
+            self._jpeg = text
+            self._jpeg_size = (int(size[0]), int(size[1]))
+            self._jpeg_version += 1
+            self.stats.jpegs += 1
+            self._cond.notify_all()
+
+    @property
+    def image_period_s(self) -> float:
+        """The page's image is encoded at most this often: a publisher need not hand over
+        frames more often."""
+        return self._jpeg_period_s
+
     def _encode_loop(self) -> None:
         import cv2
 
+        lower_thread_priority()  # the live worker's frames come before the page's image
         done = 0
         while True:
             with self._cond:
