@@ -79,13 +79,13 @@ def test_quick_demo_completes_and_leaves_its_outputs(tmp_path: Path, capsys) -> 
     # One CSV row per frame sent of the 3 s held-out take at 30 fps; a frame the live path
     # shed (stale or late under load, the real-time rule) is accounted, never lost silently.
     sent = re.search(r"(\d+)/(\d+) frames sent", text)
-    dropped = re.search(r"dropped by avrig (\d+) \(shed stale (\d+), late (\d+); "
-                        r"router queue full (\d+)\)", text)  # fmt: skip
+    dropped = re.search(r"dropped by avrig (\d+) \(shed stale (\d+), late (\d+), "
+                        r"overtaken (\d+); router queue full (\d+)\)", text)  # fmt: skip
     assert sent is not None and dropped is not None
     n_sent, n_bundles = int(sent.group(1)), int(sent.group(2))
-    d, stale, late, full = (int(g) for g in dropped.groups())
+    d, stale, late, overtaken, full = (int(g) for g in dropped.groups())
     assert len(rows) - 1 == n_sent and 80 <= n_bundles <= 91
-    assert full == 0 and d == stale + late == n_bundles - n_sent
+    assert full == 0 and d == stale + late + overtaken == n_bundles - n_sent
     assert str(out / "demo_live.csv") in text
     # A second run reuses the rig, the takes, the labels, the dataset and the model.
     assert main(["demo", "--quick", "--no-preview", "--no-progress", "--out", str(out)]) == 0
