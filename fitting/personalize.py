@@ -513,15 +513,6 @@ def personalize(
     return final, report
 
 
-def _vertex_normals(vertices: F64, faces: npt.NDArray[np.int64]) -> F64:
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = np.zeros_like(vertices)
-    for c in range(3):
-        np.add.at(vn, faces[:, c], fn)
-    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
-
-
 def _graph_laplacian(n_vertices: int, faces: npt.NDArray[np.int64]):  # type: ignore[no-untyped-def]
     import scipy.sparse as sp
 
@@ -557,7 +548,7 @@ def _fit_detail(
     lap = _graph_laplacian(n_v, np.asarray(rig.faces, dtype=np.int64))
     reg = cfg.detail_smooth * (lap.T @ lap) + cfg.detail_ridge * sp.identity(n_v)
     for rnd in range(cfg.detail_rounds):
-        normals = _vertex_normals(neutral, np.asarray(rig.faces, dtype=np.int64))
+        normals = rig.vertex_normals(neutral)
         rows, cols, vals, rhs = [], [], [], []
         sq, cnt, off = 0.0, 0, 0
         for i, fr in enumerate(frames):

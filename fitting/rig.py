@@ -156,13 +156,7 @@ class FaceRig:
 
     def vertex_normals(self, vertices: np.ndarray | None = None) -> np.ndarray:
         """Area-weighted unit vertex normals (outward) of ``vertices`` (default neutral)."""
-        v = self.neutral_mm if vertices is None else vertices
-        tri = v[self.faces]
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        out = np.zeros_like(v)
-        for k in range(3):
-            np.add.at(out, self.faces[:, k], n)
-        return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+        return _normals(self.neutral_mm if vertices is None else vertices, self.faces)
 
     # ---- paint -------------------------------------------------------------------------
     def canonical(self, points_neutral_mm: np.ndarray) -> np.ndarray:
