@@ -611,10 +611,14 @@ class MetaHumanLinkConfig:
     """Where to send MetaHuman Live Link packets (Unreal 5.6's ``LiveLinkFaceSource``).
 
     ``subject_id`` must be the id the receiver selected for this subject and ``port`` the
-    UDP port it listens on: Unreal learns both, and the control names, over the Live Link
-    Face control connection (a TCP session the app serves), which avrig does not implement
-    (docs/live_outputs.md). ``control_names`` are the controls in packet order (default:
-    the 52 ARKit names). Timecode as :class:`LiveLinkConfig`.
+    UDP port it listens on: Unreal 5.6 learns both, and the control names, over the Live
+    Link Face control session (a TCP connection it opens to the app), which
+    :mod:`inference.metahuman_control` serves. ``control_names`` are the controls in
+    packet order (default: the 52 ARKit names). Timecode as :class:`LiveLinkConfig`.
+
+    ``wait_for_control``: send nothing until a control session asks for the stream
+    (:meth:`MetaHumanLinkSender.stream_to`); ``host`` then only picks the address family
+    (IPv4 by default) and ``port`` is a placeholder.
 
     Raises:
         OutputError: a bad port, frame rate, or an id that does not fit the packet.
@@ -629,6 +633,7 @@ class MetaHumanLinkConfig:
     t0_host_ns: int | None = None
     timecode: str = "time_of_day"
     version: int = METAHUMAN_PACKET_VERSION
+    wait_for_control: bool = False
 
     def __post_init__(self) -> None:
         _check_port(self.port, "MetaHuman Live Link")
@@ -673,6 +678,11 @@ class MetaHumanLinkSender(_UdpOutput):
     sub-frame`` ``int32 fps numerator`` ``int32 fps denominator`` ``uint16 control count``
     ``count x uint16`` (value x 65535, rounded) ``6 x float32`` head roll pitch yaw x y z.
 
+    The destination can change while frames go out: a control session's thread calls
+    :meth:`stream_to` and :meth:`stop_streaming`; each swaps one attribute, which ``send``
+    reads once (at worst one more packet goes to the previous receiver). Frames while no
+    receiver asked are counted in ``held``, not sent.
+
     Raises:
         OutputError: the host does not resolve.
     """
@@ -686,6 +696,35 @@ class MetaHumanLinkSender(_UdpOutput):
         self._prefix = struct.pack("<HH", self.config.version, len(sid)) + sid
         self._index = np.array([_IX[n] for n in self.config.control_names], dtype=np.int64)
         self._clock = _FrameClock(self.config)
+        self._streaming = not self.config.wait_for_control
+        self.held = 0
+
+    @property
+    def destination(self) -> tuple[str, int] | None:
+        """Where packets go now (host, port), or None while no receiver asked."""
+        return (str(self._addr[0]), int(self._addr[1])) if self._streaming else None
+
+    def stream_to(self, host: str, port: int) -> None:
+        """Send the packets to ``host:port`` from the next frame on.
+
+        Raises:
+            OutputError: a bad port, or a host that does not resolve in the socket's
+                address family.
+        """
+        _check_port(port, self._what)
+        try:
+            infos = socket.getaddrinfo(host, port, self._sock.family, socket.SOCK_DGRAM)
+        except (socket.gaierror, UnicodeError) as exc:
+            raise OutputError(
+                f"{self._what}: cannot send to {host!r} ({exc}).",
+                hint="The receiver's address must be of the sender's family (IPv4 by default).",
+            ) from None
+        self._addr = infos[0][4]  # before the flag: a send that sees the flag sees the address
+        self._streaming = True
+
+    def stop_streaming(self) -> None:
+        """Send nothing until the next :meth:`stream_to`."""
+        self._streaming = False
 
     def encode(self, frame: LiveFrame) -> bytes:
         """The frame's packet."""
@@ -702,7 +741,11 @@ class MetaHumanLinkSender(_UdpOutput):
         )
 
     def send(self, frame: LiveFrame) -> None:
-        """Send one frame (never blocks; refused datagrams are counted in ``stats``)."""
+        """Send one frame (never blocks; refused datagrams are counted in ``stats``, frames
+        while no receiver asked in ``held``)."""
+        if not self._streaming:
+            self.held += 1
+            return
         self._send_datagram(self.encode(frame))
         self.stats.frames += 1
 

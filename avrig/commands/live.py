@@ -37,6 +37,23 @@ def host_port(text: str) -> tuple[str, int]:
     return host or "127.0.0.1", n
 
 
+def listen_address(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` to listen on for argparse; a bare ``PORT`` listens on every IPv4
+    interface (0.0.0.0); port 0 picks a free one.
+
+    Raises:
+        argparse.ArgumentTypeError: not of that form.
+    """
+    host, sep, port = text.rpartition(":")
+    try:
+        n = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not [HOST:]PORT") from None
+    if not 0 <= n <= 65535:
+        raise argparse.ArgumentTypeError(f"port {n} is outside 0..65535")
+    return (host if sep and host else "0.0.0.0"), n
+
+
 def add_output_arguments(parser: argparse.ArgumentParser) -> None:
     """The model and output options shared by ``live``, ``replay`` and ``demo``."""
     parser.add_argument("--model", type=Path, required=True, help="exported ONNX model")
@@ -76,6 +93,22 @@ def add_sink_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="HOST:PORT",
         help="send MetaHuman Live Link (UE 5.6+ LiveLinkFaceSource) packets (UDP)",
     )
+    parser.add_argument(
+        "--metahuman-control",
+        type=listen_address,
+        nargs="?",
+        const=("0.0.0.0", 14785),
+        default=None,
+        metavar="[HOST:]PORT",
+        help="serve the Live Link Face control session Unreal 5.6+ opens (TCP; default "
+        "0.0.0.0:14785, Live Link Face's port) and stream MetaHuman Live Link to whoever asks",
+    )
+    parser.add_argument(
+        "--no-discovery",
+        action="store_true",
+        help="with --metahuman-control: do not answer Unreal's Live Link Face discovery "
+        "(UDP multicast 239.255.137.139:27838); type the address in Unreal instead",
+    )
     parser.add_argument("--csv", type=Path, default=None, help="write a Live Link Face CSV")
     parser.add_argument("--jsonl", type=Path, default=None, help="write one JSON line per frame")
     parser.add_argument("--threads", type=int, default=1, help="ONNX Runtime threads (default 1)")
@@ -94,6 +127,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_device_arguments(parser)
 
 
+def metahuman_discovery_config(args: argparse.Namespace) -> Any:
+    """The discovery config ``--metahuman-control`` runs with: Unreal's group and port,
+    joined on the control address's interface; None with ``--no-discovery`` or a loopback
+    control address (no other machine could connect to it)."""
+    from inference.metahuman_discovery import MetaHumanDiscoveryConfig
+
+    host = args.metahuman_control[0]
+    if getattr(args, "no_discovery", False) or host.startswith("127.") or host == "localhost":
+        return None
+    return MetaHumanDiscoveryConfig(interface=host)
+
+
 class Outputs:
     """The outputs a run sends to, opened from the arguments; closes them all on exit.
 
@@ -106,6 +151,7 @@ class Outputs:
         self.fps = fps
         self.senders: list[Any] = []
         self.preview: Any = None
+        self.metahuman_control: Any = None
         self.csv_path: Path | None = None
         self._stack = ExitStack()
 
@@ -150,6 +196,21 @@ class Outputs:
                         MetaHumanLinkSender(MetaHumanLinkConfig(host=host, port=port, fps=self.fps))
                     )
                 )
+            if getattr(a, "metahuman_control", None) is not None:
+                from inference.metahuman_control import (
+                    ControlledMetaHumanOutput,
+                    MetaHumanControlConfig,
+                )
+
+                host, port = a.metahuman_control
+                self.metahuman_control = self._stack.enter_context(
+                    ControlledMetaHumanOutput(
+                        MetaHumanControlConfig(host=host, port=port),
+                        MetaHumanLinkConfig(fps=self.fps),
+                        metahuman_discovery_config(a),
+                    )
+                )
+                self.senders.append(self.metahuman_control)
             if getattr(a, "jsonl", None) is not None:
                 self.senders.append(self._stack.enter_context(JsonlWriter(JsonlConfig(a.jsonl))))
             if a.csv is not None:
@@ -165,6 +226,17 @@ class Outputs:
     def __exit__(self, *exc: object) -> None:
         self._stack.close()
 
+    def _describe_discovery(self) -> str:
+        mc = self.metahuman_control
+        if mc.discovery is not None:
+            return (
+                f"MetaHuman discovery on UDP {mc.discovery.config.host}:{mc.discovery.port}: "
+                f"Unreal's Live Link Face source lists '{mc.server.config.server_name}'"
+            )
+        if mc.discovery_error is not None:
+            return f"MetaHuman discovery off: {mc.discovery_error}"
+        return "MetaHuman discovery off (--no-discovery or a loopback control address)"
+
     def describe(self) -> list[str]:
         a = self.args
         out = []
@@ -176,6 +248,14 @@ class Outputs:
             out.append(f"Live Link Face (UDP) to {a.livelink[0]}:{a.livelink[1]}")
         if getattr(a, "metahuman", None) is not None:
             out.append(f"MetaHuman Live Link (UDP) to {a.metahuman[0]}:{a.metahuman[1]}")
+        if self.metahuman_control is not None:
+            host = a.metahuman_control[0]
+            out.append(
+                f"MetaHuman Live Link control session on {host}:"
+                f"{self.metahuman_control.server.port} (TCP; Unreal's Live Link Face source "
+                "connects here, then gets the UDP stream)"
+            )
+            out.append(self._describe_discovery())
         if a.csv is not None:
             out.append(f"CSV: {a.csv}")
         if getattr(a, "jsonl", None) is not None:
@@ -232,7 +312,8 @@ def run_with_outputs(
         if before is not None:
             before()
         lines = outputs.describe() or [
-            "no outputs given (see --preview, --vmc, --livelink, --metahuman, --csv, --jsonl)"
+            "no outputs given (see --preview, --vmc, --livelink, --metahuman, "
+            "--metahuman-control, --csv, --jsonl)"
         ]
         print(f"{what}; model {cfg.model_path} ({cfg.context}); Ctrl-C stops", file=sys.stderr)
         for line in lines:
