@@ -23,7 +23,12 @@ objective counterparts, on held-out synthetic subjects whose ground truth is kno
 4. **Evaluation** (``inference.evaluate``) of each on the held-out subjects, and per held-out
    utterance the comparison of each audiovisual system against the video-only one on the lip
    error (wins, ties within ``tie_rel``, losses), clean and challenging video apart.
-5. **Report**: ``OUT/report.md``, ``OUT/report.json`` and ``OUT/report.png`` (OpenCV drawing).
+5. **Report** (``inference.experiment_report``): ``OUT/report.md``, ``report.json`` (the
+   issue's four checks as measured yes / no), ``report.png`` and ``curves.png`` (OpenCV
+   drawings: per system the training loss and a held-out validation loss, ``RUN/curves.json``,
+   drawn while training through ``Trainer.run(on_step=)``; a curve, never a choice of
+   setting). ``OUT/eval_frames.npz`` and ``RUN/predictions.npz`` keep what the measures
+   were computed from.
 
 Everything is resumable: recorded takes, the dataset and trained runs found in ``OUT`` are
 reused (a run resumes from its newest checkpoint).
@@ -37,7 +42,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -150,6 +155,7 @@ class ExperimentConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "out_dir", Path(self.out_dir))
         object.__setattr__(self, "systems", tuple(self.systems))
+        object.__setattr__(self, "subject_seeds", tuple(self.subject_seeds))
         known = {s.name for s in SYSTEMS}
         unknown = [s for s in self.systems if s not in known]
         if unknown:
@@ -163,12 +169,34 @@ class ExperimentConfig:
                 f"{self.n_train + self.n_held_out} subjects but {len(self.subject_seeds)} seeds",
                 hint="Give more subject_seeds.",
             )
+        seeds = self.subject_seeds
+        if len(set(seeds)) != len(seeds) or any(not isinstance(v, int) or v < 0 for v in seeds):
+            raise ConfigError(
+                f"subject_seeds must be distinct non-negative integers, got {list(seeds)}",
+                hint="e.g. --subject-seeds 7,2,3,4,5,6 (DEFAULT_SUBJECT_SEEDS: ones the tracker finds).",
+            )
         if not 2.0 <= self.take_seconds <= 600.0:
             raise ConfigError(f"take_seconds must be within 2..600, got {self.take_seconds}")
         if self.steps < 1 or self.batch_size < 1 or self.threads < 1:
             raise ConfigError("steps, batch_size and threads must be >= 1")
         if not 0.0 <= self.tie_rel < 1.0:
             raise ConfigError(f"tie_rel must be in [0, 1), got {self.tie_rel}")
+
+    def scaled(self, factor: float) -> ExperimentConfig:
+        """The same experiment sized up (or down) by ``factor``: takes ``factor`` times as long
+        (at most 600 s) and ``factor`` times the steps; subjects, batch and lr stay (the
+        training path of docs/cluster.md runs the larger size on a GPU or a cluster).
+
+        Raises:
+            ConfigError: for a factor that is not positive or sizes out of range.
+        """
+        if not factor > 0:
+            raise ConfigError(f"scale must be > 0, got {factor}", hint="e.g. --scale 4 for a GPU.")
+        return replace(
+            self,
+            take_seconds=min(round(self.take_seconds * factor, 1), 600.0),
+            steps=max(round(self.steps * factor), 1),
+        )
 
     @property
     def subjects(self) -> tuple[list[str], list[str]]:
@@ -280,12 +308,68 @@ def _system(name: str) -> System:
     return next(s for s in SYSTEMS if s.name == name)
 
 
+# Held-out clips scored for the validation curve (first frame pair of evenly spaced clips;
+# the curve shows convergence, it never chooses a setting).
+VAL_CLIPS = 96
+VAL_POINTS = 10
+
+
+def validation_clips(data_dir: Path, held_out: Sequence[str], context: str) -> Any:
+    """A fixed batch of up to :data:`VAL_CLIPS` held-out clips (``shards.ClipBatch``)."""
+    from inference.shards import ClipDataset, ShardSet
+
+    ds = ClipDataset(ShardSet(data_dir), subjects=list(held_out), clip_len=2, context=context)
+    ids = np.unique(np.linspace(0, len(ds) - 1, min(VAL_CLIPS, len(ds))).astype(np.int64))
+    return ds.batch(ids)
+
+
+def validation_row(trainer: Any, batch: Any) -> dict[str, float]:
+    """The training loss (both inputs, no dropout, no jitter) on held-out clips, and the speech
+    MAE with both inputs, audio only and video only (the zero inputs of modality dropout)."""
+    import torch
+
+    from fitting.arkit import SPEECH_INDICES
+    from inference.losses import loss_terms, total_loss
+
+    net, dev = trainer.net, trainer.device
+    b, t = batch.crop.shape[:2]
+    crop = torch.from_numpy(batch.crop.astype(np.float32) / 255.0).reshape(b * t, 1, 128, 128)
+    logmel = torch.from_numpy(trainer.norm.apply(batch.logmel)).reshape(b * t, 1, -1, 40)
+    target = {k: torch.from_numpy(getattr(batch, k)).to(dev)
+              for k in ("blendshapes", "head_pose", "landmarks")}  # fmt: skip
+    valid = torch.from_numpy(batch.valid).to(dev)
+    speech = list(SPEECH_INDICES)
+    m = ((batch.valid & 1) > 0)[..., None]
+    row: dict[str, float] = {"step": float(trainer.step)}
+    net.eval()
+    try:
+        with torch.no_grad():
+            for mode, a, v in (("av", 1.0, 1.0), ("audio", 1.0, 0.0), ("video", 0.0, 1.0)):
+                if mode != "av" and net.audio is None:
+                    continue
+                out = net((crop * v).to(dev), (logmel * a).to(dev))
+                pred = {k: x.float().reshape(b, t, *x.shape[1:]) for k, x in out.items()}
+                if mode == "av":
+                    ones = torch.ones(b, dtype=torch.bool, device=dev)
+                    row["loss"] = float(total_loss(loss_terms(pred, target, valid, ones)))
+                err = np.abs(pred["blendshapes"].cpu().numpy() - batch.blendshapes)[..., speech]
+                row[f"speech_mae_{mode}"] = float((err * m).sum() / max(m.sum() * len(speech), 1))
+    finally:
+        net.train()
+    return row
+
+
 def train_system(
     cfg: ExperimentConfig, system: System, data_dir: Path, held_out: Sequence[str]
 ) -> Path:
-    """Train (or resume) one system into ``OUT/runs/NAME`` and export its model."""
+    """Train (or resume) one system into ``OUT/runs/NAME`` and export its model.
+
+    Writes ``RUN/curves.json``: ``train`` (the trainer's log rows: step, mean loss since the
+    last row) and ``val`` (:func:`validation_row` every ``steps // VAL_POINTS`` steps on the
+    held-out subjects). A resumed run keeps the rows up to its checkpoint's step.
+    """
     from inference.export import export_checkpoint
-    from inference.train import TrainConfig, train
+    from inference.train import TrainConfig, Trainer
 
     run = cfg.out_dir / "runs" / system.name
     tc = TrainConfig(
@@ -300,260 +384,42 @@ def train_system(
         lr=cfg.lr,
         seed=cfg.seed,
         num_threads=cfg.threads,
+        log_every=max(min(10, cfg.steps // 20), 1),
         checkpoint_every=max(cfg.steps // 4, 1),
         held_out_subjects=tuple(held_out),
         progress=cfg.progress,
     )
     t0 = time.perf_counter()
-    result = train(tc)
+    trainer = Trainer(tc)
+    curves_path = run / "curves.json"
+    old = json.loads(curves_path.read_text()) if curves_path.is_file() else {"val": []}
+    val = [r for r in old["val"] if r["step"] <= trainer.step]
+    every = max(cfg.steps // VAL_POINTS, 1)
+    batch = validation_clips(data_dir, held_out, system.context)
+    if not val:
+        val.append(validation_row(trainer, batch))
+
+    def on_step(step: int, _row: dict[str, float]) -> bool:
+        if step % every == 0 or step == cfg.steps:
+            val.append(validation_row(trainer, batch))
+        return False
+
+    result = trainer.run(on_step=on_step)
     assert result.checkpoint is not None
+    curves = {"val_every": every, "val_clips": int(batch.crop.shape[0]),
+              "train": [{"step": r["step"], "loss": r["loss"]} for r in result.history],
+              "val": val}  # fmt: skip
+    curves_path.write_text(json.dumps(curves, indent=1))
     export_checkpoint(result.checkpoint, run / "model.onnx")
     _log(
         f"trained {system.name}: {result.steps} steps, loss {result.final_loss:.4g}, "
-        f"{result.frames_per_s:.0f} frames/s, {time.perf_counter() - t0:.0f} s"
+        f"val {val[-1]['loss']:.4g}, {result.frames_per_s:.0f} frames/s, "
+        f"{time.perf_counter() - t0:.0f} s"
     )
     return run
 
 
-def summarise(
-    cfg: ExperimentConfig, evals: dict[str, dict[str, Any]], timings: dict[str, float]
-) -> dict[str, Any]:
-    """The report's numbers from the evaluations of every system."""
-    from inference.evaluate import compare_utterances
-
-    base = evals[BASELINE]["modes"]["av"]
-    out: dict[str, Any] = {
-        "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
-        "timings_s": timings,
-        "systems": {},
-    }
-    for name, ev in evals.items():
-        av = ev["modes"]["av"]
-        row: dict[str, Any] = {
-            "speech_mae": av["speech_mae"],
-            "other_mae": av["other_mae"],
-            "closure_hit_rate": {g: av["lip_closure"][g]["hit_rate"] for g in av["lip_closure"]},
-            "closure_mean_gap": {g: av["lip_closure"][g]["mean_gap"] for g in av["lip_closure"]},
-            "false_closure_rate": {
-                g: av["lip_closure"][g]["false_closure_rate"] for g in av["lip_closure"]
-            },
-            "jaw_av": av["jaw"],
-        }
-        if "audio" in ev["modes"]:
-            row["jaw_audio_only"] = ev["modes"]["audio"]["jaw"]
-            row["jaw_video_only_input"] = ev["modes"]["video"]["jaw"]
-            row["speech_mae_audio_only"] = ev["modes"]["audio"]["speech_mae"]
-            row["speech_mae_video_only_input"] = ev["modes"]["video"]["speech_mae"]
-        if name != BASELINE:
-            row["vs_video_only"] = compare_utterances(
-                av["utterances"], base["utterances"], tie_rel=cfg.tie_rel
-            )
-        out["systems"][name] = row
-    sys_ = out["systems"]
-    acc: dict[str, Any] = {}
-    if "av" in sys_ and "jaw_audio_only" in sys_["av"]:
-        e0 = sys_["av"]["jaw_audio_only"]["energy_ratio"]
-        drops = {n: r["jaw_audio_only"]["energy_ratio"] for n, r in sys_.items()
-                 if n.startswith("av-drop")}  # fmt: skip
-        acc["audio_only_energy_ratio_no_dropout"] = e0
-        acc["audio_only_energy_ratio_dropout"] = drops
-        acc["energy_ratio_rises_with_dropout"] = bool(drops) and all(v > e0 for v in drops.values())
-    ch_base = sys_[BASELINE]["closure_hit_rate"].get("challenging")
-    best = {n: r["closure_hit_rate"].get("challenging") for n, r in sys_.items() if n != BASELINE}
-    if ch_base is not None and best:
-        acc["challenging_closure_hit_rate_video_only"] = ch_base
-        acc["challenging_closure_hit_rate"] = best
-        acc["av_beats_video_only_on_challenging_closures"] = {
-            n: bool(v is not None and v > ch_base) for n, v in best.items()
-        }
-        # A model that closes the lips everywhere hits every closure: the balanced score
-        # (hit rate minus false-closure rate, Youden's J) is the one that cannot be gamed.
-        j = {n: r["closure_hit_rate"].get("challenging", float("nan"))
-             - r["false_closure_rate"].get("challenging", float("nan"))
-             for n, r in sys_.items()}  # fmt: skip
-        acc["challenging_closure_balanced"] = j
-        acc["av_beats_video_only_on_challenging_closures_balanced"] = {
-            n: bool(np.isfinite(v) and v > j[BASELINE]) for n, v in j.items() if n != BASELINE
-        }
-    out["acceptance"] = acc
-    return out
-
-
-def _fmt(v: Any, p: int = 3) -> str:
-    if v is None or (isinstance(v, float) and not np.isfinite(v)):
-        return "-"
-    return f"{v:.{p}f}" if isinstance(v, float) else str(v)
-
-
-def format_report(rep: dict[str, Any], command: str) -> str:
-    """``report.md``: the setting, the comparison table, Figure 2's measure, acceptance."""
-    c = rep["config"]
-    lines = [
-        "# The paper's experiment on simulated subjects",
-        "",
-        f"Command: `{command}`",
-        "",
-        f"{c['n_train']} training + {c['n_held_out']} held-out simulated subjects, a clean and a "
-        f"challenging take each ({c['take_seconds']} s, {c['rgb_fps']} fps), targets = the "
-        f"simulator's ground truth (labels source `sim-truth`, not the labeller); "
-        f"{c['steps']} steps of {c['batch_size']} clips per system, Adam lr {c['lr']}, "
-        f"seed {c['seed']}. "
-        f"Held-out subjects only. Time spent (all invocations): "
-        + ", ".join(f"{k} {v:.0f} s" for k, v in rep["timings_s"].items())
-        + ".",
-        "",
-        "## Per held-out utterance: audiovisual system vs video-only (lower lip error wins)",
-        "",
-        f"Lip error = MAE over the 31 speech controls; ties within {100 * c['tie_rel']:.0f} % "
-        "of the two errors' mean. Counterpart of the paper's Figures 3 and 4 (51 % vs 18 % "
-        "preference for audiovisual before dropout).",
-        "",
-        "| system | clean: wins / ties / losses | challenging: wins / ties / losses | all |",
-        "|---|---|---|---|",
-    ]
-    for name, r in rep["systems"].items():
-        if "vs_video_only" not in r:
-            continue
-        cells = []
-        for g in ("clean", "challenging", "all"):
-            t = r["vs_video_only"].get(g)
-            cells.append(
-                "-" if t is None else
-                f"{100 * t['wins_frac']:.0f} % / {100 * t['ties_frac']:.0f} % / "
-                f"{100 * t['losses_frac']:.0f} % (n={t['n']})"
-            )  # fmt: skip
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += [
-        "",
-        "## Errors, lip closures and the jaw (held-out subjects)",
-        "",
-        "Closure hit = predicted lips closed (`jawOpen - mouthClose <= 0.02`) on frames of a "
-        "/p b m/ (shifted by the lead) where the truth's lips are closed. Jaw: jawOpen against "
-        "the truth, each take's mean removed; energy ratio = var(pred) / var(truth) (the "
-        "paper's Figure 2: audio-only output of a model trained without dropout is flat).",
-        "",
-        "| system | speech MAE | other MAE | closure hit clean | closure hit challenging "
-        "| false closures challenging "
-        "| jaw r (av) | jaw r (audio only) | jaw energy ratio (audio only) "
-        "| jaw energy ratio (video only) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for name, r in rep["systems"].items():
-        hr = r["closure_hit_rate"]
-        ja = r.get("jaw_audio_only", {})
-        jv = r.get("jaw_video_only_input", {})
-        lines.append(
-            f"| {name} | {_fmt(r['speech_mae'], 4)} | {_fmt(r['other_mae'], 4)} | "
-            f"{_fmt(hr.get('clean'))} | {_fmt(hr.get('challenging'))} | "
-            f"{_fmt(r['false_closure_rate'].get('challenging'))} | "
-            f"{_fmt(r['jaw_av']['corr'])} | {_fmt(ja.get('corr'))} | "
-            f"{_fmt(ja.get('energy_ratio'))} | {_fmt(jv.get('energy_ratio'))} |"
-        )
-    acc = rep["acceptance"]
-    lines += ["", "## The issue's acceptance, as measured", ""]
-    if "energy_ratio_rises_with_dropout" in acc:
-        lines.append(
-            f"- Audio-only jawOpen energy ratio: {_fmt(acc['audio_only_energy_ratio_no_dropout'])} "
-            "without dropout; with dropout "
-            + ", ".join(f"{k} {_fmt(v)}" for k, v in acc["audio_only_energy_ratio_dropout"].items())
-            + f". Rises with dropout: **{acc['energy_ratio_rises_with_dropout']}**."
-        )
-    if "av_beats_video_only_on_challenging_closures" in acc:
-        lines.append(
-            f"- Lip-closure hit rate under challenging video: video-only "
-            f"{_fmt(acc['challenging_closure_hit_rate_video_only'])}; "
-            + ", ".join(
-                f"{k} {_fmt(v)} ({'beats' if acc['av_beats_video_only_on_challenging_closures'][k] else 'does not beat'})"
-                for k, v in acc["challenging_closure_hit_rate"].items()
-            )
-            + "."
-        )
-    if "challenging_closure_balanced" in acc:
-        jb = acc["challenging_closure_balanced"]
-        lines.append(
-            "- The same, balanced (hit rate minus false-closure rate, which a model closing the "
-            f"lips everywhere cannot game): video-only {_fmt(jb[BASELINE])}; "
-            + ", ".join(
-                f"{k} {_fmt(v)} ({'beats' if acc['av_beats_video_only_on_challenging_closures_balanced'][k] else 'does not beat'})"
-                for k, v in jb.items()
-                if k != BASELINE
-            )
-            + "."
-        )
-    lines += ["", "![report](report.png)", ""]
-    return "\n".join(lines)
-
-
-def draw_report(rep: dict[str, Any], path: Path) -> Path:
-    """Two panels drawn with OpenCV: audio-only jaw energy ratio per system (Figure 2's
-    measure) and wins/ties/losses against video-only on challenging video (Figures 3-4)."""
-    import cv2
-
-    names = [n for n in rep["systems"] if n != BASELINE]
-    w, h = 1080, 420
-    img = np.full((h, w, 3), 255, np.uint8)
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    black = (0, 0, 0)
-
-    def panel(x0: int, title: str) -> tuple[int, int, int, int]:
-        left, top, pw, ph = x0 + 50, 40, 420, 260
-        cv2.putText(img, title, (x0 + 10, 22), font, 0.5, black, 1, cv2.LINE_AA)
-        cv2.rectangle(img, (left, top), (left + pw, top + ph), black, 1)
-        return left, top, pw, ph
-
-    # Panel 1: energy ratio (0 .. max(1.2, data)).
-    left, top, pw, ph = panel(0, "audio-only jawOpen energy ratio var(pred)/var(truth)")
-    vals = [
-        rep["systems"][n].get("jaw_audio_only", {}).get("energy_ratio", float("nan")) for n in names
-    ]
-    finite = [v for v in vals if np.isfinite(v)]
-    vmax = max([1.2, *finite]) if finite else 1.2
-    for v in (0.0, 0.5, 1.0):
-        y = int(top + ph - v / vmax * ph)
-        cv2.line(img, (left, y), (left + pw, y), (220, 220, 220), 1)
-        cv2.putText(img, f"{v:.1f}", (left - 35, y + 4), font, 0.4, black, 1, cv2.LINE_AA)
-    bw = pw // max(len(names), 1)
-    for i, (n, v) in enumerate(zip(names, vals, strict=True)):
-        x = left + i * bw + 6
-        if np.isfinite(v):
-            y = int(top + ph - min(v, vmax) / vmax * ph)
-            cv2.rectangle(img, (x, y), (x + bw - 12, top + ph), (200, 120, 40), -1)
-        _vertical_label(img, n, x + 2, top + ph + 8)
-    # Panel 2: stacked wins/ties/losses on challenging video.
-    left, top, pw, ph = panel(500, "vs video-only, challenging video: win / tie / loss")
-    colours = ((60, 170, 60), (180, 180, 180), (60, 60, 210))
-    for i, n in enumerate(names):
-        t = rep["systems"][n].get("vs_video_only", {}).get("challenging")
-        x = left + i * bw + 6
-        if t is not None:
-            y = top + ph
-            for k, col in zip(("wins_frac", "ties_frac", "losses_frac"), colours, strict=True):
-                hh = round(t[k] * ph)
-                cv2.rectangle(img, (x, y - hh), (x + bw - 12, y), col, -1)
-                y -= hh
-        _vertical_label(img, n, x + 2, top + ph + 8)
-    for j, (lab, col) in enumerate(zip(("win", "tie", "loss"), colours, strict=True)):
-        cv2.rectangle(
-            img, (left + pw + 10, top + 20 * j), (left + pw + 22, top + 20 * j + 12), col, -1
-        )
-        cv2.putText(img, lab, (left + pw + 26, top + 20 * j + 11), font, 0.4, black, 1, cv2.LINE_AA)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), img)
-    return path
-
-
-def _vertical_label(img: Any, text: str, x: int, y: int) -> None:
-    import cv2
-
-    tw = 8 * len(text) + 4
-    patch = np.full((14, tw, 3), 255, np.uint8)
-    cv2.putText(patch, text, (1, 11), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-    rot = np.ascontiguousarray(np.rot90(patch, -1))
-    hh, ww = rot.shape[:2]
-    hh = min(hh, img.shape[0] - y)
-    ww = min(ww, img.shape[1] - x)
-    if hh > 0 and ww > 0:
-        img[y : y + hh, x : x + ww] = np.minimum(img[y : y + hh, x : x + ww], rot[:hh, :ww])
+EVAL_FRAMES = "eval_frames.npz"
 
 
 def run_experiment(
@@ -561,12 +427,18 @@ def run_experiment(
 ) -> dict[str, Any]:
     """Record, build, train, evaluate, report; returns the report's dict.
 
+    Besides the report, ``OUT/eval_frames.npz`` holds the evaluated frames' truth (52
+    blendshapes), take, utterance, condition group and ``bilabial`` flag, and each
+    ``RUN/predictions.npz`` the predictions per input mode, so every measure of the report
+    can be recomputed from the files.
+
     Raises:
         inference.dataset.DatasetError: a recorded take the dataset cannot use (e.g. no face).
         ConfigError: see :class:`ExperimentConfig`.
     """
     from inference.dataset import DatasetConfig, build_dataset
-    from inference.evaluate import evaluate_run, load_eval_data
+    from inference.evaluate import evaluate_run, load_eval_data, save_eval_frames
+    from inference.experiment_report import draw_curves, draw_report, format_report, summarise
 
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
@@ -597,6 +469,7 @@ def run_experiment(
     timings["train"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     data = load_eval_data(data_dir, held)
+    save_eval_frames(data, out / EVAL_FRAMES)
     evals = {
         name: evaluate_run(run, data_dir, subjects=held, threads=cfg.threads, data=data)
         for name, run in runs.items()
@@ -607,10 +480,12 @@ def run_experiment(
     before = json.loads(tfile.read_text()) if tfile.is_file() else {}
     timings = {k: v + float(before.get(k, 0.0)) for k, v in timings.items()}
     tfile.write_text(json.dumps(timings))
-    rep = summarise(cfg, evals, timings)
+    curves = {n: json.loads((run / "curves.json").read_text()) for n, run in runs.items()}
+    rep = summarise(cfg, evals, timings, curves)
     rep["load_average_1min"] = os.getloadavg()[0]
     (out / "report.json").write_text(json.dumps(rep, indent=1))
     draw_report(rep, out / "report.png")
+    draw_curves(curves, out / "curves.png")
     (out / "report.md").write_text(format_report(rep, command))
     return rep
 

@@ -33,6 +33,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--take-seconds", type=float, default=None, help="length of each take")
     p.add_argument("--train-subjects", type=int, default=None)
     p.add_argument("--held-out-subjects", type=int, default=None)
+    p.add_argument(
+        "--subject-seeds", default=None, metavar="S,S,...",
+        help="sim identities of the corpus, training subjects first (default: ones the live "
+        "tracker finds, inference.experiment.DEFAULT_SUBJECT_SEEDS)",
+    )  # fmt: skip
+    p.add_argument(
+        "--scale", type=float, default=None, metavar="F",
+        help="size the run up by F (take length and steps x F) for a GPU or a cluster "
+        "(docs/cluster.md); the default is sized for 2 cores",
+    )  # fmt: skip
     p.add_argument("--systems", default=None, help="comma-separated subset of the systems")
     p.add_argument("--quick", action="store_true", help="a few-minute smoke version")
     p.add_argument("--cache", type=Path, default=None, help="festival speech cache folder")
@@ -71,6 +81,7 @@ def record_sim_take(spec: Any, sim_config: Path, takes_dir: Path, cache_dir: Pat
 
 def run(args: argparse.Namespace) -> int:
     from avrig.commands.checks import output_dir
+    from capture.errors import ConfigError
     from inference.experiment import QUICK, ExperimentConfig, run_experiment
 
     output_dir(args.out, "--out")
@@ -88,6 +99,14 @@ def run(args: argparse.Namespace) -> int:
             kw[key] = value
     if args.systems:
         kw["systems"] = tuple(s for s in args.systems.split(",") if s)
+    if args.subject_seeds:
+        try:
+            kw["subject_seeds"] = tuple(int(v) for v in args.subject_seeds.split(",") if v)
+        except ValueError:
+            raise ConfigError(
+                f"--subject-seeds {args.subject_seeds!r} is not a list of integers",
+                hint="e.g. --subject-seeds 7,2,3,4,5,6",
+            ) from None
     if args.minutes is not None:
         n = kw.get("n_train", 4) + kw.get("n_held_out", 2)
         kw["take_seconds"] = round(args.minutes * 60.0 / (2 * n), 1)
@@ -99,11 +118,13 @@ def run(args: argparse.Namespace) -> int:
         ray=args.ray,
         **kw,
     )
+    if args.scale is not None:
+        cfg = cfg.scaled(args.scale)
     command = "avrig " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     if not command.strip() or "experiment" not in command:
         command = f"avrig experiment paper --out {args.out}"
     rep = run_experiment(cfg, record_sim_take, command=command)
     print((args.out / "report.md").read_text())
-    acc = rep["acceptance"]
-    print(f"report: {args.out / 'report.md'} (acceptance: {acc})")
+    checks = {k: v["passed"] for k, v in rep["checks"].items()}
+    print(f"report: {args.out / 'report.md'} (checks: {checks})")
     return 0
