@@ -53,6 +53,7 @@ SEGMENT_FRAMES = 120
 MODES = ("av", "audio", "video")
 CLEAN = "clean"
 EVAL_FILE = "eval.json"
+PREDICTIONS_FILE = "predictions.npz"
 _JAW, _CLOSE = INDEX["jawOpen"], INDEX["mouthClose"]
 
 
@@ -173,6 +174,24 @@ def load_eval_data(data_dir: Path | str, subjects: Sequence[str]) -> EvalData:
         condition=tuple(cond_of.get(shards.takes[int(t)], "unknown") for t in take),
         take_names=tuple(shards.takes),
     )
+
+
+def save_eval_frames(data: EvalData, path: Path | str) -> Path:
+    """The evaluated frames as arrays (``rows``, ``blendshapes`` truth, ``take``,
+    ``utterance``, ``bilabial``, ``group``: "clean" / "challenging" per row, ``take_names``),
+    the other half of ``RUN/predictions.npz``."""
+    path = Path(path)
+    np.savez_compressed(
+        path,
+        rows=data.rows,
+        blendshapes=data.blendshapes,
+        take=data.take,
+        utterance=data.utterance,
+        bilabial=data.bilabial,
+        group=np.array([condition_group(c) for c in data.condition]),
+        take_names=np.array(data.take_names),
+    )
+    return path
 
 
 class TorchModel:
@@ -357,9 +376,14 @@ def evaluate_run(
         "lips_closed_gap": LIPS_CLOSED_GAP,
         "modes": {},
     }
+    preds = {}
     for mode in modes:
         pred = predict(model, data, audio=mode != "video", video=mode != "audio")
+        preds[mode] = pred
         result["modes"][mode] = measure(pred, data)
+    # The predictions themselves, row for row with the evaluated frames (save_eval_frames),
+    # so every measure can be recomputed from the files.
+    np.savez_compressed(run_dir / PREDICTIONS_FILE, rows=data.rows, **preds)
     (run_dir / EVAL_FILE).write_text(json.dumps(result, indent=1))
     return result
 
