@@ -154,9 +154,11 @@ def held_out(out: Path, subjects: list[int], seconds: float, landmarks: str) -> 
             print(f"s{subj}: enroll {time.perf_counter() - t0:.0f} s wall", flush=True)
         take = record(out, f"h{subj}", seconds, 200 + subj, 40.0, subject=subj)
         truth = dict(np.load(take.with_name(take.stem + ".truth.npz")))
+        # both rigs label into the take's one labels file: the generic rig first, so the file
+        # left on disk is the personalized rig's (the labels a user of the take would use)
         for name, rig in (
-            ("personal", FaceRig.load(folder / "rig.npz")),
             ("generic", generic_rig()),
+            ("personal", FaceRig.load(folder / "rig.npz")),
         ):
             res = label_take(take, rig, LabelConfig(landmarks=landmarks), force=True)
             ev = evaluate(res.path, rig, truth)
@@ -210,7 +212,7 @@ def main() -> int:
     personal = FaceRig.load(out / "s3" / "rig.npz")
     takes = [record(out, "t0", args.seconds, 7, 0.0), record(out, "t40", args.seconds, 8, 40.0)]
     rows = {}
-    for name, rig in (("personal", personal), ("generic", generic_rig())):
+    for name, rig in (("generic", generic_rig()), ("personal", personal)):  # personal's left
         for take in takes:
             truth = dict(np.load(take.with_name(take.stem + ".truth.npz")))
             c0, t0 = time.process_time(), time.perf_counter()

@@ -202,11 +202,15 @@ class FrameFitter:
 
     # -- stages ----------------------------------------------------------------------------
 
-    def coarse_pose(self, depth_mm: npt.NDArray[np.uint16], pose0: F64, weights: F64) -> F64:
+    def coarse_pose(
+        self, depth_mm: npt.NDArray[np.uint16], pose0: F64, weights: F64,
+        distances_mm: tuple[float, ...] = (40.0, 15.0, 6.0),
+    ) -> F64:  # fmt: skip
         """A rigid start (:func:`fitting.pose_init.coarse_pose`) around ``pose0``."""
         return coarse_pose(self.geo, self.calibration, depth_mm, pose0, weights,
                            min_depth_mm=self.cfg.min_depth_mm,
-                           max_depth_mm=self.cfg.max_depth_mm)  # fmt: skip
+                           max_depth_mm=self.cfg.max_depth_mm,
+                           distances_mm=distances_mm)  # fmt: skip
 
     def estimate_gaze(
         self, bgr: npt.NDArray[np.uint8], weights: F64, pose: F64,

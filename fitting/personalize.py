@@ -114,6 +114,7 @@ class PersonalizeConfig:
     detail_ridge: float = 0.01
     detail_max_mm: float = 6.0
     identity_rigid_weight: float = 0.0  # >0 holds the warp's rigid part at 0 (off: measured worse)
+    identity_icp_mm: tuple[float, ...] = (15.0, 6.0)  # round 1's ICP stages from the last pose
     expression_ridge: float = 0.05
     expression_rounds: int = 1
     expression_field_sigma_mm: float = 35.0
@@ -420,11 +421,19 @@ def personalize(
         # head had turned 5 deg between two frames, and the warp then baked a 20 deg turn
         # into the subject's neutral: the labels' eyes, brows and lips off their places on
         # the sim's own face, docs/labeller.md, 22 Dec); later rounds from each frame's own
-        # pose of the round before (the previous frame's let the turn creep back in)
+        # pose of the round before (the previous frame's let the turn creep back in). The
+        # ICP is a tracking step (``identity_icp_mm``, no 40 mm search stage): with it, the
+        # generic face slid to other minima on a performed enrollment (5 deg of pitch, 3 mm,
+        # one frame turned 42 deg the wrong way), and the warp learnt from those poses
+        # (docs/labeller.md, session 5)
         for i, fr in enumerate(neutral_frames):
             if rnd == 0:
                 w0 = ws[i - 1] if i else ws[0]
-                p_start = poses[0] if i == 0 else fitter.coarse_pose(fr.depth_mm, poses[i - 1], w0)
+                p_start = (
+                    poses[0]
+                    if i == 0
+                    else fitter.coarse_pose(fr.depth_mm, poses[i - 1], w0, cfg.identity_icp_mm)
+                )
             else:
                 w0, p_start = ws[i], poses[i]
             res = _fit_hold(fitter, fr, w0, p_start, cfg)

@@ -22,9 +22,13 @@ def coarse_pose(
     *,
     min_depth_mm: float,
     max_depth_mm: float,
+    distances_mm: tuple[float, ...] = (40.0, 15.0, 6.0),
 ) -> F64:
     """The head pose that rigidly fits the rig at ``weights`` to the depth, from ``pose0``
-    (returned as it is when the depth has fewer than 100 valid pixels)."""
+    (returned as it is when the depth has fewer than 100 valid pixels). ``distances_mm``: the
+    ICP's correspondence distance per stage; the 40 mm stage is a search for a start far
+    off, and from a near start (the previous frame of a slow head turn) it can slide the
+    face to another minimum (tracking starts leave it out)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -43,7 +47,7 @@ def coarse_pose(
     target.orient_normals_towards_camera_location(np.zeros(3))
     fv = geo.box_vertices
     pose = np.asarray(pose0, dtype=np.float64).copy()
-    for dist in (40.0, 15.0, 6.0):
+    for dist in distances_mm:
         rot = axis_angle_to_matrix(pose[:3])
         src = o3d.geometry.PointCloud(
             o3d.utility.Vector3dVector(geo.vertices(weights)[fv] @ rot.T + pose[3:])

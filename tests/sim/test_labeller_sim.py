@@ -24,43 +24,24 @@ pytestmark = pytest.mark.sim
 
 # measured with this code on the sim's own face (run with --runxfail for the figures)
 XFAIL_REASON = (
-    "measured 22 Dec on the sim's own face (subject 4, the tuning subject, 3.5 s take, rig from "
-    "8 neutral + 3 jaw frames without expression refinement, depth only, iris gaze recentred on "
-    "the take): MAE 0.061 over 52 (bound 0.03), jawOpen 0.025 and mouthClose 0.064 (bound "
-    "0.02), A/V -44.2 ms for 40 injected (1 agreeing pair: too few /p b/ in 3.5 s); rotation "
-    "0.075 deg, translation 0.12 mm, trusted 100%, personalized/generic MAE 0.30, eyes 0.082 "
-    "hold (17 Dec: MAE 0.153, rotation 0.54 deg, mouthClose 0.227, eyes 0.220)"
+    "measured 22 Dec (session 5) on the sim's own face (subject 4, the tuning subject, 3.5 s "
+    "take, rig from 8 neutral + 3 jaw frames without expression refinement, depth only, iris "
+    "gaze recentred on the take): MAE 0.061 over 52 (bound 0.03), jawOpen 0.025 and mouthClose "
+    "0.064 (bound 0.02), A/V -44.1 ms for 40 injected (1 agreeing pair: too few /p b/ in 3.5 s); "
+    "rotation 0.074 deg, translation 0.12 mm, trusted 100%, personalized/generic MAE 0.30, eyes "
+    "0.082 hold (17 Dec: MAE 0.153, rotation 0.54 deg, mouthClose 0.227, eyes 0.220); held-out "
+    "subjects 5 and 9 in docs/labeller.md, session 5"
 )
 
 
 @functools.lru_cache(maxsize=1)
 def _rig_and_take(tmp: str):
     from avrig.pipelines import open_backend
-    from fitting.personalize import EnrollFrame, PersonalizeConfig, locked_for, personalize
-    from fitting.rig import generic_rig
-    from sim.render import RenderConfig, Renderer, oak_d_calibration
-    from sim.subject import make_subject
     from sync.recorder import RecordConfig, Recorder
     from sync.router import RouterConfig
+    from tests.sim.rigs import quick_rig
 
-    s = make_subject(4)
-    cal = oak_d_calibration()
-    ren = Renderer(cal, s.rig, s.palette, RenderConfig(cast_threads=1))
-    frames = []
-    for k, yaw in enumerate(np.linspace(-0.3, 0.3, 8)):
-        pose = np.array([0.05 * np.sin(k), yaw, 0.0, 0.0, 0.0, 600.0])
-        r = ren.render(np.zeros(52), pose, 0.0, np.random.default_rng(100 + k))
-        frames.append(EnrollFrame("neutral", r.depth_mm, None, np.zeros(52), np.ones(52, bool)))
-    # the jaw hold of the enrollment script, which calibrates the jaw (personalize step 4);
-    # no expression refinement (expression_rounds=0 measures and keeps the transfer): CI time
-    jaw = {"jawOpen": 0.9, "mouthLowerDownLeft": 0.3, "mouthLowerDownRight": 0.3}
-    w_jaw, locked = locked_for(jaw)
-    for k, yaw in enumerate((-0.2, 0.0, 0.2)):
-        pose = np.array([0.0, yaw, 0.0, 0.0, 0.0, 600.0])
-        r = ren.render(w_jaw, pose, 0.0, np.random.default_rng(200 + k))
-        frames.append(EnrollFrame("jaw_open", r.depth_mm, None, w_jaw, locked))
-    pcfg = PersonalizeConfig(identity_rounds=3, expression_rounds=0)
-    rig, _ = personalize(generic_rig(), frames, cal, pcfg)
+    rig = quick_rig(4)
     out = Path(tmp)
     cfg = out / "sim.toml"
     cfg.write_text("seed = 21\n[subject]\nseed = 4\n[mic]\nlatency_ms = 40.0\n")
