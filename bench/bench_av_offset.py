@@ -14,10 +14,11 @@ images never being looked at); ``--lips labels`` labels the take first (``fittin
 depth only, with a rig personalised from 11 renders of subject 3, kept in OUT; minutes per
 take at 640x400), and leaves out the colour frames interpolated between two depth fits.
 Prints one row per take: the reading, its error against the injected latency, uncertainty,
-pairs; and how far the sim's true releases (``bilabial_release_s``) are from the bursts
+pairs, and the reason when it is not reliable; and how far the sim's true releases (``bilabial_release_s``) are from the bursts
 found. The bound (issue #12): within 5 ms of the injected latency on every take of at least
 8 s of speech (a 16 s sim take has 8-9 s: the sim's sentences have pauses), at 60 and 30 fps,
-lead anywhere in 30-150 ms. The latency only moves the sound: takes of one seed and lead
+lead anywhere in 30-150 ms; or "not measurable" with the reason, never a wrong figure marked
+reliable (the last line counts both). The latency only moves the sound: takes of one seed and lead
 share their speech and lips, and read alike whatever the latency.
 """
 
@@ -77,32 +78,16 @@ def lips_from_truth(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def subject_rig(out: Path):
-    """Subject 3's rig, personalised from 11 depth renders (8 neutral yaws, 3 jaw holds) as
-    tests/sim/test_labeller_sim.py does (cheaper than ``avrig enroll``); kept in OUT."""
-    from fitting.personalize import EnrollFrame, PersonalizeConfig, locked_for, personalize
-    from fitting.rig import FaceRig, generic_rig
-    from sim.render import RenderConfig, Renderer, oak_d_calibration
-    from sim.subject import make_subject
+    """Subject 3's rig, personalised from 11 depth renders (8 neutral yaws, 3 jaw holds) by
+    ``tests.sim.rigs.quick_rig``, which tests/sim/test_labeller_sim.py uses too (cheaper than
+    ``avrig enroll``); kept in OUT."""
+    from fitting.rig import FaceRig
+    from tests.sim.rigs import quick_rig
 
     path = out / "s3" / "rig3.npz"
     if path.exists():
         return FaceRig.load(path)
-    s = make_subject(3)
-    cal = oak_d_calibration()
-    ren = Renderer(cal, s.rig, s.palette, RenderConfig(cast_threads=1))
-    frames = []
-    for k, yaw in enumerate(np.linspace(-0.3, 0.3, 8)):
-        pose = np.array([0.05 * np.sin(k), yaw, 0.0, 0.0, 0.0, 600.0])
-        r = ren.render(np.zeros(52), pose, 0.0, np.random.default_rng(100 + k))
-        frames.append(EnrollFrame("neutral", r.depth_mm, None, np.zeros(52), np.ones(52, bool)))
-    w_jaw, locked = locked_for({"jawOpen": 0.9, "mouthLowerDownLeft": 0.3,
-                                "mouthLowerDownRight": 0.3})  # fmt: skip
-    for k, yaw in enumerate((-0.2, 0.0, 0.2)):
-        pose = np.array([0.0, yaw, 0.0, 0.0, 0.0, 600.0])
-        r = ren.render(w_jaw, pose, 0.0, np.random.default_rng(200 + k))
-        frames.append(EnrollFrame("jaw_open", r.depth_mm, None, w_jaw, locked))
-    rig, _ = personalize(generic_rig(), frames, cal, PersonalizeConfig(identity_rounds=3,
-                                                                      expression_rounds=0))  # fmt: skip
+    rig = quick_rig(3)
     rig.save(path)
     return rig
 
@@ -175,7 +160,7 @@ def main() -> int:
           f"{args.lips}")  # fmt: skip
     print("seed  fps  lead  latency  speech   reading   error  +-unc  pairs/releases  bursts  "
           "env.lag  burst-vs-true-release")  # fmt: skip
-    errors = []
+    errors, reliable = [], []
     grid = [(fps, lead, late) for fps in args.fps for lead in args.lead for late in args.latency]
     if args.cycle_lead:
         grid = [(fps, args.lead[(i + j) % len(args.lead)], late) for j, fps in enumerate(args.fps)
@@ -197,14 +182,18 @@ def main() -> int:
         speech_s = speech_seconds(path)
         err = res.audio_late_ms - late
         errors.append(err)
+        reliable.append(res.reliable)
         print(f"{seed:4d} {fps:4.0f} {lead:5.0f} {late:8.0f} {speech_s:6.1f} {res.audio_late_ms:+9.1f} {err:+7.1f} "
               f"{res.uncertainty_ms:6.1f} {res.n_pairs:7d}/{res.n_releases:<7d} "
               f"{res.n_bursts:6d} {res.envelope_lag_ms:8.1f}  "
               f"{burst_vs_true_release_ms(path, res, st[0])}"
               + ("" if res.reliable else f"  ({res.note})"))  # fmt: skip
-    e = np.abs(np.array(errors))
-    print(f"max |error| {np.nanmax(e):.1f} ms, median {np.nanmedian(e):.1f} ms over {len(e)} takes; "
-          f"within 5 ms: {int((e <= 5).sum())}/{len(e)}")  # fmt: skip
+    e, ok = np.abs(np.array(errors)), np.array(reliable, bool)
+    wrong = int((ok & ~(e <= 5)).sum())
+    print(f"{len(e)} takes: {int(ok.sum())} reliable (max |error| "
+          f"{np.max(e[ok]) if ok.any() else float('nan'):.1f} ms), {wrong} of them outside 5 ms; "
+          f"{int((~ok).sum())} not measurable or uncertain, with the reason (their reading, "
+          f"where there is one, within 5 ms: {int((~ok & (e <= 5)).sum())})")  # fmt: skip
     return 0
 
 

@@ -11,41 +11,55 @@ offset is read from pairs of events, with no lip-lead constant anywhere:
    most ``closed_gap`` (0.02, the rig's convention: ``mouthClose`` closes the lips over an
    open jaw, and they touch when it equals ``jawOpen``). A release is a closed frame followed
    by an open one, after a closure (closed frames covering ``min_closed_ms``: a stop's
-   closure lasts 50-150 ms, a brush of the lips less) and when the gap goes on to open
-   properly (``open_gap`` within ``open_within_ms``). Its instant lies between those two
-   frames.
+   closure lasts 50-150 ms, a brush of the lips less; and at most ``max_closed_ms``: lips
+   closed longer are at rest, and part before a vowel, not at a burst) and when the gap goes
+   on to open properly (``open_gap`` within ``open_within_ms``). Its instant lies between
+   those two frames.
 2. **Burst onsets** (:func:`burst_onsets`), from the audio: high-passed energy (causal
    Butterworth: a zero-phase filter rings ahead of an onset) in 1 ms hops; a silence of at
    least ``min_silence_ms`` within ``silence_above_floor_db`` of the take's noise floor (its
    5th percentile; a synthesiser's or a room's closure is rarely digital silence), unvoiced
    (energy under ``lowpass_hz`` at least ``-max_closure_voicing_db`` under the take's loud
    speech: an /m/'s murmur goes on through its closure, and a nasal release is no pressure
-   release), left by energy ``rise_db`` over the floor and ``jump_db`` over the silence's own
-   last 10 ms within ``rise_ms``. The onset is the first sample where a 1 ms trailing mean of
-   the power rises 6 dB over that silence. Host time from the take's audio clock model,
-   sample by sample.
+   release), with no voice bar (energy under ``lowpass_hz`` at most ``voice_bar_db`` over
+   the energy over ``highpass_hz`` in its last ``min_silence_ms``: a voiced /b/ hums behind
+   the sealed lips, and the onset that leaves the hum is the voicing's, 10-40 ms before the
+   release; only voiceless closures are clapperboards), left by energy ``rise_db`` over the
+   floor and ``jump_db`` over the silence's own last 10 ms within ``rise_ms``. The onset is
+   the first sample where a 1 ms trailing mean of the power rises 6 dB over that silence.
+   Host time from the take's audio clock model, sample by sample.
 3. **Pairing** (:func:`pair_offset`): each release and each burst up to ``max_late_ms`` later
    (or ``max_early_ms`` earlier) give an interval of offsets consistent with the pair,
    ``[burst - first open frame, burst - last closed frame]``, one frame wide. The offsets
    the most releases agree on (intervals widened by ``tolerance_ms`` for the labels' own
    jitter) are kept; spurious pairs (a /t k/ burst near a release, a release from rest
-   before a vowel) scatter and do not agree. Each release keeps the burst nearest them.
-4. **Sub-frame reading** (:func:`_pooled_crossing_ms`): the frames around every paired
+   before a vowel) scatter and do not agree. Each release keeps the burst nearest them. The
+   reading must stand out: at least ``min_pairs`` agree, and at least ``min_margin`` more
+   than on any rival offset (one interval width away or more); three pairs against two
+   elsewhere is chance, not a reading ("ambiguous").
+4. **Sub-frame reading** (:func:`_pooled_bracket_ms`): the frames around every paired
    release, placed on time since their own burst, are pooled; since the frames fall at a
-   different phase against each burst, together they sample one opening densely. An
-   increasing (isotonic) fit through them crosses ``closed_gap`` at minus the offset; the
-   reading is that, kept inside the agreed offsets of step 3.
+   different phase against each burst, together they sample one opening densely. The split
+   into closed frames before and open ones after (fewest on the wrong side) leaves a stretch
+   between the last closed and the first open frame where the lips parted: the reading is
+   its middle, kept inside the agreed offsets of step 3, and its half-width
+   (``bracket_ms``) is the reading's worst error if the frames are right. A reading is
+   reliable only when that is at most ``max_bracket_ms`` (5 ms, the issue's bound) and the
+   bootstrap std at most ``max_uncertainty_ms``: three pairs at 60 fps, or four at 30 fps,
+   whose frames fall at much the same phase do not place the release within 5 ms.
 
 **Why not each release's interpolated crossing.** A frame is 16.7 ms at 60 fps and 33 ms at
 30 fps, and an opening of the lips takes about as long. Linearly interpolating each release's
 crossing between its own two frames is biased early by the opening's curvature: on
 raised-cosine openings of 20-60 ms at random frame phases, the median per-release error was
--4 ms at 60 fps and -11 ms at 30 fps. The agreed intervals alone are unbiased but coarse
-(std 1.7 ms at 60 fps, 2.5 ms at 30 fps on 24 synthetic 8 s takes of about 9 pairs, with an
-earlier burst detector); the pooled crossing inside them: mean +0.4 / +1.1 ms, std 0.7 / 1.9 ms, worst 2.3 / 6.0 ms (the
-unit tests' synthetic takes). The uncertainty reported is the std of the reading over a
-bootstrap of the pairs; the spread is the robust std of the pairs' own interval midpoints
-(about frame / sqrt(12) for perfectly consistent pairs).
+-4 ms at 60 fps and -11 ms at 30 fps. Interpolating the pooled frames' isotonic fit (the
+reading before 22 December) is biased the same way when the lips open fast (the sim's go
+from 0 to 0.05 within 2 ms of the release): the sound read 4-8 ms late at 30 fps. The split
+is unbiased on either: on the unit tests' synthetic takes (12 per rate, 40 ms late) mean
+-0.4 / +0.6 ms, std 0.7 / 3.1 ms at 60 / 30 fps, and the three 30 fps takes off by 4.5-6.8
+ms are the ones whose stretch is over +-5 ms wide (refused). The uncertainty reported is the
+std of the reading over a bootstrap of the pairs; the spread is the robust std of the pairs'
+own interval midpoints (about frame / sqrt(12) for perfectly consistent pairs).
 
 What is reported is ``audio_late_ms``: positive when the sound comes later than the lips
 (e.g. microphone or ADC latency), negative when early. The production budget (EBU R37 /
@@ -88,6 +102,7 @@ class AvOffsetConfig:
     open_gap: float = 0.06
     open_within_ms: float = 120.0
     min_closed_ms: float = 30.0
+    max_closed_ms: float = 300.0
     highpass_hz: float = 1000.0
     min_silence_ms: float = 15.0
     silence_above_floor_db: float = 18.0
@@ -96,11 +111,14 @@ class AvOffsetConfig:
     rise_ms: float = 3.0
     lowpass_hz: float = 400.0
     max_closure_voicing_db: float = -12.0
+    voice_bar_db: float = 5.0
     max_late_ms: float = 300.0
     max_early_ms: float = 100.0
     tolerance_ms: float = 2.0
-    min_pairs: int = 4
+    min_pairs: int = 3
+    min_margin: int = 2
     max_uncertainty_ms: float = 4.0
+    max_bracket_ms: float = 5.0
     bootstrap: int = 200
     mic_distance_m: float = 0.0
 
@@ -146,13 +164,14 @@ class AvOffset:
     n_releases: int
     n_bursts: int
     within_budget: bool
-    reliable: bool  # measured, and precise: uncertainty at most max_uncertainty_ms
-    measured: bool = False  # at least min_pairs agreeing pairs: the reading means something
+    reliable: bool  # measured, uncertainty at most max_uncertainty_ms, bracket max_bracket_ms
+    measured: bool = False  # min_pairs agree, min_margin more than on any rival offset
     method: str = METHOD
     envelope_lag_ms: float = float("nan")  # second estimate: lip lead + latency (xcorr)
     envelope_correlation: float = 0.0
     note: str = ""
     pairs: tuple[tuple[int, int, int], ...] = field(default=())  # (after, by, burst) host ns
+    bracket_ms: float = float("nan")  # half-width of the pooled stretch the release lies in
 
     def as_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -231,7 +250,7 @@ def lip_releases(t_ns: npt.ArrayLike, gap: npt.ArrayLike, cfg: AvOffsetConfig) -
         first = i  # a closure, not a touch: closed frames covering min_closed_ms
         while first > 0 and closed[first - 1] and steps_ok[first - 1]:
             first -= 1
-        if t[i] - t[first] + period < cfg.min_closed_ms * 1e6:
+        if not cfg.min_closed_ms * 1e6 <= t[i] - t[first] + period <= cfg.max_closed_ms * 1e6:
             continue
         k = i + 1  # the opening must go on, frame after frame, to open_gap
         horizon = t[i + 1] + cfg.open_within_ms * 1e6
@@ -253,6 +272,15 @@ def _filtered(x: F64, rate_hz: float, cutoff_hz: float, btype: str = "highpass")
     sos = butter(4, min(cutoff_hz, 0.45 * rate_hz), btype=btype, fs=rate_hz, output="sos")
     # causal: a zero-phase (forward-backward) filter rings before an onset and reads it early
     return np.asarray(sosfilt(sos, x), dtype=np.float64)
+
+
+def _voice_bar_db(high_pw: F64, low_pw: F64) -> float:
+    """How far the energy under ``lowpass_hz`` stands over the energy over ``highpass_hz``
+    in a closure, dB: a voiced /b/ (or /m/) keeps the vocal folds going behind closed lips,
+    a low hum (the voice bar) with almost nothing above 1 kHz, and the onset that leaves
+    it is the voicing's, 10-40 ms before the lips part; a voiceless /p/ closure is silent
+    in both bands."""
+    return float(10.0 * np.log10(low_pw.mean() / high_pw.mean()))
 
 
 def burst_onsets(
@@ -292,6 +320,8 @@ def burst_onsets(
             continue
         if 10.0 * np.log10(lo_pw[k - min_sil : k].mean()) > voiced_db:
             continue
+        if _voice_bar_db(pw[k - min_sil : k], lo_pw[k - min_sil : k]) > cfg.voice_bar_db:
+            continue
         # the onset: where the sample-level power first rises 6 dB over the silence's level
         lo = (k - 1) * hop
         above = np.nonzero(smooth[lo : (k + rise) * hop] >= 10.0 ** ((local_db + 6.0) / 10.0))[0]
@@ -302,16 +332,24 @@ def burst_onsets(
 # ---- 3. pairing -----------------------------------------------------------------------------
 
 
+def _agreement(
+    lo_ms: F64, hi_ms: F64, owner: npt.NDArray[np.int64], step_ms: float
+) -> tuple[F64, npt.NDArray[np.int64]]:
+    """On a grid of offsets (ms, ``step_ms`` apart): how many owners' intervals hold each
+    (each owner counted once)."""
+    grid = np.arange(lo_ms.min(), hi_ms.max() + step_ms, step_ms)
+    inside = (grid[None, :] >= lo_ms[:, None]) & (grid[None, :] <= hi_ms[:, None])
+    per_owner = np.zeros((int(owner.max()) + 1, len(grid)), dtype=bool)
+    np.logical_or.at(per_owner, owner, inside)
+    return grid, per_owner.sum(axis=0)
+
+
 def _agreed_run(
     lo_ms: F64, hi_ms: F64, owner: npt.NDArray[np.int64], step_ms: float
 ) -> tuple[float, float]:
     """The offsets inside the most owners' intervals (each owner counted once): the widest
     such run, (first, last)."""
-    grid = np.arange(lo_ms.min(), hi_ms.max() + step_ms, step_ms)
-    inside = (grid[None, :] >= lo_ms[:, None]) & (grid[None, :] <= hi_ms[:, None])
-    per_owner = np.zeros((int(owner.max()) + 1, len(grid)), dtype=bool)
-    np.logical_or.at(per_owner, owner, inside)
-    count = per_owner.sum(axis=0)
+    grid, count = _agreement(lo_ms, hi_ms, owner, step_ms)
     best = count == count.max()
     edges = np.diff(np.concatenate([[0], best.astype(np.int8), [0]]))
     starts, stops = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
@@ -319,21 +357,46 @@ def _agreed_run(
     return float(grid[starts[w]]), float(grid[stops[w] - 1])
 
 
-def _pooled_crossing_ms(u_ms: F64, gap: F64, closed_gap: float) -> float:
-    """Where the pooled lip gap of all pairs, on time since each pair's burst (ms), crosses
-    ``closed_gap``: an increasing (isotonic) fit through the pooled frames, interpolated at
-    the crossing. The frames fall at a different phase against each burst, so together
-    they sample one opening densely. NaN when it does not cross."""
-    from scipy.optimize import isotonic_regression
+def _runner_up(
+    lo_ms: F64, hi_ms: F64, owner: npt.NDArray[np.int64], around_ms: tuple[float, float],
+    apart_ms: float,
+) -> int:  # fmt: skip
+    """The most owners that agree on an offset at least ``apart_ms`` from the agreed run
+    ``around_ms``: a rival reading (0 when there is none)."""
+    grid, count = _agreement(lo_ms, hi_ms, owner, 0.25)
+    far = (grid < around_ms[0] - apart_ms) | (grid > around_ms[1] + apart_ms)
+    return int(count[far].max()) if far.any() else 0
 
+
+def _pooled_bracket_ms(u_ms: F64, gap: F64, closed_gap: float) -> tuple[float, float]:
+    """Where the pooled lip gap of all pairs, on time since each pair's burst (ms), leaves
+    ``closed_gap``: the split of the pooled frames into closed ones before and open ones
+    after with the fewest frames on the wrong side (the labels' noise); of such splits, the
+    one with the widest empty stretch between its two frames. The frames fall at a
+    different phase against each burst, so together they bound the release far closer than
+    one frame. Interpolating the gap between the last closed frame and the first open one
+    instead reads the lips early whenever they open fast (the sim's go from 0 to 0.05 in the
+    first 2 ms), the more so the sparser the frames: +4..+8 ms at 30 fps. Returns the
+    stretch (last closed, first open frame); (NaN, NaN) without closed and open frames."""
     o = np.argsort(u_ms, kind="stable")
-    u, fit = u_ms[o], isotonic_regression(gap[o]).x
-    above = np.nonzero(fit > closed_gap)[0]
-    if len(above) == 0 or above[0] == 0:
-        return float("nan")
-    j = int(above[0])
-    f = (closed_gap - fit[j - 1]) / (fit[j] - fit[j - 1])
-    return float(u[j - 1] + f * (u[j] - u[j - 1]))
+    u, is_open = u_ms[o], gap[o] > closed_gap
+    if is_open.all() or not is_open.any():
+        return float("nan"), float("nan")
+    # wrong[j]: frames on the wrong side when the split falls just before frame j
+    wrong = np.concatenate([[0], np.cumsum(is_open)]) + np.concatenate(
+        [np.cumsum((~is_open)[::-1])[::-1], [0]]
+    )
+    best = np.nonzero(wrong == wrong.min())[0]
+    best = best[(best > 0) & (best < len(u))]
+    if len(best) == 0:
+        return float("nan"), float("nan")
+    j = int(best[np.argmax(u[best] - u[best - 1])])
+    return float(u[j - 1]), float(u[j])
+
+
+def _pooled_crossing_ms(u_ms: F64, gap: F64, closed_gap: float) -> float:
+    """The middle of :func:`_pooled_bracket_ms`' stretch: where the lips part."""
+    return float(np.mean(_pooled_bracket_ms(u_ms, gap, closed_gap)))
 
 
 def pair_offset(
@@ -362,7 +425,9 @@ def pair_offset(
                           "of a lip release")  # fmt: skip
     tol = cfg.tolerance_ms
     lo_c, hi_c = lo[r_idx, b_idx] - tol, hi[r_idx, b_idx] + tol
-    coarse = float(np.mean(_agreed_run(lo_c, hi_c, r_idx, 0.25)))
+    run = _agreed_run(lo_c, hi_c, r_idx, 0.25)
+    coarse = float(np.mean(run))
+    rival = _runner_up(lo_c, hi_c, r_idx, run, float(np.median(hi_c - lo_c)))
     # each release keeps the burst whose interval lies nearest the agreed offset
     dist = np.maximum(np.maximum(lo_c - coarse, coarse - hi_c), 0.0)
     chosen: dict[int, int] = {}
@@ -380,33 +445,42 @@ def pair_offset(
         u_parts.append((t_f[sl] - b[b_idx[k]]) / 1e6 + travel_ms)
         g_parts.append(g_f[sl])
 
-    def estimate(sel: npt.NDArray[np.int64]) -> float:
-        """The crossing of the pooled opening, kept inside the offsets the most pairs'
-        intervals agree on (their midpoint where the pooled frames do not cross)."""
+    def estimate(sel: npt.NDArray[np.int64]) -> tuple[float, float]:
+        """The middle of the pooled frames' closed-to-open stretch, kept inside the offsets
+        the most pairs' intervals agree on (their midpoint where the pooled frames do not
+        split), and the half-width of what is left of that stretch."""
         first, last = _agreed_run(lo_c[ks][sel], hi_c[ks][sel], np.arange(len(sel)), 0.05)
         u = np.concatenate([u_parts[j] for j in sel])
-        cross = _pooled_crossing_ms(u, np.concatenate([g_parts[j] for j in sel]),
-                                    cfg.closed_gap) if len(u) else float("nan")  # fmt: skip
-        return float(np.clip(-cross, first, last)) if np.isfinite(cross) else 0.5 * (first + last)
+        a, b = _pooled_bracket_ms(u, np.concatenate([g_parts[j] for j in sel]),
+                                  cfg.closed_gap) if len(u) else (np.nan, np.nan)  # fmt: skip
+        if not np.isfinite(a):
+            return 0.5 * (first + last), 0.5 * (last - first)
+        lo_ms, hi_ms = float(np.clip(-b, first, last)), float(np.clip(-a, first, last))
+        return 0.5 * (lo_ms + hi_ms), 0.5 * (hi_ms - lo_ms)
 
-    est = estimate(np.arange(n))
+    est, half = estimate(np.arange(n))
     rng = np.random.default_rng(seed)
-    unc = float(np.std([estimate(rng.integers(0, n, n)) for _ in range(cfg.bootstrap)]))
+    unc = float(np.std([estimate(rng.integers(0, n, n))[0] for _ in range(cfg.bootstrap)]))
     mids = 0.5 * (lo[r_idx[ks], b_idx[ks]] + hi[r_idx[ks], b_idx[ks]])
     spread = float(1.4826 * np.median(np.abs(mids - np.median(mids))))
     pairs = tuple(
         (int(releases.after_ns[r_idx[k]]), int(releases.by_ns[r_idx[k]]), int(b[b_idx[k]]))
         for k in ks
     )
-    measured = n >= cfg.min_pairs
-    reliable = measured and unc <= cfg.max_uncertainty_ms
+    measured = n >= cfg.min_pairs and n >= rival + cfg.min_margin
+    reliable = measured and unc <= cfg.max_uncertainty_ms and half <= cfg.max_bracket_ms
     note = "" if reliable else (
         f"only {n} release/burst pairs agree (need {cfg.min_pairs})" if n < cfg.min_pairs
+        else f"ambiguous: {n} pairs agree on {est:+.0f} ms, {rival} on another offset (need "
+        f"{cfg.min_margin} fewer)" if n < rival + cfg.min_margin
         else f"pairs disagree: uncertainty {unc:.1f} ms > {cfg.max_uncertainty_ms:.0f} ms"
+        if unc > cfg.max_uncertainty_ms
+        else f"too few frame phases: the release lies within +-{half:.1f} ms (> "
+        f"{cfg.max_bracket_ms:.0f} ms)"
     )  # fmt: skip
     within = bool(-BUDGET_EARLY_MS <= est <= BUDGET_LATE_MS)
     return AvOffset(est, unc, spread, n, nr, nb, within, bool(reliable), measured, note=note,
-                    pairs=pairs)  # fmt: skip
+                    pairs=pairs, bracket_ms=half)  # fmt: skip
 
 
 def estimate_av_offset(

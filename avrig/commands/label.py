@@ -195,9 +195,10 @@ def av_exit_status(
 ) -> tuple[int, str | None]:
     """The exit status of ``avrig label`` from each take's A/V record, and what to say.
 
-    A take whose reading (at least ``min_pairs`` agreeing pairs, however uncertain) is
-    outside the budget fails the run unless ``accept``; an unmeasurable one is only warned
-    about (a take without /p b/ cannot be checked)."""
+    A take whose reading is measured (at least ``min_pairs`` agreeing pairs, ``min_margin``
+    more than on any rival offset; however uncertain) and outside the budget fails the run
+    unless ``accept``; an unmeasurable one is only warned about (a take without /p b/
+    cannot be checked)."""
     from fitting.av_offset import BUDGET_EARLY_MS, BUDGET_LATE_MS, AvOffset
 
     outside = []

@@ -6,6 +6,7 @@ pauses; a lip gap with closures whose releases fall at random sub-frame instants
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pytest
@@ -157,6 +158,9 @@ def test_every_release_lies_between_its_two_frames(fps: float) -> None:
         rel = lip_releases(tk.frame_t_ns, tk.gap, cfg)
         f = 1e9 / fps
         for r in np.array(tk.releases_s + tk.nasal_releases_s) * 1e9:
+            opened = tk.frame_t_ns[(tk.frame_t_ns < r - f) & (tk.gap > CLOSED)]
+            if not len(opened) or r - opened.max() > cfg.max_closed_ms * 1e6 + 2 * f:
+                continue  # closed longer than any stop's closure: lips at rest (not wanted)
             assert np.any((rel.after_ns - f <= r) & (r <= rel.by_ns + f)), r
             exact += int(np.any((rel.after_ns <= r) & (r <= rel.by_ns)))
             total += 1
@@ -168,15 +172,21 @@ def test_every_release_lies_between_its_two_frames(fps: float) -> None:
 def test_injected_latency_read_within_3_ms_at_any_lip_lead(fps: float) -> None:
     # the sim's bound is 5 ms; here, with no labeller between, 3 ms (about 1.5 std of the
     # estimate for 15 pairs at 30 fps). The lips' lead over the vowels changes from 30 to
-    # 150 ms: the reading must not move with it.
+    # 150 ms: the reading must not move with it. A take whose pooled frames cannot place
+    # the release within 5 ms says so instead (at 30 fps, one take of three here).
+    reliable = 0
     for late in (0.0, 20.0, 40.0, 80.0, -8.0):
         for seed, lead in ((1, 30.0), (2, 90.0), (4, 150.0)):
             tk = _take(late, fps, seed=seed, lead_ms=lead)
             res = estimate_av_offset(tk.frame_t_ns, tk.gap, tk.samples, tk.sample_t_ns, RATE)
-            assert res.reliable, res.note
-            assert abs(res.audio_late_ms - late) < 3.0, (fps, late, lead, res.summary())
             assert res.n_pairs >= 0.8 * len(tk.releases_s), res.summary()
+            if not res.reliable:
+                assert "frame phases" in res.note and res.bracket_ms > 5.0, res.note
+                continue
+            reliable += 1
+            assert abs(res.audio_late_ms - late) < 3.0, (fps, late, lead, res.summary())
             assert res.uncertainty_ms < (3.5 if fps == 30.0 else 2.0)  # about 7-12 pairs
+    assert reliable >= (10 if fps == 30.0 else 15), reliable
 
 
 def test_per_release_interpolation_would_be_biased_and_the_pooled_crossing_is_not() -> None:
@@ -244,6 +254,138 @@ def test_without_bilabials_or_speech_it_is_not_measurable() -> None:
     assert not res.reliable and res.n_releases == 0
 
 
+def _closures(voiced: bool, seed: int = 0) -> tuple[np.ndarray, list[float], list[float]]:
+    """Audio of six vowel - closure - release syllables: (samples, voicing onsets s, bursts s).
+    A /p/ closure is silent; a voiced /b/ keeps the vocal folds going behind the sealed lips:
+    a hum under 400 Hz (the voice bar) from 60 ms before its release, its harmonics up to
+    3 kHz growing in 25 ms before it (a sharp onset above 1 kHz, as the sim's /b/ have),
+    then the burst."""
+    rng = np.random.default_rng(seed)
+    audio = rng.normal(0.0, 30.0, 5 * RATE)
+    onsets, bursts = [], []
+    for k in range(6):
+        v0 = 0.3 + 0.75 * k  # vowel, then the closure, then the release
+        tt = np.arange(int(0.2 * RATE)) / RATE
+        env = np.minimum(1.0, tt / 0.025) * np.minimum(1.0, (tt[-1] - tt) / 0.03)
+        vowel = sum(np.sin(2 * np.pi * 150.0 * h * tt) / h**2 for h in range(1, 40))
+        i0 = int(v0 * RATE)
+        audio[i0 : i0 + len(tt)] += 4000.0 * env * vowel
+        rel = v0 + 0.2 + rng.uniform(0.08, 0.11)
+        if voiced:  # the hum from 60 ms before the release, its harmonics from 25 ms
+            j, b0 = int((rel - 0.06) * RATE), rel - 0.025
+            tb = np.arange(int(0.06 * RATE)) / RATE
+            audio[j : j + len(tb)] += 600.0 * np.sin(2 * np.pi * 120.0 * tb)  # 20 dB under
+            tb = np.arange(int(0.025 * RATE)) / RATE
+            audio[int(b0 * RATE) : int(b0 * RATE) + len(tb)] += sum(
+                3000.0 / h * np.sin(2 * np.pi * 120.0 * h * tb + rng.uniform(0, 2 * np.pi))
+                for h in range(8, 25)
+            )
+            onsets.append(b0)
+        m = int(0.012 * RATE)
+        j = int(rel * RATE)
+        audio[j : j + m] += rng.normal(0.0, 3000.0, m) * np.exp(-np.arange(m) / (0.004 * RATE))
+        bursts.append(rel)
+    return np.clip(audio, -32768, 32767).astype(np.int16), onsets, bursts
+
+
+def test_a_voiced_b_is_not_read_at_its_voicing_onset() -> None:
+    # a voiced /b/'s voice bar starts 10-40 ms before the lips part; read as the burst, it
+    # reads the sound early by as much (the sim's seed 22: -31.6 ms). Its closure's energy
+    # is under 400 Hz: the onset that leaves it is not taken.
+    samples, voicing, _bursts = _closures(voiced=True)
+    found = burst_onsets(samples, RATE, AvOffsetConfig()) / RATE
+    assert not any(np.any(np.abs(found - v) < 3e-3) for v in voicing), found
+    without_rule = burst_onsets(samples, RATE, AvOffsetConfig(voice_bar_db=200.0)) / RATE
+    assert sum(np.any(np.abs(without_rule - v) < 3e-3) for v in voicing) >= 4, without_rule
+
+
+def test_a_p_burst_after_a_silent_closure_is_found() -> None:
+    samples, _voicing, bursts = _closures(voiced=False, seed=1)
+    found = burst_onsets(samples, RATE, AvOffsetConfig()) / RATE
+    for b in bursts:
+        assert np.min(np.abs(found - b)) < 1e-3, (b, found)
+
+
+def _releases_at(rel_s: np.ndarray, fps: float = 60.0, seed: int = 0):
+    from fitting.av_offset import Releases
+
+    after = (rel_s - np.random.default_rng(seed).uniform(0, 1 / fps, len(rel_s))) * 1e9
+    return Releases(after, after + 1e9 / fps)
+
+
+def test_a_rival_offset_almost_as_agreed_makes_it_not_measurable() -> None:
+    # five releases agree on +20 ms, four others on +150 ms (a /t k/ burst after each, by
+    # chance): five against four is no reading
+    rel_s = np.arange(1.0, 10.0)
+    bursts = np.concatenate([rel_s[:5] + 0.020, rel_s[5:] + 0.150]) * 1e9
+    res = pair_offset(_releases_at(rel_s), bursts, AvOffsetConfig())
+    assert not res.measured and not res.reliable and "ambiguous" in res.note, res.summary()
+    assert "not measurable" in (res.warning() or "")
+    # the same five with one stray pair: +20 ms stands out
+    bursts = np.concatenate([rel_s[:5] + 0.020, rel_s[5:6] + 0.150]) * 1e9
+    res = pair_offset(_releases_at(rel_s), bursts, AvOffsetConfig())
+    assert res.reliable and abs(res.audio_late_ms - 20.0) < 4.0, res.summary()
+
+
+def test_too_few_frame_phases_are_no_reading() -> None:
+    # three releases whose frames all fall at nearly the same phase against their bursts:
+    # the pooled frames only place the release within a frame, +-8 ms at 60 fps
+    rel_s = np.array([1.0, 2.0, 3.0])
+    from fitting.av_offset import Releases
+
+    after = (rel_s - 0.008) * 1e9
+    releases = Releases(after, after + 1e9 / 60)
+    res = pair_offset(releases, (rel_s + 0.020) * 1e9, AvOffsetConfig())
+    assert res.measured and not res.reliable and "frame phases" in res.note, res.summary()
+    assert res.bracket_ms > 5.0
+    # spread phases: the same three pairs place it within a few ms
+    after = (rel_s - np.array([0.002, 0.008, 0.014])) * 1e9
+    res = pair_offset(Releases(after, after + 1e9 / 60), (rel_s + 0.020) * 1e9, AvOffsetConfig())
+    assert res.reliable and abs(res.audio_late_ms - 20.0) < 4.0, res.summary()
+
+
+def test_a_release_from_rest_is_not_a_stop() -> None:
+    # lips closed 0.6 s (a pause) then parting: no stop's closure lasts that long
+    cfg = AvOffsetConfig()
+    t = np.arange(0.0, 2.0, 1 / 60) * 1e9
+    gap = np.where((t > 0.2e9) & (t < 0.8e9), 0.0, 0.3)  # a rest
+    gap = np.where((t > 1.3e9) & (t < 1.4e9), 0.0, gap)  # a stop's closure
+    rel = lip_releases(t, gap, cfg)
+    assert len(rel) == 1 and 1.39e9 < rel.by_ns[0] < 1.42e9, rel.by_ns
+    assert len(lip_releases(t, gap, AvOffsetConfig(max_closed_ms=1000.0))) == 2
+
+
+def test_fast_opening_lips_are_read_without_bias_at_30_fps() -> None:
+    # lips that leave closed at once (0 to 0.05 in 2 ms, as the sim's do): interpolating the
+    # pooled gap from the last closed frame reads them early, the audio late by up to half a
+    # frame; the split between the pooled closed and open frames does not
+    from scipy.optimize import isotonic_regression
+
+    from fitting.av_offset import _pooled_crossing_ms
+
+    def interpolated(u: np.ndarray, g: np.ndarray) -> float:  # the crossing read before
+        o = np.argsort(u)
+        fit = isotonic_regression(g[o]).x
+        j = int(np.nonzero(fit > CLOSED)[0][0])
+        f = (CLOSED - fit[j - 1]) / (fit[j] - fit[j - 1])
+        return float(u[o][j - 1] + f * (u[o][j] - u[o][j - 1]))
+
+    rng = np.random.default_rng(3)
+    errors, before = [], []
+    for _rep in range(20):
+        u, g = [], []
+        for _pair in range(4):  # four pairs: frames at a random phase against each burst
+            ph = rng.uniform(0.0, 1 / 30)
+            fu = (np.arange(-2, 3) / 30 + ph) * 1e3  # ms since the release (= the burst)
+            u.append(fu)
+            g.append(np.where(fu < 0, 0.0, np.minimum(0.05 + 0.03 * fu, 0.6)))
+        uu, gg = np.concatenate(u), np.concatenate(g)
+        errors.append(_pooled_crossing_ms(uu, gg, CLOSED))
+        before.append(interpolated(uu, gg))
+    assert abs(np.mean(errors)) < 1.5 and np.mean(np.abs(errors)) < 4.0, errors
+    assert np.mean(before) < -4.0, before  # the lips read early: the audio late
+
+
 def test_the_record_round_trips_through_the_labels_metadata() -> None:
     import json
 
@@ -288,13 +430,29 @@ def test_avrig_label_fails_a_take_outside_the_budget_unless_accepted() -> None:
     assert not any("lead" in a.dest for a in parser._actions)
 
 
+def _relabel_with_offset(take: Any, offset: AvOffset) -> None:
+    """Rewrite the take's labels as they are, with ``offset`` as their A/V record."""
+    import json
+
+    from fitting.labels import FrameLabel, LabelsWriter, labels_path, read_labels
+
+    lab = read_labels(labels_path(take))
+    w = LabelsWriter(
+        labels_path(take), {"source": "test", "av_offset": json.dumps(offset.as_dict())}
+    )
+    for i in range(len(lab)):
+        w.write(FrameLabel(t_host_ns=int(lab.t_host_ns[i]), rgb_seq=int(lab.rgb_seq[i]),
+                           blendshapes=lab.blendshapes[i], head_pose=lab.head_pose[i],
+                           landmarks_px=lab.landmarks_px[i], trusted=bool(lab.trusted[i])))  # fmt: skip
+    w.close()
+
+
 def test_dataset_build_applies_the_stored_offset_when_asked(tmp_path, face_image) -> None:
     # a studio whose microphone is 30 ms late: the offset measured by `avrig label` is in the
     # take's labels; `avrig dataset build --apply-av-offset` moves each frame's audio window
     # 30 ms later on the audio timeline, to the sound its lips made
     import json
 
-    from fitting.labels import labels_path, read_labels
     from inference.dataset import DatasetConfig, DatasetError, build_dataset
     from sync.session import take_path
     from tests.unit import test_dataset as td
@@ -302,22 +460,12 @@ def test_dataset_build_applies_the_stored_offset_when_asked(tmp_path, face_image
     image, lms = face_image
     take = td.write_take(take_path(tmp_path / "takes", "ann", "t1"), image)
     td.write_labels(take, lms)
-    with pytest.raises(DatasetError, match="no measured A/V offset"):
+    with pytest.raises(DatasetError, match="no reliable A/V offset"):
         build_dataset(DatasetConfig(takes=(take,), out_dir=tmp_path / "no", progress=False,
                                     apply_av_offset=True))  # fmt: skip
     # the labels again, now with the measured offset in their metadata
-    lab = read_labels(labels_path(take))
     measured = AvOffset(30.0, 0.6, 5.1, 12, 14, 20, False, True, True)
-    from fitting.labels import FrameLabel, LabelsWriter
-
-    w = LabelsWriter(
-        labels_path(take), {"source": "test", "av_offset": json.dumps(measured.as_dict())}
-    )
-    for i in range(len(lab)):
-        w.write(FrameLabel(t_host_ns=int(lab.t_host_ns[i]), rgb_seq=int(lab.rgb_seq[i]),
-                           blendshapes=lab.blendshapes[i], head_pose=lab.head_pose[i],
-                           landmarks_px=lab.landmarks_px[i], trusted=bool(lab.trusted[i])))  # fmt: skip
-    w.close()
+    _relabel_with_offset(take, measured)
     # `avrig inspect TAKE --json` reports it at the top level, with its pairs and method
     import argparse
     import contextlib
@@ -338,6 +486,14 @@ def test_dataset_build_applies_the_stored_offset_when_asked(tmp_path, face_image
     moved = build_dataset(DatasetConfig(takes=(take,), out_dir=tmp_path / "b", progress=False,
                                         apply_av_offset=True))  # fmt: skip
     assert plain.takes[0].audio_shift_ms == 0.0 and moved.takes[0].audio_shift_ms == 30.0
+    # a reading that was measured but marked uncertain is no offset to move audio by
+    import dataclasses
+
+    unsure = dataclasses.replace(measured, reliable=False, note="std 4.1 ms over 4 ms")
+    _relabel_with_offset(take, unsure)
+    with pytest.raises(DatasetError, match=r"no reliable A/V offset.*std 4\.1 ms"):
+        build_dataset(DatasetConfig(takes=(take,), out_dir=tmp_path / "c", progress=False,
+                                    apply_av_offset=True))  # fmt: skip
     from inference.shards import ShardSet
 
     sa, sb = ShardSet(tmp_path / "a"), ShardSet(tmp_path / "b")
