@@ -380,7 +380,8 @@ class LabelAccuracy:
 def label_accuracy(takes: list[Path]) -> LabelAccuracy:
     """Score ``<take>.labels.mcap`` against ``<take>.truth.npz``, pooled over ``takes``.
 
-    Labels and truth are matched by RGB sequence number.
+    Labels and truth are matched by the frame's (clock segment, sequence number): the
+    sequence number alone starts again after a camera reset.
 
     Raises:
         DatasetError: a truth sidecar is missing.
@@ -389,18 +390,19 @@ def label_accuracy(takes: list[Path]) -> LabelAccuracy:
 
     from fitting.arkit import INDEX
     from fitting.labels import labels_path, read_labels
-    from inference.dataset import load_truth, truth_path
+    from inference.dataset import load_truth, truth_path, truth_rows
 
     errs, frames, trusted = [], 0, 0
     for take in takes:
         lab = read_labels(labels_path(take))
         truth = load_truth(truth_path(take))
-        row = {int(s): i for i, s in enumerate(truth["rgb_seq"].tolist())}
-        frames += len(lab.rgb_seq)
-        keep = [i for i, s in enumerate(lab.rgb_seq.tolist()) if lab.trusted[i] and s in row]
+        row = truth_rows(truth)
+        keys = list(zip(lab.rgb_segment.tolist(), lab.rgb_seq.tolist(), strict=True))
+        frames += len(keys)
+        keep = [i for i, k in enumerate(keys) if lab.trusted[i] and k in row]
         trusted += len(keep)
         if keep:
-            t_rows = [row[int(lab.rgb_seq[i])] for i in keep]
+            t_rows = [row[keys[i]] for i in keep]
             errs.append(np.abs(lab.blendshapes[keep] - truth["blendshapes"][t_rows]))
     if not errs:
         return LabelAccuracy(frames, 0, float("nan"), float("nan"))
@@ -428,17 +430,26 @@ class LiveAccuracy:
 
 def live_accuracy(frames: list[Any], take: Path) -> LiveAccuracy:
     """Score the live path's frames (``LiveFrame``: ``seq``, ``blendshapes``) of ``take``
-    against ``<take>.truth.npz``, matched by RGB sequence number.
+    against ``<take>.truth.npz``, matched by RGB sequence number (a live frame carries no
+    clock segment, so a take with a camera reset cannot be scored this way).
 
     Raises:
-        DatasetError: the truth sidecar is missing.
+        DatasetError: the truth sidecar is missing, or the take has more than one camera
+            session.
     """
     import numpy as np
 
     from fitting.arkit import INDEX, SPEECH_INDICES
-    from inference.dataset import load_truth, truth_path
+    from inference.dataset import DatasetError, load_truth, truth_path
 
     truth = load_truth(truth_path(take))
+    sessions = set(truth.get("rgb_session", np.zeros(1, np.int64)).tolist()) - {-1}
+    if len(sessions) > 1:
+        raise DatasetError(
+            f"{take} has {len(sessions)} camera sessions: live frames are matched by sequence "
+            "number, which starts again after a reset",
+            hint="Score a take recorded without a camera reset.",
+        )
     row = {int(s): i for i, s in enumerate(truth["rgb_seq"].tolist())}
     kept = [f for f in frames if int(f.seq) in row]
     if len(kept) < 2:

@@ -121,7 +121,7 @@ class DatasetConfig:
             config ``speech.lead_ms`` when it can be read, else ``DEFAULT_LEAD_MS``.
         apply_av_offset: shift each take's audio by its measured A/V offset (``av_offset``
             in the take's labels, from ``avrig label``), so a frame's window is the sound
-            its lips made; a take without a measurement is an error.
+            its lips made; a take without a reliable measurement is an error.
         face: the tracker config (keep the live default unless live inference uses another).
         frames_per_shard: rows per shard file.
         progress: a tqdm bar over frames.
@@ -226,6 +226,23 @@ def load_truth(path: Path | str) -> dict[str, Any]:
         return {k: z[k] for k in z.files}
 
 
+def truth_rows(truth: dict[str, Any]) -> dict[tuple[int, int], int]:
+    """The truth's row of each RGB frame, keyed as labels name frames: ``(segment, seq)``.
+
+    A frame's clock segment is its device session (``rgb_session``) and its sequence number
+    the device's (``rgb_device_seq``, which starts again after a camera reset); a truth file
+    without them has one session numbered as the grid. Frames never exposed (session < 0)
+    have no key.
+    """
+    n = len(truth["rgb_seq"])
+    session = truth.get("rgb_session", np.zeros(n, np.int64)).tolist()
+    device_seq = truth.get("rgb_device_seq", truth["rgb_seq"]).tolist()
+    return {
+        (int(a), int(b)): i for i, (a, b) in enumerate(zip(session, device_seq, strict=True))
+        if a >= 0
+    }  # fmt: skip
+
+
 def truth_to_labels(
     truth: Path | str,
     out_path: Path | str,
@@ -248,12 +265,10 @@ def truth_to_labels(
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     dropped = t.get("rgb_dropped", np.zeros(len(t["rgb_seq"]), bool))
-    session = t.get("rgb_session", np.zeros(len(t["rgb_seq"]), np.int64)).tolist()
-    device_seq = t.get("rgb_device_seq", t["rgb_seq"]).tolist()
     writer = LabelsWriter(out, {"source": TRUTH_SOURCE, "truth": str(truth)})
     try:
-        for i, key in enumerate(zip(session, device_seq, strict=True)):
-            if dropped[i] or key[0] < 0:
+        for key, i in truth_rows(t).items():  # in row order; never-exposed frames have none
+            if dropped[i]:
                 continue
             if frame_times_ns is not None and key not in frame_times_ns:
                 continue
@@ -418,7 +433,8 @@ def av_shift_ns(take: Path) -> int:
     in ns: how much later than its frame a frame's sound lies on the audio timeline.
 
     Raises:
-        DatasetError: no labels, or no measurement (too few release/burst pairs).
+        DatasetError: no labels, or no reliable measurement (too few release/burst pairs,
+            or a reading marked uncertain).
     """
     from fitting.av_offset import AvOffset
     from fitting.labels import labels_path, read_labels
@@ -433,11 +449,12 @@ def av_shift_ns(take: Path) -> int:
         av = AvOffset.from_dict(json.loads(rec)) if rec else None
     except ValueError:
         av = None
-    if av is None or not av.measured:
+    if av is None or not av.reliable:  # an uncertain reading moved audio by a guess
         why = av.note if av is not None else "no measurement in its labels"
-        raise DatasetError(f"{take}: no measured A/V offset to apply ({why}).",
+        raise DatasetError(f"{take}: no reliable A/V offset to apply ({why}).",
                            hint="Relabel it (`avrig label --force TAKE`) or leave it out; "
-                           "--apply-av-offset needs takes with /p b/ in them.")  # fmt: skip
+                           "--apply-av-offset needs takes with clear /p/ and /b/ releases "
+                           "in them.")  # fmt: skip
     return round(av.audio_late_ms * 1e6)
 
 

@@ -28,3 +28,18 @@ def face_landmarker_model(shared_dir: Path) -> Path:
     if not path.is_file():
         pytest.skip(f"needs MediaPipe's face landmarker at {path}")
     return path
+
+
+@pytest.fixture(scope="session")
+def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained causal model exported to ONNX (seed 0): for tests of the plumbing and
+    the scoring, not of accuracy. A test module that needs another model defines its own."""
+    import torch
+
+    from inference.export import export_onnx
+    from inference.features import NormStats
+    from inference.model import AVNet, NetConfig
+
+    torch.manual_seed(0)
+    d = tmp_path_factory.mktemp("untrained_model")
+    return export_onnx(AVNet(NetConfig(context="causal")), NormStats.identity(), d / "m.onnx")

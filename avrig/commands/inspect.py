@@ -159,10 +159,20 @@ def labels_summary(take: Any) -> dict[str, Any] | None:
         return None
     lab = read_labels(p)
     av = json.loads(lab.metadata["av_offset"]) if "av_offset" in lab.metadata else None
+    # per camera session (a device reset starts a new clock segment): a segment with few
+    # trusted labels is where the labeller lost the face after the reconnect
+    segments = {
+        str(int(k)): {
+            "frames": int((lab.rgb_segment == k).sum()),
+            "trusted": int(lab.trusted[lab.rgb_segment == k].sum()),
+        }
+        for k in sorted(set(lab.rgb_segment.tolist()))
+    }
     return {
         "path": str(p),
         "frames": len(lab),
         "trusted": int(lab.trusted.sum()),
+        "segments": segments,
         "landmark_source": lab.metadata.get("landmark_source", ""),
         "rig": lab.metadata.get("rig", ""),
         "av_offset": av,
@@ -179,6 +189,14 @@ def format_labels(s: dict[str, Any]) -> str:
         f"  {s['frames']} frames, {s['trusted']} trusted; rig {s['rig']}, "
         f"landmarks {s['landmark_source']}",
     ]
+    segments = s.get("segments", {})
+    if len(segments) > 1:  # only a take with a camera reset has more than one
+        lines.append(
+            "  per camera session: "
+            + ", ".join(
+                f"{k}: {v['trusted']} of {v['frames']} trusted" for k, v in segments.items()
+            )
+        )
     av = s.get("av_offset")
     if av:
         from fitting.av_offset import AvOffset

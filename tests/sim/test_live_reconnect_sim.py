@@ -25,19 +25,6 @@ unplug_s = 0.8
 """
 
 
-@pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    import torch
-
-    from inference.export import export_onnx
-    from inference.features import NormStats
-    from inference.model import AVNet, NetConfig
-
-    torch.manual_seed(0)
-    d = tmp_path_factory.mktemp("live_model")
-    return export_onnx(AVNet(NetConfig(context="causal")), NormStats.identity(), d / "m.onnx")
-
-
 class Preview:
     def __init__(self) -> None:
         self.stats: list[dict[str, Any]] = []

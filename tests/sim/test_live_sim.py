@@ -23,19 +23,6 @@ height = 200
 """
 
 
-@pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    import torch
-
-    from inference.export import export_onnx
-    from inference.features import NormStats
-    from inference.model import AVNet, NetConfig
-
-    torch.manual_seed(0)
-    d = tmp_path_factory.mktemp("live_model")
-    return export_onnx(AVNet(NetConfig(context="causal")), NormStats.identity(), d / "m.onnx")
-
-
 def _world(tmp_path: Path, seconds: float):
     from avrig.pipelines import open_backend
 

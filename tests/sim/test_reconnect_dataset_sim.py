@@ -78,8 +78,9 @@ def data(take: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _truth_rows(truth: dict[str, Any], segment: Any, seq: Any) -> np.ndarray:
     """Rows of the truth's exposure grid of frames given by (camera session, device seq)."""
-    key = {(int(s), int(q)): i for i, (s, q) in
-           enumerate(zip(truth["rgb_session"], truth["rgb_device_seq"], strict=True))}  # fmt: skip
+    from inference.dataset import truth_rows
+
+    key = truth_rows(truth)
     return np.array([key[(int(s), int(q))] for s, q in zip(segment, seq, strict=True)])
 
 

@@ -42,19 +42,6 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return mp4
 
 
-@pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    import torch
-
-    from inference.export import export_onnx
-    from inference.features import NormStats
-    from inference.model import AVNet, NetConfig
-
-    torch.manual_seed(0)
-    d = tmp_path_factory.mktemp("webcam_model")
-    return export_onnx(AVNet(NetConfig(context="causal")), NormStats.identity(), d / "m.onnx")
-
-
 def test_animate_finds_the_face_and_hears_the_sound_of_an_exported_take(
     exported: Path, model: Path
 ) -> None:

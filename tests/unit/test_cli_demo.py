@@ -235,3 +235,45 @@ def test_the_cli_budget_and_steps_flags(monkeypatch: pytest.MonkeyPatch, tmp_pat
     assert main(["demo", "--out", out, "--no-preview", "--quick"]) == 0
     assert [c.budget_s for c in seen] == [600.0, 900.0, None, None, None]
     assert (seen[3].steps, seen[3].min_steps) == (40, 40) and seen[4].steps == 30
+
+
+def _two_session_truth(tmp_path: Path) -> tuple[Path, np.ndarray]:
+    """A truth of 20 frames over two camera sessions whose sequence numbers collide."""
+    rng = np.random.default_rng(1)
+    truth = rng.uniform(0, 0.5, (20, 52)).astype(np.float32)
+    session = np.repeat([0, 1], 10)
+    device_seq = np.concatenate([np.arange(10), np.arange(10)])  # restarts after the reset
+    take = tmp_path / "take0.mcap"
+    np.savez(tmp_path / "take0.truth.npz", rgb_seq=np.arange(20), rgb_session=session,
+             rgb_device_seq=device_seq, blendshapes=truth)  # fmt: skip
+    return take, truth
+
+
+def test_the_label_score_matches_frames_by_segment_and_sequence_number(tmp_path: Path) -> None:
+    from fitting.labels import FrameLabel, LabelsWriter, labels_path
+
+    take, truth = _two_session_truth(tmp_path)
+    w = LabelsWriter(labels_path(take), {"source": "test"})
+    for i in range(20):  # each label is its own truth + 0.1, second session first
+        k = (i + 10) % 20
+        w.write(FrameLabel(t_host_ns=1_000 * (k + 1), rgb_seq=k % 10, rgb_segment=k // 10,
+                           blendshapes=truth[k] + 0.1, head_pose=np.zeros(6),
+                           landmarks_px=np.zeros((68, 2)), trusted=True, source="test"))  # fmt: skip
+    w.close()
+    a = demo.label_accuracy([take])
+    assert (a.frames, a.trusted) == (20, 20)
+    # by sequence number alone half the labels would meet the other session's truth
+    assert a.mae == pytest.approx(0.1, abs=1e-6) and a.jaw_mae == pytest.approx(0.1, abs=1e-6)
+
+
+def test_the_live_score_refuses_a_take_with_a_camera_reset(tmp_path: Path) -> None:
+    from inference.dataset import DatasetError
+
+    take, truth = _two_session_truth(tmp_path)
+
+    class Frame:
+        def __init__(self, s: int, bs: np.ndarray) -> None:
+            self.seq, self.blendshapes = s, bs
+
+    with pytest.raises(DatasetError, match="2 camera sessions"):
+        demo.live_accuracy([Frame(i, truth[i]) for i in range(10)], take)

@@ -15,19 +15,6 @@ from avrig.cli import main
 from tests.unit.test_inspect_export import _write_take
 
 
-@pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    import torch
-
-    from inference.export import export_onnx
-    from inference.features import NormStats
-    from inference.model import AVNet, NetConfig
-
-    torch.manual_seed(0)
-    d = tmp_path_factory.mktemp("model")
-    return export_onnx(AVNet(NetConfig(context="causal")), NormStats.identity(), d / "c.onnx")
-
-
 def test_half_speed_latencies_do_not_grow_through_the_take(model: Path, tmp_path: Path) -> None:
     from inference.live import LiveConfig, run_live
     from sync.replay import SessionReplay

@@ -293,3 +293,20 @@ def test_export_refuses_a_truncated_take_and_points_at_recover(
     args = ["export", str(cut), "--mp4", str(tmp_path / "cut.mp4"), "--allow-truncated"]
     assert main(args) == 0
     assert "WARNING" in capsys.readouterr().out and (tmp_path / "cut.mp4").stat().st_size > 0
+
+
+def test_inspect_counts_labels_per_camera_session(tmp_path: Path) -> None:
+    from avrig.commands import inspect
+    from fitting.labels import FrameLabel, LabelsWriter, labels_path
+
+    take = tmp_path / "take0.mcap"
+    w = LabelsWriter(labels_path(take), {"source": "test", "rig": "r", "landmark_source": "x"})
+    for i in range(12):  # 8 frames before a camera reset (all trusted), 4 after (1 trusted)
+        w.write(FrameLabel(t_host_ns=1_000 * (i + 1), rgb_seq=i % 8, rgb_segment=i // 8,
+                           blendshapes=np.zeros(52, np.float32), head_pose=np.zeros(6),
+                           landmarks_px=np.zeros((68, 2)), trusted=i < 9, source="test"))  # fmt: skip
+    w.close()
+    s = inspect.labels_summary(take)
+    assert s is not None and (s["frames"], s["trusted"]) == (12, 9)
+    assert s["segments"] == {"0": {"frames": 8, "trusted": 8}, "1": {"frames": 4, "trusted": 1}}
+    assert "per camera session: 0: 8 of 8 trusted, 1: 1 of 4 trusted" in inspect.format_labels(s)

@@ -21,19 +21,6 @@ pytestmark = pytest.mark.skipif(FFMPEG is None, reason="needs ffmpeg to make the
 BURST_S, DELAY_S = 1.0, 0.25  # a 1 kHz burst 1.0 s into the sound; the sound starts 0.25 s in
 
 
-@pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    import torch
-
-    from inference.export import export_onnx
-    from inference.features import NormStats
-    from inference.model import AVNet, NetConfig
-
-    torch.manual_seed(0)
-    d = tmp_path_factory.mktemp("media_model")
-    return export_onnx(AVNet(NetConfig(context="causal")), NormStats.identity(), d / "m.onnx")
-
-
 def ffmpeg(*args: str) -> None:
     subprocess.run([FFMPEG, "-loglevel", "error", "-y", *args], check=True, timeout=120)
 
