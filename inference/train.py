@@ -86,9 +86,19 @@ _RESUME_KEYS = (
     "held_out_subjects",
     "jitter_shift",
     "jitter_scale",
+    "lr_schedule",
+    "warmup_steps",
+    "grad_clip",
 )
 # A checkpoint written before a key existed was trained with this value of it.
-_RESUME_DEFAULTS: dict[str, Any] = {"jitter_shift": 0.0, "jitter_scale": 0.0}
+_RESUME_DEFAULTS: dict[str, Any] = {
+    "jitter_shift": 0.0,
+    "jitter_scale": 0.0,
+    "lr_schedule": "constant",
+    "warmup_steps": 0,
+    "grad_clip": 0.0,
+}
+LR_SCHEDULES = ("constant", "cosine")
 DEVICES = ("auto", "cpu", "cuda")
 AMP_MODES = ("auto", "bf16", "off")
 
@@ -104,7 +114,11 @@ class TrainConfig:
         context: "noncausal" (21 audio frames) or "causal" (11).
         steps: total optimiser steps (a resumed run continues up to this many).
         batch_size: clips per step per process.
-        lr: Adam learning rate.
+        lr: Adam's peak learning rate.
+        lr_schedule: "constant" (``lr`` throughout) or "cosine" (``lr`` decayed to 0 at
+            ``steps`` along half a cosine, after the warm-up); see :func:`lr_at`.
+        warmup_steps: steps of linear warm-up from ``lr / warmup_steps`` to ``lr`` (0: none).
+        grad_clip: the gradients' global L2 norm is clipped to this before each step (0: off).
         seed: initial weights, sample order and dropout draws.
         video_only: the paper's baseline, no audio branch.
         num_threads: torch intra-op threads.
@@ -136,6 +150,9 @@ class TrainConfig:
     steps: int = 1000
     batch_size: int = 32
     lr: float = 1e-4
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    grad_clip: float = 0.0
     seed: int = 0
     video_only: bool = False
     num_threads: int = 2
@@ -177,6 +194,17 @@ class TrainConfig:
             raise ConfigError("clip_len must be >= 2 (the temporal loss needs pairs)")
         if not self.lr > 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(
+                f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}"
+            )
+        if not 0 <= self.warmup_steps < self.steps:
+            raise ConfigError(
+                f"warmup_steps must be in [0, steps), got {self.warmup_steps} of {self.steps}",
+                hint="Warm up over a small part of the run (e.g. 5 %) or use 0.",
+            )
+        if not self.grad_clip >= 0.0:
+            raise ConfigError(f"grad_clip must be >= 0 (0: off), got {self.grad_clip}")
         if self.device not in DEVICES:
             raise ConfigError(f"device must be one of {DEVICES}, got {self.device!r}")
         if self.amp not in AMP_MODES:
@@ -488,6 +516,18 @@ def plot_losses(
 # ---- the loop ------------------------------------------------------------------------------
 
 
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    """The learning rate of optimiser step ``step`` (0-based): linear warm-up over
+    ``warmup_steps`` to ``lr``, then constant or half a cosine down to 0 at ``steps``. A pure
+    function of the config and the step, so a resumed run continues on the same schedule."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    span = max(cfg.steps - cfg.warmup_steps, 1)
+    return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(step - cfg.warmup_steps, span) / span))
+
+
 class Trainer:
     """Holds the model, optimiser, data and step counter; :meth:`run` trains to ``cfg.steps``.
 
@@ -651,6 +691,11 @@ class Trainer:
             loss = total_loss(terms)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip)
+        lr = lr_at(cfg, self.step)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
         self.optimizer.step()
         self.step += 1
         row = {"loss": float(loss.detach())}

@@ -27,7 +27,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--context", choices=("causal", "noncausal"), default="noncausal")
     parser.add_argument("--steps", type=int, default=1000, help="total optimiser steps")
     parser.add_argument("--batch", type=int, default=32, help="clips per step")
-    parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--lr", type=float, default=1e-4, help="Adam's (peak) learning rate")
+    parser.add_argument(
+        "--lr-schedule", choices=("constant", "cosine"), default="constant",
+        help="constant, or cosine decay to 0 at --steps after the warm-up",
+    )  # fmt: skip
+    parser.add_argument(
+        "--warmup-steps", type=int, default=0, help="linear learning-rate warm-up steps"
+    )
+    parser.add_argument(
+        "--grad-clip", type=float, default=0.0, help="clip the gradients' L2 norm (0: off)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--video-only", action="store_true", help="the paper's baseline")
@@ -92,6 +102,9 @@ def run(args: argparse.Namespace) -> int:
         steps=args.steps,
         batch_size=args.batch,
         lr=args.lr,
+        lr_schedule=args.lr_schedule,
+        warmup_steps=args.warmup_steps,
+        grad_clip=args.grad_clip,
         seed=args.seed,
         video_only=args.video_only,
         num_threads=args.threads,

@@ -29,6 +29,7 @@ from inference.train import (
     jitter_crops,
     latest_checkpoint,
     load_model,
+    lr_at,
     read_checkpoint,
     train,
 )
@@ -281,3 +282,39 @@ def test_a_checkpoint_trained_without_jitter_resumes_only_without_it(data, tmp_p
     train(small(data, tmp_path, steps=2, jitter_shift=0.0, jitter_scale=0.0))
     with pytest.raises(ConfigError, match="jitter"):
         Trainer(small(data, tmp_path, steps=4))
+
+
+# ---- learning-rate schedule and clipping -------------------------------------------------------
+
+
+def test_lr_schedule_warms_up_then_decays_along_a_cosine(data, tmp_path):
+    cfg = small(data, tmp_path, steps=110, lr=1e-3, lr_schedule="cosine", warmup_steps=10)
+    lrs = [lr_at(cfg, k) for k in range(110)]
+    assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)
+    assert all(a < b for a, b in zip(lrs[:10], lrs[1:10], strict=False))  # warm-up rises
+    assert lrs[10] == pytest.approx(1e-3) and lrs[60] == pytest.approx(5e-4)  # half-way
+    assert all(a >= b for a, b in zip(lrs[10:], lrs[11:], strict=False)) and 0 < lrs[-1] < 1e-6
+    flat = small(data, tmp_path, steps=110, lr=1e-3)
+    assert {lr_at(flat, k) for k in range(110)} == {1e-3}
+    for bad in ({"lr_schedule": "step"}, {"warmup_steps": 4}, {"grad_clip": -1.0}):
+        with pytest.raises(ConfigError):
+            small(data, tmp_path, **bad)
+
+
+def test_scheduled_clipped_run_resumes_exactly_and_uses_its_rate(data, tmp_path):
+    kw = dict(lr=1e-3, lr_schedule="cosine", warmup_steps=1, grad_clip=1e-3)
+    straight = train(small(data, tmp_path / "a", **kw))
+    train(small(data, tmp_path / "b", steps=2, **kw))
+    with pytest.raises(ConfigError, match="another config"):  # the schedule is part of a run
+        train(small(data, tmp_path / "b", steps=4, **{**kw, "grad_clip": 1.0}))
+    resumed = train(small(data, tmp_path / "b", steps=4, **kw))
+    wa, _ = read_checkpoint(straight.checkpoint)
+    wb, _ = read_checkpoint(resumed.checkpoint)
+    for k, v in wa["model"].items():
+        assert torch.equal(v, wb["model"][k]), k
+    # the optimiser ran at the schedule's rate of its last step
+    tr = Trainer(small(data, tmp_path / "a", steps=4, **kw))
+    assert tr.optimizer.param_groups[0]["lr"] == pytest.approx(lr_at(tr.cfg, 3))
+    unclipped = train(small(data, tmp_path / "c", **{**kw, "grad_clip": 0.0}))
+    wc, _ = read_checkpoint(unclipped.checkpoint)
+    assert any(not torch.equal(v, wc["model"][k]) for k, v in wa["model"].items())
