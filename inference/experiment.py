@@ -17,9 +17,12 @@ objective counterparts, on held-out synthetic subjects whose ground truth is kno
    ground truth turned into a labels file (source "sim-truth"), so the experiment does not
    depend on the labeller's accuracy; the held-out subjects are named explicitly.
 3. **Systems** (:data:`SYSTEMS`): video-only; audiovisual without dropout; audiovisual with
-   audio dropout 0.25, 0.4, 0.5 (video dropout 0.5 wherever audio is dropped; with 0.5 + 0.5
-   every clip loses one input); causal audiovisual with 0.4 / 0.5. Same steps, batch, lr and
-   seed.
+   modality dropout ``P`` = 0.25, 0.4, 0.5 (``av-dropP``): a fraction ``P`` of the clips
+   train from the audio alone (the video dropped: the dropout that makes the audio count,
+   whose effect the paper's Figure 2 shows on the audio-only output) and a fixed
+   :data:`AUDIO_DROP` of them from the video alone (the audio dropped, so the video still
+   learns the whole face); causal audiovisual with ``P`` 0.4 / 0.5. Between the dropout
+   systems only ``P`` changes. Same steps, batch, learning-rate schedule and seed.
 4. **Evaluation** (``inference.evaluate``) of each on the held-out subjects, and per held-out
    utterance the comparison of each audiovisual system against the video-only one on the lip
    error (wins, ties within ``tie_rel``, losses), clean and challenging video apart.
@@ -51,7 +54,7 @@ import numpy as np
 from capture.errors import ConfigError
 
 CHALLENGING = ("noisy", "dark", "blur", "occluded")
-VOICES = ("kal", "slt")
+VOICES = ("kal", "slt", "ked")
 
 
 @dataclass(frozen=True)
@@ -65,14 +68,23 @@ class System:
     context: str = "noncausal"
 
 
+# The share of clips that train from the video alone in every dropout system (the audio
+# dropped); the systems differ in the share that trains from the audio alone (``P``).
+AUDIO_DROP = 0.25
+
+
+def _dropout(name: str, p: float, context: str = "noncausal") -> System:
+    return System(name, audio_drop=AUDIO_DROP, video_drop=p, context=context)
+
+
 SYSTEMS: tuple[System, ...] = (
     System("video-only", video_only=True),
     System("av"),
-    System("av-drop0.25", audio_drop=0.25, video_drop=0.5),
-    System("av-drop0.4", audio_drop=0.4, video_drop=0.5),
-    System("av-drop0.5", audio_drop=0.5, video_drop=0.5),
-    System("av-causal-drop0.4", audio_drop=0.4, video_drop=0.5, context="causal"),
-    System("av-causal-drop0.5", audio_drop=0.5, video_drop=0.5, context="causal"),
+    _dropout("av-drop0.25", 0.25),
+    _dropout("av-drop0.4", 0.4),
+    _dropout("av-drop0.5", 0.5),
+    _dropout("av-causal-drop0.4", 0.4, "causal"),
+    _dropout("av-causal-drop0.5", 0.5, "causal"),
 )
 BASELINE = "video-only"
 
@@ -116,8 +128,12 @@ class ExperimentConfig:
         n_train, n_held_out: subjects.
         take_seconds: length of each take (two per subject: clean, challenging).
         steps: optimiser steps per system; batch_size clips per step.
-        lr: Adam's learning rate, the paper's 1e-4 (5e-4 made every audiovisual model's
-            speech head saturate within 120 steps, see docs/experiments.md).
+        lr: Adam's peak learning rate; lr_schedule, warmup_frac (of the steps) and
+            grad_clip as ``inference.train.TrainConfig`` has them. The paper's constant 1e-4
+            barely moves the networks in the steps two cores afford (the default run of
+            22 Dec: flat validation curves, every check no), a constant 5e-4 saturated the
+            speech head; a short warm-up to 1e-3, cosine decay and clipping at norm 1 train
+            in a few hundred steps (docs/experiments.md, "23 Dec").
         rgb_fps, depth_fps: the simulated camera (30 fps halves the rendering cost).
         systems: which systems to train (names from :data:`SYSTEMS`).
         subject_seeds: sim identities, in order (train subjects first).
@@ -137,10 +153,13 @@ class ExperimentConfig:
     out_dir: Path
     n_train: int = 4
     n_held_out: int = 2
-    take_seconds: float = 15.0
-    steps: int = 150
+    take_seconds: float = 20.0
+    steps: int = 450
     batch_size: int = 32
-    lr: float = 1e-4
+    lr: float = 1e-3
+    lr_schedule: str = "cosine"
+    warmup_frac: float = 0.05
+    grad_clip: float = 1.0
     rgb_fps: float = 30.0
     depth_fps: float = 15.0
     systems: tuple[str, ...] = tuple(s.name for s in SYSTEMS)
@@ -179,6 +198,11 @@ class ExperimentConfig:
             raise ConfigError(f"take_seconds must be within 2..600, got {self.take_seconds}")
         if self.steps < 1 or self.batch_size < 1 or self.threads < 1:
             raise ConfigError("steps, batch_size and threads must be >= 1")
+        if not (self.lr > 0 and self.grad_clip >= 0 and 0.0 <= self.warmup_frac < 1.0):
+            raise ConfigError(
+                f"need lr > 0, grad_clip >= 0 and warmup_frac in [0, 1), got {self.lr}, "
+                f"{self.grad_clip}, {self.warmup_frac}"
+            )
         if not 0.0 <= self.tie_rel < 1.0:
             raise ConfigError(f"tie_rel must be in [0, 1), got {self.tie_rel}")
 
@@ -382,6 +406,9 @@ def train_system(
         steps=cfg.steps,
         batch_size=cfg.batch_size,
         lr=cfg.lr,
+        lr_schedule=cfg.lr_schedule,
+        warmup_steps=int(cfg.steps * cfg.warmup_frac),
+        grad_clip=cfg.grad_clip,
         seed=cfg.seed,
         num_threads=cfg.threads,
         log_every=max(min(10, cfg.steps // 20), 1),

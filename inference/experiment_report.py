@@ -193,7 +193,7 @@ CHECKS = (
     ("av_beats_video_only", check_av_beats_video_only,
      "every audiovisual system beats video-only per utterance on challenging video, no worse on clean"),
     ("energy_ratio_rises_with_dropout", check_energy_rises,
-     "the audio-only jawOpen energy ratio rises with audio dropout (0 -> 0.25 -> 0.4 -> 0.5)"),
+     "the audio-only jawOpen energy ratio rises with the dropout P that trains the audio alone (0 -> 0.25 -> 0.4 -> 0.5)"),
     ("causal_beats_video_only_and_trails", check_causal,
      "the causal systems beat video-only on challenging video and trail the non-causal ones"),
     ("closure_score", check_closure_score,

@@ -2,7 +2,7 @@
 
 Records a small corpus from the simulator (virtual pacing: as fast as the renderer goes),
 clean and challenging video, builds the dataset with the sim's ground truth as targets,
-trains the video-only baseline and the audiovisual systems (no dropout; audio dropout 0.25,
+trains the video-only baseline and the audiovisual systems (no dropout; modality dropout 0.25,
 0.4, 0.5; causal 0.4 / 0.5), evaluates them on the held-out subjects and writes
 ``DIR/report.md``, ``report.json`` and ``report.png``. Resumable: what is in DIR is reused.
 ``--quick`` is a few-minute smoke run. See docs/experiments.md.
@@ -28,8 +28,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=None, help="training steps per system")
     p.add_argument("--batch", type=int, default=None, help="clips per step")
     p.add_argument(
-        "--lr", type=float, default=None, help="Adam learning rate (default 1e-4, the paper's)"
-    )
+        "--lr", type=float, default=None,
+        help="Adam's peak learning rate (default 1e-3, warmed up over 5 %% of the steps)",
+    )  # fmt: skip
+    p.add_argument(
+        "--lr-schedule", choices=("constant", "cosine"), default=None,
+        help="cosine (the default: decay to 0 at the last step) or constant",
+    )  # fmt: skip
     p.add_argument("--take-seconds", type=float, default=None, help="length of each take")
     p.add_argument("--train-subjects", type=int, default=None)
     p.add_argument("--held-out-subjects", type=int, default=None)
@@ -91,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
         ("steps", args.steps),
         ("batch_size", args.batch),
         ("lr", args.lr),
+        ("lr_schedule", args.lr_schedule),
         ("take_seconds", args.take_seconds),
         ("n_train", args.train_subjects),
         ("n_held_out", args.held_out_subjects),

@@ -13,11 +13,12 @@ from inference.experiment import ExperimentConfig
 
 
 def test_scale_sizes_takes_and_steps_and_keeps_the_rest(tmp_path: Path) -> None:
-    cfg = ExperimentConfig(tmp_path, subject_seeds=(9, 8, 7, 6, 5, 4), steps=150)
+    cfg = ExperimentConfig(tmp_path, subject_seeds=(9, 8, 7, 6, 5, 4), steps=150, take_seconds=15)
     big = cfg.scaled(4)
     assert (big.take_seconds, big.steps) == (60.0, 600)
     assert (big.n_train, big.batch_size, big.lr, big.subject_seeds) == (
         cfg.n_train, cfg.batch_size, cfg.lr, cfg.subject_seeds)  # fmt: skip
+    assert (big.lr_schedule, big.warmup_frac, big.grad_clip) == ("cosine", 0.05, 1.0)
     assert cfg.scaled(100).take_seconds == 600.0  # the take length's ceiling
     with pytest.raises(ConfigError, match="scale must be > 0"):
         cfg.scaled(0)
@@ -36,3 +37,18 @@ def test_cli_refuses_bad_subject_seeds(tmp_path: Path, capsys: pytest.CaptureFix
     argv = ["experiment", "paper", "--out", str(tmp_path / "e"), "--subject-seeds", "7,x"]
     assert main(argv) == 2
     assert "--subject-seeds" in capsys.readouterr().err
+
+
+def test_training_schedule_reaches_each_system_and_bad_values_are_refused(tmp_path: Path) -> None:
+    from inference.experiment import SYSTEMS, AUDIO_DROP
+
+    cfg = ExperimentConfig(tmp_path, steps=200, lr_schedule="constant", lr=3e-4)
+    assert cfg.lr_schedule == "constant" and cfg.lr == 3e-4
+    # only the audio-alone share changes between the dropout systems
+    drops = {s.name: (s.audio_drop, s.video_drop) for s in SYSTEMS}
+    assert drops["av"] == (0.0, 0.0)
+    assert [drops[f"av-drop{p}"] for p in ("0.25", "0.4", "0.5")] == [
+        (AUDIO_DROP, 0.25), (AUDIO_DROP, 0.4), (AUDIO_DROP, 0.5)]  # fmt: skip
+    for bad in ({"lr": 0.0}, {"grad_clip": -1.0}, {"warmup_frac": 1.0}):
+        with pytest.raises(ConfigError):
+            ExperimentConfig(tmp_path, **bad)
