@@ -133,7 +133,7 @@ class ExperimentConfig:
             barely moves the networks in the steps two cores afford (the default run of
             22 Dec: flat validation curves, every check no), a constant 5e-4 saturated the
             speech head; a short warm-up to 1e-3, cosine decay and clipping at norm 1 train
-            in a few hundred steps (docs/experiments.md, "23 Dec").
+            in a few hundred steps (docs/experiments.md, "22 Dec, session 6").
         rgb_fps, depth_fps: the simulated camera (30 fps halves the rendering cost).
         systems: which systems to train (names from :data:`SYSTEMS`).
         subject_seeds: sim identities, in order (train subjects first).
@@ -151,7 +151,7 @@ class ExperimentConfig:
     """
 
     out_dir: Path
-    n_train: int = 4
+    n_train: int = 7
     n_held_out: int = 2
     take_seconds: float = 20.0
     steps: int = 450

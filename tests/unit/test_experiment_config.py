@@ -40,7 +40,7 @@ def test_cli_refuses_bad_subject_seeds(tmp_path: Path, capsys: pytest.CaptureFix
 
 
 def test_training_schedule_reaches_each_system_and_bad_values_are_refused(tmp_path: Path) -> None:
-    from inference.experiment import SYSTEMS, AUDIO_DROP
+    from inference.experiment import AUDIO_DROP, SYSTEMS
 
     cfg = ExperimentConfig(tmp_path, steps=200, lr_schedule="constant", lr=3e-4)
     assert cfg.lr_schedule == "constant" and cfg.lr == 3e-4

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -291,9 +292,9 @@ def test_lr_schedule_warms_up_then_decays_along_a_cosine(data, tmp_path):
     cfg = small(data, tmp_path, steps=110, lr=1e-3, lr_schedule="cosine", warmup_steps=10)
     lrs = [lr_at(cfg, k) for k in range(110)]
     assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)
-    assert all(a < b for a, b in zip(lrs[:10], lrs[1:10], strict=False))  # warm-up rises
+    assert all(a < b for a, b in pairwise(lrs[:10]))  # warm-up rises
     assert lrs[10] == pytest.approx(1e-3) and lrs[60] == pytest.approx(5e-4)  # half-way
-    assert all(a >= b for a, b in zip(lrs[10:], lrs[11:], strict=False)) and 0 < lrs[-1] < 1e-6
+    assert all(a >= b for a, b in pairwise(lrs[10:])) and 0 < lrs[-1] < 1e-6
     flat = small(data, tmp_path, steps=110, lr=1e-3)
     assert {lr_at(flat, k) for k in range(110)} == {1e-3}
     for bad in ({"lr_schedule": "step"}, {"warmup_steps": 4}, {"grad_clip": -1.0}):
