@@ -3,6 +3,7 @@
     python bench/bench_label.py --out /tmp/avrig-bench-label [--seconds 8] [--enroll]
     python bench/bench_label.py --out OUT --compare-tree OLD_CHECKOUT [--rounds 2]
     PYTHONPATH=. python bench/bench_label.py --out OUT --subjects 5 6 [--seconds 6]
+    PYTHONPATH=. python bench/bench_label.py --out OUT --jaw-map 4 5 9 [--seconds 6]
 
 Records (once) a sim enrollment for subject 3 and builds its rig with ``avrig enroll``
 (``--enroll``; otherwise a rig.npz already in OUT/s3 is used), records speech takes of the
@@ -23,6 +24,10 @@ never tuned on: the tuning subject is 4, ``tests/sim/test_labeller_sim.py``): pe
 enrollment (``avrig enroll``, sim seed 100 + S) and one speech take (seed 200 + S, 40 ms mic
 latency), labelled with the subject's rig and the generic one; one line per subject and rig
 with every figure and its bound, ``(over)`` beside a figure outside it.
+
+``--jaw-map S ...`` measures the jaw map (personalization step 5) before and after, per
+subject: one enrollment with the small jaw hold, a rig of the code before (that hold left
+out, no map) and one of this code, one speech take labelled with each (:func:`jaw_map_bench`).
 """
 
 from __future__ import annotations
@@ -57,12 +62,22 @@ def record(
     return path
 
 
-def evaluate(labels_file: Path, rig, truth) -> dict[str, float]:
+def evaluate(labels_file: Path, rig, truth, jaw_map=None) -> dict[str, float]:
+    """The labels' figures against the truth; ``jaw_map`` (knots): score the labels as if
+    labelled with that map (``fitting.jaw_map``, as the labeller applies it)."""
+    import dataclasses
+
     from fitting.arkit import INDEX
     from fitting.geometry import aligned_head_pose_errors
+    from fitting.jaw_map import apply_jaw_map
     from fitting.labels import read_labels
 
     lab = read_labels(labels_file)
+    if jaw_map is not None:
+        w = lab.blendshapes.copy()
+        sel = np.array([s != "none" for s in lab.source], bool)
+        w[sel] = apply_jaw_map(jaw_map, w[sel])
+        lab = dataclasses.replace(lab, blendshapes=w)
     ok, idx = lab.trusted, lab.rgb_seq
     # one rigid alignment of head frames: the rig's head frame is its own, the sim's face has
     # another; the constant offset between them comes from the trusted pose trajectories
@@ -89,7 +104,12 @@ def evaluate(labels_file: Path, rig, truth) -> dict[str, float]:
     sel = in_bil & closed_true & ok
     lw = lab.blendshapes
     closed_lab = lw[:, INDEX["jawOpen"]] - lw[:, INDEX["mouthClose"]] <= 0.02
+    # the labelled jaw as a line of the true one (a gain and a rest offset: the one-point
+    # calibration's signature, docs/labeller.md session 5)
+    jt, jl = tw[ok, INDEX["jawOpen"]], lw[ok, INDEX["jawOpen"]]
+    slope, icpt = np.polyfit(jt, jl, 1) if ok.sum() > 2 else (np.nan, np.nan)
     return {
+        "jaw_slope": float(slope), "jaw_icpt": float(icpt),
         "mae": float(e[ok].mean()), "jaw": float(e[ok, INDEX["jawOpen"]].mean()),
         "close": float(e[ok, INDEX["mouthClose"]].mean()), "rot_deg": float(np.median(rot[ok])),
         "tr_mm": float(np.median(tr[ok])), "closure_frames": int(sel.sum()),
@@ -176,6 +196,84 @@ def held_out(out: Path, subjects: list[int], seconds: float, landmarks: str) -> 
           + ("" if ratio <= 0.7 else " (over)"))  # fmt: skip
 
 
+def jaw_map_rigs(out: Path, subj: int) -> dict[str, Path]:
+    """Subject ``subj``'s enrollment (recorded once, sim seed 100 + S, the script with the
+    small jaw hold) and two rigs from its hold frames: ``before``, the code before the jaw
+    map on the script before it (the small hold's frames left out, ``jaw_map=False``), and
+    ``after``, every hold and the map. Each rig is built once (kept in OUT/sS)."""
+    import argparse as ap_
+
+    from avrig.commands.enroll import _calibration, hold_frames, record_take
+    from fitting.enrollment import enrollment_script, take_t0_ns
+    from fitting.personalize import PersonalizeConfig, personalize
+    from fitting.rig import generic_rig
+
+    folder = out / f"s{subj}"
+    take = folder / "enroll.mcap"
+    segments = enrollment_script(0)
+    if not take.exists():
+        cfg = out / f"enroll{subj}.toml"
+        cfg.write_text(f"seed = {100 + subj}\n[subject]\nseed = {subj}\n")
+        t0 = time.perf_counter()
+        args = ap_.Namespace(backend="sim", subject=f"s{subj}", out=out, take="enroll",
+                             sim_config=cfg, cache=None, mic=None, device=None)  # fmt: skip
+        record_take(args, segments)
+        print(f"s{subj}: enrollment recorded in {time.perf_counter() - t0:.0f} s", flush=True)
+    paths = {"before": folder / "rig_before.npz", "after": folder / "rig_after.npz"}
+    frames = None
+    for name, path in paths.items():
+        if path.exists():
+            continue
+        if frames is None:
+            frames = hold_frames(take, segments, take_t0_ns(take), 3)
+        use = [f for f in frames if name == "after" or f.segment != "jaw_small"]
+        c0 = time.process_time()
+        rig, rep = personalize(generic_rig(), use, _calibration(take), name=f"s{subj}",
+                               cfg=PersonalizeConfig(jaw_map=name == "after"))  # fmt: skip
+        rig.save(path)
+        print(f"s{subj} rig {name}: {len(use)} frames, neutral RMS {rep.neutral_rms_mm:.2f} mm, "
+              f"expressions {rep.expression_rms_transferred_mm:.2f} -> {rep.expression_rms_mm:.2f}"
+              f" mm, jaw scale {rep.jaw_gain:.3f}, jaw map {rig.jaw_map.round(3).tolist()}, "
+              f"{time.process_time() - c0:.0f} s CPU", flush=True)  # fmt: skip
+    return paths
+
+
+def jaw_map_bench(out: Path, subjects: list[int], seconds: float) -> None:
+    """Before/after the two-point jaw calibration, per subject: the rigs of
+    :func:`jaw_map_rigs`, one speech take (seed 200 + S, 40 ms mic latency) labelled with
+    each; the ``after`` rig's labels are also scored without its map (the small hold's
+    effect on steps 3-4 alone)."""
+    from fitting.labeller import LabelConfig, label_take
+    from fitting.rig import FaceRig
+
+    out.mkdir(parents=True, exist_ok=True)
+    for subj in subjects:
+        paths = jaw_map_rigs(out, subj)
+        take = record(out, f"h{subj}", seconds, 200 + subj, 40.0, subject=subj)
+        truth = dict(np.load(take.with_name(take.stem + ".truth.npz")))
+        for name in ("before", "after"):
+            rig = FaceRig.load(paths[name])
+            knots = rig.jaw_map
+            bare = FaceRig(neutral_mm=rig.neutral_mm, faces=rig.faces, deltas_mm=rig.deltas_mm,
+                           landmark_vertices=rig.landmark_vertices, name=rig.name,
+                           provenance=rig.provenance, seam_mm=rig.seam_mm,
+                           nostril_mm=rig.nostril_mm, warp_centres_mm=rig.warp_centres_mm,
+                           warp_sigmas_mm=rig.warp_sigmas_mm,
+                           warp_vectors_mm=rig.warp_vectors_mm)  # fmt: skip
+            c0 = time.process_time()
+            res = label_take(take, bare, LabelConfig(landmarks="none", av_check=False),
+                             force=True)  # fmt: skip
+            cpu = time.process_time() - c0
+            rows = [(name, None)] if name == "before" else [("after, no map", None),
+                                                            ("after", knots)]  # fmt: skip
+            for row, jm in rows:
+                ev = evaluate(res.path, rig, truth, jaw_map=jm)
+                cells = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                                 for k, v in ev.items())  # fmt: skip
+                print(f"s{subj} {row:14s} {cells}", flush=True)
+            print(f"s{subj} {name} labelled in {cpu:.0f} s CPU", flush=True)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, default=Path("/tmp/avrig-bench-label"))
@@ -186,7 +284,12 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--subjects", type=int, nargs="+", default=None,
                     help="held-out sim subject seeds (never 4, the tuning subject)")  # fmt: skip
+    ap.add_argument("--jaw-map", type=int, nargs="+", default=None, metavar="S",
+                    help="before/after the jaw map on these sim subject seeds")  # fmt: skip
     args = ap.parse_args()
+    if args.jaw_map is not None:
+        jaw_map_bench(args.out, args.jaw_map, args.seconds)
+        return 0
     if args.subjects is not None:
         if 4 in args.subjects:
             print("subject 4 is the tuning subject: pick held-out seeds (e.g. 5 6)")

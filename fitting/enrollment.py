@@ -98,6 +98,11 @@ class EnrollmentExpressions:
         ("jaw_forward", "Push your jaw forward.", {"jawForward": 0.8}),
         ("sneer", "Wrinkle your nose.", {**_pair("noseSneer", 0.8), **_pair("mouthUpperUp", 0.3)}),
         ("tongue_out", "Stick out your tongue.", {"tongueOut": 0.9, "jawOpen": 0.35}),
+        # the jaw's second opening (with jaw_open's 0.9 and the neutral's 0): speech opens
+        # the jaw about 0.1-0.3, where a hinged jaw and a linear rig part most. Last, so the
+        # holds before it keep their timing (and an older take's holds their place)
+        ("jaw_small", "Open your jaw a little, as for a soft 'ah'.",
+         {"jawOpen": 0.3, **_pair("mouthLowerDown", 0.1)}),
     )  # fmt: skip
     NAMES: ClassVar[tuple[str, ...]] = tuple(row[0] for row in TABLE)
 

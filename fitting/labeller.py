@@ -35,6 +35,7 @@ from capture.errors import AvrigError
 from fitting.arkit import INDEX, N_BLENDSHAPES
 from fitting.av_offset import AvOffsetConfig
 from fitting.frame_fit import FitConfig, FitResult, FrameFitter
+from fitting.jaw_map import apply_jaw_map
 from fitting.labels import FrameLabel, LabelsWriter, labels_path
 from fitting.rig import FaceRig
 
@@ -174,6 +175,7 @@ def label_take(
         finally:
             if lm_src is not None:
                 lm_src.close()
+        state.map_jaw(rig.jaw_map)
         av = None
         if cfg.av_check and "/audio" in topics:
             rgb_host = index.rgb_t if index.rgb_host is None else index.rgb_host
@@ -188,6 +190,7 @@ def label_take(
         "frames": str(n),
         "depth_frames": str(depth_frames),
         "trusted": str(int(state.trusted.sum())),
+        "jaw_map": json.dumps(rig.jaw_map.tolist()),  # [] : jawOpen as fitted
         "fit_config": json.dumps(_cfg_dict(dataclasses.replace(cfg, fit=fitter.cfg))),
         "interpolation": "RGB frames without depth: weights linear, pose slerp+lerp between "
         "the neighbouring depth fits, then a landmark fit with that prior; gaze from the frame",
@@ -295,6 +298,13 @@ class LabelState:
         self.reasons[i] = q.reason
         self.sources[i] = res.source
         self.done[i] = True
+
+    def map_jaw(self, knots: F64) -> None:
+        """The rig's jaw map (:mod:`fitting.jaw_map`) on every labelled frame, once all are
+        fitted (the fits, their warm starts and the progress file stay in the rig's jawOpen;
+        a flagged frame stays 0)."""
+        sel = np.array([s != "none" for s in self.sources]) & self.done
+        self.weights[sel] = apply_jaw_map(knots, self.weights[sel])
 
     def flag(self, i: int, reason: str) -> None:
         """Frame ``i`` has no label: weights 0, pose nan, not trusted, and why."""

@@ -36,6 +36,12 @@ Three steps, each a linear least-squares problem on ray correspondences (see
 4. **Jaw calibration** (:func:`calibrate_jaw`): the jawOpen delta is scaled so that the
    labeller's own fit of the jaw holds returns their plateau's prompted jawOpen
    (mouthClose rebuilt). The scale is the subject's, measured on their own holds.
+5. **Jaw map** (:func:`fit_rig_jaw_map`, ``jaw_map``): one scale cannot make a linear jaw
+   match a hinged one at every opening, so the labeller's reading of the neutral (0) and of
+   each jaw hold (the wide 0.9 and the small 0.3: the holds whose largest prompted weight is
+   jawOpen) gives the knots of a monotone piecewise-linear map from the rig's jawOpen to the
+   prompted one (:mod:`fitting.jaw_map`), stored in the rig (``FaceRig.jaw_map``) and
+   applied to every label. Bad readings (holds out of order) leave the map out, with why.
 
 Raises :class:`PersonalizeError` (with what to do) when the take has too few usable frames.
 """
@@ -127,6 +133,7 @@ class PersonalizeConfig:
     expression_min_gain: float = 0.02  # held-out RMS must fall by this share, else no refinement
     jaw_calibration_rounds: int = 2
     jaw_max_gain: float = 0.3  # step 4 scales the jawOpen delta by at most 1 +- this
+    jaw_map: bool = True  # step 5: the labels' jawOpen through the holds' monotone map
     hold_model: str = "locked"
     prompt_prior: float = 0.002
     float_prior: float = 0.5
@@ -165,6 +172,7 @@ class PersonalizeReport:
     expression_rms_mm: float
     seconds: float
     jaw_gain: float = float("nan")  # step 4's scale of the jawOpen delta (nan: not run)
+    jaw_map_knots: int = 0  # step 5's knots (0: no map, the labels' jawOpen as fitted)
 
     def as_dict(self) -> dict[str, float]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -210,6 +218,7 @@ def _rig_with(
     vectors: F64,
     name: str,
     provenance: dict,
+    jaw_map: F64 | None = None,
 ) -> FaceRig:
     return FaceRig(
         neutral_mm=neutral,
@@ -223,6 +232,7 @@ def _rig_with(
         warp_centres_mm=centres,
         warp_sigmas_mm=sigmas,
         warp_vectors_mm=vectors,
+        jaw_map=np.zeros((0, 2)) if jaw_map is None else jaw_map,
     )
 
 
@@ -500,6 +510,9 @@ def personalize(
     jaw_gain = float("nan")
     if expr_frames and cfg.jaw_calibration_rounds > 0:
         rig, jaw_gain = calibrate_jaw(rig, expr_frames, calibration, cfg, poses[-1], say)
+    # ---- 5. jaw map -----------------------------------------------------------------------
+    if cfg.jaw_map and expr_frames:
+        rig = fit_rig_jaw_map(rig, frames, calibration, poses[0], say)
     report = PersonalizeReport(
         neutral_frames=len(neutral_frames),
         expression_frames=len(expr_frames),
@@ -508,6 +521,7 @@ def personalize(
         expression_rms_transferred_mm=rms_transferred,
         expression_rms_mm=rms_refined,
         jaw_gain=jaw_gain,
+        jaw_map_knots=len(rig.jaw_map),
         seconds=time.perf_counter() - t_start,
     )
     prov = {
@@ -515,10 +529,11 @@ def personalize(
         "base": generic.name,
         "config": {k_: getattr(cfg, k_) for k_ in cfg.__dataclass_fields__ if k_ != "fit"},
         "residuals": report.as_dict(),
+        "jaw_map": rig.jaw_map.tolist(),
         **(provenance or {}),
     }
     final = _rig_with(generic, rig.neutral_mm, rig.deltas_mm, centres, np.full(k, sig), coef,
-                      name, prov)  # fmt: skip
+                      name, prov, rig.jaw_map)  # fmt: skip
     return final, report
 
 
@@ -747,6 +762,27 @@ def _refine_expressions(
     return rig, rms_first, rms_last
 
 
+def _free_jaw_readings(
+    fitter: FrameFitter, frames: Sequence[EnrollFrame], poses: list[F64 | None], pose_start: F64
+) -> F64:
+    """The labeller's own reading of jawOpen on each frame: every weight free, three fits
+    from the prompt; a frame without a pose in ``poses`` starts from a coarse rigid ICP at
+    the previous frame's (``poses`` is updated with the fitted poses)."""
+    fitted = np.zeros(len(frames))
+    prev = pose_start
+    for i, fr in enumerate(frames):
+        start = poses[i]
+        if start is None:
+            start = fitter.coarse_pose(fr.depth_mm, prev, fr.weights)
+        w, pose = fr.weights.copy(), start
+        for _ in range(3):
+            res = fitter.fit(w, pose, depth_mm=fr.depth_mm)
+            w, pose = res.weights, res.pose
+        poses[i] = prev = pose
+        fitted[i] = float(w[INDEX["jawOpen"]])
+    return fitted
+
+
 def calibrate_jaw(
     rig: FaceRig,
     frames: Sequence[EnrollFrame],
@@ -780,18 +816,7 @@ def calibrate_jaw(
     for rnd in range(cfg.jaw_calibration_rounds):
         fitter = FrameFitter(rig, calibration, fit_cfg)
         num = den = 0.0
-        fitted = np.zeros(len(holds))
-        prev = pose_start
-        for i, fr in enumerate(holds):
-            start = poses[i]
-            if start is None:
-                start = fitter.coarse_pose(fr.depth_mm, prev, fr.weights)
-            w, pose = fr.weights.copy(), start
-            for _ in range(3):
-                res = fitter.fit(w, pose, depth_mm=fr.depth_mm)
-                w, pose = res.weights, res.pose
-            poses[i] = prev = pose
-            fitted[i] = float(w[jaw])
+        fitted = _free_jaw_readings(fitter, holds, poses, pose_start)
         if cfg.hold_model == "float":
             # each hold's plateau (the median of its frames' readings: a late start or an
             # overshoot moves a few frames, not the median) against its prompt
@@ -820,6 +845,61 @@ def calibrate_jaw(
             warp_sigmas_mm=rig.warp_sigmas_mm, warp_vectors_mm=rig.warp_vectors_mm,
         )  # fmt: skip
     return rig, total
+
+
+def jaw_map_frames(frames: Sequence[EnrollFrame]) -> list[EnrollFrame]:
+    """The frames step 5 reads: the neutral's (prompted jawOpen 0) and those of every hold
+    whose largest prompted weight is jawOpen (the jaw holds; a funnel or a tongue-out opens
+    the jaw too, but the lips' or tongue's shape moves the fit's jawOpen there)."""
+    jaw = INDEX["jawOpen"]
+    out = []
+    for f in frames:
+        known = f.weights * f.locked
+        if f.segment == "neutral" or (known[jaw] > 0 and known[jaw] >= known.max()):
+            out.append(f)
+    return out
+
+
+def fit_rig_jaw_map(
+    rig: FaceRig,
+    frames: Sequence[EnrollFrame],
+    calibration: CameraCalibration,
+    pose_start: F64,
+    say: Callable[[str], None] = lambda _m: None,
+    fit: FitConfig | None = None,
+) -> FaceRig:
+    """Step 5: ``rig`` with the jaw map of its own readings of the jaw holds.
+
+    Each hold of :func:`jaw_map_frames` is read by the labeller's own fit (``fit``: the
+    labeller's default without gaze, as in step 4); its plateau (the median of its frames'
+    jawOpen: a late start or an overshoot moves a few frames, not the median) against its
+    prompted jawOpen is one knot (:func:`fitting.jaw_map.fit_jaw_map`). Fewer than two
+    openings, or readings out of order, leave ``rig`` without a map and say why.
+    """
+    from fitting.jaw_map import JawMapError, fit_jaw_map
+
+    jaw = INDEX["jawOpen"]
+    holds = jaw_map_frames(frames)
+    fitter = FrameFitter(rig, calibration, fit or FitConfig(gaze=False))
+    fitted = _free_jaw_readings(fitter, holds, [None] * len(holds), pose_start)
+    plateau, prompt = [], []
+    for seg in dict.fromkeys(f.segment for f in holds):
+        idx = [i for i, f in enumerate(holds) if f.segment == seg]
+        plateau.append(float(np.median(fitted[idx])))
+        prompt.append(float(holds[idx[0]].weights[jaw]))
+    try:
+        knots = fit_jaw_map(plateau, prompt)
+    except JawMapError as e:
+        say(f"jaw map left out ({e}): labels' jawOpen as fitted")
+        return rig
+    say("jaw map (rig -> label jawOpen): "
+        + ", ".join(f"{a:.3f} -> {b:.2f}" for a, b in knots))  # fmt: skip
+    return FaceRig(
+        neutral_mm=rig.neutral_mm, faces=rig.faces, deltas_mm=rig.deltas_mm,
+        landmark_vertices=rig.landmark_vertices, name=rig.name, provenance=rig.provenance,
+        seam_mm=rig.seam_mm, nostril_mm=rig.nostril_mm, warp_centres_mm=rig.warp_centres_mm,
+        warp_sigmas_mm=rig.warp_sigmas_mm, warp_vectors_mm=rig.warp_vectors_mm, jaw_map=knots,
+    )  # fmt: skip
 
 
 def locked_for(weights: dict[str, float]) -> tuple[F64, npt.NDArray[np.bool_]]:

@@ -29,6 +29,7 @@ import numpy as np
 
 from capture.errors import ConfigError
 from fitting.arkit import INDEX, N_BLENDSHAPES
+from fitting.jaw_map import check_knots
 from fitting.rig_mesh import (
     BROW_INNER_X_MM,
     BROW_OUTER_X_MM,
@@ -92,6 +93,9 @@ class FaceRig:
         nostril_mm: (2,3) nostril centres in canonical coordinates (right, left).
         warp_centres_mm, warp_sigmas_mm, warp_vectors_mm: a gaussian RBF field W with
             neutral = canonical + W(canonical); empty for the generic rig.
+        jaw_map: (K,2) knots, rig jawOpen -> label jawOpen, that the labeller's output goes
+            through (:mod:`fitting.jaw_map`, personalization step 5); empty (the generic
+            rig, a rig file written before the map) is the identity.
     """
 
     neutral_mm: np.ndarray
@@ -105,8 +109,10 @@ class FaceRig:
     warp_centres_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     warp_sigmas_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
     warp_vectors_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    jaw_map: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "jaw_map", check_knots(self.jaw_map))
         v = self.neutral_mm
         if v.ndim != 2 or v.shape[1] != 3:
             raise ConfigError(
@@ -283,6 +289,7 @@ class FaceRig:
             warp_centres_mm=self.warp_centres_mm,
             warp_sigmas_mm=self.warp_sigmas_mm,
             warp_vectors_mm=self.warp_vectors_mm,
+            jaw_map=self.jaw_map,
         )
 
     @classmethod
@@ -311,6 +318,8 @@ class FaceRig:
                     warp_centres_mm=f["warp_centres_mm"],
                     warp_sigmas_mm=f["warp_sigmas_mm"],
                     warp_vectors_mm=f["warp_vectors_mm"],
+                    # optional: rigs written before the jaw map label the jaw as fitted
+                    jaw_map=f["jaw_map"] if "jaw_map" in f.files else np.zeros((0, 2)),
                 )
         except KeyError as e:
             raise ConfigError(

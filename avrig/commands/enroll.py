@@ -146,18 +146,15 @@ def sim_script(segments: list[Any]) -> tuple[Any, ...]:
     )
 
 
-def run(args: argparse.Namespace) -> int:
-    from avrig import __version__
+def record_take(args: argparse.Namespace, segments: list[Any]) -> Path:
+    """Record the enrollment take (prompted on its own timeline) and, from the sim, its
+    truth sidecar; returns the take's path."""
     from capture.errors import ConfigError
-    from fitting.enrollment import enrollment_duration_s, enrollment_script, take_t0_ns
-    from fitting.personalize import personalize
-    from fitting.rig import generic_rig
+    from fitting.enrollment import enrollment_duration_s
     from sync.recorder import RecordConfig
     from sync.router import RouterConfig
 
-    take_path = args.out / args.subject / f"{args.take}.mcap"
-    script_file = take_path.with_name(f"{args.take}.enroll.json")
-    segments = enrollment_script(0)
+    take_path: Path = args.out / args.subject / f"{args.take}.mcap"
     if args.backend == "sim":
         from avrig.pipelines import sim_backend
         from sim.config import load_sim_config
@@ -175,21 +172,34 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("--sim-config is for the sim backend", hint="Drop it.")
         seconds = enrollment_duration_s(segments)
         backend = open_backend("oak", None, mic_device=args.mic, oak_device=args.device)
+    rc = RecordConfig(
+        out_dir=args.out, subject=args.subject, take=args.take, seconds=seconds,
+        backend=backend.name, status_interval_s=0.1, virtual_time=backend.virtual_time,
+        session_extra={**(backend.session_extra or {}), "enrollment": "1"},
+        router=RouterConfig(read_timeout_s=backend.read_timeout_s),
+    )  # fmt: skip
+    n_holds = sum(1 for s in segments if s.kind == "hold")
+    print(f"enrollment: {n_holds} expressions and a 'pa-ba-pa', {seconds:.0f} s. Follow the"
+          " prompts; keep turning your head slowly left and right.")  # fmt: skip
+    result = prompted_recorder(backend.camera, backend.microphone, rc, segments).run()
+    if result.error is not None:
+        raise result.error
+    if backend.world is not None:
+        backend.write_truth(take_path.with_name(f"{args.take}.truth.npz"))
+    return take_path
+
+
+def run(args: argparse.Namespace) -> int:
+    from avrig import __version__
+    from fitting.enrollment import enrollment_script, take_t0_ns
+    from fitting.personalize import personalize
+    from fitting.rig import generic_rig
+
+    take_path = args.out / args.subject / f"{args.take}.mcap"
+    script_file = take_path.with_name(f"{args.take}.enroll.json")
+    segments = enrollment_script(0)
     if not (args.reuse_take and take_path.exists()):
-        rc = RecordConfig(
-            out_dir=args.out, subject=args.subject, take=args.take, seconds=seconds,
-            backend=backend.name, status_interval_s=0.1, virtual_time=backend.virtual_time,
-            session_extra={**(backend.session_extra or {}), "enrollment": "1"},
-            router=RouterConfig(read_timeout_s=backend.read_timeout_s),
-        )  # fmt: skip
-        n_holds = sum(1 for s in segments if s.kind == "hold")
-        print(f"enrollment: {n_holds} expressions and a 'pa-ba-pa', {seconds:.0f} s. Follow the"
-              " prompts; keep turning your head slowly left and right.")  # fmt: skip
-        result = prompted_recorder(backend.camera, backend.microphone, rc, segments).run()
-        if result.error is not None:
-            raise result.error
-        if backend.world is not None:
-            backend.write_truth(take_path.with_name(f"{args.take}.truth.npz"))
+        record_take(args, segments)
     # The take's own timeline: the prompter counted from its first written message; so do the holds.
     t0_ns = take_t0_ns(take_path)
     script_file.write_text(json.dumps({"script_t0_host_ns": t0_ns,
@@ -208,6 +218,8 @@ def run(args: argparse.Namespace) -> int:
           f"{report.neutral_rms_mm:.2f} mm; expressions {report.expression_rms_transferred_mm:.2f}"
           f" -> {report.expression_rms_mm:.2f} mm; jawOpen scaled by {report.jaw_gain:.2f};"
           f" {report.seconds:.0f} s")  # fmt: skip
+    jaw = ", ".join(f"{a:.3f} -> {b:.2f}" for a, b in rig.jaw_map) or "none (jawOpen as fitted)"
+    print(f"jaw map (rig -> label jawOpen): {jaw}")
     print(f"rig: {out}")
     return 0
 

@@ -213,3 +213,36 @@ def test_the_stillest_frames_of_a_hold_are_chosen():
     chosen = select_stable_frames(w, 4)
     assert len(chosen) == 4 and all(13 <= c <= 23 for c in chosen), chosen
     assert min(np.diff(chosen)) >= 2
+
+
+def test_jaw_map_reads_a_jaw_that_opens_more_than_prompted_at_small_openings():
+    """Step 5 on a subject whose jaw is the rig's but who opens it to 0.45 when 0.3 is
+    prompted (as a linear rig reads a hinged jaw's small openings): the map takes the
+    labeller's reading of each hold to its prompt; holds read out of order leave no map."""
+    from fitting.jaw_map import map_jaw
+    from fitting.personalize import fit_rig_jaw_map, jaw_map_frames
+
+    rig = generic_rig()
+    small = {"jawOpen": 0.3, "mouthLowerDownLeft": 0.1, "mouthLowerDownRight": 0.1}
+    neutral = _hold(rig, "neutral", {}, [{}, {}], seed=70)
+    wide = _hold(rig, "jaw_open", JAW, [JAW, JAW], seed=72)
+    opened = _hold(rig, "jaw_small", small, [_scaled(small, 1.5)] * 2, seed=74)
+    smile = _hold(rig, "smile", {"mouthSmileLeft": 0.9}, [{"mouthSmileLeft": 0.9}], seed=76)
+    frames = [*neutral, *wide, *smile, *opened]
+    assert [f.segment for f in jaw_map_frames(frames)] == ["neutral"] * 2 + ["jaw_open"] * 2 + [
+        "jaw_small"
+    ] * 2
+    p0 = np.array([0.02, -0.15, 0.0, 2.0, -3.0, 600.0])
+    said: list[str] = []
+    mapped = fit_rig_jaw_map(rig, frames, _cal(), p0, said.append)
+    knots = mapped.jaw_map
+    assert len(knots) == 3 and said and "jaw map" in said[0]
+    np.testing.assert_allclose(knots[:, 1], [0.0, 0.3, 0.9])
+    assert abs(knots[1, 0] - 0.45) < 0.05 and abs(knots[2, 0] - 0.9) < 0.05, knots
+    assert abs(float(map_jaw(knots, 0.45)) - 0.3) < 0.03
+    # the small hold performed wider than the wide one: no map, and why
+    swapped = _hold(rig, "jaw_small", small, [JAW, JAW], seed=78)
+    wide_low = _hold(rig, "jaw_open", JAW, [_scaled(JAW, 0.4)] * 2, seed=80)
+    said.clear()
+    same = fit_rig_jaw_map(rig, [*neutral, *wide_low, *swapped], _cal(), p0, said.append)
+    assert same.jaw_map.shape == (0, 2) and "left out" in said[0], said
