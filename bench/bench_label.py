@@ -196,11 +196,12 @@ def held_out(out: Path, subjects: list[int], seconds: float, landmarks: str) -> 
           + ("" if ratio <= 0.7 else " (over)"))  # fmt: skip
 
 
-def jaw_map_rigs(out: Path, subj: int) -> dict[str, Path]:
+def jaw_map_rigs(out: Path, subj: int, before: bool = True) -> dict[str, Path]:
     """Subject ``subj``'s enrollment (recorded once, sim seed 100 + S, the script with the
     small jaw hold) and two rigs from its hold frames: ``before``, the code before the jaw
     map on the script before it (the small hold's frames left out, ``jaw_map=False``), and
-    ``after``, every hold and the map. Each rig is built once (kept in OUT/sS)."""
+    ``after``, every hold and the map (``before=False``: only that one). Each rig is built
+    once (kept in OUT/sS)."""
     import argparse as ap_
 
     from avrig.commands.enroll import _calibration, hold_frames, record_take
@@ -220,6 +221,8 @@ def jaw_map_rigs(out: Path, subj: int) -> dict[str, Path]:
         record_take(args, segments)
         print(f"s{subj}: enrollment recorded in {time.perf_counter() - t0:.0f} s", flush=True)
     paths = {"before": folder / "rig_before.npz", "after": folder / "rig_after.npz"}
+    if not before:
+        del paths["before"]
     frames = None
     for name, path in paths.items():
         if path.exists():
@@ -238,20 +241,20 @@ def jaw_map_rigs(out: Path, subj: int) -> dict[str, Path]:
     return paths
 
 
-def jaw_map_bench(out: Path, subjects: list[int], seconds: float) -> None:
+def jaw_map_bench(out: Path, subjects: list[int], seconds: float, before: bool = True) -> None:
     """Before/after the two-point jaw calibration, per subject: the rigs of
     :func:`jaw_map_rigs`, one speech take (seed 200 + S, 40 ms mic latency) labelled with
     each; the ``after`` rig's labels are also scored without its map (the small hold's
-    effect on steps 3-4 alone)."""
+    effect on steps 3-4 alone; ``before=False``: only those two rows, a CPU-bound shortcut)."""
     from fitting.labeller import LabelConfig, label_take
     from fitting.rig import FaceRig
 
     out.mkdir(parents=True, exist_ok=True)
     for subj in subjects:
-        paths = jaw_map_rigs(out, subj)
+        paths = jaw_map_rigs(out, subj, before)
         take = record(out, f"h{subj}", seconds, 200 + subj, 40.0, subject=subj)
         truth = dict(np.load(take.with_name(take.stem + ".truth.npz")))
-        for name in ("before", "after"):
+        for name in paths:
             rig = FaceRig.load(paths[name])
             knots = rig.jaw_map
             bare = FaceRig(neutral_mm=rig.neutral_mm, faces=rig.faces, deltas_mm=rig.deltas_mm,
@@ -286,9 +289,11 @@ def main() -> int:
                     help="held-out sim subject seeds (never 4, the tuning subject)")  # fmt: skip
     ap.add_argument("--jaw-map", type=int, nargs="+", default=None, metavar="S",
                     help="before/after the jaw map on these sim subject seeds")  # fmt: skip
+    ap.add_argument("--no-before", action="store_true",
+                    help="--jaw-map: skip the rig of the code before (one rig build less)")  # fmt: skip
     args = ap.parse_args()
     if args.jaw_map is not None:
-        jaw_map_bench(args.out, args.jaw_map, args.seconds)
+        jaw_map_bench(args.out, args.jaw_map, args.seconds, before=not args.no_before)
         return 0
     if args.subjects is not None:
         if 4 in args.subjects:
