@@ -23,7 +23,7 @@ ALLOWED = {
     ("avrig/pipelines.py", "open_backend"): "the sim branch of the backend factory",
     ("avrig/pipelines.py", "sim_backend"): "builds the sim Backend",
     ("avrig/commands/sim.py", "run"): "`avrig sim`: the simulator's own command",
-    ("avrig/commands/enroll.py", "run"): "its --backend sim branch",
+    ("avrig/commands/enroll.py", "record_take"): "its --backend sim branch",
     ("avrig/commands/enroll.py", "sim_script"): "the protocol as the sim's script data",
     ("avrig/demo_budget.py", "_frame_s"): "the demo runs on the sim: it times the sim's renderer",
 }
@@ -127,9 +127,9 @@ def test_enrolling_from_an_oak_does_not_import_sim() -> None:
     # its --backend sim branch (directly, or through sim_script called there)
     path = ROOT / "avrig/commands/enroll.py"
     for func, line, in_if in _sim_imports(path):
-        assert func in ("run", "sim_script") and (in_if or func == "sim_script"), line
+        assert func in ("record_take", "sim_script") and (in_if or func == "sim_script"), line
     tree = ast.parse(path.read_text())
-    run = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "run")
+    run = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "record_take")
     calls_in_if = {
         id(c)
         for node in ast.walk(run)
