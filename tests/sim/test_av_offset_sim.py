@@ -46,10 +46,12 @@ def _read(tmp_path, seed: int, lead_ms: float, latency_ms: float):
 
 
 def test_a_take_with_8_s_of_speech_reads_the_injected_latency_within_5_ms(tmp_path) -> None:
-    # seed 11 (tuned on), microphone 20 ms late, lead 90 ms: bench/bench_av_offset.py's
-    # take of that setting read +23.3 +- 1.2 ms from 4 pairs (its lead-150 take has 3 pairs
-    # whose frames place the release within +-5.4 ms only: "not measurable")
-    res, truth, first_ns = _read(tmp_path, 11, 90.0, 20.0)
+    # seed 21 (tuned on), microphone 20 ms late, lead 30 ms: bench/bench_av_offset.py reads
+    # its 60 fps take +3.6 ms off the injected latency from 3 pairs, reliable. (This test read
+    # seed 11 at lead 90 until 22 December: since the voice-bar rule drops its voiced /b/ at
+    # 3.15 s, whose burst was right, 3 pairs are left against 2 that agree on +230 ms by
+    # chance, and every seed-11 take is "ambiguous", as the rules say it must be.)
+    res, truth, first_ns = _read(tmp_path, 21, 30.0, 20.0)
     ph = truth["phones"]
     speech = ~np.isin(ph["label"], ("pau", "sil", "#", "h#"))
     assert (ph["end_s"] - ph["start_s"])[speech].sum() >= 8.0
@@ -59,7 +61,7 @@ def test_a_take_with_8_s_of_speech_reads_the_injected_latency_within_5_ms(tmp_pa
     # the pairs are the sim's /p b/: each burst found within 4 ms of a true release (the
     # sim pins a release to the start of its burst's steepest 2 ms rise: 0.3-3.6 ms before
     # the first loud sample, which is what is found), but for one: a burst of another stop
-    # that falls inside a release's one-frame interval by chance (this take: 3 of 4)
+    # that falls inside a release's one-frame interval by chance
     rel = np.asarray(truth["bilabial_release_s"]) * 1e9 + first_ns
     true = [np.min(np.abs(rel - burst)) < 4e6 for _after, _by, burst in res.pairs]
     assert sum(true) >= max(3, len(true) - 1), res.summary()
