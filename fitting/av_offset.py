@@ -96,6 +96,10 @@ class AvOffsetConfig:
     ``mic_distance_m``: the microphone's distance from the mouth; its sound travel time is
     taken off, so the reading is the recording chain's own lateness (0: report it with the
     travel time in, 1.2 ms at 40 cm).
+
+    ``sealed_max``: an offset at which the lips would be sealed over loud sound at least this
+    fraction of the way from the least such sound (0) to a random offset's (1, the median over
+    the offsets searched) is neither a reading nor a rival (:func:`sealed_lips`).
     """
 
     closed_gap: float = 0.02
@@ -119,6 +123,7 @@ class AvOffsetConfig:
     min_margin: int = 2
     max_uncertainty_ms: float = 4.0
     max_bracket_ms: float = 5.0
+    sealed_max: float = 0.5
     bootstrap: int = 200
     mic_distance_m: float = 0.0
 
@@ -135,6 +140,8 @@ class AvOffsetConfig:
             raise ValueError("min_pairs must be >= 1 and bootstrap >= 10")
         if not 0.0 <= self.mic_distance_m <= 10.0:
             raise ValueError("mic_distance_m must be within 0..10 m")
+        if self.sealed_max <= 0:
+            raise ValueError("sealed_max must be positive (0.5: half of a random offset's)")
 
 
 @dataclass(frozen=True)
@@ -172,6 +179,7 @@ class AvOffset:
     note: str = ""
     pairs: tuple[tuple[int, int, int], ...] = field(default=())  # (after, by, burst) host ns
     bracket_ms: float = float("nan")  # half-width of the pooled stretch the release lies in
+    sealed_score: float = float("nan")  # loud sound while the lips are sealed at the reading
 
     def as_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -329,6 +337,81 @@ def burst_onsets(
     return np.array(out, dtype=np.int64)
 
 
+# ---- 2b. sealed lips (labels and audio, no events) --------------------------------------------
+
+
+@dataclass(frozen=True)
+class SealedLips:
+    """For each trial offset (ms, sound late against the lips), how much loud sound above
+    ``highpass_hz`` the audio would carry while the lips are sealed: 0 at the offset with
+    the least, 1 at the median offset (a random one). Sealed lips let no sound out of the
+    mouth but a voice bar's or a nasal's hum, under 1 kHz; so at the true offset the lips'
+    closures fall on the audio's quiet closures, and at an offset a chance rival of the
+    pairs agrees on, they fall on vowels and fricatives. The dip is broad (the lips close
+    early, ahead of their sound; about 0.3 at 20-30 ms from the truth on the sim): it rules
+    out offsets, it does not read one."""
+
+    offset_ms: F64
+    score: F64
+
+    def at(self, offset_ms: npt.ArrayLike) -> F64:
+        return np.asarray(np.interp(offset_ms, self.offset_ms, self.score), dtype=np.float64)
+
+
+def _loud_hops(x: F64, rate_hz: float, cfg: AvOffsetConfig) -> npt.NDArray[np.bool_]:
+    """1 ms hops whose energy above ``highpass_hz`` is not a closure's (``burst_onsets``'
+    silence: within ``silence_above_floor_db`` of the take's 5th percentile)."""
+    hop = max(1, round(rate_hz / 1000.0))
+    n = len(x) // hop
+    y = _filtered(x, rate_hz, cfg.highpass_hz)
+    e_db = 10.0 * np.log10((y[: n * hop] ** 2).reshape(n, hop).mean(axis=1) + 1e-12)
+    return np.asarray(e_db >= np.percentile(e_db, 5) + cfg.silence_above_floor_db)
+
+
+def sealed_lips(
+    frame_t_ns: npt.ArrayLike, gap: npt.ArrayLike, samples: npt.ArrayLike,
+    sample_t_ns: npt.ArrayLike, rate_hz: float, cfg: AvOffsetConfig,
+) -> SealedLips | None:  # fmt: skip
+    """:class:`SealedLips` on a 1 ms grid of host time over ``-max_early_ms..max_late_ms``
+    (the sound's travel time taken off); None under 1 s of sealed lips or of audio."""
+    t = np.asarray(frame_t_ns, dtype=np.float64)
+    x = np.asarray(samples, dtype=np.float64)
+    hop = max(1, round(rate_hz / 1000.0))
+    n = len(x) // hop
+    if len(t) < 3 or n < 1000:
+        return None
+    loud = _loud_hops(x, rate_hz, cfg)
+    hop_t = np.asarray(sample_t_ns, dtype=np.float64)[: n * hop : hop]
+    t0 = min(t[0], hop_t[0])
+    ms = lambda v: np.round((v - t0) / 1e6).astype(np.int64)  # noqa: E731
+    size = int(max(ms(t[-1]), ms(hop_t[-1]))) + 1
+    heard, loud_ms = np.zeros(size), np.zeros(size)
+    heard[ms(hop_t)], loud_ms[ms(hop_t)] = 1.0, loud
+    # sealed between two sealed frames: a frame next to an open one leaves the instant the
+    # lips met or parted anywhere within a frame (at 30 fps, 17 ms either way on average)
+    closed = np.asarray(gap, dtype=np.float64) <= cfg.closed_gap
+    both = closed[:-1] & closed[1:] & (np.diff(t) < 1.6 * float(np.median(np.diff(t))))
+    grid = t0 + np.arange(size) * 1e6
+    i = np.searchsorted(t, grid, "right") - 1
+    ok = (i >= 0) & (i < len(t) - 1)
+    sealed = np.zeros(size)
+    sealed[ok] = both[i[ok]]
+    if sealed.sum() < 1000:
+        return None
+    offs = np.arange(-int(cfg.max_early_ms), int(cfg.max_late_ms) + 1)
+    frac = np.empty(len(offs))
+    for j, o in enumerate(offs):  # the sound made at lip time u is heard at u + o
+        lips, at = (
+            (sealed[: size - o], slice(o, None)) if o >= 0 else (sealed[-o:], slice(0, size + o))
+        )
+        frac[j] = np.dot(lips, loud_ms[at]) / max(np.dot(lips, heard[at]), 1.0)
+    lo, mid = float(frac.min()), float(np.median(frac))
+    if mid <= lo:
+        return None
+    travel_ms = cfg.mic_distance_m / SPEED_OF_SOUND_M_S * 1e3
+    return SealedLips(offs - travel_ms, (frac - lo) / (mid - lo))
+
+
 # ---- 3. pairing -----------------------------------------------------------------------------
 
 
@@ -359,12 +442,14 @@ def _agreed_run(
 
 def _runner_up(
     lo_ms: F64, hi_ms: F64, owner: npt.NDArray[np.int64], around_ms: tuple[float, float],
-    apart_ms: float,
+    apart_ms: float, sealed: SealedLips | None = None, sealed_max: float = np.inf,
 ) -> int:  # fmt: skip
     """The most owners that agree on an offset at least ``apart_ms`` from the agreed run
-    ``around_ms``: a rival reading (0 when there is none)."""
+    ``around_ms``, and not ruled out by the sealed lips: a rival reading (0 when none)."""
     grid, count = _agreement(lo_ms, hi_ms, owner, 0.25)
     far = (grid < around_ms[0] - apart_ms) | (grid > around_ms[1] + apart_ms)
+    if sealed is not None:
+        far &= sealed.at(grid) < sealed_max
     return int(count[far].max()) if far.any() else 0
 
 
@@ -400,9 +485,14 @@ def _pooled_crossing_ms(u_ms: F64, gap: F64, closed_gap: float) -> float:
 
 
 def pair_offset(
-    releases: Releases, bursts_ns: npt.ArrayLike, cfg: AvOffsetConfig, seed: int = 0
+    releases: Releases,
+    bursts_ns: npt.ArrayLike,
+    cfg: AvOffsetConfig,
+    seed: int = 0,
+    sealed: SealedLips | None = None,
 ) -> AvOffset:
-    """Pair lip releases with burst onsets and read the offset (see the module docstring)."""
+    """Pair lip releases with burst onsets and read the offset (see the module docstring);
+    with ``sealed``, an offset it rules out is no rival, and a reading it rules out is none."""
     b = np.sort(np.asarray(bursts_ns, dtype=np.float64))
     nr, nb = len(releases), len(b)
 
@@ -427,7 +517,8 @@ def pair_offset(
     lo_c, hi_c = lo[r_idx, b_idx] - tol, hi[r_idx, b_idx] + tol
     run = _agreed_run(lo_c, hi_c, r_idx, 0.25)
     coarse = float(np.mean(run))
-    rival = _runner_up(lo_c, hi_c, r_idx, run, float(np.median(hi_c - lo_c)))
+    rival = _runner_up(lo_c, hi_c, r_idx, run, float(np.median(hi_c - lo_c)), sealed,
+                       cfg.sealed_max)  # fmt: skip
     # each release keeps the burst whose interval lies nearest the agreed offset
     dist = np.maximum(np.maximum(lo_c - coarse, coarse - hi_c), 0.0)
     chosen: dict[int, int] = {}
@@ -467,10 +558,14 @@ def pair_offset(
         (int(releases.after_ns[r_idx[k]]), int(releases.by_ns[r_idx[k]]), int(b[b_idx[k]]))
         for k in ks
     )
-    measured = n >= cfg.min_pairs and n >= rival + cfg.min_margin
+    sealed_score = float(sealed.at(est)) if sealed is not None else float("nan")
+    sealed_ok = not sealed_score >= cfg.sealed_max  # NaN (no check) passes
+    measured = n >= cfg.min_pairs and n >= rival + cfg.min_margin and sealed_ok
     reliable = measured and unc <= cfg.max_uncertainty_ms and half <= cfg.max_bracket_ms
     note = "" if reliable else (
         f"only {n} release/burst pairs agree (need {cfg.min_pairs})" if n < cfg.min_pairs
+        else f"sealed lips disagree: at {est:+.0f} ms the lips are sealed over loud sound "
+        f"(score {sealed_score:.2f} >= {cfg.sealed_max:.2f})" if not sealed_ok
         else f"ambiguous: {n} pairs agree on {est:+.0f} ms, {rival} on another offset (need "
         f"{cfg.min_margin} fewer)" if n < rival + cfg.min_margin
         else f"pairs disagree: uncertainty {unc:.1f} ms > {cfg.max_uncertainty_ms:.0f} ms"
@@ -480,7 +575,7 @@ def pair_offset(
     )  # fmt: skip
     within = bool(-BUDGET_EARLY_MS <= est <= BUDGET_LATE_MS)
     return AvOffset(est, unc, spread, n, nr, nb, within, bool(reliable), measured, note=note,
-                    pairs=pairs, bracket_ms=half)  # fmt: skip
+                    pairs=pairs, bracket_ms=half, sealed_score=sealed_score)  # fmt: skip
 
 
 def estimate_av_offset(
@@ -504,7 +599,8 @@ def estimate_av_offset(
     st = np.asarray(sample_t_ns, dtype=np.float64)
     rel = lip_releases(frame_t_ns, gap, cfg)
     onsets = burst_onsets(samples, rate_hz, cfg)
-    res = pair_offset(rel, st[onsets] if len(onsets) else np.zeros(0), cfg)
+    sealed = sealed_lips(frame_t_ns, gap, samples, st, rate_hz, cfg)
+    res = pair_offset(rel, st[onsets] if len(onsets) else np.zeros(0), cfg, sealed=sealed)
     mouth = np.maximum(np.asarray(gap, dtype=np.float64), 0.0)
     env_t, env = speech_envelope(np.asarray(samples), st, rate_hz)
     lag, corr = envelope_lag(np.asarray(frame_t_ns, dtype=np.float64), mouth, env_t, env)

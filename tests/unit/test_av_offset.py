@@ -514,3 +514,53 @@ def face_image():
     from tests.unit.test_dataset import face
 
     return face.__wrapped__()
+
+
+def _sealed_take(late_ms: float = 20.0):
+    """A take's releases and sealed lips, and the true bursts heard after the releases."""
+    from fitting.av_offset import sealed_lips
+
+    cfg = AvOffsetConfig()
+    tk = _take(late_ms, 60.0, seed=3)
+    rel = lip_releases(tk.frame_t_ns, tk.gap, cfg)
+    sealed = sealed_lips(tk.frame_t_ns, tk.gap, tk.samples, tk.sample_t_ns, RATE, cfg)
+    true_ns = (np.array(tk.releases_s) + late_ms / 1000.0) * 1e9
+    return cfg, rel, sealed, true_ns
+
+
+def test_the_sealed_lips_read_the_truth_and_rule_out_a_far_offset() -> None:
+    cfg, _rel, sealed, _true = _sealed_take(20.0)
+    assert sealed is not None
+    assert sealed.at(20.0) < 0.1, sealed.at(20.0)  # closures heard as quiet
+    assert sealed.at(180.0) > cfg.sealed_max and sealed.at(-80.0) > cfg.sealed_max
+
+
+def test_a_rival_the_sealed_lips_rule_out_is_no_rival() -> None:
+    # five releases agree on +20 ms, four others on +180 ms (a /t k/ burst after each, by
+    # chance): ambiguous from the pairs alone; at +180 ms the lips would be sealed over the
+    # vowels, so that is no rival
+    cfg, rel, sealed, true_ns = _sealed_take(20.0)
+    inside = [
+        (int(k[0]), b)
+        for b in true_ns  # (release, its burst)
+        if len(k := np.nonzero((rel.after_ns <= b - 20e6) & (b - 20e6 <= rel.by_ns))[0])
+    ]
+    assert len(inside) >= 9, inside
+    bursts = np.array(
+        [b for _k, b in inside[:5]] + [rel.after_ns[k] + 180e6 for k, _b in inside[5:9]]
+    )
+    alone = pair_offset(rel, bursts, cfg)
+    assert not alone.measured and "ambiguous" in alone.note, alone.summary()
+    res = pair_offset(rel, bursts, cfg, sealed=sealed)
+    assert res.measured and abs(res.audio_late_ms - 20.0) < 5.0, (res.summary(), res.note)
+
+
+def test_a_reading_the_sealed_lips_rule_out_is_none() -> None:
+    # five releases each followed 180 ms later by a burst, and no other pair: the pairs agree,
+    # the sealed lips say the sound is not that late
+    cfg, rel, sealed, _true = _sealed_take(20.0)
+    bursts = rel.after_ns[:5] + 180e6
+    alone = pair_offset(rel, bursts, cfg)
+    assert alone.measured and abs(alone.audio_late_ms - 180.0) < 10.0, alone.summary()
+    res = pair_offset(rel, bursts, cfg, sealed=sealed)
+    assert not res.measured and not res.reliable and "sealed lips" in res.note, res.note
