@@ -47,6 +47,12 @@ offset is read from pairs of events, with no lip-lead constant anywhere:
    reliable only when that is at most ``max_bracket_ms`` (5 ms, the issue's bound) and the
    bootstrap std at most ``max_uncertainty_ms``: three pairs at 60 fps, or four at 30 fps,
    whose frames fall at much the same phase do not place the release within 5 ms.
+5. **Sealed lips** (:func:`sealed_lips`): with no events at all, for each trial offset, how
+   much loud sound above ``highpass_hz`` the audio carries while the lips are sealed
+   (closed in two successive frames), 0 at the least and 1 at a random offset's. Sealed lips
+   let no such sound out, but the dip is broad (the lips close ahead of their sound), so it
+   only rules out: an offset scoring ``sealed_max`` (0.5) or more is no rival in step 3 and
+   no reading ("sealed lips disagree"). It does not catch a reading a few tens of ms off.
 
 **Why not each release's interpolated crossing.** A frame is 16.7 ms at 60 fps and 33 ms at
 30 fps, and an opening of the lips takes about as long. Linearly interpolating each release's
