@@ -13,7 +13,9 @@ from inference.experiment import ExperimentConfig
 
 
 def test_scale_sizes_takes_and_steps_and_keeps_the_rest(tmp_path: Path) -> None:
-    cfg = ExperimentConfig(tmp_path, subject_seeds=(9, 8, 7, 6, 5, 4), steps=150, take_seconds=15)
+    cfg = ExperimentConfig(
+        tmp_path, n_train=4, subject_seeds=(9, 8, 7, 6, 5, 4), steps=150, take_seconds=15
+    )
     big = cfg.scaled(4)
     assert (big.take_seconds, big.steps) == (60.0, 600)
     assert (big.n_train, big.batch_size, big.lr, big.subject_seeds) == (
