@@ -114,7 +114,9 @@ def run(args: argparse.Namespace) -> int:
                 hint="e.g. --subject-seeds 7,2,3,4,5,6",
             ) from None
     if args.minutes is not None:
-        n = kw.get("n_train", 7) + kw.get("n_held_out", 2)
+        n = kw.get("n_train", ExperimentConfig.n_train) + kw.get(
+            "n_held_out", ExperimentConfig.n_held_out
+        )
         kw["take_seconds"] = round(args.minutes * 60.0 / (2 * n), 1)
     cfg = ExperimentConfig(
         out_dir=args.out,

@@ -25,16 +25,7 @@ def host_port(text: str) -> tuple[str, int]:
     Raises:
         argparse.ArgumentTypeError: not of that form.
     """
-    host, sep, port = text.rpartition(":")
-    if not sep:
-        host, port = "127.0.0.1", text
-    try:
-        n = int(port)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not HOST:PORT") from None
-    if not 1 <= n <= 65535:
-        raise argparse.ArgumentTypeError(f"port {n} is outside 1..65535")
-    return host or "127.0.0.1", n
+    return _address(text, "127.0.0.1", 1, "HOST:PORT")
 
 
 def listen_address(text: str) -> tuple[str, int]:
@@ -44,14 +35,20 @@ def listen_address(text: str) -> tuple[str, int]:
     Raises:
         argparse.ArgumentTypeError: not of that form.
     """
-    host, sep, port = text.rpartition(":")
+    return _address(text, "0.0.0.0", 0, "[HOST:]PORT")
+
+
+def _address(text: str, default_host: str, lowest: int, form: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` -> (host, port): ``default_host`` where the host is missing or empty,
+    the port within ``lowest..65535``; ``form`` names the expected form in the error."""
+    host, _sep, port = text.rpartition(":")
     try:
         n = int(port)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not [HOST:]PORT") from None
-    if not 0 <= n <= 65535:
-        raise argparse.ArgumentTypeError(f"port {n} is outside 0..65535")
-    return (host if sep and host else "0.0.0.0"), n
+        raise argparse.ArgumentTypeError(f"{text!r} is not {form}") from None
+    if not lowest <= n <= 65535:
+        raise argparse.ArgumentTypeError(f"port {n} is outside {lowest}..65535")
+    return host or default_host, n
 
 
 def add_output_arguments(parser: argparse.ArgumentParser) -> None:
