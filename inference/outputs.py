@@ -451,9 +451,9 @@ class VmcSender(_UdpOutput):
                     *((v, f) for v in (0.0, 0.0, 0.0, qx, qy, qz, qw)),
                 )
             )
-        for name, value in zip(BLENDSHAPE_NAMES, frame.blendshapes.tolist(), strict=True):
-            messages.append(self._message("/VMC/Ext/Blend/Val", (name, s), (value, f)))
-        messages.append(self._message("/VMC/Ext/Blend/Apply"))
+        values = np.asarray(frame.blendshapes, dtype=">f4").tobytes()
+        messages += [p + values[4 * k : 4 * k + 4] for k, p in enumerate(_BLEND_VAL_PREFIXES)]
+        messages.append(_BLEND_APPLY)
         return _bundles(messages, self.config.max_datagram_bytes)
 
     def send(self, frame: LiveFrame) -> None:
@@ -462,6 +462,23 @@ class VmcSender(_UdpOutput):
             self._send_datagram(datagram)
         self.stats.frames += 1
 
+
+def _osc_string(text: str) -> bytes:
+    """An OSC string: its UTF-8 bytes, NUL-terminated, padded with NULs to a multiple of 4."""
+    raw = text.encode()
+    return raw + b"\0" * (4 - len(raw) % 4)
+
+
+# The 52 ``/VMC/Ext/Blend/Val`` messages of a frame differ only by their float: each is its
+# address, type tags ",sf" and name (built once here) followed by the big-endian float32, so
+# a frame's blendshapes encode in one array conversion instead of 52 OSC message builds
+# (they were a sixth of the live worker's time spent sending; byte-for-byte the same as
+# pythonosc's, tested).
+_BLEND_VAL_PREFIXES = tuple(
+    _osc_string("/VMC/Ext/Blend/Val") + _osc_string(",sf") + _osc_string(n)
+    for n in BLENDSHAPE_NAMES
+)
+_BLEND_APPLY = _osc_string("/VMC/Ext/Blend/Apply") + _osc_string(",")
 
 # OSC bundle: "#bundle\0", 8-byte time tag (1 = immediately), then (int32 size, element)*.
 _BUNDLE_HEAD = b"#bundle\0" + (1).to_bytes(8, "big")

@@ -118,6 +118,34 @@ def test_vmc_every_frame_carries_all_52_names_and_apply_with_their_values() -> N
         np.testing.assert_array_equal(got[-(20 + k)], frame_values(k))
 
 
+def test_vmc_blend_messages_are_byte_for_byte_pythonosc_s() -> None:
+    """The precomputed Blend/Val prefixes (one array conversion per frame) encode exactly as
+    pythonosc's message builder does, for every name and for awkward values."""
+    from pythonosc.osc_message_builder import OscMessageBuilder
+
+    def built(address: str, *args: tuple[object, str]) -> bytes:
+        b = OscMessageBuilder(address=address)
+        for v, kind in args:
+            b.add_arg(v, kind)
+        return bytes(b.build().dgram)
+
+    values = np.array([0.0, -0.0, 1.0, 0.5, 1e-8, 0.123456789, 0.99999994] * 8)[:52]
+    frame = LiveFrame(5_000_000_000, 7, values.astype(np.float32), frame_pose(0))
+    tx = VmcSender(VmcConfig(port=9))
+    try:
+        (datagram,) = tx.encode(frame)
+    finally:
+        tx.close()
+    expected = [
+        built("/VMC/Ext/Blend/Val", (n, "s"), (float(np.float32(v)), "f"))
+        for n, v in zip(BLENDSHAPE_NAMES, values, strict=True)
+    ]
+    expected.append(built("/VMC/Ext/Blend/Apply"))
+    tail = b"".join(len(m).to_bytes(4, "big") + m for m in expected)
+    assert datagram.endswith(tail)
+    assert osc_bundle.OscBundle(datagram).num_contents == 4 + 52 + 1
+
+
 def test_vmc_root_is_the_head_in_unity_axes() -> None:
     """Root position: metres from the reference, Unity axes (right = performer's right, y up,
     z toward the camera); quaternion: the head rotation's (qx, qy, qz, qw)."""
