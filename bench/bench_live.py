@@ -36,6 +36,7 @@ per frame, frames delivered vs sent (no frame may be dropped) and the load avera
 from __future__ import annotations
 
 import argparse
+import itertools
 import multiprocessing as mp
 import os
 import sys
@@ -117,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="decode and track on a thread of their own (both: each, back to back)")  # fmt: skip
     p.add_argument("--shed-age-ms", default="25", help="LiveConfig.shed_age_ns in ms; a list "
                    "(25,16) runs each back to back")  # fmt: skip
+    p.add_argument("--budget-frames", default=None, help="LiveConfig.budget_frames (default: "
+                   "LiveConfig's); a list (2,1.75) runs each back to back")  # fmt: skip
     args = p.parse_args(argv)
     width, height = (int(v) for v in args.size.lower().split("x"))
     cores = [int(c) for c in args.cores.split(",")] if args.cores else None
@@ -144,25 +147,33 @@ def main(argv: list[str] | None = None) -> int:
     tracks = {"on": [True], "off": [False], "both": [True, False]}[args.track_thread]
     rows = []
     ok = True
-    for n_busy in busy_counts:
-        for shedding in sheds:
-            for track in tracks:
-                for age_ms in (float(a) for a in args.shed_age_ms.split(",")):
-                    case = (f"busy {n_busy}, {'shedding' if shedding else 'queueing'}, "
-                            f"track thread {'on' if track else 'off'}, shed age {age_ms:g} ms")  # fmt: skip
-                    row, good = _run_case(
-                        args, cfg, model, context, loop, cores, n_busy, shedding, tmp, track,
-                        round(age_ms * 1e6),
-                    )  # fmt: skip
-                    rows.append((case, row))
-                    ok = ok and good
+    from inference.live import LiveConfig
+
+    ages = [float(a) for a in args.shed_age_ms.split(",")]
+    budgets = (
+        [float(b) for b in args.budget_frames.split(",")]
+        if args.budget_frames
+        else [LiveConfig.budget_frames]
+    )
+    for n_busy, shedding, track, age_ms, budget in itertools.product(
+        busy_counts, sheds, tracks, ages, budgets
+    ):
+        case = (f"busy {n_busy}, {'shedding' if shedding else 'queueing'}, "
+                f"track thread {'on' if track else 'off'}, shed age {age_ms:g} ms, "
+                f"budget {budget:g} frames")  # fmt: skip
+        row, good = _run_case(
+            args, cfg, model, context, loop, cores, n_busy, shedding, tmp, track,
+            round(age_ms * 1e6), budget,
+        )  # fmt: skip
+        rows.append((case, row))
+        ok = ok and good
     if len(rows) > 1:
         print("\nside by side (one invocation, back to back):")
     _print_table(rows)
     return 0 if ok else 1
 
 
-def _run_case(args, cfg, model, context, loop, cores, n_busy, shedding, tmp, track, age_ns):  # type: ignore[no-untyped-def]
+def _run_case(args, cfg, model, context, loop, cores, n_busy, shedding, tmp, track, age_ns, budget):  # type: ignore[no-untyped-def]
     """One run of the live path on a fresh simulated world; its figures for the table."""
     from inference.live import LiveConfig, run_live
     from sim.devices import SimWorld
@@ -184,6 +195,7 @@ def _run_case(args, cfg, model, context, loop, cores, n_busy, shedding, tmp, tra
         shed_stale_frames=shedding,
         track_thread=track,
         shed_age_ns=age_ns,
+        budget_frames=budget,
     )
     busy = [mp.Process(target=_spin, args=(cores,), daemon=True) for _ in range(n_busy)]
     for b in busy:

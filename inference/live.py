@@ -170,8 +170,14 @@ class LiveConfig:
             network (``overtaken``), and skips audio-only outputs as stale past it.
         budget_frames: the latency a frame is shed to keep, in frame intervals (of the
             camera's measured rate): a frame whose age at the network plus the rest of its
-            work (as the recent frames took it) would pass this, with a newer one waiting,
-            is dropped as ``overtaken`` (default 2: issue #14's bound, 33.3 ms at 60 fps).
+            work (as the recent frames took it) would pass this, or whose network call
+            ran so long that its sends would, with a newer one waiting, is dropped as
+            ``overtaken``. Default 1.75 (29.2 ms at 60 fps): a quarter of a frame below
+            issue #14's bound of 2 (33.3 ms), because the rest of a frame's work is
+            estimated from a mean and a frame can still lose its core after the check.
+            Under ``bench_live.py --busy 2`` (docs/benchmarks.md, "Live under load") 2
+            gave a p99 of 33.3 ms, 1.75 30.2 ms at nearly the same frames sent (43.4
+            against 44.1 a second), 1.5 28.4 ms but 37.4 frames a second.
         track_thread: under a real clock, decode and track on a thread of their own, a
             frame ahead of the worker (its wait for a frame's audio then overlaps the next
             frame's tracking). Off by default: it sends more frames under contention (2008
@@ -202,7 +208,7 @@ class LiveConfig:
     shed_stale_frames: bool = True
     shed_age_ns: int = 25 * _MS
     opencv_threads: int | None = 1
-    budget_frames: float = 2.0
+    budget_frames: float = 1.75
     track_thread: bool = False
 
     def __post_init__(self) -> None:
@@ -219,7 +225,7 @@ class LiveConfig:
         if not 0.5 <= self.budget_frames <= 60:
             raise ConfigError(
                 f"budget_frames must be in [0.5, 60], got {self.budget_frames}",
-                hint="Use the default, 2 frame intervals.",
+                hint="Use the default, 1.75 frame intervals.",
             )
         if self.opencv_threads is not None and not 1 <= self.opencv_threads <= 64:
             raise ConfigError(
@@ -902,6 +908,7 @@ class _Worker:
         self._shedding = cfg.shed_stale_frames and now_ns is not None
         self._next_image_ns = 0
         self._rest_ns = 0  # recent wall time from the network call to the outputs sent
+        self._send_ns = 0  # recent wall time from the network's answer to the outputs sent
         self._audio_map: tuple[int, int, float] | None = None  # (sample, host ns, rate)
         self._last_seq = 0
         self._last_t_ns = 0  # time of the last output (video or audio-only)
@@ -1073,6 +1080,24 @@ class _Worker:
         late = age > self.cfg.shed_age_ns or age + self._rest_ns > budget
         return late and self._newer_waiting()
 
+    def _late_after_network(self, last_input_ns: int, t_rest_ns: int) -> bool:
+        """Whether the frame in hand, its network call done, would now be sent later than
+        ``budget_frames`` frame intervals after its last input (its age plus what smoothing
+        and the sends have lately taken) while a newer frame waits: the network call ran
+        long (the worker lost its core during it, or the call itself was slow), and sending
+        this frame would only delay the newer one. Dropped there, it counts as
+        ``overtaken`` (shedding under a real clock only). The network's time still feeds
+        the estimate of the rest of a frame's work, so the check before the network learns
+        of it."""
+        if not self._shedding or self.now_ns is None:
+            return False
+        now = self.now_ns()
+        budget = self.cfg.budget_frames * self._rgb_period_ns
+        if now - last_input_ns + self._send_ns <= budget or not self._newer_waiting():
+            return False
+        self._rest_ns += (now - t_rest_ns + self._send_ns - self._rest_ns) // 5
+        return True
+
     def _preview_image(self, rgb: VideoFrame) -> npt.NDArray[np.uint8] | None:
         """The colour frame for the preview, or None (the page keeps its image, or has the
         camera's JPEG already) when one was handed over within the preview's image period
@@ -1169,6 +1194,10 @@ class _Worker:
         t_inf = time.perf_counter_ns()
         out = self.model.predict(crop, mel, audio_present=audio_ok, video_present=video_ok)
         infer_ns = time.perf_counter_ns() - t_inf
+        if self._late_after_network(last_input, t_rest):
+            self.bundles.drop("overtaken")
+            return
+        t_send = self.now_ns() if self.now_ns is not None else 0
         # after audio-only outputs (the camera was away) time goes on from the newest
         t_smooth = max(b.t_host_ns, self._last_t_ns + 1)
         weights, pose = self.smoother.update(
@@ -1202,6 +1231,7 @@ class _Worker:
             sent = self.now_ns()
             # what the rest of a frame takes (network, smoothing, sends), smoothed over ~5
             self._rest_ns += (sent - t_rest - self._rest_ns) // 5
+            self._send_ns += (sent - t_send - self._send_ns) // 5
             self.added.append(sent - last_input)
             if self.cfg.replay:
                 self.e2e.append(sent - rgb.stamp.t_host_ns)  # its due time, replay's clock

@@ -420,10 +420,54 @@ def test_a_frame_overtaken_before_the_network_is_dropped_and_counted() -> None:
     assert v.n_outputs == 1 and vmodel.calls == 1 and v.bundles.shed["overtaken"] == 0
 
 
+class _SlowModel(_FakeModel):
+    """A network call that takes ``ns`` on the fake clock (the worker lost its core)."""
+
+    def __init__(self, now: list[int], ns: int) -> None:
+        super().__init__()
+        self.now, self.ns = now, ns
+
+    def predict(self, crop, mel, audio_present, video_present):  # type: ignore[no-untyped-def]
+        self.now[0] += self.ns
+        return super().predict(crop, mel, audio_present, video_present)
+
+
+def test_a_frame_whose_network_call_ran_past_the_budget_is_dropped_before_the_sends() -> None:
+    """Fresh at the network (5 ms), but the call took 30 ms: with a newer frame waiting it
+    would go out 35 ms after its last input, past the budget (1.75 frame intervals, 29.2
+    ms), so it is dropped as overtaken before the sends, and the rest-of-work estimate
+    learns the slow call. With nothing newer waiting, or a call that stays inside the budget, it goes out."""
+    now = [0]
+    w, _, _ = _worker(now)
+    slow = _SlowModel(now, 30_000_000)
+    w.model = slow
+    w.bundles.put(_bundle(2))  # a newer frame waits
+    now[0] = FRAME_NS + 5_000_000
+    w.process(_bundle(1))
+    assert w.bundles.shed["overtaken"] == 1 and slow.calls == 1 and w.n_outputs == 0
+    assert w._rest_ns == 30_000_000 // 5
+    slow.ns = 10_000_000  # 5 + 10 ms: inside the budget, goes out
+    now[0] = FRAME_NS + 5_000_000
+    w.process(_bundle(1))
+    assert w.n_outputs == 1 and w.bundles.shed["overtaken"] == 1
+    u, _, _ = _worker(now)  # nothing newer waits: late, but it goes out
+    u.model = _SlowModel(now, 30_000_000)
+    now[0] = 2 * FRAME_NS + 5_000_000
+    u.process(_bundle(2))
+    assert u.n_outputs == 1 and u.bundles.shed["overtaken"] == 0
+    # under virtual time nothing is dropped there
+    v, _, _ = _worker(None)
+    v.model = _SlowModel(now, 30_000_000)
+    v.bundles.put(_bundle(4))
+    v.process(_bundle(3, arrival_ns=0))
+    assert v.n_outputs == 1 and v.bundles.shed["overtaken"] == 0
+
+
 def test_a_frame_that_would_pass_the_budget_with_the_rest_of_its_work_is_dropped() -> None:
     """10 ms old at the network, when the network and the sends have lately taken 30 ms:
-    it would go out 40 ms after its last input, past 2 frame intervals (33.3 ms), so with a
-    newer frame waiting it is dropped; with the rest taking 15 ms it goes out."""
+    it would go out 40 ms after its last input, past the budget (1.75 frame intervals, 29.2
+    ms), so with a newer frame waiting it is dropped; with the rest taking 15 ms it goes
+    out."""
     now = [0]
     w, model, _ = _worker(now)
     w._rest_ns = 30_000_000
