@@ -134,6 +134,14 @@ class ExperimentConfig:
             22 Dec: flat validation curves, every check no), a constant 5e-4 saturated the
             speech head; a short warm-up to 1e-3, cosine decay and clipping at norm 1 train
             in a few hundred steps (docs/experiments.md, "22 Dec, session 6").
+        closure_weight: the training's lip-closure hinge (``inference.losses.closure_term``,
+            on the labels' lips only). 1.0: per frame, the gap ``jawOpen - mouthClose``
+            then weighs as much as the 52 blendshapes together weigh in the paper's
+            ``blendshape`` term (which gives each control 1 / 52 of a frame, so the gap alone
+            only about 1 / 100 there), so it can outweigh the temporal term's pull towards a
+            smooth mouth (20 / 52 per control) at the sealed frames that session 6's audio
+            left open, while its open-side hinge holds back false closures alike. Chosen by
+            this reasoning, not on a run (docs/experiments.md, "22 Dec, session 7").
         rgb_fps, depth_fps: the simulated camera (30 fps halves the rendering cost).
         systems: which systems to train (names from :data:`SYSTEMS`).
         subject_seeds: sim identities, in order (train subjects first).
@@ -160,6 +168,7 @@ class ExperimentConfig:
     lr_schedule: str = "cosine"
     warmup_frac: float = 0.05
     grad_clip: float = 1.0
+    closure_weight: float = 1.0
     rgb_fps: float = 30.0
     depth_fps: float = 15.0
     systems: tuple[str, ...] = tuple(s.name for s in SYSTEMS)
@@ -202,6 +211,11 @@ class ExperimentConfig:
             raise ConfigError(
                 f"need lr > 0, grad_clip >= 0 and warmup_frac in [0, 1), got {self.lr}, "
                 f"{self.grad_clip}, {self.warmup_frac}"
+            )
+        if not 0.0 <= self.closure_weight <= 1e3:
+            raise ConfigError(
+                f"closure_weight must be in [0, 1000] (0: off), got {self.closure_weight}",
+                hint="e.g. --closure-weight 0 for the paper's loss alone.",
             )
         if not 0.0 <= self.tie_rel < 1.0:
             raise ConfigError(f"tie_rel must be in [0, 1), got {self.tie_rel}")
@@ -348,7 +362,8 @@ def validation_clips(data_dir: Path, held_out: Sequence[str], context: str) -> A
 
 
 def validation_row(trainer: Any, batch: Any) -> dict[str, float]:
-    """The training loss (both inputs, no dropout, no jitter) on held-out clips, and the speech
+    """The paper's training loss (both inputs, no dropout, no jitter; without the closure hinge,
+    so that curves compare across closure weights) on held-out clips, and the speech
     MAE with both inputs, audio only and video only (the zero inputs of modality dropout)."""
     import torch
 
@@ -383,22 +398,15 @@ def validation_row(trainer: Any, batch: Any) -> dict[str, float]:
     return row
 
 
-def train_system(
+def train_config(
     cfg: ExperimentConfig, system: System, data_dir: Path, held_out: Sequence[str]
-) -> Path:
-    """Train (or resume) one system into ``OUT/runs/NAME`` and export its model.
+) -> Any:
+    """The ``inference.train.TrainConfig`` of one system, into ``OUT/runs/NAME``."""
+    from inference.train import TrainConfig
 
-    Writes ``RUN/curves.json``: ``train`` (the trainer's log rows: step, mean loss since the
-    last row) and ``val`` (:func:`validation_row` every ``steps // VAL_POINTS`` steps on the
-    held-out subjects). A resumed run keeps the rows up to its checkpoint's step.
-    """
-    from inference.export import export_checkpoint
-    from inference.train import TrainConfig, Trainer
-
-    run = cfg.out_dir / "runs" / system.name
-    tc = TrainConfig(
+    return TrainConfig(
         data_dir=data_dir,
-        out_dir=run,
+        out_dir=cfg.out_dir / "runs" / system.name,
         audio_drop=system.audio_drop,
         video_drop=system.video_drop,
         context=system.context,
@@ -409,6 +417,7 @@ def train_system(
         lr_schedule=cfg.lr_schedule,
         warmup_steps=int(cfg.steps * cfg.warmup_frac),
         grad_clip=cfg.grad_clip,
+        closure_weight=cfg.closure_weight,
         seed=cfg.seed,
         num_threads=cfg.threads,
         log_every=max(min(10, cfg.steps // 20), 1),
@@ -416,6 +425,22 @@ def train_system(
         held_out_subjects=tuple(held_out),
         progress=cfg.progress,
     )
+
+
+def train_system(
+    cfg: ExperimentConfig, system: System, data_dir: Path, held_out: Sequence[str]
+) -> Path:
+    """Train (or resume) one system into ``OUT/runs/NAME`` and export its model.
+
+    Writes ``RUN/curves.json``: ``train`` (the trainer's log rows: step, mean loss since the
+    last row) and ``val`` (:func:`validation_row` every ``steps // VAL_POINTS`` steps on the
+    held-out subjects). A resumed run keeps the rows up to its checkpoint's step.
+    """
+    from inference.export import export_checkpoint
+    from inference.train import Trainer
+
+    tc = train_config(cfg, system, data_dir, held_out)
+    run = tc.out_dir
     t0 = time.perf_counter()
     trainer = Trainer(tc)
     curves_path = run / "curves.json"

@@ -252,7 +252,8 @@ def format_report(rep: dict[str, Any], command: str) -> str:
         f"{c['subject_seeds'][: c['n_train'] + c['n_held_out']]}), a clean and a challenging take "
         f"each ({c['take_seconds']} s, {c['rgb_fps']} fps), targets = the simulator's ground truth "
         f"(labels source `sim-truth`, not the labeller); {c['steps']} steps of {c['batch_size']} "
-        f"clips per system, Adam lr {c['lr']}, seed {c['seed']}. Held-out subjects only. Time "
+        f"clips per system, Adam lr {c['lr']}, closure weight {c.get('closure_weight', 0.0)}, "
+        f"seed {c['seed']}. Held-out subjects only. Time "
         "spent (all invocations): "
         + ", ".join(f"{k} {v:.0f} s" for k, v in rep["timings_s"].items())
         + ".",

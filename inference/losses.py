@@ -22,6 +22,20 @@ term needs both frames valid) and, when the sample's video was dropped, only the
 blendshapes count (their absolute and temporal terms): pose, landmarks and the 21 other
 blendshapes are not learnable from audio, so their terms are zero for that sample.
 
+Closure (optional, ``closure_weight`` in training; not one of the paper's terms). The lips are
+closed where ``jawOpen - mouthClose <= LIPS_CLOSED_GAP`` (the rule of ``inference.evaluate``'s
+``lips_closed``), and this term reads that rule on the TARGET blendshapes only, never on any
+phone or bilabial flag of a simulator's truth: a studio has only labels. With the gap
+``g = jawOpen - mouthClose`` of prediction ``p`` and target ``y``, on each blendshape-valid frame
+
+* target closed: ``relu(g_p - g_y)^2``, the prediction no more open than the target;
+* target open: ``relu(min(g_y, 2 * LIPS_CLOSED_GAP) - g_p)^2``, no false closure: the prediction
+  no more closed than the target, and only near closure (under twice the threshold), so that
+  the term does not turn into an MSE on every open frame.
+
+Both sides count alike per frame, so the network trades misses against false closures. The
+two controls are speech controls, so the term counts under video dropout too.
+
 Normalisation. Each term is a sum over its masked elements divided by the NOMINAL element
 count (B * T * dims, or B * (T - 1) * dims), not by the number of unmasked ones. A masked sample
 therefore contributes zero rather than re-weighting the rest, and the mean over a batch split
@@ -34,7 +48,8 @@ from collections.abc import Mapping
 
 import torch
 
-from fitting.arkit import N_BLENDSHAPES, SPEECH_MASK
+from fitting.arkit import INDEX, N_BLENDSHAPES, SPEECH_MASK
+from inference.evaluate import LIPS_CLOSED_GAP
 
 LOSS_WEIGHTS: dict[str, float] = {
     "blendshape": 1.0,
@@ -52,6 +67,33 @@ VALID_HEAD_POSE = 2
 VALID_LANDMARKS = 4
 
 
+CLOSURE = "closure"
+_JAW, _CLOSE = INDEX["jawOpen"], INDEX["mouthClose"]
+
+
+def loss_weights(closure_weight: float = 0.0) -> dict[str, float]:
+    """The paper's weights, plus the closure term's when ``closure_weight > 0``."""
+    if closure_weight == 0.0:
+        return dict(LOSS_WEIGHTS)
+    return {**LOSS_WEIGHTS, CLOSURE: closure_weight}
+
+
+def lip_gap(blendshapes: torch.Tensor) -> torch.Tensor:
+    """``jawOpen - mouthClose`` of ``(..., 52)`` blendshapes; closed at or below
+    ``LIPS_CLOSED_GAP``."""
+    return blendshapes[..., _JAW] - blendshapes[..., _CLOSE]
+
+
+def closure_term(p_bs: torch.Tensor, y_bs: torch.Tensor, m_bs: torch.Tensor) -> torch.Tensor:
+    """The closure hinge (module docstring) over the (B, T) frames where ``m_bs`` is 1,
+    normalised by B * T."""
+    g_p, g_y = lip_gap(p_bs), lip_gap(y_bs)
+    closed = g_y <= LIPS_CLOSED_GAP
+    under = torch.relu(g_p - g_y)
+    over = torch.relu(torch.clamp(g_y, max=2.0 * LIPS_CLOSED_GAP) - g_p)
+    return _masked_sq(torch.where(closed, under, over), m_bs)
+
+
 def _masked_sq(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """sum(mask * err^2) / err.numel(); mask broadcasts over err."""
     return (err.square() * mask).sum() / err.numel()
@@ -63,7 +105,7 @@ def loss_terms(
     valid: torch.Tensor,
     video_present: torch.Tensor,
 ) -> dict[str, torch.Tensor]:
-    """The seven unweighted terms.
+    """The seven unweighted terms of the paper and the closure term (``CLOSURE``).
 
     Args:
         pred, target: ``blendshapes`` (B, T, 52), ``head_pose`` (B, T, 6), ``landmarks``
@@ -101,11 +143,13 @@ def loss_terms(
         "rotation_temp": _masked_sq(d_pose[..., :3], m_pose_pair),
         "translation_temp": _masked_sq(d_pose[..., 3:], m_pose_pair),
         "landmarks": _masked_sq(p_lm - y_lm, m_lm[:, :, None, None]),
+        CLOSURE: closure_term(p_bs, y_bs, m_bs),
     }
 
 
 def total_loss(
     terms: Mapping[str, torch.Tensor], weights: Mapping[str, float] = LOSS_WEIGHTS
 ) -> torch.Tensor:
-    """Weighted sum of the terms."""
+    """Weighted sum of the terms that ``weights`` names (the paper's by default; see
+    :func:`loss_weights`)."""
     return sum((weights[k] * terms[k] for k in weights), start=torch.zeros(()))

@@ -2,7 +2,8 @@
 
 One step takes ``batch_size`` clips of ``clip_len`` consecutive frames per process, draws the
 modality dropout for each clip, runs the network on every frame and minimises
-``losses.total_loss`` with Adam (lr 1e-4, batch 32 in the paper).
+``losses.total_loss`` with Adam (lr 1e-4, batch 32 in the paper), plus the closure hinge
+(``losses.closure_term``) at ``closure_weight`` when that is above 0 (off by default).
 
 Modality dropout (per clip, the paper builds batches that mix audio-only, video-only and
 audiovisual samples): one uniform number ``u`` per clip decides; ``u < audio_drop`` drops the
@@ -58,11 +59,13 @@ from capture.errors import ConfigError
 from fitting.cluster import made_by
 from inference.features import NormStats
 from inference.losses import (
+    CLOSURE,
     LOSS_WEIGHTS,
     VALID_BLENDSHAPES,
     VALID_HEAD_POSE,
     VALID_LANDMARKS,
     loss_terms,
+    loss_weights,
     total_loss,
 )
 from inference.model import AVNet, NetConfig, load_weights
@@ -89,6 +92,7 @@ _RESUME_KEYS = (
     "lr_schedule",
     "warmup_steps",
     "grad_clip",
+    "closure_weight",
 )
 # A checkpoint written before a key existed was trained with this value of it.
 _RESUME_DEFAULTS: dict[str, Any] = {
@@ -97,6 +101,7 @@ _RESUME_DEFAULTS: dict[str, Any] = {
     "lr_schedule": "constant",
     "warmup_steps": 0,
     "grad_clip": 0.0,
+    "closure_weight": 0.0,
 }
 LR_SCHEDULES = ("constant", "cosine")
 DEVICES = ("auto", "cpu", "cuda")
@@ -119,6 +124,9 @@ class TrainConfig:
             ``steps`` along half a cosine, after the warm-up); see :func:`lr_at`.
         warmup_steps: steps of linear warm-up from ``lr / warmup_steps`` to ``lr`` (0: none).
         grad_clip: the gradients' global L2 norm is clipped to this before each step (0: off).
+        closure_weight: weight of the closure hinge (``losses.closure_term``: lips no more
+            open than the label's where the label's are closed, no more closed where they are
+            open); 0, the paper's loss, by default.
         seed: initial weights, sample order and dropout draws.
         video_only: the paper's baseline, no audio branch.
         num_threads: torch intra-op threads.
@@ -153,6 +161,7 @@ class TrainConfig:
     lr_schedule: str = "constant"
     warmup_steps: int = 0
     grad_clip: float = 0.0
+    closure_weight: float = 0.0
     seed: int = 0
     video_only: bool = False
     num_threads: int = 2
@@ -205,6 +214,11 @@ class TrainConfig:
             )
         if not self.grad_clip >= 0.0:
             raise ConfigError(f"grad_clip must be >= 0 (0: off), got {self.grad_clip}")
+        if not 0.0 <= self.closure_weight <= 1e3:
+            raise ConfigError(
+                f"closure_weight must be in [0, 1000] (0: off), got {self.closure_weight}",
+                hint="e.g. 1.0: per frame, the lip gap then weighs as much as the 52 blendshapes.",
+            )
         if self.device not in DEVICES:
             raise ConfigError(f"device must be one of {DEVICES}, got {self.device!r}")
         if self.amp not in AMP_MODES:
@@ -571,6 +585,7 @@ class Trainer:
                 hint="Use a smaller batch_size or more data.",
             )
         self.batches = StepBatches(self.dataset, self.sampler, cfg.batch_size)
+        self.loss_weights = loss_weights(cfg.closure_weight)
         self.net = AVNet(cfg.net_config)
         self.step = 0
         self.history: list[dict[str, float]] = []
@@ -688,7 +703,7 @@ class Trainer:
                 "landmarks": landmarks,
             }
             terms = loss_terms(pred, target, _to(batch.valid, dev), _to(video_present, dev))
-            loss = total_loss(terms)
+            loss = total_loss(terms, self.loss_weights)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip > 0:
@@ -705,7 +720,7 @@ class Trainer:
     def _log_row(self) -> None:
         if not self._pending:
             return
-        keys = ["loss", *LOSS_WEIGHTS]
+        keys = ["loss", *LOSS_WEIGHTS, CLOSURE]
         row = {"step": float(self.step)}
         row.update({k: float(np.mean([p[k] for p in self._pending])) for k in keys})
         self.history.append(row)
@@ -722,7 +737,7 @@ class Trainer:
                 "train_config": self.cfg.to_json_dict(),
                 "net_config": self.cfg.net_config.to_dict(),
                 "norm_stats": json.loads(self.norm.to_json()),
-                "loss_weights": LOSS_WEIGHTS,
+                "loss_weights": self.loss_weights,
                 "history": self.history,
                 "world_size": self.world_size,
                 "device": str(self.device),

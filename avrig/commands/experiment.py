@@ -35,6 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--lr-schedule", choices=("constant", "cosine"), default=None,
         help="cosine (the default: decay to 0 at the last step) or constant",
     )  # fmt: skip
+    p.add_argument(
+        "--closure-weight", type=float, default=None,
+        help="weight of the training's lip-closure hinge (default: ExperimentConfig's; 0: off)",
+    )  # fmt: skip
     p.add_argument("--take-seconds", type=float, default=None, help="length of each take")
     p.add_argument("--train-subjects", type=int, default=None)
     p.add_argument("--held-out-subjects", type=int, default=None)
@@ -97,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
         ("batch_size", args.batch),
         ("lr", args.lr),
         ("lr_schedule", args.lr_schedule),
+        ("closure_weight", args.closure_weight),
         ("take_seconds", args.take_seconds),
         ("n_train", args.train_subjects),
         ("n_held_out", args.held_out_subjects),

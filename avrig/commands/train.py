@@ -38,6 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--grad-clip", type=float, default=0.0, help="clip the gradients' L2 norm (0: off)"
     )
+    parser.add_argument(
+        "--closure-weight", type=float, default=0.0,
+        help="weight of the lip-closure hinge on the labels' closed / open lips (0: off, the paper's loss)",
+    )  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--video-only", action="store_true", help="the paper's baseline")
@@ -105,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
         lr_schedule=args.lr_schedule,
         warmup_steps=args.warmup_steps,
         grad_clip=args.grad_clip,
+        closure_weight=args.closure_weight,
         seed=args.seed,
         video_only=args.video_only,
         num_threads=args.threads,

@@ -54,3 +54,20 @@ def test_training_schedule_reaches_each_system_and_bad_values_are_refused(tmp_pa
     for bad in ({"lr": 0.0}, {"grad_clip": -1.0}, {"warmup_frac": 1.0}):
         with pytest.raises(ConfigError):
             ExperimentConfig(tmp_path, **bad)
+
+
+def test_closure_weight_reaches_every_system_and_bad_values_are_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from inference.experiment import SYSTEMS, train_config
+
+    assert ExperimentConfig(tmp_path).closure_weight > 0  # the experiment trains the hinge
+    cfg = ExperimentConfig(tmp_path, closure_weight=2.5)
+    for s in SYSTEMS:
+        tc = train_config(cfg, s, tmp_path / "ds", ("sim07",))
+        assert tc.closure_weight == 2.5 and tc.out_dir == tmp_path / "runs" / s.name
+    with pytest.raises(ConfigError, match="closure_weight"):
+        ExperimentConfig(tmp_path, closure_weight=-1.0)
+    argv = ["experiment", "paper", "--out", str(tmp_path / "e"), "--closure-weight", "-1"]
+    assert main(argv) == 2
+    assert "closure_weight" in capsys.readouterr().err

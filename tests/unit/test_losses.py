@@ -5,8 +5,16 @@ from __future__ import annotations
 import pytest
 import torch
 
-from fitting.arkit import OTHER_INDICES, SPEECH_INDICES
-from inference.losses import LOSS_WEIGHTS, loss_terms, total_loss
+from fitting.arkit import INDEX, OTHER_INDICES, SPEECH_INDICES
+from inference.evaluate import LIPS_CLOSED_GAP, lips_closed
+from inference.losses import (
+    CLOSURE,
+    LOSS_WEIGHTS,
+    closure_term,
+    loss_terms,
+    loss_weights,
+    total_loss,
+)
 
 ALL = 1 | 2 | 4
 
@@ -99,3 +107,46 @@ def test_the_mean_over_a_split_batch_is_the_mean_of_the_halves():
         for s in (slice(0, 4), slice(4, 8))
     ]
     assert float(whole) == pytest.approx(float(sum(halves) / 2), rel=1e-6)
+
+
+# ---- the closure hinge (on the labels' lips only) --------------------------------------------
+
+
+def lips(jaw: float, close: float, b: int = 1, t: int = 2) -> torch.Tensor:
+    bs = torch.zeros(b, t, 52)
+    bs[..., INDEX["jawOpen"]], bs[..., INDEX["mouthClose"]] = jaw, close
+    return bs
+
+
+def test_closure_term_is_zero_on_the_label_and_not_one_of_the_papers_weights():
+    y = batch()
+    y["blendshapes"][0, :, INDEX["mouthClose"]] = y["blendshapes"][0, :, INDEX["jawOpen"]]  # sealed
+    valid, video = torch.full((4, 2), ALL), torch.ones(4, dtype=torch.bool)
+    terms = loss_terms(y, y, valid, video)
+    assert float(terms[CLOSURE]) == 0.0
+    assert CLOSURE not in LOSS_WEIGHTS and loss_weights(0.0) == LOSS_WEIGHTS
+    assert loss_weights(2.0) == {**LOSS_WEIGHTS, CLOSURE: 2.0}
+
+
+def test_a_closed_label_predicted_open_costs_its_squared_excess_gap():
+    m = torch.ones(1, 2)
+    y = lips(0.30, 0.30)  # sealed: gap 0
+    assert float(closure_term(lips(0.40, 0.30), y, m)) == pytest.approx(0.01, rel=1e-5)
+    assert float(closure_term(lips(0.30, 0.35), y, m)) == 0.0  # more closed than the label: free
+    assert float(closure_term(lips(0.40, 0.30), y, torch.zeros(1, 2))) == 0.0  # invalid frames
+    # an open label (gap 0.3) predicted closed costs the gap it lacks, up to 2 x the threshold
+    open_y = lips(0.40, 0.10)
+    want = (2 * LIPS_CLOSED_GAP) ** 2
+    assert float(closure_term(lips(0.10, 0.10), open_y, m)) == pytest.approx(want, rel=1e-5)
+    assert float(closure_term(lips(0.25, 0.10), open_y, m)) == 0.0  # open enough: no MSE there
+
+
+def test_closure_gradient_closes_the_lips_of_a_closed_label():
+    pb = lips(0.40, 0.30).requires_grad_()
+    closure_term(pb, lips(0.30, 0.30), torch.ones(1, 2)).backward()
+    g = pb.grad[..., [INDEX["jawOpen"], INDEX["mouthClose"]]]
+    assert (g[..., 0] > 0).all() and (g[..., 1] < 0).all()  # descent: jaw down, mouthClose up
+    assert int((pb.grad != 0).sum()) == 4  # those two controls only
+    # and a training step along it reaches the closure that evaluate counts
+    step = (pb - 0.6 * pb.grad).detach()
+    assert bool(lips_closed(step.numpy()).all())

@@ -319,3 +319,40 @@ def test_scheduled_clipped_run_resumes_exactly_and_uses_its_rate(data, tmp_path)
     unclipped = train(small(data, tmp_path / "c", **{**kw, "grad_clip": 0.0}))
     wc, _ = read_checkpoint(unclipped.checkpoint)
     assert any(not torch.equal(v, wc["model"][k]) for k, v in wa["model"].items())
+
+
+# ---- the closure hinge --------------------------------------------------------------------------
+
+
+def test_closure_weight_adds_the_hinge_to_the_loss_it_trains(data, tmp_path):
+    loaded = Trainer(small(data, tmp_path / "x")).batches[0]
+    bs = loaded[2].blendshapes  # label every frame sealed (the synthetic lips never close)
+    bs[..., INDEX["mouthClose"]] = bs[..., INDEX["jawOpen"]]
+    plain = Trainer(small(data, tmp_path / "a", steps=2)).train_step(loaded)
+    hinged_tr = Trainer(small(data, tmp_path / "b", steps=2, closure_weight=5.0))
+    hinged = hinged_tr.train_step(loaded)
+    assert plain["closure"] > 1e-4 and hinged["closure"] == pytest.approx(plain["closure"])
+    assert hinged["loss"] == pytest.approx(plain["loss"] + 5.0 * plain["closure"], rel=1e-5)
+    hinged_tr.train_step()
+    meta = json.loads(hinged_tr.save().with_suffix(".json").read_text())
+    assert meta["loss_weights"]["closure"] == 5.0
+
+
+def test_closure_weight_is_part_of_the_resume_identity(data, tmp_path):
+    train(small(data, tmp_path, steps=2, closure_weight=5.0))
+    with pytest.raises(ConfigError, match="closure_weight"):
+        Trainer(small(data, tmp_path, steps=4, closure_weight=1.0))
+    assert Trainer(small(data, tmp_path, steps=4, closure_weight=5.0)).resumed_from == 2
+    with pytest.raises(ConfigError, match="closure_weight"):
+        small(data, tmp_path, closure_weight=-1.0)
+
+
+def test_a_checkpoint_from_before_the_closure_weight_resumes_at_zero(data, tmp_path):
+    r = train(small(data, tmp_path, steps=2))
+    side = r.checkpoint.with_suffix(".json")
+    meta = json.loads(side.read_text())
+    del meta["train_config"]["closure_weight"]
+    side.write_text(json.dumps(meta))
+    assert Trainer(small(data, tmp_path, steps=4)).resumed_from == 2
+    with pytest.raises(ConfigError, match="closure_weight"):
+        Trainer(small(data, tmp_path, steps=4, closure_weight=1.0))
