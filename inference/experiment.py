@@ -135,13 +135,10 @@ class ExperimentConfig:
             speech head; a short warm-up to 1e-3, cosine decay and clipping at norm 1 train
             in a few hundred steps (docs/experiments.md, "22 Dec, session 6").
         closure_weight: the training's lip-closure hinge (``inference.losses.closure_term``,
-            on the labels' lips only). 1.0: per frame, the gap ``jawOpen - mouthClose``
-            then weighs as much as the 52 blendshapes together weigh in the paper's
-            ``blendshape`` term (which gives each control 1 / 52 of a frame, so the gap alone
-            only about 1 / 100 there), so it can outweigh the temporal term's pull towards a
-            smooth mouth (20 / 52 per control) at the sealed frames that session 6's audio
-            left open, while its open-side hinge holds back false closures alike. Chosen by
-            this reasoning, not on a run (docs/experiments.md, "22 Dec, session 7").
+            on the labels' lips only); 0 (the default) trains without it. Off by default
+            because a probe on training subjects only (docs/experiments.md, "22 Dec,
+            session 7", the probe) found that at 1.0 it buys closures with the jaw: speech
+            MAE 0.0382 -> 0.0399, jaw r 0.81 -> 0.74, audio-only jaw energy 0.31 -> 0.13.
         rgb_fps, depth_fps: the simulated camera (30 fps halves the rendering cost).
         systems: which systems to train (names from :data:`SYSTEMS`).
         subject_seeds: sim identities, in order (train subjects first).
@@ -168,7 +165,7 @@ class ExperimentConfig:
     lr_schedule: str = "cosine"
     warmup_frac: float = 0.05
     grad_clip: float = 1.0
-    closure_weight: float = 1.0
+    closure_weight: float = 0.0
     rgb_fps: float = 30.0
     depth_fps: float = 15.0
     systems: tuple[str, ...] = tuple(s.name for s in SYSTEMS)

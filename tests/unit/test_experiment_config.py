@@ -61,7 +61,7 @@ def test_closure_weight_reaches_every_system_and_bad_values_are_refused(
 ) -> None:
     from inference.experiment import SYSTEMS, train_config
 
-    assert ExperimentConfig(tmp_path).closure_weight > 0  # the experiment trains the hinge
+    assert ExperimentConfig(tmp_path).closure_weight == 0.0  # off unless asked (the probe)
     cfg = ExperimentConfig(tmp_path, closure_weight=2.5)
     for s in SYSTEMS:
         tc = train_config(cfg, s, tmp_path / "ds", ("sim07",))
