@@ -21,8 +21,9 @@ Stages, in data-flow order (threads in brackets):
    decodes only the frame it took, and to its luma only (the tracker works in grey; the
    preview gets the camera's JPEG as it is, or a colour frame, at its own image rate, 15 a
    second); a frame whose inputs
-   were ready more than ``shed_age_ns`` ago when it reaches the network, with a newer one
-   waiting, is dropped there (``overtaken``); frames the slot shed are no hole to fill
+   were ready more than ``shed_age_ns`` ago when it reaches the network, or that would
+   pass ``budget_frames`` before or after its network call, with a newer one waiting, is
+   dropped there (``overtaken``); frames the slot shed are no hole to fill
    with audio-only outputs, and hole frames whose audio came more than ``shed_age_ns``
    ago are skipped (``LiveStats.n_hole_skipped``). The background threads (periodic
    detection, the preview's JPEG encoder) run nice +10, OpenCV with one thread and ONNX
