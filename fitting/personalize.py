@@ -51,7 +51,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -749,12 +749,7 @@ def _refine_expressions(
                     turn = turn * (cfg.expression_max_turn_rad / norm)
                 deltas[s] = deltas[s] + np.cross(turn, d_t[s])
         deltas[INDEX["mouthClose"]] = close_lips_delta(deltas[INDEX["jawOpen"]])
-        rig = FaceRig(
-            neutral_mm=neutral, faces=rig.faces, deltas_mm=deltas.astype(np.float32),
-            landmark_vertices=rig.landmark_vertices, name=rig.name, provenance=rig.provenance,
-            seam_mm=rig.seam_mm, nostril_mm=rig.nostril_mm, warp_centres_mm=rig.warp_centres_mm,
-            warp_sigmas_mm=rig.warp_sigmas_mm, warp_vectors_mm=rig.warp_vectors_mm,
-        )  # fmt: skip
+        rig = replace(rig, neutral_mm=neutral, deltas_mm=deltas.astype(np.float32))
     if not rms_last < (1.0 - cfg.expression_min_gain) * rms_first:
         # the corrections did not explain the holds better: keep the transferred deltas
         say("expression refinement did not lower the residual: kept the transferred deltas")
@@ -838,12 +833,7 @@ def calibrate_jaw(
         deltas[jaw] *= step
         deltas[close] = close_lips_delta(deltas[jaw])
         total *= step
-        rig = FaceRig(
-            neutral_mm=rig.neutral_mm, faces=rig.faces, deltas_mm=deltas.astype(np.float32),
-            landmark_vertices=rig.landmark_vertices, name=rig.name, provenance=rig.provenance,
-            seam_mm=rig.seam_mm, nostril_mm=rig.nostril_mm, warp_centres_mm=rig.warp_centres_mm,
-            warp_sigmas_mm=rig.warp_sigmas_mm, warp_vectors_mm=rig.warp_vectors_mm,
-        )  # fmt: skip
+        rig = replace(rig, deltas_mm=deltas.astype(np.float32))
     return rig, total
 
 
@@ -894,12 +884,7 @@ def fit_rig_jaw_map(
         return rig
     say("jaw map (rig -> label jawOpen): "
         + ", ".join(f"{a:.3f} -> {b:.2f}" for a, b in knots))  # fmt: skip
-    return FaceRig(
-        neutral_mm=rig.neutral_mm, faces=rig.faces, deltas_mm=rig.deltas_mm,
-        landmark_vertices=rig.landmark_vertices, name=rig.name, provenance=rig.provenance,
-        seam_mm=rig.seam_mm, nostril_mm=rig.nostril_mm, warp_centres_mm=rig.warp_centres_mm,
-        warp_sigmas_mm=rig.warp_sigmas_mm, warp_vectors_mm=rig.warp_vectors_mm, jaw_map=knots,
-    )  # fmt: skip
+    return replace(rig, jaw_map=knots)
 
 
 def locked_for(weights: dict[str, float]) -> tuple[F64, npt.NDArray[np.bool_]]:
