@@ -246,6 +246,8 @@ def jaw_map_bench(out: Path, subjects: list[int], seconds: float, before: bool =
     :func:`jaw_map_rigs`, one speech take (seed 200 + S, 40 ms mic latency) labelled with
     each; the ``after`` rig's labels are also scored without its map (the small hold's
     effect on steps 3-4 alone; ``before=False``: only those two rows, a CPU-bound shortcut)."""
+    import dataclasses
+
     from fitting.labeller import LabelConfig, label_take
     from fitting.rig import FaceRig
 
@@ -257,12 +259,7 @@ def jaw_map_bench(out: Path, subjects: list[int], seconds: float, before: bool =
         for name in paths:
             rig = FaceRig.load(paths[name])
             knots = rig.jaw_map
-            bare = FaceRig(neutral_mm=rig.neutral_mm, faces=rig.faces, deltas_mm=rig.deltas_mm,
-                           landmark_vertices=rig.landmark_vertices, name=rig.name,
-                           provenance=rig.provenance, seam_mm=rig.seam_mm,
-                           nostril_mm=rig.nostril_mm, warp_centres_mm=rig.warp_centres_mm,
-                           warp_sigmas_mm=rig.warp_sigmas_mm,
-                           warp_vectors_mm=rig.warp_vectors_mm)  # fmt: skip
+            bare = dataclasses.replace(rig, jaw_map=np.zeros((0, 2)))  # labelled as fitted
             c0 = time.process_time()
             res = label_take(take, bare, LabelConfig(landmarks="none", av_check=False),
                              force=True)  # fmt: skip
