@@ -275,13 +275,15 @@ def _place(
     u: speech.Utterance, t_s: float, clean: np.ndarray, phones: list[Phone],
     bursts: dict[int, float], duration_s: float,
 ) -> float:  # fmt: skip
-    """Write an utterance into the clean track at ``t_s`` (whole samples), append its phones
-    and its /p b/ bursts (take seconds); returns where it starts."""
+    """Write an utterance into the clean track at ``t_s`` (whole samples), its /p b/ closures
+    sealed up to their bursts (:func:`sim.speech.seal_bilabials`), append its phones and
+    those bursts (take seconds); returns where it starts."""
     a = round(t_s * RATE_HZ)
     b = min(a + len(u.samples), len(clean))
-    clean[a:b] = u.samples[: b - a]
+    found = speech.bilabial_bursts_s(u.samples, u.phones)
+    clean[a:b] = speech.seal_bilabials(u.samples, u.phones, found)[: b - a]
     start_s = a / RATE_HZ
-    for p, burst in zip(u.phones, speech.bilabial_bursts_s(u.samples, u.phones), strict=True):
+    for p, burst in zip(u.phones, found, strict=True):
         s, e = start_s + p.start_s, min(start_s + p.end_s, duration_s)
         if s < duration_s:
             phones.append(Phone(s, e, p.label))

@@ -519,6 +519,46 @@ def bilabial_bursts_s(
     return out
 
 
+# Sealed lips radiate only what passes through the cheeks and the throat: the voice bar's hum
+# under a few hundred Hz. The diphone synthesiser does not know where the sim's lips part; its
+# /b/ often sounds its vowel's formants 10-40 ms before the steepest rise it is pinned to.
+_SEAL_SPLIT_HZ = 500.0
+_SEAL_GAIN = 10.0 ** (-30.0 / 20.0)  # what is left above the split while sealed
+_SEAL_IN_S = 0.003  # the closing ramp at the stop's start
+_SEAL_OUT_S = 0.0005  # the opening ramp, ending at the burst
+
+
+def seal_bilabials(
+    samples: np.ndarray, phones: Sequence[Phone], bursts_s: np.ndarray,
+    rate_hz: int = RATE_HZ,
+) -> np.ndarray:  # fmt: skip
+    """The audio as a sealed mouth lets it out: over each /p b/ with a burst, from its
+    segment's start to the burst, the band above 500 Hz is 30 dB down (ramps of 3 ms in,
+    0.5 ms out, ending at the burst), so no formant sounds while the lips are closed and the
+    sound returns at the instant they part. Under 500 Hz (a voiced /b/'s voice bar) passes.
+    int16, the same length; samples outside those spans are unchanged."""
+    from scipy.signal import butter, sosfiltfilt
+
+    spans = [(p.start_s, float(b)) for p, b in zip(phones, bursts_s, strict=True)
+             if not np.isnan(b) and b > p.start_s]  # fmt: skip
+    if not spans or len(samples) < 64:
+        return samples
+    x = np.asarray(samples, dtype=np.float64)
+    low = sosfiltfilt(butter(4, _SEAL_SPLIT_HZ, "lowpass", fs=rate_hz, output="sos"), x)
+    gain = np.ones(len(x))
+    for a_s, b_s in spans:
+        a, b = round(a_s * rate_hz), min(round(b_s * rate_hz), len(x))
+        n_in, n_out = round(_SEAL_IN_S * rate_hz), round(_SEAL_OUT_S * rate_hz)
+        if b - a <= n_in + n_out:
+            continue
+        g = np.full(b - a, _SEAL_GAIN)
+        g[:n_in] = 1.0 - (1.0 - _SEAL_GAIN) * 0.5 * (1.0 - np.cos(np.linspace(0, np.pi, n_in)))
+        g[-n_out:] = _SEAL_GAIN + (1.0 - _SEAL_GAIN) * np.linspace(0.0, 1.0, n_out)
+        gain[a:b] = np.minimum(gain[a:b], g)
+    out = low + (x - low) * gain
+    return np.clip(np.round(out), -32768, 32767).astype(np.int16)
+
+
 @dataclass(frozen=True)
 class VoiceShift:
     """A take's change of the voice: pitch (semitones, on the median), vocal-tract length

@@ -62,6 +62,26 @@ def test_bilabial_release_is_at_the_audio_burst(perf):
     assert np.mean(rises_db > 6.0) >= 0.9
 
 
+@needs_festival
+def test_sealed_lips_let_out_no_formants(perf):
+    # while the lips are sealed before a release, the mouth radiates nothing above 1 kHz (a
+    # voiced /b/'s voice bar is under 500 Hz): the sound returns when they part. The diphone
+    # synthesiser's own /b/ sounded their vowels up to 40 ms before the steepest rise the
+    # release is pinned to; the sim now seals them (sim.speech.seal_bilabials).
+    from scipy.signal import butter, sosfiltfilt
+
+    x = sosfiltfilt(butter(4, 1000.0, "highpass", fs=16_000, output="sos"),
+                    perf.audio.astype(np.float64))  # fmt: skip
+    gains = []
+    for r in perf.bilabial_release_s():
+        i = round(r * 16_000)
+        before, after = x[i - 400 : i - 16], x[i : i + 400]  # 24 ms sealed (to 1 ms before)
+        gains.append(10 * np.log10((np.mean(after**2) + 1.0) / (np.mean(before**2) + 1.0)))
+    gains = np.array(gains)
+    print(f"{len(gains)} releases: high band {np.median(gains):.1f} dB (median) louder after")
+    assert np.all(gains > 15.0), np.round(gains, 1)
+
+
 def _vowel_lags(perf) -> list[float]:
     """How far each long open vowel's jaw plateau is ahead of the vowel's sound (ms)."""
     lags = []
