@@ -21,11 +21,10 @@ offset is read from pairs of events, with no lip-lead constant anywhere:
    5th percentile; a synthesiser's or a room's closure is rarely digital silence), unvoiced
    (energy under ``lowpass_hz`` at least ``-max_closure_voicing_db`` under the take's loud
    speech: an /m/'s murmur goes on through its closure, and a nasal release is no pressure
-   release), with no voice bar (energy under ``lowpass_hz`` at most ``voice_bar_db`` over
-   the energy over ``highpass_hz`` in its last ``min_silence_ms``: a voiced /b/ hums behind
-   the sealed lips, and the onset that leaves the hum is the voicing's, 10-40 ms before the
-   release; only voiceless closures are clapperboards), left by energy ``rise_db`` over the
-   floor and ``jump_db`` over the silence's own last 10 ms within ``rise_ms``. The onset is
+   release; a voiced /b/'s voice bar is quieter, and sealed lips let out nothing above
+   ``highpass_hz``, so the onset that leaves it is its release), left by energy ``rise_db``
+   over the floor and ``jump_db`` over the silence's own last 10 ms within ``rise_ms``. The
+   onset is
    the first sample where a 1 ms trailing mean of the power rises 6 dB over that silence.
    Host time from the take's audio clock model, sample by sample.
 3. **Pairing** (:func:`pair_offset`): each release and each burst up to ``max_late_ms`` later
@@ -121,7 +120,6 @@ class AvOffsetConfig:
     rise_ms: float = 3.0
     lowpass_hz: float = 400.0
     max_closure_voicing_db: float = -12.0
-    voice_bar_db: float = 5.0
     max_late_ms: float = 300.0
     max_early_ms: float = 100.0
     tolerance_ms: float = 2.0
@@ -288,15 +286,6 @@ def _filtered(x: F64, rate_hz: float, cutoff_hz: float, btype: str = "highpass")
     return np.asarray(sosfilt(sos, x), dtype=np.float64)
 
 
-def _voice_bar_db(high_pw: F64, low_pw: F64) -> float:
-    """How far the energy under ``lowpass_hz`` stands over the energy over ``highpass_hz``
-    in a closure, dB: a voiced /b/ (or /m/) keeps the vocal folds going behind closed lips,
-    a low hum (the voice bar) with almost nothing above 1 kHz, and the onset that leaves
-    it is the voicing's, 10-40 ms before the lips part; a voiceless /p/ closure is silent
-    in both bands."""
-    return float(10.0 * np.log10(low_pw.mean() / high_pw.mean()))
-
-
 def burst_onsets(
     samples: npt.ArrayLike, rate_hz: float, cfg: AvOffsetConfig
 ) -> npt.NDArray[np.int64]:
@@ -333,8 +322,6 @@ def burst_onsets(
         if peak < max(floor_db + cfg.rise_db, local_db + cfg.jump_db):
             continue
         if 10.0 * np.log10(lo_pw[k - min_sil : k].mean()) > voiced_db:
-            continue
-        if _voice_bar_db(pw[k - min_sil : k], lo_pw[k - min_sil : k]) > cfg.voice_bar_db:
             continue
         # the onset: where the sample-level power first rises 6 dB over the silence's level
         lo = (k - 1) * hop

@@ -254,15 +254,14 @@ def test_without_bilabials_or_speech_it_is_not_measurable() -> None:
     assert not res.reliable and res.n_releases == 0
 
 
-def _closures(voiced: bool, seed: int = 0) -> tuple[np.ndarray, list[float], list[float]]:
-    """Audio of six vowel - closure - release syllables: (samples, voicing onsets s, bursts s).
-    A /p/ closure is silent; a voiced /b/ keeps the vocal folds going behind the sealed lips:
-    a hum under 400 Hz (the voice bar) from 60 ms before its release, its harmonics up to
-    3 kHz growing in 25 ms before it (a sharp onset above 1 kHz, as the sim's /b/ have),
-    then the burst."""
+def _closures(voiced: bool, seed: int = 0) -> tuple[np.ndarray, list[float]]:
+    """Audio of six vowel - closure - release syllables: (samples, bursts s). A /p/ closure
+    is silent; a voiced /b/ keeps the vocal folds going behind the sealed lips: a hum under
+    400 Hz (the voice bar) from 60 ms before its release, 20 dB under the vowel, and nothing
+    above 1 kHz (sealed lips let none out), then the burst."""
     rng = np.random.default_rng(seed)
     audio = rng.normal(0.0, 30.0, 5 * RATE)
-    onsets, bursts = [], []
+    bursts = []
     for k in range(6):
         v0 = 0.3 + 0.75 * k  # vowel, then the closure, then the release
         tt = np.arange(int(0.2 * RATE)) / RATE
@@ -271,36 +270,31 @@ def _closures(voiced: bool, seed: int = 0) -> tuple[np.ndarray, list[float], lis
         i0 = int(v0 * RATE)
         audio[i0 : i0 + len(tt)] += 4000.0 * env * vowel
         rel = v0 + 0.2 + rng.uniform(0.08, 0.11)
-        if voiced:  # the hum from 60 ms before the release, its harmonics from 25 ms
-            j, b0 = int((rel - 0.06) * RATE), rel - 0.025
-            tb = np.arange(int(0.06 * RATE)) / RATE
-            audio[j : j + len(tb)] += 600.0 * np.sin(2 * np.pi * 120.0 * tb)  # 20 dB under
-            tb = np.arange(int(0.025 * RATE)) / RATE
-            audio[int(b0 * RATE) : int(b0 * RATE) + len(tb)] += sum(
-                3000.0 / h * np.sin(2 * np.pi * 120.0 * h * tb + rng.uniform(0, 2 * np.pi))
-                for h in range(8, 25)
-            )
-            onsets.append(b0)
+        if voiced:  # the hum from 60 ms before the release, on into the vowel
+            j = int((rel - 0.06) * RATE)
+            tb = np.arange(int(0.08 * RATE)) / RATE
+            audio[j : j + len(tb)] += 600.0 * np.sin(2 * np.pi * 120.0 * tb)
         m = int(0.012 * RATE)
         j = int(rel * RATE)
         audio[j : j + m] += rng.normal(0.0, 3000.0, m) * np.exp(-np.arange(m) / (0.004 * RATE))
         bursts.append(rel)
-    return np.clip(audio, -32768, 32767).astype(np.int16), onsets, bursts
+    return np.clip(audio, -32768, 32767).astype(np.int16), bursts
 
 
-def test_a_voiced_b_is_not_read_at_its_voicing_onset() -> None:
-    # a voiced /b/'s voice bar starts 10-40 ms before the lips part; read as the burst, it
-    # reads the sound early by as much (the sim's seed 22: -31.6 ms). Its closure's energy
-    # is under 400 Hz: the onset that leaves it is not taken.
-    samples, voicing, _bursts = _closures(voiced=True)
+def test_a_voiced_b_is_read_at_its_burst_not_before() -> None:
+    # a voiced /b/ hums behind the sealed lips (its voice bar); nothing above 1 kHz gets
+    # out until they part, so the onset that leaves the hum is the release. (Until 23
+    # December a rule dropped every onset after a voice bar: the sim's diphone /b/ sounded
+    # their vowels' harmonics 10-40 ms before the lips parted, which sealed lips cannot.)
+    samples, bursts = _closures(voiced=True, seed=2)
     found = burst_onsets(samples, RATE, AvOffsetConfig()) / RATE
-    assert not any(np.any(np.abs(found - v) < 3e-3) for v in voicing), found
-    without_rule = burst_onsets(samples, RATE, AvOffsetConfig(voice_bar_db=200.0)) / RATE
-    assert sum(np.any(np.abs(without_rule - v) < 3e-3) for v in voicing) >= 4, without_rule
+    for b in bursts:
+        assert np.min(np.abs(found - b)) < 1e-3, (b, found)
+    assert len(found) == len(bursts), found
 
 
 def test_a_p_burst_after_a_silent_closure_is_found() -> None:
-    samples, _voicing, bursts = _closures(voiced=False, seed=1)
+    samples, bursts = _closures(voiced=False, seed=1)
     found = burst_onsets(samples, RATE, AvOffsetConfig()) / RATE
     for b in bursts:
         assert np.min(np.abs(found - b)) < 1e-3, (b, found)
