@@ -524,6 +524,7 @@ def bilabial_bursts_s(
 # /b/ often sounds its vowel's formants 10-40 ms before the steepest rise it is pinned to.
 _SEAL_SPLIT_HZ = 500.0
 _SEAL_GAIN = 10.0 ** (-30.0 / 20.0)  # what is left above the split while sealed
+_SEAL_BAR_GAIN = 10.0 ** (-15.0 / 20.0)  # and under it: a voice bar, well under its vowel
 _SEAL_IN_S = 0.003  # the closing ramp at the stop's start
 _SEAL_OUT_S = 0.0005  # the opening ramp, ending at the burst
 
@@ -533,10 +534,11 @@ def seal_bilabials(
     rate_hz: int = RATE_HZ,
 ) -> np.ndarray:  # fmt: skip
     """The audio as a sealed mouth lets it out: over each /p b/ with a burst, from its
-    segment's start to the burst, the band above 500 Hz is 30 dB down (ramps of 3 ms in,
-    0.5 ms out, ending at the burst), so no formant sounds while the lips are closed and the
-    sound returns at the instant they part. Under 500 Hz (a voiced /b/'s voice bar) passes.
-    int16, the same length; samples outside those spans are unchanged."""
+    segment's start to the burst, the band above 500 Hz is 30 dB down and the band under it
+    15 dB (ramps of 3 ms in, 0.5 ms out, ending at the burst): no formant sounds while the
+    lips are closed, a voiced /b/ keeps only a voice bar (the hum through the throat's walls,
+    well under its vowel), and the sound returns at the instant they part. int16, the same
+    length; samples outside those spans are unchanged."""
     from scipy.signal import butter, sosfiltfilt
 
     spans = [(p.start_s, float(b)) for p, b in zip(phones, bursts_s, strict=True)
@@ -545,17 +547,20 @@ def seal_bilabials(
         return samples
     x = np.asarray(samples, dtype=np.float64)
     low = sosfiltfilt(butter(4, _SEAL_SPLIT_HZ, "lowpass", fs=rate_hz, output="sos"), x)
-    gain = np.ones(len(x))
+    opened = np.ones(len(x))
     for a_s, b_s in spans:
         a, b = round(a_s * rate_hz), min(round(b_s * rate_hz), len(x))
         n_in, n_out = round(_SEAL_IN_S * rate_hz), round(_SEAL_OUT_S * rate_hz)
         if b - a <= n_in + n_out:
             continue
-        g = np.full(b - a, _SEAL_GAIN)
-        g[:n_in] = 1.0 - (1.0 - _SEAL_GAIN) * 0.5 * (1.0 - np.cos(np.linspace(0, np.pi, n_in)))
-        g[-n_out:] = _SEAL_GAIN + (1.0 - _SEAL_GAIN) * np.linspace(0.0, 1.0, n_out)
-        gain[a:b] = np.minimum(gain[a:b], g)
-    out = low + (x - low) * gain
+        ramp = np.ones(b - a)
+        ramp[n_in:-n_out] = 0.0
+        ramp[:n_in] = 1.0 - 0.5 * (1.0 - np.cos(np.linspace(0, np.pi, n_in)))
+        ramp[-n_out:] = np.linspace(0.0, 1.0, n_out)
+        opened[a:b] = np.minimum(opened[a:b], ramp)
+    high_gain = _SEAL_GAIN + (1.0 - _SEAL_GAIN) * opened
+    low_gain = _SEAL_BAR_GAIN + (1.0 - _SEAL_BAR_GAIN) * opened
+    out = low * low_gain + (x - low) * high_gain
     return np.clip(np.round(out), -32768, 32767).astype(np.int16)
 
 
