@@ -47,10 +47,7 @@ def _read(tmp_path, seed: int, lead_ms: float, latency_ms: float):
 
 def test_a_take_with_8_s_of_speech_reads_the_injected_latency_within_5_ms(tmp_path) -> None:
     # seed 21 (tuned on), microphone 20 ms late, lead 30 ms: bench/bench_av_offset.py reads
-    # its 60 fps take +3.6 ms off the injected latency from 3 pairs, reliable. (This test read
-    # seed 11 at lead 90 until 22 December: since the voice-bar rule drops its voiced /b/ at
-    # 3.15 s, whose burst was right, 3 pairs are left against 2 that agree on +230 ms by
-    # chance, and every seed-11 take is "ambiguous", as the rules say it must be.)
+    # its 60 fps take (40 ms late) +3.4 ms off the injected latency from 6 pairs, reliable.
     res, truth, first_ns = _read(tmp_path, 21, 30.0, 20.0)
     ph = truth["phones"]
     speech = ~np.isin(ph["label"], ("pau", "sil", "#", "h#"))
@@ -69,11 +66,14 @@ def test_a_take_with_8_s_of_speech_reads_the_injected_latency_within_5_ms(tmp_pa
     assert res.envelope_lag_ms > 20.0 + 30.0
 
 
-def test_a_take_whose_b_are_voiced_is_not_read_wrong(tmp_path) -> None:
-    # seed 12 (tuned on): its /b/ are voiced, and their voicing onsets 12-29 ms before the
-    # releases agreed with each other: it read -21.5 ms as reliable. Now: not measurable
-    # (one voiceless burst), or right.
-    res, _truth, _first = _read(tmp_path, 12, 30.0, 0.0)
-    assert not res.reliable or abs(res.audio_late_ms) <= 5.0, res.summary()
-    assert not res.reliable, res.summary()  # what it reads today: say so when it changes
-    assert "not measurable" in (res.warning() or ""), res.warning()
+def test_a_take_whose_b_are_voiced_is_read_at_their_bursts(tmp_path) -> None:
+    # seed 12 (tuned on): its /b/ are voiced. Before the sim sealed its closures, their
+    # vowels sounded 12-29 ms before the lips parted and it read -21.5 ms as reliable; then a
+    # rule dropped every voiced /b/ and it was not measurable. Sealed lips let nothing above
+    # 1 kHz out, so the onset after the voice bar is the release: it reads right.
+    res, truth, first_ns = _read(tmp_path, 12, 30.0, 0.0)
+    assert res.reliable, res.summary()
+    assert abs(res.audio_late_ms) <= 5.0, res.summary()
+    rel = np.asarray(truth["bilabial_release_s"]) * 1e9 + first_ns
+    true = [np.min(np.abs(rel - burst)) < 4e6 for _after, _by, burst in res.pairs]
+    assert sum(true) >= max(3, len(true) - 1), res.summary()
