@@ -2,7 +2,7 @@
 
     python bench/bench_av_offset.py --out /tmp/avrig-bench-av [--seconds 16] [--fps 60 30]
         [--latency 0 20 40 80] [--lead 30 90 150] [--seed 11 ...] [--size 160x120]
-        [--lips truth|labels] [--cycle-lead]
+        [--lips truth|labels] [--cycle-lead] [--subject 3] [--rig RIG.npz]
 
 Records (once per setting; kept in OUT) a sim speech take per seed, colour rate, microphone
 latency (``mic.latency_ms``) and mean lip lead (``speech.lead_ms``), then reads the A/V
@@ -11,8 +11,10 @@ host times, its audio through the fitted clock model). ``--lips truth`` takes th
 the sim's true blendshapes at each recorded frame (the detector and pairing alone; with
 ``--size 160x120`` a take records in a minute or two, and reads the same as at 640x400, the
 images never being looked at); ``--lips labels`` labels the take first (``fitting.labeller``,
-depth only, with a rig personalised from 11 renders of subject 3, kept in OUT; minutes per
-take at 640x400), and leaves out the colour frames interpolated between two depth fits.
+depth only, with ``--rig`` (the subject's enrolled rig, e.g. bench/bench_label.py's
+``OUT/sN/rig_after.npz``) or else a rig personalised from 11 renders of subject 3, kept in OUT;
+minutes per take at 640x400), and leaves out the colour frames interpolated between two depth
+fits. ``--subject`` is the sim face (3 by default); ``--seed`` the take (voice, sentences).
 Prints one row per take: the reading, its error against the injected latency, uncertainty,
 pairs, and the reason when it is not reliable; and how far the sim's true releases (``bilabial_release_s``) are from the bursts
 found. The bound (issue #12): within 5 ms of the injected latency on every take of at least
@@ -38,17 +40,17 @@ import numpy as np
 
 
 def record(out: Path, take: str, seconds: float, seed: int, fps: float, latency_ms: float,
-           lead_ms: float, size: tuple[int, int] = (640, 400)) -> Path:  # fmt: skip
+           lead_ms: float, size: tuple[int, int] = (640, 400), subject: int = 3) -> Path:  # fmt: skip
     cfg = out / f"{take}.toml"
     cfg.write_text(
-        f"seed = {seed}\n[subject]\nseed = 3\n[speech]\nlead_ms = {lead_ms}\n"
+        f"seed = {seed}\n[subject]\nseed = {subject}\n[speech]\nlead_ms = {lead_ms}\n"
         f"[camera]\nrgb_fps = {fps}\nwidth = {size[0]}\nheight = {size[1]}\n"
         f"[mic]\nlatency_ms = {latency_ms}\n"
     )
-    path = out / "s3" / f"{take}.mcap"
+    path = out / f"s{subject}" / f"{take}.mcap"
     if not path.exists():
         subprocess.run([sys.executable, "-m", "avrig", "record", "--backend", "sim", "--subject",
-                        "s3", "--take", take, "--seconds", str(seconds), "--out", str(out),
+                        f"s{subject}", "--take", take, "--seconds", str(seconds), "--out", str(out),
                         "--sim-config", str(cfg)], check=True, capture_output=True)  # fmt: skip
     return path
 
@@ -92,15 +94,17 @@ def subject_rig(out: Path):
     return rig
 
 
-def lips_from_labels(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def lips_from_labels(path: Path, rig_path: Path | None = None) -> tuple[np.ndarray, np.ndarray,
+                                                                       np.ndarray]:  # fmt: skip
     """Trusted labelled frames: host ns, lip gap, and whether each has its own depth fit
     (the others are interpolated between two)."""
     from fitting.av_offset import lip_gap
     from fitting.labeller import LabelConfig, label_take
     from fitting.labels import read_labels
+    from fitting.rig import FaceRig
 
-    res = label_take(path, subject_rig(path.parents[1]), LabelConfig(landmarks="none",
-                                                                     av_check=False))  # fmt: skip
+    rig = FaceRig.load(rig_path) if rig_path is not None else subject_rig(path.parents[1])
+    res = label_take(path, rig, LabelConfig(landmarks="none", av_check=False))
     lab = read_labels(res.path)
     ok = lab.trusted
     own = np.array([s.startswith("depth") for s in lab.source])
@@ -145,6 +149,10 @@ def main() -> int:
         "enough for --lips truth, which never looks at the images)",
     )
     ap.add_argument("--lips", choices=("truth", "labels"), default="truth")
+    ap.add_argument("--subject", type=int, default=3, help="the sim face's seed")
+    ap.add_argument("--rig", type=Path, default=None,
+                    help="the subject's enrolled rig for --lips labels (default: a quick "
+                    "rig of subject 3)")  # fmt: skip
     ap.add_argument(
         "--cycle-lead",
         action="store_true",
@@ -156,8 +164,11 @@ def main() -> int:
     from sync.session_reader import SessionReader
 
     args.out.mkdir(parents=True, exist_ok=True)
-    print(f"{args.seconds:.0f} s sim takes (subject 3, seeds {args.seed}, {args.size}), lips from "
-          f"{args.lips}")  # fmt: skip
+    if args.lips == "labels" and args.rig is None and args.subject != 3:
+        ap.error("--lips labels with --subject other than 3 needs the subject's --rig")
+    print(f"{args.seconds:.0f} s sim takes (subject {args.subject}, seeds {args.seed}, "
+          f"{args.size}), lips from {args.lips}"
+          + (f" ({args.rig})" if args.lips == "labels" and args.rig else ""))  # fmt: skip
     print("seed  fps  lead  latency  speech   reading   error  +-unc  pairs/releases  bursts  "
           "env.lag  burst-vs-true-release")  # fmt: skip
     errors, reliable = [], []
@@ -169,13 +180,13 @@ def main() -> int:
     size = "" if (w, h) == (640, 400) else f"_{w}x{h}"
     for seed, (fps, lead, late) in ((s, g) for s in args.seed for g in grid):
         take = f"av_f{fps:.0f}_l{lead:.0f}_m{late:.0f}_s{seed}{size}"
-        path = record(args.out, take, args.seconds, seed, fps, late, lead, (w, h))
+        path = record(args.out, take, args.seconds, seed, fps, late, lead, (w, h), args.subject)
         with SessionReader(path) as r:
             samples, st, rate = read_audio(r)
         if args.lips == "truth":
             (t, gap), own = lips_from_truth(path), None
         else:
-            t, gap, own = lips_from_labels(path)
+            t, gap, own = lips_from_labels(path, args.rig)
         if own is not None:  # colour frames with their own depth fit, not interpolated
             t, gap = t[own], gap[own]
         res = estimate_av_offset(t, gap, samples, st, rate)
