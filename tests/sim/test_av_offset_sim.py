@@ -47,7 +47,7 @@ def _read(tmp_path, seed: int, lead_ms: float, latency_ms: float):
 
 def test_a_take_with_8_s_of_speech_reads_the_injected_latency_within_5_ms(tmp_path) -> None:
     # seed 21 (tuned on), microphone 20 ms late, lead 30 ms: bench/bench_av_offset.py reads
-    # its 60 fps take (40 ms late) +3.4 ms off the injected latency from 6 pairs, reliable.
+    # its 60 fps take (40 ms late) +2.6 ms off the injected latency from 8 pairs, reliable.
     res, truth, first_ns = _read(tmp_path, 21, 30.0, 20.0)
     ph = truth["phones"]
     speech = ~np.isin(ph["label"], ("pau", "sil", "#", "h#"))

@@ -283,8 +283,8 @@ def _closures(voiced: bool, seed: int = 0) -> tuple[np.ndarray, list[float]]:
 
 def test_a_voiced_b_is_read_at_its_burst_not_before() -> None:
     # a voiced /b/ hums behind the sealed lips (its voice bar); nothing above 1 kHz gets
-    # out until they part, so the onset that leaves the hum is the release. (Until 23
-    # December a rule dropped every onset after a voice bar: the sim's diphone /b/ sounded
+    # out until they part, so the onset that leaves the hum is the release. (Until session
+    # 8 a rule dropped every onset after a voice bar: the sim's diphone /b/ sounded
     # their vowels' harmonics 10-40 ms before the lips parted, which sealed lips cannot.)
     samples, bursts = _closures(voiced=True, seed=2)
     found = burst_onsets(samples, RATE, AvOffsetConfig()) / RATE
