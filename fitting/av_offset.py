@@ -24,9 +24,8 @@ offset is read from pairs of events, with no lip-lead constant anywhere:
    release; a voiced /b/'s voice bar is quieter, and sealed lips let out nothing above
    ``highpass_hz``, so the onset that leaves it is its release), left by energy ``rise_db``
    over the floor and ``jump_db`` over the silence's own last 10 ms within ``rise_ms``. The
-   onset is
-   the first sample where a 1 ms trailing mean of the power rises 6 dB over that silence.
-   Host time from the take's audio clock model, sample by sample.
+   onset is the first sample where a 1 ms trailing mean of the power rises 6 dB over that
+   silence. Host time from the take's audio clock model, sample by sample.
 3. **Pairing** (:func:`pair_offset`): each release and each burst up to ``max_late_ms`` later
    (or ``max_early_ms`` earlier) give an interval of offsets consistent with the pair,
    ``[burst - first open frame, burst - last closed frame]``, one frame wide. The offsets
