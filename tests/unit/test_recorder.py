@@ -368,7 +368,12 @@ def test_a_stop_event_ends_the_take_cleanly(tmp_path: Path) -> None:
 @contextlib.contextmanager
 def ctrl_c_after(delay_s: float) -> Iterator[None]:
     """Press Ctrl-C in the main thread after ``delay_s``, unless the block is over first (a
-    stray interrupt would end the whole test session)."""
+    stray interrupt would end the whole test session). Python's own SIGINT handler is put
+    back for the block: an interrupt is only a KeyboardInterrupt under it, and a library an
+    earlier test loaded may have replaced it (these two tests failed in the full suite only)."""
+    import signal
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     timer = threading.Timer(delay_s, _thread.interrupt_main)
     timer.start()
     try:
@@ -376,6 +381,7 @@ def ctrl_c_after(delay_s: float) -> Iterator[None]:
     finally:
         timer.cancel()
         timer.join()
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_ctrl_c_ends_the_take_cleanly_with_the_metadata(tmp_path: Path) -> None:
