@@ -548,9 +548,9 @@ def seal_bilabials(
     x = np.asarray(samples, dtype=np.float64)
     low = sosfiltfilt(butter(4, _SEAL_SPLIT_HZ, "lowpass", fs=rate_hz, output="sos"), x)
     opened = np.ones(len(x))
+    n_in, n_out = round(_SEAL_IN_S * rate_hz), round(_SEAL_OUT_S * rate_hz)
     for a_s, b_s in spans:
         a, b = round(a_s * rate_hz), min(round(b_s * rate_hz), len(x))
-        n_in, n_out = round(_SEAL_IN_S * rate_hz), round(_SEAL_OUT_S * rate_hz)
         if b - a <= n_in + n_out:
             continue
         ramp = np.ones(b - a)

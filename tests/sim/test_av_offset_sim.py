@@ -45,6 +45,14 @@ def _read(tmp_path, seed: int, lead_ms: float, latency_ms: float):
     return res, truth, st[0]
 
 
+def _assert_pairs_at_true_releases(res, truth, first_ns: float) -> None:
+    """Each pair's burst lies within 4 ms of a true /p b/ release, but for at most one (a
+    burst of another stop inside a release's one-frame interval by chance); at least 3."""
+    rel = np.asarray(truth["bilabial_release_s"]) * 1e9 + first_ns
+    true = [np.min(np.abs(rel - burst)) < 4e6 for _after, _by, burst in res.pairs]
+    assert sum(true) >= max(3, len(true) - 1), res.summary()
+
+
 def test_a_take_with_8_s_of_speech_reads_the_injected_latency_within_5_ms(tmp_path) -> None:
     # seed 21 (tuned on), microphone 20 ms late, lead 30 ms: bench/bench_av_offset.py reads
     # its 60 fps take (40 ms late) +2.6 ms off the injected latency from 8 pairs, reliable.
@@ -59,9 +67,7 @@ def test_a_take_with_8_s_of_speech_reads_the_injected_latency_within_5_ms(tmp_pa
     # sim pins a release to the start of its burst's steepest 2 ms rise: 0.3-3.6 ms before
     # the first loud sample, which is what is found), but for one: a burst of another stop
     # that falls inside a release's one-frame interval by chance
-    rel = np.asarray(truth["bilabial_release_s"]) * 1e9 + first_ns
-    true = [np.min(np.abs(rel - burst)) < 4e6 for _after, _by, burst in res.pairs]
-    assert sum(true) >= max(3, len(true) - 1), res.summary()
+    _assert_pairs_at_true_releases(res, truth, first_ns)
     # the cross-correlation reads the lead and the latency together: not the offset
     assert res.envelope_lag_ms > 20.0 + 30.0
 
@@ -74,6 +80,4 @@ def test_a_take_whose_b_are_voiced_is_read_at_their_bursts(tmp_path) -> None:
     res, truth, first_ns = _read(tmp_path, 12, 30.0, 0.0)
     assert res.reliable, res.summary()
     assert abs(res.audio_late_ms) <= 5.0, res.summary()
-    rel = np.asarray(truth["bilabial_release_s"]) * 1e9 + first_ns
-    true = [np.min(np.abs(rel - burst)) < 4e6 for _after, _by, burst in res.pairs]
-    assert sum(true) >= max(3, len(true) - 1), res.summary()
+    _assert_pairs_at_true_releases(res, truth, first_ns)
