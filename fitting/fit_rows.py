@@ -80,3 +80,22 @@ def landmark_rows(
         cc = np.sqrt(np.clip(np.concatenate([confidence, confidence]), 0.0, 1.0))
         a, b = a * cc[:, None], b * cc
     return a, b
+
+
+def push_rows(
+    a: F64, b: F64, r0: F64, rows: npt.NDArray[np.bool_], keep: npt.NDArray[np.intp],
+    weights: F64, push_mm: float,
+) -> tuple[F64, F64]:  # fmt: skip
+    """``a, b`` with each of ``rows`` made a push of ``push_mm`` along its pair's normal,
+    towards the measured point, through the weight columns ``keep`` of ``[dpose, w]`` alone
+    (their other columns 0): a free-space pair (the rig's surface in front of where the
+    camera saw through) moves only what may clear it, by a bounded step per iteration."""
+    a = a.copy()
+    b = b.copy()
+    sub = a[np.ix_(rows, keep)]
+    a[rows] = 0.0
+    a[np.ix_(rows, keep)] = sub
+    step = np.sign(r0[rows]) * np.minimum(np.abs(r0[rows]), push_mm)
+    n_pose = a.shape[1] - len(weights)
+    b[rows] = -step + sub @ weights[keep - n_pose]
+    return a, b

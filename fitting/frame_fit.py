@@ -33,13 +33,13 @@ from capture.messages import CameraCalibration
 from fitting.arkit import INDEX, N_BLENDSHAPES
 from fitting.fit_geometry import FitGeometry, face_triangles
 from fitting.fit_quality import DepthStats, FitQuality, GateConfig, QualityGate
-from fitting.fit_rows import depth_rows, landmark_rows
+from fitting.fit_rows import depth_rows, landmark_rows, push_rows
 from fitting.gaze import GAZE_SHAPES, IrisConfig, IrisGaze, PaintedIrisGaze
 from fitting.geometry import axis_angle_to_matrix, matrix_to_axis_angle
 from fitting.lip_seal import ImageSeal, ImageSealConfig, sealed_solution
 from fitting.pose_init import coarse_pose
 from fitting.ray_cast import CastConfig, Hits, RayCaster, reintersect
-from fitting.rig import FaceRig
+from fitting.rig import FaceRig, Region
 from fitting.solve import SolveConfig, box_qp
 
 F64 = npt.NDArray[np.float64]
@@ -55,7 +55,16 @@ class FitConfig:
 
     Distances in mm. ``iterations`` Gauss-Newton steps (cast, solve) per depth frame;
     ``robust_mm`` the Geman-McClure scale of the depth pairs and ``max_residual_mm`` the
-    distance beyond which a pair is not a match at all. Terms, per 1000 depth pairs:
+    distance beyond which a pair is not a match at all, except where the camera sees past
+    the rig's lips: a pair on the fitted lips measured ``max_residual_mm`` to ``cavity_mm``
+    behind them (into an open mouth) is free space the lips cannot be in, and pushes them
+    apart by ``cavity_push_mm`` per iteration, through jawOpen and mouthClose only (0
+    ``cavity_mm``: never). Why: dropped as outliers, such pairs left nothing to say that a
+    face whose lips part wider than the rig's had opened, and the seal test kept it sealed
+    (a fifth of a tuning take's open frames). Pulled all the way to the depth behind,
+    through every control, they rolled the lips in and pushed the jaw forward instead.
+    See docs/labeller.md, "Seen past the lips".
+    Terms, per 1000 depth pairs:
     ``solve.w_depth`` (mm^2), ``solve.w_landmark`` (px^2, per landmark), ``solve.w_l1``
     (sum of weights), ``solve.w_prior`` (squared change from the previous frame).
 
@@ -85,6 +94,8 @@ class FitConfig:
     depth_stride: int = 2
     coarse_stride: int = 3
     robust_mm: float = 3.0
+    cavity_mm: float = 60.0
+    cavity_push_mm: float = 1.5
     max_residual_mm: float = 15.0
     box_margin_px: int = 6
     min_depth_mm: float = 200.0
@@ -112,6 +123,8 @@ class FitConfig:
             raise ValueError("need 0 < min_depth_mm < max_depth_mm")
         if self.robust_mm <= 0 or self.max_residual_mm <= 0:
             raise ValueError("robust_mm and max_residual_mm must be > 0")
+        if self.cavity_mm < 0 or self.cavity_push_mm <= 0:
+            raise ValueError("need cavity_mm >= 0 (0: off) and cavity_push_mm > 0")
         if self.gaze_method not in GAZE_METHODS:
             raise ValueError(f"gaze_method must be one of {GAZE_METHODS}")
         if self.scene_rebuild_mm < 0 or self.scene_rebuild_rad < 0:
@@ -165,6 +178,11 @@ class FrameFitter:
             self._l1_scale[INDEX[name]] = cfg.antagonist_l1_scale
         self._gaze: IrisGaze | PaintedIrisGaze | None = None
         self._image_seal: ImageSeal | None = None
+        # the rig's lips (the paint at each triangle's canonical centre), and the two
+        # controls that part them
+        centres = self.geo.canonical_vertices()[self.geo.faces].mean(axis=1)
+        self._lip_tri = rig.paint_canonical(centres, np.zeros(N_BLENDSHAPES)) == Region.LIPS
+        self._parting = N_POSE + np.array([INDEX["jawOpen"], INDEX["mouthClose"]])
         # diagnostics of the last sealed-lips test: (objective increase, free opening)
         self.last_seal: tuple[float, float] = (float("nan"), float("nan"))
 
@@ -324,6 +342,14 @@ class FrameFitter:
                 # Geman-McClure IRLS weight: ~1 inside robust_mm, falling off beyond
                 s2 = cfg.robust_mm**2
                 wt = np.where(inl, (s2 / (s2 + r0**2)) ** 2, 0.0)
+                if cfg.cavity_mm > 0:  # seen past the lips: free space they cannot be in
+                    behind = hits.z_obs - hits.z_rig
+                    cav = self._lip_tri[hits.tri] & (behind >= cfg.max_residual_mm)
+                    cav &= behind < cfg.cavity_mm
+                    if cav.any():
+                        a, b = push_rows(a, b, r0, cav, self._parting, w, cfg.cavity_push_mm)
+                        wt = np.where(cav, 1.0, wt)
+                        inl |= cav
                 scale = sc.w_depth * 1000.0 / max(int(inl.sum()), 1)
                 aw = a * (wt * scale)[:, None]
                 h += aw.T @ a

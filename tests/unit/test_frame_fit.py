@@ -137,3 +137,40 @@ def test_lips_pressed_together_are_labelled_sealed() -> None:
     res2 = ff.fit(res.weights, res.pose, depth_mm=r2.depth_mm)
     res2 = ff.fit(res2.weights, res2.pose, depth_mm=r2.depth_mm)
     assert res2.weights[INDEX["jawOpen"]] - res2.weights[INDEX["mouthClose"]] > 0.15
+
+
+def test_an_opening_seen_past_the_lips_unseals_them() -> None:
+    """The jaw drops from a bilabial closure (0.15, sealed) to 0.45 within one depth frame
+    (a release at 30 fps). The camera sees past the sealed lips, into the mouth: those
+    pairs are free space, not outliers, and part the lips in that first frame; without them
+    (``cavity_mm=0``) the fit warm-started sealed parts them less. Where the rig explains
+    the depth (the next frame) the term adds nothing: both land on 0.45."""
+    s, cal, _ = _scene()
+    j, c = INDEX["jawOpen"], INDEX["mouthClose"]
+    w = np.zeros(52)
+    w[j] = w[c] = 0.15
+    pose = np.array([0.02, -0.1, 0.0, 3.0, -2.0, 600.0])
+    r = _render(w, pose, seed=4)
+    w2 = np.zeros(52)
+    w2[j] = 0.45
+    r2 = _render(w2, pose, seed=5)
+    openings = {}
+    for cavity_mm in (0.0, FitConfig().cavity_mm):
+        ff = FrameFitter(s.rig, cal, FitConfig(gaze=False, cavity_mm=cavity_mm))
+        start = ff.coarse_pose(r.depth_mm, pose + np.array([0, 0, 0, 3.0, 3.0, 6.0]), w * 0)
+        res = ff.fit(np.zeros(52), start, depth_mm=r.depth_mm)
+        res = ff.fit(res.weights, res.pose, depth_mm=r.depth_mm)
+        assert abs(res.weights[j] - res.weights[c]) <= 0.02  # sealed at the closure
+        first = ff.fit(res.weights, res.pose, depth_mm=r2.depth_mm)  # the next depth frame
+        second = ff.fit(first.weights, first.pose, depth_mm=r2.depth_mm)
+        openings[cavity_mm] = [x.weights[j] - x.weights[c] for x in (first, second)]
+    off, on = openings[0.0], openings[FitConfig().cavity_mm]
+    assert off[0] < 0.12 and on[0] > off[0] + 0.04, openings  # 0.10 -> 0.16
+    assert abs(off[1] - 0.45) < 0.02 and abs(on[1] - 0.45) < 0.02, openings
+
+
+def test_cavity_config_is_checked() -> None:
+    with pytest.raises(ValueError, match="cavity"):
+        FitConfig(cavity_mm=-1.0)
+    with pytest.raises(ValueError, match="cavity"):
+        FitConfig(cavity_push_mm=0.0)
