@@ -2,7 +2,7 @@
 
     python bench/bench_av_offset.py --out /tmp/avrig-bench-av [--seconds 16] [--fps 60 30]
         [--latency 0 20 40 80] [--lead 30 90 150] [--seed 11 ...] [--size 160x120]
-        [--lips truth|labels] [--cycle-lead] [--subject 3] [--rig RIG.npz]
+        [--lips truth|labels] [--cycle-lead] [--subject 3] [--rig RIG.npz] [--interpolated]
 
 Records (once per setting; kept in OUT) a sim speech take per seed, colour rate, microphone
 latency (``mic.latency_ms``) and mean lip lead (``speech.lead_ms``), then reads the A/V
@@ -14,7 +14,7 @@ images never being looked at); ``--lips labels`` labels the take first (``fittin
 depth only, with ``--rig`` (the subject's enrolled rig, e.g. bench/bench_label.py's
 ``OUT/sN/rig_after.npz``) or else a rig personalised from 11 renders of subject 3, kept in OUT;
 minutes per take at 640x400), and leaves out the colour frames interpolated between two depth
-fits. ``--subject`` is the sim face (3 by default); ``--seed`` the take (voice, sentences).
+fits unless ``--interpolated`` (``avrig label`` reads every trusted frame). ``--subject`` is the sim face (3 by default); ``--seed`` the take (voice, sentences).
 Prints one row per take: the reading, its error against the injected latency, uncertainty,
 pairs, and the reason when it is not reliable; and how far the sim's true releases (``bilabial_release_s``) are from the bursts
 found. The bound (issue #12): within 5 ms of the injected latency on every take of at least
@@ -153,6 +153,9 @@ def main() -> int:
     ap.add_argument("--rig", type=Path, default=None,
                     help="the subject's enrolled rig for --lips labels (default: a quick "
                     "rig of subject 3)")  # fmt: skip
+    ap.add_argument("--interpolated", action="store_true",
+                    help="--lips labels: read the colour frames interpolated between two "
+                    "depth fits too (all trusted frames, as avrig label does)")  # fmt: skip
     ap.add_argument(
         "--cycle-lead",
         action="store_true",
@@ -187,7 +190,7 @@ def main() -> int:
             (t, gap), own = lips_from_truth(path), None
         else:
             t, gap, own = lips_from_labels(path, args.rig)
-        if own is not None:  # colour frames with their own depth fit, not interpolated
+        if own is not None and not args.interpolated:  # frames with their own depth fit
             t, gap = t[own], gap[own]
         res = estimate_av_offset(t, gap, samples, st, rate)
         speech_s = speech_seconds(path)
