@@ -14,7 +14,7 @@ images never being looked at); ``--lips labels`` labels the take first (``fittin
 depth only, with ``--rig`` (the subject's enrolled rig, e.g. bench/bench_label.py's
 ``OUT/sN/rig_after.npz``) or else a rig personalised from 11 renders of subject 3, kept in OUT;
 minutes per take at 640x400), and leaves out the colour frames interpolated between two depth
-fits unless ``--interpolated`` (``avrig label`` reads every trusted frame). ``--subject`` is the sim face (3 by default); ``--seed`` the take (voice, sentences).
+fits unless ``--interpolated`` (as ``avrig label`` does: ``fitting.labeller.av_frames``). ``--subject`` is the sim face (3 by default); ``--seed`` the take (voice, sentences).
 Prints one row per take: the reading, its error against the injected latency, uncertainty,
 pairs, and the reason when it is not reliable; and how far the sim's true releases (``bilabial_release_s``) are from the bursts
 found. The bound (issue #12): within 5 ms of the injected latency on every take of at least
@@ -155,7 +155,7 @@ def main() -> int:
                     "rig of subject 3)")  # fmt: skip
     ap.add_argument("--interpolated", action="store_true",
                     help="--lips labels: read the colour frames interpolated between two "
-                    "depth fits too (all trusted frames, as avrig label does)")  # fmt: skip
+                    "depth fits too (avrig label leaves them out)")  # fmt: skip
     ap.add_argument(
         "--cycle-lead",
         action="store_true",

@@ -179,7 +179,8 @@ def label_take(
         av = None
         if cfg.av_check and "/audio" in topics:
             rgb_host = index.rgb_t if index.rgb_host is None else index.rgb_host
-            av = _av_check(reader, info, rgb_host, state.weights, state.trusted, cfg.av)
+            av = _av_check(reader, info, rgb_host, state.weights,
+                           av_frames(state.sources, state.trusted), cfg.av)  # fmt: skip
     depth_frames = int((index.depth_of_rgb >= 0).sum())
     meta = {
         "take": str(take.name),
@@ -559,6 +560,16 @@ def _fit_for_depth_rate(fit: FitConfig, depth_t_ns: npt.NDArray[np.int64]) -> Fi
     period_ns = float(np.median(np.diff(depth_t_ns)))
     k = int(np.clip(round(period_ns * 30.0 / 1e9), 1, 3))
     return fit if k == 1 else dataclasses.replace(fit, iterations=fit.iterations * k)
+
+
+def av_frames(sources: list[str], trusted: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+    """The frames the A/V check reads: trusted, with a depth fit of their own. A frame
+    interpolated between two depth fits places a lip release where the interpolation (and
+    the image's sealed-or-not) puts it, not where it was seen: read as well, on 60 fps takes
+    of held-out subject 5 they moved readings within 5 ms (refused, or -5.0 ms) to -7.2 and
+    -20.2 ms marked reliable (docs/labeller.md, "Seen past the lips")."""
+    own = np.array([s.startswith("depth") for s in sources], dtype=bool)
+    return np.asarray(trusted, dtype=bool) & own
 
 
 def _av_check(
