@@ -14,7 +14,8 @@ images never being looked at); ``--lips labels`` labels the take first (``fittin
 depth only, with ``--rig`` (the subject's enrolled rig, e.g. bench/bench_label.py's
 ``OUT/sN/rig_after.npz``) or else a rig personalised from 11 renders of subject 3, kept in OUT;
 minutes per take at 640x400), and leaves out the colour frames interpolated between two depth
-fits unless ``--interpolated`` (as ``avrig label`` does: ``fitting.labeller.av_frames``). ``--subject`` is the sim face (3 by default); ``--seed`` the take (voice, sentences).
+fits unless ``--interpolated`` (as ``avrig label`` does: ``fitting.labeller.av_frames``).
+``--subject`` is the sim face (3 by default); ``--seed`` the take (voice, sentences).
 Prints one row per take: the reading, its error against the injected latency, uncertainty,
 pairs, and the reason when it is not reliable; and how far the sim's true releases (``bilabial_release_s``) are from the bursts
 found. The bound (issue #12): within 5 ms of the injected latency on every take of at least
@@ -99,7 +100,7 @@ def lips_from_labels(path: Path, rig_path: Path | None = None) -> tuple[np.ndarr
     """Trusted labelled frames: host ns, lip gap, and whether each has its own depth fit
     (the others are interpolated between two)."""
     from fitting.av_offset import lip_gap
-    from fitting.labeller import LabelConfig, label_take
+    from fitting.labeller import LabelConfig, av_frames, label_take
     from fitting.labels import read_labels
     from fitting.rig import FaceRig
 
@@ -107,7 +108,7 @@ def lips_from_labels(path: Path, rig_path: Path | None = None) -> tuple[np.ndarr
     res = label_take(path, rig, LabelConfig(landmarks="none", av_check=False))
     lab = read_labels(res.path)
     ok = lab.trusted
-    own = np.array([s.startswith("depth") for s in lab.source])
+    own = av_frames(lab.source, ok)  # what avrig label's A/V check reads
     return lab.t_host_ns[ok].astype(np.float64), lip_gap(lab.blendshapes[ok]), own[ok]
 
 

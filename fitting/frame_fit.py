@@ -63,7 +63,7 @@ class FitConfig:
     face whose lips part wider than the rig's had opened, and the seal test kept it sealed
     (a fifth of a tuning take's open frames). Pulled all the way to the depth behind,
     through every control, they rolled the lips in and pushed the jaw forward instead.
-    See docs/labeller.md, "Seen past the lips".
+    See docs/labeller.md, "25 Dec, session 9: seen past the lips".
     Terms, per 1000 depth pairs:
     ``solve.w_depth`` (mm^2), ``solve.w_landmark`` (px^2, per landmark), ``solve.w_l1``
     (sum of weights), ``solve.w_prior`` (squared change from the previous frame).

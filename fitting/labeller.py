@@ -567,7 +567,7 @@ def av_frames(sources: list[str], trusted: npt.NDArray[np.bool_]) -> npt.NDArray
     interpolated between two depth fits places a lip release where the interpolation (and
     the image's sealed-or-not) puts it, not where it was seen: read as well, on 60 fps takes
     of held-out subject 5 they moved readings within 5 ms (refused, or -5.0 ms) to -7.2 and
-    -20.2 ms marked reliable (docs/labeller.md, "Seen past the lips")."""
+    -20.2 ms marked reliable (docs/labeller.md, "25 Dec, session 9: seen past the lips")."""
     own = np.array([s.startswith("depth") for s in sources], dtype=bool)
     return np.asarray(trusted, dtype=bool) & own
 
