@@ -36,6 +36,7 @@ from fitting.arkit import INDEX, N_BLENDSHAPES
 from fitting.av_offset import AvOffsetConfig
 from fitting.frame_fit import FitConfig, FitResult, FrameFitter
 from fitting.jaw_map import apply_jaw_map
+from fitting.label_map import apply_label_map
 from fitting.labels import FrameLabel, LabelsWriter, labels_path
 from fitting.rig import FaceRig
 
@@ -176,6 +177,7 @@ def label_take(
             if lm_src is not None:
                 lm_src.close()
         state.map_jaw(rig.jaw_map)
+        state.map_labels(rig.label_map)
         av = None
         if cfg.av_check and "/audio" in topics:
             rgb_host = index.rgb_t if index.rgb_host is None else index.rgb_host
@@ -192,6 +194,10 @@ def label_take(
         "depth_frames": str(depth_frames),
         "trusted": str(int(state.trusted.sum())),
         "jaw_map": json.dumps(rig.jaw_map.tolist()),  # [] : jawOpen as fitted
+        # the rig's label map (fitting.label_map) or none (labels as fitted)
+        "label_map": f"the rig's, {rig.label_map.shape[0]} x {rig.label_map.shape[1]}"
+        if rig.label_map.size
+        else "none",
         "fit_config": json.dumps(_cfg_dict(dataclasses.replace(cfg, fit=fitter.cfg))),
         "interpolation": "RGB frames without depth: weights linear, pose slerp+lerp between "
         "the neighbouring depth fits, then a landmark fit with that prior; gaze from the frame",
@@ -306,6 +312,12 @@ class LabelState:
         a flagged frame stays 0)."""
         sel = np.array([s != "none" for s in self.sources]) & self.done
         self.weights[sel] = apply_jaw_map(knots, self.weights[sel])
+
+    def map_labels(self, label_map: F64) -> None:
+        """The rig's label map (:mod:`fitting.label_map`) on every labelled frame, after the
+        jaw map (a flagged frame stays 0)."""
+        sel = np.array([s != "none" for s in self.sources]) & self.done
+        self.weights[sel] = apply_label_map(label_map, self.weights[sel])
 
     def flag(self, i: int, reason: str) -> None:
         """Frame ``i`` has no label: weights 0, pose nan, not trusted, and why."""

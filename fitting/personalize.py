@@ -134,6 +134,8 @@ class PersonalizeConfig:
     jaw_calibration_rounds: int = 2
     jaw_max_gain: float = 0.3  # step 4 scales the jawOpen delta by at most 1 +- this
     jaw_map: bool = True  # step 5: the labels' jawOpen through the holds' monotone map
+    label_map: bool = True  # step 6: every label through the holds' linear map
+    label_map_ridge: float = 1.0  # step 6's pull towards the identity (chosen on subject 4)
     hold_model: str = "locked"
     prompt_prior: float = 0.002
     float_prior: float = 0.5
@@ -173,6 +175,10 @@ class PersonalizeReport:
     seconds: float
     jaw_gain: float = float("nan")  # step 4's scale of the jawOpen delta (nan: not run)
     jaw_map_knots: int = 0  # step 5's knots (0: no map, the labels' jawOpen as fitted)
+    # step 6: the hold frames' mean |reading - prompt| over the shapes the map corrects,
+    # before and after it (the frames it was fitted on; nan: not run)
+    label_map_before: float = float("nan")
+    label_map_after: float = float("nan")
 
     def as_dict(self) -> dict[str, float]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -219,6 +225,7 @@ def _rig_with(
     name: str,
     provenance: dict,
     jaw_map: F64 | None = None,
+    label_map: F64 | None = None,
 ) -> FaceRig:
     return FaceRig(
         neutral_mm=neutral,
@@ -233,6 +240,7 @@ def _rig_with(
         warp_sigmas_mm=sigmas,
         warp_vectors_mm=vectors,
         jaw_map=np.zeros((0, 2)) if jaw_map is None else jaw_map,
+        label_map=np.zeros((0, N_BLENDSHAPES + 1)) if label_map is None else label_map,
     )
 
 
@@ -370,6 +378,7 @@ def personalize(
     provenance: dict | None = None,
     pose0: F64 | None = None,
     progress: Callable[[str], None] | None = None,
+    map_frames: Sequence[EnrollFrame] | None = None,
 ) -> tuple[FaceRig, PersonalizeReport]:
     """Build a subject's rig from enrollment frames (see the module docstring).
 
@@ -380,6 +389,9 @@ def personalize(
         pose0: a rough head pose for the first frame (default: 600 mm in front, facing the
             camera); the first frame starts with a coarse rigid ICP.
         provenance: recorded in the rig with the fit residuals.
+        map_frames: the hold frames step 6 reads (default ``frames``): the label map has
+            53 numbers a shape to learn and gains from more frames than the rig is built
+            from (``avrig enroll --map-frames-per-hold``).
 
     Raises:
         PersonalizeError: fewer than 3 neutral frames, or no face in the depth.
@@ -513,6 +525,13 @@ def personalize(
     # ---- 5. jaw map -----------------------------------------------------------------------
     if cfg.jaw_map and expr_frames:
         rig = fit_rig_jaw_map(rig, frames, calibration, poses[0], say)
+    # ---- 6. label map ---------------------------------------------------------------------
+    map_err = (float("nan"), float("nan"))
+    if cfg.label_map and expr_frames:
+        rig, map_err = fit_rig_label_map(
+            rig, frames if map_frames is None else map_frames, calibration, poses[0],
+            cfg.label_map_ridge, say,
+        )  # fmt: skip
     report = PersonalizeReport(
         neutral_frames=len(neutral_frames),
         expression_frames=len(expr_frames),
@@ -522,6 +541,8 @@ def personalize(
         expression_rms_mm=rms_refined,
         jaw_gain=jaw_gain,
         jaw_map_knots=len(rig.jaw_map),
+        label_map_before=map_err[0],
+        label_map_after=map_err[1],
         seconds=time.perf_counter() - t_start,
     )
     prov = {
@@ -533,7 +554,7 @@ def personalize(
         **(provenance or {}),
     }
     final = _rig_with(generic, rig.neutral_mm, rig.deltas_mm, centres, np.full(k, sig), coef,
-                      name, prov, rig.jaw_map)  # fmt: skip
+                      name, prov, rig.jaw_map, rig.label_map)  # fmt: skip
     return final, report
 
 
@@ -885,6 +906,62 @@ def fit_rig_jaw_map(
     say("jaw map (rig -> label jawOpen): "
         + ", ".join(f"{a:.3f} -> {b:.2f}" for a, b in knots))  # fmt: skip
     return replace(rig, jaw_map=knots)
+
+
+def hold_readings(fitter: FrameFitter, frames: Sequence[EnrollFrame], pose_start: F64) -> F64:
+    """The labeller's own reading (52 weights) of each frame, as it reads a take: every
+    weight free, warm-started at the previous frame of the same hold (a hold's first frame
+    from 0, fitted twice), each frame's pose from a rigid ICP at the previous frame's. Why
+    the ICP: an enrollment's frames are up to a second apart with the head turning, and
+    warm-started at the previous frame's pose alone a hold's readings drifted frame by
+    frame (3 frames a hold: 0.05, 0.16, 0.29 off the jaw hold's prompt), the weights
+    taking up what the pose had not followed."""
+    out = np.zeros((len(frames), N_BLENDSHAPES))
+    pose, w, seg = np.asarray(pose_start, dtype=np.float64), np.zeros(N_BLENDSHAPES), None
+    for i, fr in enumerate(frames):
+        fits = 1
+        if fr.segment != seg:
+            w, seg, fits = np.zeros(N_BLENDSHAPES), fr.segment, 2
+        pose = fitter.coarse_pose(fr.depth_mm, pose, w, (15.0, 6.0))
+        for _ in range(fits):
+            res = fitter.fit(w, pose, depth_mm=fr.depth_mm)
+            w, pose = res.weights, res.pose
+        out[i] = w
+    return out
+
+
+def fit_rig_label_map(
+    rig: FaceRig,
+    frames: Sequence[EnrollFrame],
+    calibration: CameraCalibration,
+    pose_start: F64,
+    ridge: float = 1.0,
+    say: Callable[[str], None] = lambda _m: None,
+    fit: FitConfig | None = None,
+) -> tuple[FaceRig, tuple[float, float]]:
+    """Step 6: ``rig`` with the label map (:mod:`fitting.label_map`) of its own readings of
+    every hold frame (``fit``: the labeller's default without gaze, as in steps 4-5; the jaw
+    map applied, as the labeller applies it) against the prompts. Returns the rig and the
+    hold frames' mean error over the mapped shapes before and after the map."""
+    from fitting.jaw_map import apply_jaw_map
+    from fitting.label_map import OUTPUTS, apply_label_map, fit_label_map
+
+    t0 = time.perf_counter()
+    fitter = FrameFitter(rig, calibration, fit or FitConfig(gaze=False))
+    read = apply_jaw_map(rig.jaw_map, hold_readings(fitter, frames, pose_start))
+    prompts = np.array([f.weights for f in frames])
+    known = np.array([f.locked for f in frames])
+    m = fit_label_map(read, prompts, known, ridge)
+    out = list(OUTPUTS)
+    sel = known[:, out]
+
+    def err(w: npt.ArrayLike) -> float:
+        return float(np.abs(np.asarray(w, dtype=np.float64)[:, out] - prompts[:, out])[sel].mean())
+
+    before, after = err(read), err(apply_label_map(m, read))
+    say(f"label map: the holds read {before:.3f} off their prompts, {after:.3f} through it"
+        f" ({len(frames)} frames, {time.perf_counter() - t0:.0f} s)")  # fmt: skip
+    return replace(rig, label_map=m), (before, after)
 
 
 def locked_for(weights: dict[str, float]) -> tuple[F64, npt.NDArray[np.bool_]]:

@@ -30,6 +30,7 @@ import numpy as np
 from capture.errors import ConfigError
 from fitting.arkit import INDEX, N_BLENDSHAPES
 from fitting.jaw_map import check_knots
+from fitting.label_map import check_label_map
 from fitting.rig_mesh import (
     BROW_INNER_X_MM,
     BROW_OUTER_X_MM,
@@ -96,6 +97,9 @@ class FaceRig:
         jaw_map: (K,2) knots, rig jawOpen -> label jawOpen, that the labeller's output goes
             through (:mod:`fitting.jaw_map`, personalization step 5); empty (the generic
             rig, a rig file written before the map) is the identity.
+        label_map: (52,53) the labeller's readings -> labels, a linear map per control learnt
+            from the enrollment's holds (:mod:`fitting.label_map`, personalization step 6),
+            applied after the jaw map; empty (0,53) is the identity.
     """
 
     neutral_mm: np.ndarray
@@ -110,9 +114,11 @@ class FaceRig:
     warp_sigmas_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
     warp_vectors_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     jaw_map: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    label_map: np.ndarray = field(default_factory=lambda: np.zeros((0, 53)))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "jaw_map", check_knots(self.jaw_map))
+        object.__setattr__(self, "label_map", check_label_map(self.label_map))
         v = self.neutral_mm
         if v.ndim != 2 or v.shape[1] != 3:
             raise ConfigError(
@@ -290,6 +296,7 @@ class FaceRig:
             warp_sigmas_mm=self.warp_sigmas_mm,
             warp_vectors_mm=self.warp_vectors_mm,
             jaw_map=self.jaw_map,
+            label_map=self.label_map,
         )
 
     @classmethod
@@ -320,6 +327,7 @@ class FaceRig:
                     warp_vectors_mm=f["warp_vectors_mm"],
                     # optional: rigs written before the jaw map label the jaw as fitted
                     jaw_map=f["jaw_map"] if "jaw_map" in f.files else np.zeros((0, 2)),
+                    label_map=f["label_map"] if "label_map" in f.files else np.zeros((0, 53)),
                 )
         except KeyError as e:
             raise ConfigError(

@@ -34,6 +34,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--frames-per-hold", type=int, default=3, help="depth frames used per expression hold"
     )
     parser.add_argument(
+        "--map-frames-per-hold", type=int, default=6,
+        help="depth frames per hold the label map reads (personalization step 6)",
+    )  # fmt: skip
+    parser.add_argument(
         "--reuse-take", action="store_true", help="build the rig from an existing enrollment take"
     )
 
@@ -206,8 +210,13 @@ def run(args: argparse.Namespace) -> int:
                                        "prompts": [s.name for s in segments]}))  # fmt: skip
     print("building the rig (identity, deformation transfer, expressions) ...")
     frames = hold_frames(take_path, segments, t0_ns, args.frames_per_hold)
+    map_frames = (
+        frames
+        if args.map_frames_per_hold == args.frames_per_hold
+        else hold_frames(take_path, segments, t0_ns, args.map_frames_per_hold)
+    )
     rig, report = personalize(
-        generic_rig(), frames, _calibration(take_path), name=args.subject,
+        generic_rig(), frames, _calibration(take_path), name=args.subject, map_frames=map_frames,
         provenance={"take": str(take_path), "software_version": __version__,
                     "script_t0_host_ns": t0_ns},
         progress=lambda m: print(f"  {m}"),
@@ -217,6 +226,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"neutral fit RMS {report.neutral_rms_generic_mm:.2f} mm (generic) -> "
           f"{report.neutral_rms_mm:.2f} mm; expressions {report.expression_rms_transferred_mm:.2f}"
           f" -> {report.expression_rms_mm:.2f} mm; jawOpen scaled by {report.jaw_gain:.2f};"
+          f" holds {report.label_map_before:.3f} off their prompts, {report.label_map_after:.3f}"
+          " through the label map;"
           f" {report.seconds:.0f} s")  # fmt: skip
     jaw = ", ".join(f"{a:.3f} -> {b:.2f}" for a, b in rig.jaw_map) or "none (jawOpen as fitted)"
     print(f"jaw map (rig -> label jawOpen): {jaw}")

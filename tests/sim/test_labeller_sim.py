@@ -24,13 +24,14 @@ pytestmark = pytest.mark.sim
 
 # measured with this code on the sim's own face (run with --runxfail for the figures)
 XFAIL_REASON = (
-    "measured 25 Dec (session 9) on the sim's own face (subject 4, the tuning subject, 3.5 s "
-    "take, rig from 8 neutral + 3 jaw frames without expression refinement, depth only, iris "
-    "gaze recentred on the take): MAE 0.063 over 52 (bound 0.03) and A/V +23.9 ms for 40 "
-    "injected (not measurable: 2 agreeing pairs in 3.5 s) are short; jawOpen 0.011 and "
-    "mouthClose 0.017 (bound 0.02; 0.025 and 0.064 before the lips were seen past), rotation "
-    "0.073 deg, translation 0.13 mm, trusted 100%, personalized/generic MAE 0.31, eyes 0.082 "
-    "hold; held-out subjects 5 and 6 in docs/labeller.md, session 9"
+    "measured 25 Dec (session 10) on the sim's own face (subject 4, the tuning subject, 3.5 s "
+    "take, rig from 8 neutral + 3 jaw frames without expression refinement, its label map "
+    "learnt from those holds, depth only, iris gaze recentred on the take): MAE 0.048 over 52 "
+    "(bound 0.03; 0.063 before the label map) and A/V +23.9 ms for 40 injected (not "
+    "measurable: 2 agreeing pairs in 3.5 s) are short; jawOpen 0.011 and mouthClose 0.017 "
+    "(bound 0.02), rotation 0.073 deg, translation 0.13 mm, trusted 100%, "
+    "personalized/generic MAE 0.24, eyes 0.082 hold; held-out subjects 5 and 6 in "
+    "docs/labeller.md, session 10"
 )
 
 

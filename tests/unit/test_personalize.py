@@ -246,3 +246,38 @@ def test_jaw_map_reads_a_jaw_that_opens_more_than_prompted_at_small_openings():
     said.clear()
     same = fit_rig_jaw_map(rig, [*neutral, *wide_low, *swapped], _cal(), p0, said.append)
     assert same.jaw_map.shape == (0, 2) and "left out" in said[0], said
+
+
+def test_label_map_takes_out_what_a_subject_reads_that_no_prompt_named():
+    """Step 6 on a subject whose face the rig reads with a forward jaw whenever the jaw opens
+    (rendered here as jawForward 0.3 with every jaw hold; prompted without it): through the
+    map the jaw holds read no forward jaw, the neutral and the other holds stay as read,
+    and the holds' error over the mapped shapes falls."""
+    from fitting.arkit import INDEX
+    from fitting.frame_fit import FitConfig, FrameFitter
+    from fitting.label_map import apply_label_map
+    from fitting.personalize import fit_rig_label_map, hold_readings
+
+    rig = generic_rig()
+    small = {"jawOpen": 0.3, "mouthLowerDownLeft": 0.1, "mouthLowerDownRight": 0.1}
+    smile = {"mouthSmileLeft": 0.8, "mouthSmileRight": 0.8}
+    frames = [
+        *_hold(rig, "neutral", {}, [{}] * 4, seed=90),
+        *_hold(rig, "jaw_open", JAW, [_scaled(JAW, 1.0, jawForward=0.3)] * 4, seed=91),
+        *_hold(rig, "jaw_small", small, [_scaled(small, 1.0, jawForward=0.3)] * 4, seed=92),
+        *_hold(rig, "smile", smile, [smile] * 4, seed=93),
+    ]
+    p0 = np.array([0.02, -0.15, 0.0, 2.0, -3.0, 600.0])
+    said: list[str] = []
+    mapped, (before, after) = fit_rig_label_map(rig, frames, _cal(), p0, 1.0, said.append)
+    assert mapped.label_map.shape == (52, 53) and said and "label map" in said[0]
+    assert after < 0.7 * before, (before, after)
+    fwd = INDEX["jawForward"]
+    read = hold_readings(FrameFitter(rig, _cal(), FitConfig(gaze=False)), frames, p0)
+    assert read[4:12, fwd].mean() > 0.2  # the rig reads the forward jaw
+    out = apply_label_map(mapped.label_map, read)
+    assert out[4:12, fwd].mean() < 0.08, out[4:12, fwd]
+    assert abs(out[12:, INDEX["mouthSmileLeft"]].mean() - 0.8) < 0.1
+    np.testing.assert_array_equal(
+        out[:, INDEX["jawOpen"]], read[:, INDEX["jawOpen"]].astype(np.float32)
+    )
