@@ -227,7 +227,13 @@ class IrisConfig:
     on the current sim's eyes it reads vertical gaze 0.07 too high (10 frames), 2 mm 0.06 too
     low but horizontal gaze 0.15 too far on an eye looking down and out; to be measured on
     the new sim's eyes, not tuned on these. ``min_pixels``: fewer visible
-    opening pixels and the eye is not read (a blink). ``recentre_readings`` (> 0): the
+    opening pixels and the eye is not read (a blink). ``travel_window`` (> 0): the iris
+    centre is looked for only within this many times the rig's full gaze travel
+    (``GAZE_X_MM`` / ``GAZE_Y_MM`` at eyeLook* = 1) of where the rig's iris sits at rest: an
+    eye cannot turn further, and the rig's lids, where they reach past the subject's eye
+    corner, bring skin into the opening (on a dark-skinned held-out subject the shadow by the
+    nose was the darkest disc there, 14 mm from the eye's rest; 0: the whole opening).
+    ``recentre_readings`` (> 0): the
     rest position is the subject's, not the rig's: the median of the last this many
     readings (per estimator, i.e. per take) is taken as looking ahead and subtracted
     (0: the rig's rest; see :class:`IrisGaze`).
@@ -240,6 +246,7 @@ class IrisConfig:
     lid_margin_mm: float = 0.9
     min_pixels: int = 20
     recentre_readings: int = 0
+    travel_window: float = 1.5
 
     def __post_init__(self) -> None:
         if not self.radius_scales or min(self.radius_scales) <= 0 or self.step_px <= 0:
@@ -296,7 +303,11 @@ def lid_opening_mask(eye_px: F64, shape: tuple[int, int], lid_margin_px: float =
 
 
 def find_iris(
-    bgr: npt.NDArray[np.uint8], opening: F64, radius_px: float, cfg: IrisConfig | None = None
+    bgr: npt.NDArray[np.uint8],
+    opening: F64,
+    radius_px: float,
+    cfg: IrisConfig | None = None,
+    window: tuple[float, float, float, float] | None = None,
 ) -> IrisFound | None:
     """The iris in an eye crop: the disc (of one of ``cfg.radius_scales`` x ``radius_px``)
     that best splits the opening's pixels into dark (inside) and bright (outside), by
@@ -306,6 +317,8 @@ def find_iris(
 
     The darkness is the smallest of the three channels: the sclera is bright in all three,
     an iris of any colour (brown, green, blue) is dark in at least one, the pupil in all.
+    ``window`` (u0, u1, v0, v1, crop pixels): the centres looked at (default: the opening
+    and half a radius above and below it).
     ``None``: the opening shows too few pixels or nothing dark enough.
     """
     import cv2
@@ -324,8 +337,14 @@ def find_iris(
     # radius beyond it (under a lid); fine: every radius, centres ``cfg.step_px`` apart around
     # the best coarse centre (within 1 px), refined by a parabola
     r0 = radius_px
-    cx = np.arange(uu.min(), uu.max() + 1e-9, 1.0)
-    cy = np.arange(vv.min() - 0.5 * r0, vv.max() + 0.5 * r0 + 1e-9, 1.0)
+    u0, u1, v0, v1 = float(uu.min()), float(uu.max()), vv.min() - 0.5 * r0, vv.max() + 0.5 * r0
+    if window is not None:
+        u0, u1 = max(u0, window[0]), min(u1, window[1])
+        v0, v1 = max(v0, window[2]), min(v1, window[3])
+        if u0 > u1 or v0 > v1:
+            return None
+    cx = np.arange(u0, u1 + 1e-9, 1.0)
+    cy = np.arange(v0, v1 + 1e-9, 1.0)
     coarse = _split_scores(uu, vv, f, wt, cx, cy, r0)
     i, j = np.unravel_index(int(np.argmax(coarse)), coarse.shape)
     if not np.isfinite(coarse[i, j]):
@@ -388,6 +407,28 @@ class IrisGaze:
             maxlen=max(self.cfg.recentre_readings, 1)
         )
 
+    def _window(
+        self, lids_head: F64, rot: F64, pose: F64, cal: CameraCalibration,
+        origin: tuple[int, int], sgn: float,
+    ) -> tuple[float, float, float, float] | None:  # fmt: skip
+        """Where in the crop the iris centre can be (``cfg.travel_window``): the rig's iris at
+        rest (its canonical place moved by the warp as the lids around it are) plus and minus
+        that many times the full travel, in pixels at the eye's depth."""
+        from fitting.rig_mesh import EYE_X_MM, EYE_Y_MM, GAZE_X_MM, GAZE_Y_MM
+
+        k = self.cfg.travel_window
+        if k <= 0:
+            return None
+        mid = lids_head.mean(axis=0)
+        q = self.geo.rig.canonical_exact(mid[None])[0]
+        rest = mid + np.array([sgn * EYE_X_MM - q[0], EYE_Y_MM - q[1], 0.0])
+        cam = rest @ rot.T + pose[3:]
+        if cam[2] <= 1.0:
+            return None
+        u, v = project(cam[None], cal)[0]
+        du, dv = cal.fx * k * GAZE_X_MM / cam[2], cal.fy * k * GAZE_Y_MM / cam[2]
+        return (u - du - origin[0], u + du - origin[0], v - dv - origin[1], v + dv - origin[1])
+
     def __call__(
         self,
         bgr: npt.NDArray[np.uint8],
@@ -422,7 +463,8 @@ class IrisGaze:
             crop = bgr[y0:y1, x0:x1]
             margin_px = cal.fx * self.cfg.lid_margin_mm / z_mm
             opening = lid_opening_mask(eye_px - [x0, y0], crop.shape[:2], margin_px)
-            found = find_iris(crop, opening, r_px, self.cfg)
+            found = find_iris(crop, opening, r_px, self.cfg,
+                              self._window(head[sl], rot, pose, cal, (x0, y0), sgn))  # fmt: skip
             if debug is not None:
                 debug["Left" if sgn > 0 else "Right"] = (found, (x0, y0))
             if found is None:

@@ -221,3 +221,27 @@ def test_the_subjects_rest_is_the_takes_median_reading():
     assert errors(IrisConfig()).min() > 0.15  # the rig's rest: 1.2 mm is 0.4 of travel
     got = errors(IrisConfig(recentre_readings=50))
     assert got.max() < 0.08, got
+
+
+def test_skin_the_lids_take_in_past_the_eye_corner_is_not_taken_for_the_iris():
+    """The rig's lids reach past the subject's inner eye corner (as on a held-out sim subject):
+    the opening takes in dark, shadowed skin by the nose, darker than the iris. Searched over
+    the whole opening the shadow wins; within the eye's travel window the iris is found."""
+    rng = np.random.default_rng(9)
+    dark_skin = (45, 55, 70)
+    img = np.full((44, 80, 3), dark_skin, np.uint8)
+    top, bot, _six = almond((11.0, 22.0), (53.0, 21.0), 8.5, 6.0)
+    draw_eye(img, top, bot, (30.0, 21.5), 4.5, BROWN, rng)
+    cv2.ellipse(img, (62, 22), (7, 5), 0, 0, 360, (12, 14, 18), -1, cv2.LINE_AA)  # the shadow
+    img = _finish(img, rng)
+    # the rig's lids: from the subject's outer corner to 16 px past the inner one
+    _t, _b, lids = almond((11.0, 22.0), (69.0, 21.0), 8.5, 6.0)
+    opening = lid_opening_mask(lids, img.shape[:2], 0.7)
+    whole = find_iris(img, opening, 4.5)
+    assert whole is not None and whole.centre_px[0] > 55, whole  # the shadow
+    # rest at x 32, full travel 7 px a side, 1.5 times: centres within x 21.5-42.5
+    found = find_iris(img, opening, 4.5, window=(21.5, 42.5, 14.0, 29.0))
+    assert found is not None, found
+    assert np.hypot(found.centre_px[0] - 30.0, found.centre_px[1] - 21.5) < 1.0, found
+    # a window the opening does not reach: no iris
+    assert find_iris(img, opening, 4.5, window=(90.0, 95.0, 14.0, 29.0)) is None
