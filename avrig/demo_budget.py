@@ -39,7 +39,10 @@ from typing import Any
 # The cold default demo on two quiet cores (docs/live.md, docs/benchmarks.md): wall seconds
 # per step, and the CPU seconds per rendered frame of that machine kind.
 REFERENCE: dict[str, float] = {
-    "enroll_s": 106.0,  # 2 subjects, 2 processes at once
+    # 2 subjects, 2 processes at once; 106 s before personalization step 6 (the label map
+    # reads 116 hold frames more, 22-24 s a subject): 136.6 s measured on 25 Dec where the
+    # calibration scaled the reference by 1.047
+    "enroll_s": 130.0,
     "record_s": 62.0,  # 4 x 12 s + 10 s of takes at 30 fps, one process
     "label_s": 29.0,  # 1440 frames, 2 processes
     "dataset_s": 15.0,  # 1440 frames, one process

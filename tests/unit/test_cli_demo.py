@@ -78,7 +78,7 @@ def test_replace_swaps_a_folder_only_once_the_new_one_is_complete(tmp_path: Path
 
 
 def test_the_expectation_follows_what_the_calibration_measured() -> None:
-    from avrig.demo_budget import EXPORT_S, REPLAY_OPEN_S, Calibration, estimate_s
+    from avrig.demo_budget import EXPORT_S, REFERENCE, REPLAY_OPEN_S, Calibration, estimate_s
 
     cfg = demo.DemoConfig(progress=False)
     quiet = Calibration({1: 0.45, 2: 0.25}, 0.0233, 0.0240, load=0.2, cores=2)
@@ -91,9 +91,10 @@ def test_the_expectation_follows_what_the_calibration_measured() -> None:
     frames = (2 * 2 * 12.0 + 10.0) * 30.0
     assert q["record"] == pytest.approx(frames * 0.0240)
     # at the reference's core speed, quiet, the unmeasured steps are the reference's own
-    assert q["enroll"] == pytest.approx(106.0, rel=0.01) and q["label"] == pytest.approx(29.0)
+    enroll = REFERENCE["enroll_s"]
+    assert q["enroll"] == pytest.approx(enroll, rel=0.01) and q["label"] == pytest.approx(29.0)
     # a second process on two cores: the two worker processes get 2/3 of a core each
-    assert b["enroll"] == pytest.approx(106.0 * 1.5, rel=0.01)
+    assert b["enroll"] == pytest.approx(enroll * 1.5, rel=0.01)
     assert b["replay"] == q["replay"] == 10.0 + REPLAY_OPEN_S
     # a competitor started just before: the load average has not risen yet, but two threads
     # no faster than one say a core is taken
