@@ -942,16 +942,22 @@ def fit_rig_label_map(
     """Step 6: ``rig`` with the label map (:mod:`fitting.label_map`) of its own readings of
     every hold frame (``fit``: the labeller's default without gaze, as in steps 4-5; the jaw
     map applied, as the labeller applies it) against the prompts. Returns the rig and the
-    hold frames' mean error over the mapped shapes before and after the map."""
+    hold frames' mean error over the mapped shapes before and after the map (a map the
+    readings cannot make, e.g. a frame the fit lost, leaves ``rig`` without one and says
+    why)."""
     from fitting.jaw_map import apply_jaw_map
-    from fitting.label_map import OUTPUTS, apply_label_map, fit_label_map
+    from fitting.label_map import OUTPUTS, LabelMapError, apply_label_map, fit_label_map
 
     t0 = time.perf_counter()
     fitter = FrameFitter(rig, calibration, fit or FitConfig(gaze=False))
     read = apply_jaw_map(rig.jaw_map, hold_readings(fitter, frames, pose_start))
     prompts = np.array([f.weights for f in frames])
     known = np.array([f.locked for f in frames])
-    m = fit_label_map(read, prompts, known, ridge)
+    try:
+        m = fit_label_map(read, prompts, known, ridge)
+    except LabelMapError as e:
+        say(f"label map left out ({e}): labels as fitted")
+        return rig, (float("nan"), float("nan"))
     out = list(OUTPUTS)
     sel = known[:, out]
 

@@ -281,3 +281,18 @@ def test_label_map_takes_out_what_a_subject_reads_that_no_prompt_named():
     np.testing.assert_array_equal(
         out[:, INDEX["jawOpen"]], read[:, INDEX["jawOpen"]].astype(np.float32)
     )
+
+
+def test_readings_that_cannot_make_a_label_map_leave_the_rig_without_one(monkeypatch):
+    """A hold frame the fit lost (its readings not finite): the rig is built without a
+    map, and the progress says why."""
+    import fitting.personalize as pers
+
+    rig = generic_rig()
+    frames = _hold(rig, "neutral", {}, [{}] * 2, seed=95)
+    monkeypatch.setattr(pers, "hold_readings", lambda *a: np.full((len(frames), 52), np.nan))
+    said: list[str] = []
+    p0 = np.array([0.02, -0.15, 0.0, 2.0, -3.0, 600.0])
+    same, (before, after) = pers.fit_rig_label_map(rig, frames, _cal(), p0, 1.0, said.append)
+    assert same.label_map.shape == (0, 53) and np.isnan(before) and np.isnan(after)
+    assert said and "left out" in said[0] and "not finite" in said[0], said
