@@ -337,14 +337,15 @@ def find_iris(
     # radius beyond it (under a lid); fine: every radius, centres ``cfg.step_px`` apart around
     # the best coarse centre (within 1 px), refined by a parabola
     r0 = radius_px
-    u0, u1, v0, v1 = float(uu.min()), float(uu.max()), vv.min() - 0.5 * r0, vv.max() + 0.5 * r0
+    cx = np.arange(uu.min(), uu.max() + 1e-9, 1.0)
+    cy = np.arange(vv.min() - 0.5 * r0, vv.max() + 0.5 * r0 + 1e-9, 1.0)
     if window is not None:
-        u0, u1 = max(u0, window[0]), min(u1, window[1])
-        v0, v1 = max(v0, window[2]), min(v1, window[3])
-        if u0 > u1 or v0 > v1:
+        # the same lattice, cut to the window (a lattice moved by a fraction of a pixel
+        # can settle the fine search in another of the score's local maxima)
+        cx = cx[(cx >= window[0]) & (cx <= window[1])]
+        cy = cy[(cy >= window[2]) & (cy <= window[3])]
+        if cx.size == 0 or cy.size == 0:
             return None
-    cx = np.arange(u0, u1 + 1e-9, 1.0)
-    cy = np.arange(v0, v1 + 1e-9, 1.0)
     coarse = _split_scores(uu, vv, f, wt, cx, cy, r0)
     i, j = np.unravel_index(int(np.argmax(coarse)), coarse.shape)
     if not np.isfinite(coarse[i, j]):

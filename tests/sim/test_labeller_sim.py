@@ -27,10 +27,10 @@ XFAIL_REASON = (
     "measured 25 Dec (session 10) on the sim's own face (subject 4, the tuning subject, 3.5 s "
     "take, rig from 8 neutral + 3 jaw frames without expression refinement, its label map "
     "learnt from those holds, depth only, iris gaze recentred on the take, its travel "
-    "window): MAE 0.049 over 52 (bound 0.03; 0.063 before the label map) and A/V +23.9 ms "
+    "window): MAE 0.048 over 52 (bound 0.03; 0.063 before the label map) and A/V +23.9 ms "
     "for 40 injected (not measurable: 2 agreeing pairs in 3.5 s) are short; jawOpen 0.011 "
     "and mouthClose 0.018 (bound 0.02), rotation 0.073 deg, translation 0.13 mm, trusted "
-    "100%, personalized/generic MAE 0.24, eyes 0.084 hold; held-out subjects 5 and 6 in "
+    "100%, personalized/generic MAE 0.24, eyes 0.083 hold; held-out subjects 5-8 in "
     "docs/labeller.md, session 10"
 )
 
