@@ -154,9 +154,11 @@ class DemoConfig:
         return d
 
     def enroll_key(self) -> dict[str, Any]:
-        """What a subject's rig depends on (a change enrolls again)."""
+        """What a subject's rig depends on (a change enrolls again). ``rig_steps``: the
+        personalization steps a rig is built with (6: the label map, 25 Dec); a rig an
+        older demo built without them is built again."""
         return {"width": self.width, "height": self.height, "enroll_fps": self.enroll_fps,
-                "frames_per_hold": self.frames_per_hold}  # fmt: skip
+                "frames_per_hold": self.frames_per_hold, "rig_steps": 6}  # fmt: skip
 
 
 # Identities the Haar detector finds (docs: a known bias of that detector).

@@ -3,6 +3,7 @@ result before the new one exists."""
 
 from __future__ import annotations
 
+import json
 import socket
 import time
 from pathlib import Path
@@ -278,3 +279,13 @@ def test_the_live_score_refuses_a_take_with_a_camera_reset(tmp_path: Path) -> No
 
     with pytest.raises(DatasetError, match="2 camera sessions"):
         demo.live_accuracy([Frame(i, truth[i]) for i in range(10)], take)
+
+
+def test_a_rig_built_before_the_label_map_is_built_again() -> None:
+    """The demo keeps a subject's rig while its enroll key matches; a key written by a demo
+    before personalization step 6 (no ``rig_steps``) does not match today's."""
+    cfg = demo.DemoConfig(progress=False)
+    key = cfg.enroll_key()
+    old = {k: v for k, v in key.items() if k != "rig_steps"}
+    assert key["rig_steps"] == 6
+    assert json.dumps(old, sort_keys=True) != json.dumps(key, sort_keys=True)
