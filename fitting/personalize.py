@@ -42,6 +42,13 @@ Three steps, each a linear least-squares problem on ray correspondences (see
    jawOpen) gives the knots of a monotone piecewise-linear map from the rig's jawOpen to the
    prompted one (:mod:`fitting.jaw_map`), stored in the rig (``FaceRig.jaw_map``) and
    applied to every label. Bad readings (holds out of order) leave the map out, with why.
+6. **Label map** (:func:`fit_rig_label_map`, ``label_map``): the labeller's own reading of
+   every hold frame (:func:`hold_readings`) against its prompt gives each control a linear
+   map from the readings (:mod:`fitting.label_map`), stored in the rig
+   (``FaceRig.label_map``) and applied to every label after the jaw map: the shapes a
+   linear rig reads where the face made none (a chin taken back with jawForward and
+   mouthShrugLower whenever the jaw opens) come out. jawOpen, mouthClose, gaze and blinks
+   are not mapped.
 
 Raises :class:`PersonalizeError` (with what to do) when the take has too few usable frames.
 """

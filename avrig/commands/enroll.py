@@ -199,6 +199,14 @@ def run(args: argparse.Namespace) -> int:
     from fitting.personalize import personalize
     from fitting.rig import generic_rig
 
+    # checked before the take is recorded: a bad number must not cost the subject a take
+    if min(args.frames_per_hold, args.map_frames_per_hold) < 1:
+        from capture.errors import ConfigError
+
+        raise ConfigError(
+            "--frames-per-hold and --map-frames-per-hold must be at least 1",
+            hint="Use the defaults (3 and 6), or leave --map-frames-per-hold out.",
+        )
     take_path = args.out / args.subject / f"{args.take}.mcap"
     script_file = take_path.with_name(f"{args.take}.enroll.json")
     segments = enrollment_script(0)

@@ -198,3 +198,13 @@ def test_the_top_level_usage_for_an_unknown_command(capsys: pytest.CaptureFixtur
     assert main(["inspekt", "x.mcap"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("usage: avrig ") and "invalid choice: 'inspekt'" in err
+
+
+def test_enroll_refuses_zero_frames_a_hold_before_it_records(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["enroll", "--backend", "sim", "--subject", "s", "--out", str(tmp_path / "rec"),
+            "--map-frames-per-hold", "0"]  # fmt: skip
+    line = assert_one_line_error(main(argv), capsys.readouterr().err)
+    assert "--map-frames-per-hold" in line and "at least 1" in line, line
+    assert not (tmp_path / "rec").exists()  # nothing recorded, nothing to lose
