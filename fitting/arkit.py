@@ -39,6 +39,14 @@ assert sorted(SPEECH_INDICES + OTHER_INDICES) == list(range(N_BLENDSHAPES))
 SPEECH_MASK = np.zeros(N_BLENDSHAPES, dtype=bool)
 SPEECH_MASK[list(SPEECH_INDICES)] = True
 
+# Shapes whose effect is mainly in the texture (the iris) or under the lids: the depth sees
+# little of them, the gaze step estimates them from the colour image (fitting.gaze).
+GAZE_SHAPES: tuple[int, ...] = tuple(
+    INDEX[f"eyeLook{d}{s}"] for s in ("Left", "Right") for d in ("Down", "In", "Out", "Up")
+)
+# The blinks: the subject's own, which no enrollment prompt speaks for.
+BLINK_SHAPES: tuple[int, ...] = (INDEX["eyeBlinkLeft"], INDEX["eyeBlinkRight"])
+
 
 def index(name: str) -> int:
     """Index of a blendshape by its ARKit name; a clear error for a misspelling."""

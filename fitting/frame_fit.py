@@ -30,11 +30,11 @@ import numpy as np
 import numpy.typing as npt
 
 from capture.messages import CameraCalibration
-from fitting.arkit import INDEX, N_BLENDSHAPES
+from fitting.arkit import GAZE_SHAPES, INDEX, N_BLENDSHAPES
 from fitting.fit_geometry import FitGeometry, face_triangles
 from fitting.fit_quality import DepthStats, FitQuality, GateConfig, QualityGate
 from fitting.fit_rows import depth_rows, landmark_rows, push_rows
-from fitting.gaze import GAZE_SHAPES, IrisConfig, IrisGaze, PaintedIrisGaze
+from fitting.gaze import IrisConfig, IrisGaze, PaintedIrisGaze
 from fitting.geometry import axis_angle_to_matrix, matrix_to_axis_angle
 from fitting.lip_seal import ImageSeal, ImageSealConfig, sealed_solution
 from fitting.pose_init import coarse_pose

@@ -34,12 +34,6 @@ from fitting.rig import Region
 
 F64 = npt.NDArray[np.float64]
 
-# Shapes whose effect is mainly in the texture (the iris) or under the lids: the depth sees
-# little of them, the gaze step estimates them from the colour image.
-GAZE_SHAPES = tuple(
-    INDEX[f"eyeLook{d}{s}"] for s in ("Left", "Right") for d in ("Down", "In", "Out", "Up")
-)
-
 
 def gaze_weights(weights: F64, horiz_left: float, horiz_right: float, vert: float) -> F64:
     """``weights`` with the eight eyeLook* set from signed gaze (out - in per eye, down - up,

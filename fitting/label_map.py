@@ -27,16 +27,14 @@ import numpy as np
 import numpy.typing as npt
 
 from capture.errors import ConfigError
-from fitting.arkit import INDEX, N_BLENDSHAPES
+from fitting.arkit import BLINK_SHAPES, GAZE_SHAPES, INDEX, N_BLENDSHAPES
 
 F64 = npt.NDArray[np.float64]
 
-GAZE = tuple(
-    INDEX[f"eyeLook{d}{s}"] for s in ("Left", "Right") for d in ("Down", "In", "Out", "Up")
-)
-BLINKS = (INDEX["eyeBlinkLeft"], INDEX["eyeBlinkRight"])
 # the controls a depth fit reads, and those of them the map corrects
-INPUTS: tuple[int, ...] = tuple(s for s in range(N_BLENDSHAPES) if s not in (*GAZE, *BLINKS))
+INPUTS: tuple[int, ...] = tuple(
+    s for s in range(N_BLENDSHAPES) if s not in (*GAZE_SHAPES, *BLINK_SHAPES)
+)
 OUTPUTS: tuple[int, ...] = tuple(
     s for s in INPUTS if s not in (INDEX["jawOpen"], INDEX["mouthClose"])
 )

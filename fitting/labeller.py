@@ -310,14 +310,18 @@ class LabelState:
         """The rig's jaw map (:mod:`fitting.jaw_map`) on every labelled frame, once all are
         fitted (the fits, their warm starts and the progress file stay in the rig's jawOpen;
         a flagged frame stays 0)."""
-        sel = np.array([s != "none" for s in self.sources]) & self.done
+        sel = self._labelled()
         self.weights[sel] = apply_jaw_map(knots, self.weights[sel])
 
     def map_labels(self, label_map: F64) -> None:
         """The rig's label map (:mod:`fitting.label_map`) on every labelled frame, after the
         jaw map (a flagged frame stays 0)."""
-        sel = np.array([s != "none" for s in self.sources]) & self.done
+        sel = self._labelled()
         self.weights[sel] = apply_label_map(label_map, self.weights[sel])
+
+    def _labelled(self) -> npt.NDArray[np.bool_]:
+        """The frames fitted and not flagged (a flagged frame's source is ``none``)."""
+        return np.array([s != "none" for s in self.sources], dtype=bool) & self.done
 
     def flag(self, i: int, reason: str) -> None:
         """Frame ``i`` has no label: weights 0, pose nan, not trusted, and why."""

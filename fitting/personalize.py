@@ -65,7 +65,7 @@ import numpy.typing as npt
 
 from capture.errors import AvrigError
 from capture.messages import CameraCalibration
-from fitting.arkit import INDEX, N_BLENDSHAPES
+from fitting.arkit import BLINK_SHAPES, INDEX, N_BLENDSHAPES
 from fitting.frame_fit import GAZE_SHAPES, FitConfig, FitResult, FrameFitter
 from fitting.geometry import axis_angle_to_matrix
 from fitting.ray_cast import Hits
@@ -985,7 +985,7 @@ def locked_for(weights: dict[str, float]) -> tuple[F64, npt.NDArray[np.bool_]]:
     for k, v in weights.items():
         w[INDEX[k]] = v
     locked = np.ones(N_BLENDSHAPES, dtype=bool)
-    for s in (*GAZE_SHAPES, INDEX["eyeBlinkLeft"], INDEX["eyeBlinkRight"]):
+    for s in (*GAZE_SHAPES, *BLINK_SHAPES):
         if w[s] == 0.0:
             locked[s] = False
     return w, locked

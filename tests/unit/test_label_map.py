@@ -7,10 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fitting.arkit import INDEX, N_BLENDSHAPES
+from fitting.arkit import BLINK_SHAPES, GAZE_SHAPES, INDEX, N_BLENDSHAPES
 from fitting.label_map import (
-    BLINKS,
-    GAZE,
     OUTPUTS,
     LabelMapError,
     apply_label_map,
@@ -46,7 +44,7 @@ def _holds(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         prompts += [w] * 5
     p = np.array(prompts)
     known = np.ones_like(p, dtype=bool)
-    known[:, list(GAZE) + list(BLINKS)] = False
+    known[:, list(GAZE_SHAPES) + list(BLINK_SHAPES)] = False
     return p, known
 
 
@@ -66,7 +64,7 @@ def test_a_map_from_the_holds_takes_the_rigs_false_readings_out_of_speech() -> N
     assert map_err[SMILE] < 0.8 * raw_err[SMILE]  # the gain (noise 0.01 on every frame)
     assert map_err.mean() < 0.5 * raw_err.mean()
     # the jaw and the seal are the jaw map's and the lips', gaze and blinks the image's
-    for s in (JAW, CLOSE, *GAZE, *BLINKS):
+    for s in (JAW, CLOSE, *GAZE_SHAPES, *BLINK_SHAPES):
         np.testing.assert_array_equal(out[:, s], read[:, s].astype(np.float32))
     assert out.min() >= 0.0 and out.max() <= 1.0
 
